@@ -1,0 +1,1 @@
+"""FLAME robot-client node hosting a Flower ClientApp; policies and ClientApps."""

@@ -1,0 +1,1 @@
+"""Stock Flower ClientApps that robot clients can host (`client_app` parameter)."""

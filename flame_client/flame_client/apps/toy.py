@@ -1,0 +1,58 @@
+"""A deterministic toy ClientApp for tests and benchmarks.
+
+Training pulls every array a fixed step towards a per-partition target, so the
+outcome of a federation is known exactly and depends on which clients took part.
+It works on any ArrayRecord (the paper's 8.7 M-parameter policy included), which
+makes it the "trivial training" of the transport benchmark.
+"""
+
+import numpy as np
+from flwr.app import Array, ArrayRecord, Context, Message, MetricRecord, RecordDict
+from flwr.clientapp import ClientApp
+
+LEARNING_RATE = 0.5
+
+app = ClientApp()
+
+
+def _partition(context: Context) -> int:
+    return int(context.node_config.get("partition-id", 0))
+
+
+def _target(partition: int) -> float:
+    return float(partition + 1)
+
+
+def _num_examples(partition: int) -> int:
+    return 10 * (partition + 1)
+
+
+@app.train()
+def train(msg: Message, context: Context) -> Message:
+    partition = _partition(context)
+    target = _target(partition)
+    arrays = msg.content["arrays"].to_numpy_ndarrays()
+    updated = [
+        (a + LEARNING_RATE * (target - a)).astype(a.dtype, copy=False) for a in arrays
+    ]
+    loss = float(np.mean([np.mean((target - a) ** 2) for a in arrays])) if arrays else 0.0
+    metrics = MetricRecord({"num-examples": _num_examples(partition), "train_loss": loss})
+    content = RecordDict(
+        {
+            "arrays": ArrayRecord(
+                {k: Array(a) for k, a in zip(msg.content["arrays"].keys(), updated)}
+            ),
+            "metrics": metrics,
+        }
+    )
+    return Message(content=content, reply_to=msg)
+
+
+@app.evaluate()
+def evaluate(msg: Message, context: Context) -> Message:
+    partition = _partition(context)
+    target = _target(partition)
+    arrays = msg.content["arrays"].to_numpy_ndarrays()
+    loss = float(np.mean([np.mean((target - a) ** 2) for a in arrays])) if arrays else 0.0
+    metrics = MetricRecord({"num-examples": _num_examples(partition), "eval_loss": loss})
+    return Message(content=RecordDict({"metrics": metrics}), reply_to=msg)

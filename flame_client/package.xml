@@ -1,0 +1,17 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>flame_client</name>
+  <version>0.1.0</version>
+  <description>FLAME robot-client node hosting a Flower ClientApp; policies and ClientApps.</description>
+  <maintainer email="maintainers@flame-ros.dev">FLAME-ROS maintainers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>flame_msgs</exec_depend>
+  <exec_depend>flame_transport</exec_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,3 @@
+# One entry of a metric or config record.
+string key
+Value value
