@@ -6,13 +6,24 @@ It works on any ArrayRecord (the paper's 8.7 M-parameter policy included), which
 makes it the "trivial training" of the transport benchmark.
 """
 
+import time
+
 import numpy as np
+import torch
 from flwr.app import Array, ArrayRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
+
+from flame_client.progress import report
 
 LEARNING_RATE = 0.5
 
 app = ClientApp()
+
+
+def make_model() -> torch.nn.Module:
+    """A small initial global model for toy federations."""
+    torch.manual_seed(0)
+    return torch.nn.Sequential(torch.nn.Linear(4, 3), torch.nn.ReLU(), torch.nn.Linear(3, 2))
 
 
 def _partition(context: Context) -> int:
@@ -31,6 +42,9 @@ def _num_examples(partition: int) -> int:
 def train(msg: Message, context: Context) -> Message:
     partition = _partition(context)
     target = _target(partition)
+    # A stand-in for real training time, so tests can stop a client mid-round.
+    time.sleep(float(context.node_config.get("train-delay", 0.0)))
+    report(stage="running", epoch=1, total_epochs=1, fraction=1.0)
     arrays = msg.content["arrays"].to_numpy_ndarrays()
     updated = [
         (a + LEARNING_RATE * (target - a)).astype(a.dtype, copy=False) for a in arrays

@@ -1,0 +1,249 @@
+"""The robot-client node: joins the aggregator and serves its instructions with a Flower ClientApp.
+
+    ./flame run flame_client robot_client --ros-args -r __ns:=/robot_1 \
+        -p client_id:=robot_1 -p client_app:=flame_client.apps.toy:app
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+import traceback
+from collections import OrderedDict
+
+import rclpy
+from flwr.app import ArrayRecord, Context, Message, RecordDict
+from flwr.clientapp import ClientApp
+from flwr.common.config import parse_config_args
+from flwr.common.constant import SUPERLINK_NODE_ID
+from flwr.supercore.task_identity import TaskIdentity
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.exceptions import InvalidParameterTypeException
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+
+from flame_msgs.action import Instruction
+from flame_msgs.msg import FlowerMessage, GlobalModel, Heartbeat, Timing, UpdateVerdict
+from flame_msgs.srv import RegisterClient
+from flame_transport import names
+from flame_transport.codec import Route, decode_array_record, decode_message, encode_message, error_reply
+from flame_transport.errors import PayloadError
+from flame_transport.loading import load_object
+
+from .progress import Progress, reporting_to
+
+CLIENT_APP_FAILED = 200
+MODELS_KEPT = 4
+
+
+class StartupError(ValueError):
+    """A bad robot-client parameter, reported before joining the federation."""
+
+
+class RobotClientNode(Node):
+    def __init__(self):
+        super().__init__("robot_client")
+        self.client_id = self._required("client_id")
+        app_spec = self._required("client_app")
+        self.aggregator = self.declare_parameter("aggregator", names.AGGREGATOR_NODE).value
+        self.task = self.declare_parameter("task", "").value
+        self.env_id = self.declare_parameter("env_id", -1).value
+        self.num_samples = self.declare_parameter("num_samples", 0).value
+        node_config = self.declare_parameter("node_config", "").value
+        heartbeat_period = self.declare_parameter("heartbeat_period", 0.5).value
+        self.reference_timeout = self.declare_parameter("reference_timeout", 30.0).value
+
+        try:
+            self.app = load_object(app_spec, "client_app")
+            self.node_config = parse_config_args([node_config]) if node_config else {}
+        except ValueError as err:
+            raise StartupError(str(err)) from None
+        if not isinstance(self.app, ClientApp):
+            raise StartupError(f"client_app '{app_spec}' is a {type(self.app).__name__}, not a flwr ClientApp")
+
+        self.node_id = 0
+        self.run_id = 0
+        self._contexts: dict[int, Context] = {}
+        self._models: OrderedDict[str, ArrayRecord] = OrderedDict()
+        self._models_changed = threading.Condition()
+        self._busy_with = ""
+
+        instruction_group = MutuallyExclusiveCallbackGroup()  # one instruction at a time
+        self._action_server = ActionServer(
+            self, Instruction, "instruction", execute_callback=self._execute,
+            goal_callback=lambda _goal: GoalResponse.ACCEPT,
+            cancel_callback=lambda _handle: CancelResponse.ACCEPT,
+            callback_group=instruction_group)
+        self.instruction_action = self.resolve_topic_name("instruction")
+        self._register_client = self.create_client(RegisterClient, names.register_service(self.aggregator))
+        self._heartbeat = self.create_publisher(Heartbeat, names.heartbeat_topic(self.aggregator), names.HEARTBEAT_QOS)
+        self.create_subscription(GlobalModel, names.model_topic(self.aggregator), self._on_model,
+                                 names.MODEL_QOS, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(UpdateVerdict, names.verdict_topic(self.aggregator), self._on_verdict,
+                                 names.VERDICT_QOS)
+        self._registration = None
+        self._register_timer = self.create_timer(1.0, self._try_register)
+        self.create_timer(heartbeat_period, self._beat)
+        self.get_logger().info(f"'{self.client_id}' hosting {app_spec}; joining {self.aggregator}")
+        self._try_register()
+
+    def _required(self, name: str) -> str:
+        value = self.declare_parameter(name, "").value
+        if not value:
+            raise StartupError(f"parameter '{name}' is required (e.g. -p {name}:=...)")
+        return value
+
+    # -- joining -------------------------------------------------------------------------
+    def _try_register(self) -> None:
+        if self.node_id or self._registration is not None or not self._register_client.service_is_ready():
+            return
+        request = RegisterClient.Request(client_id=self.client_id, task=self.task, env_id=self.env_id,
+                                         num_samples=self.num_samples, instruction_action=self.instruction_action)
+        self._registration = self._register_client.call_async(request)
+        self._registration.add_done_callback(self._on_registered)
+
+    def _on_registered(self, future) -> None:
+        self._registration = None
+        response = future.result()
+        if not response.accepted:
+            self.get_logger().error(f"aggregator refused registration: {response.reason}")
+            return
+        self.node_id, self.run_id = response.node_id, response.run_id
+        TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = self.run_id, self.node_id, 1
+        self._register_timer.cancel()
+        self.get_logger().info(f"'{self.client_id}' registered with {self.aggregator} as node {self.node_id} "
+                               f"(run {self.run_id}); serving {self.instruction_action}")
+
+    def _beat(self) -> None:
+        msg = Heartbeat(client_id=self.client_id, node_id=self.node_id,
+                        state=Heartbeat.STATE_BUSY if self._busy_with else Heartbeat.STATE_IDLE,
+                        current_message_id=self._busy_with)
+        msg.stamp = self.get_clock().now().to_msg()
+        self._heartbeat.publish(msg)
+
+    # -- weights sent once for all clients --------------------------------------------------
+    def _on_model(self, msg: GlobalModel) -> None:
+        try:
+            record = decode_array_record(msg.arrays)
+        except PayloadError as err:
+            self.get_logger().error(f"dropped a global model from the model topic: {err.reason}")
+            return
+        with self._models_changed:
+            self._models[msg.arrays.sha256] = record
+            while len(self._models) > MODELS_KEPT:
+                self._models.popitem(last=False)
+            self._models_changed.notify_all()
+
+    def _resolve_reference(self, sha256: str) -> ArrayRecord:
+        with self._models_changed:
+            if not self._models_changed.wait_for(lambda: sha256 in self._models, timeout=self.reference_timeout):
+                raise PayloadError(PayloadError.UNKNOWN_REFERENCE,
+                                   f"referenced model {sha256[:12]}… did not arrive on "
+                                   f"{names.model_topic(self.aggregator)} within {self.reference_timeout:g} s")
+            return self._models[sha256]
+
+    def _on_verdict(self, msg: UpdateVerdict) -> None:
+        if msg.client_id != self.client_id:
+            return
+        if msg.accepted:
+            self.get_logger().info(f"round {msg.header.round}: update accepted by the aggregator")
+        else:
+            self.get_logger().error(f"round {msg.header.round}: the aggregator rejected our update: {msg.reason}")
+
+    # -- serving instructions -------------------------------------------------------------
+    def _execute(self, goal_handle) -> Instruction.Result:
+        instruction: FlowerMessage = goal_handle.request.message
+        self._busy_with = instruction.header.message_id
+        try:
+            reply, timing = self._serve(instruction, goal_handle)
+        finally:
+            self._busy_with = ""
+        if goal_handle.is_cancel_requested:
+            goal_handle.canceled()
+            self.get_logger().warning(f"instruction {instruction.header.message_id} was cancelled by the aggregator")
+            return Instruction.Result()
+        goal_handle.succeed()
+        return Instruction.Result(reply=self.finalize_reply(reply), timing=timing)
+
+    def _serve(self, instruction: FlowerMessage, goal_handle) -> tuple[FlowerMessage, Timing]:
+        timing = Timing()
+        header = instruction.header
+        feedback = lambda p: goal_handle.publish_feedback(Instruction.Feedback(  # noqa: E731
+            stage=p.stage, epoch=p.epoch, total_epochs=p.total_epochs, loss=p.loss, progress=p.fraction))
+        feedback(Progress(stage="received"))
+        t0 = time.perf_counter()
+        try:
+            message = decode_message(instruction, Route(src_node_id=SUPERLINK_NODE_ID, dst_node_id=self.node_id),
+                                     resolve_reference=self._resolve_reference)
+        except PayloadError as err:
+            self.get_logger().error(f"refusing instruction {header.message_id}: {err.reason}")
+            return error_reply(header, sender=self.client_id, code=err.code, reason=err.reason), timing
+        timing.decode_s = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        try:
+            with reporting_to(feedback):
+                feedback(Progress(stage="running"))
+                reply = self.app(message, self._flower_context(header.run_id))
+            if not isinstance(reply, Message):
+                raise TypeError(f"the ClientApp returned {type(reply).__name__}, not a flwr Message")
+        except Exception as err:  # noqa: BLE001 - a failing ClientApp is reported, not fatal
+            reason = f"ClientApp failed on '{header.message_type}': {type(err).__name__}: {err}"
+            self.get_logger().error(reason + "\n" + traceback.format_exc())
+            return error_reply(header, sender=self.client_id, code=CLIENT_APP_FAILED, reason=reason), timing
+        timing.compute_s = time.perf_counter() - t0
+
+        feedback(Progress(stage="replying", fraction=1.0))
+        t0 = time.perf_counter()
+        try:
+            encoded = encode_message(reply, sender=self.client_id, server_round=header.round)
+        except PayloadError as err:
+            self.get_logger().error(f"cannot send the ClientApp's reply: {err.reason}")
+            return error_reply(header, sender=self.client_id, code=err.code, reason=err.reason), timing
+        timing.encode_s = time.perf_counter() - t0
+        self.get_logger().info(f"round {header.round}: served '{header.message_type}' in "
+                               f"{timing.decode_s + timing.compute_s + timing.encode_s:.2f} s")
+        return encoded, timing
+
+    def finalize_reply(self, reply: FlowerMessage) -> FlowerMessage:
+        """Last look at a reply before it leaves; fault-injection tests override this."""
+        return reply
+
+    def _flower_context(self, run_id: int) -> Context:
+        """One Context per run, kept across rounds as Flower's SuperNode does."""
+        if run_id not in self._contexts:
+            self._contexts[run_id] = Context(run_id=run_id, node_id=self.node_id, node_config=dict(self.node_config),
+                                             state=RecordDict(), run_config={})
+        return self._contexts[run_id]
+
+
+def spin(node_factory) -> int:
+    """Run a node with a multi-threaded executor until shutdown; bad parameters exit 2."""
+    rclpy.init(args=sys.argv)
+    try:
+        node = node_factory()
+    except (StartupError, InvalidParameterTypeException) as err:
+        rclpy.logging.get_logger("robot_client").fatal(f"bad parameter: {err}")
+        rclpy.try_shutdown()
+        return 2
+    executor = MultiThreadedExecutor(num_threads=4)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def main() -> int:
+    return spin(RobotClientNode)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

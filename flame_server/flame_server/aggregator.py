@@ -1,0 +1,259 @@
+"""The aggregator node: registers robot clients and runs a stock Flower strategy over ROS 2.
+
+    ./flame run flame_server aggregator --ros-args -p strategy:=fedavg -p num_rounds:=3 \
+        -p min_clients:=3 -p run_dir:=/tmp/run
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import sys
+import threading
+import time
+import uuid
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import rclpy
+import torch
+from flwr.app import ArrayRecord, ConfigRecord, MetricRecord
+from flwr.common.constant import SUPERLINK_NODE_ID
+from flwr.supercore.task_identity import TaskIdentity
+from rclpy.action import ActionClient
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.exceptions import InvalidParameterTypeException
+from rclpy.node import Node
+
+from flame_msgs.action import Instruction
+from flame_msgs.msg import GlobalModel, Heartbeat, UpdateVerdict
+from flame_msgs.srv import RegisterClient
+from flame_transport import names
+
+from .registry import ClientEntry, ClientRegistry, node_id_for
+from .ros_grid import RosGrid
+from .run_store import RunStore
+from flame_transport.loading import load_object
+
+from .strategies import build_strategy
+
+
+class ParameterError(ValueError):
+    """A bad aggregator parameter: reported at start-up, before any client is contacted."""
+
+
+@dataclass(frozen=True)
+class AggregatorConfig:
+    strategy: str
+    strategy_args: dict
+    num_rounds: int
+    min_clients: int
+    fraction_train: float
+    fraction_evaluate: float
+    round_timeout: float
+    heartbeat_timeout: float
+    model: str
+    run_dir: Path
+    run_id: int
+    seed: int
+    train_config: dict
+    evaluate_config: dict
+
+
+def _json_object(name: str, text: str) -> dict:
+    try:
+        value = json.loads(text or "{}")
+    except json.JSONDecodeError as err:
+        raise ParameterError(f"parameter '{name}' is not valid JSON: {err}") from None
+    if not isinstance(value, dict):
+        raise ParameterError(f"parameter '{name}' must be a JSON object, got {type(value).__name__}")
+    return value
+
+
+class AggregatorNode(Node):
+    def __init__(self):
+        super().__init__("aggregator")
+        self.config = self._read_parameters()
+        try:
+            self.strategy = build_strategy(
+                self.config.strategy, min_clients=self.config.min_clients,
+                fraction_train=self.config.fraction_train, fraction_evaluate=self.config.fraction_evaluate,
+                extra=self.config.strategy_args)
+            self.model = load_object(self.config.model, "model")()
+        except ValueError as err:
+            raise ParameterError(str(err)) from None
+        if not isinstance(self.model, torch.nn.Module):
+            raise ParameterError(f"model '{self.config.model}' returned {type(self.model).__name__}, "
+                                 "not a torch.nn.Module")
+        self.registry = ClientRegistry(self.config.heartbeat_timeout)
+        self._actions_group = ReentrantCallbackGroup()
+        self.create_service(RegisterClient, names.register_service(self.get_fully_qualified_name()),
+                            self._on_register)
+        self.create_subscription(Heartbeat, names.heartbeat_topic(self.get_fully_qualified_name()),
+                                 self._on_heartbeat, names.HEARTBEAT_QOS)
+        self.model_publisher = self.create_publisher(
+            GlobalModel, names.model_topic(self.get_fully_qualified_name()), names.MODEL_QOS)
+        self.verdict_publisher = self.create_publisher(
+            UpdateVerdict, names.verdict_topic(self.get_fully_qualified_name()), names.VERDICT_QOS)
+
+    # -- parameters ----------------------------------------------------------------------
+    def _read_parameters(self) -> AggregatorConfig:
+        p = {
+            "strategy": "fedavg", "strategy_args": "{}", "num_rounds": 3, "min_clients": 2,
+            "fraction_train": 1.0, "fraction_evaluate": 1.0, "round_timeout": 120.0,
+            "heartbeat_timeout": 3.0, "model": "flame_client.policy:BCPolicy", "run_dir": "",
+            "run_id": 0, "seed": 0, "train_config": "{}", "evaluate_config": "{}",
+        }
+        values = {k: self.declare_parameter(k, v).value for k, v in p.items()}
+        if values["num_rounds"] < 1:
+            raise ParameterError(f"num_rounds must be at least 1, got {values['num_rounds']}")
+        if values["min_clients"] < 1:
+            raise ParameterError(f"min_clients must be at least 1, got {values['min_clients']}")
+        for name in ("round_timeout", "heartbeat_timeout"):
+            if not values[name] > 0:
+                raise ParameterError(f"{name} must be positive (seconds), got {values[name]}")
+        for name in ("fraction_train", "fraction_evaluate"):
+            if not 0.0 <= values[name] <= 1.0:
+                raise ParameterError(f"{name} must lie in [0, 1], got {values[name]}")
+        run_dir = Path(values["run_dir"] or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
+        run_id = values["run_id"] or uuid.uuid4().int >> 65
+        return AggregatorConfig(
+            strategy=values["strategy"], strategy_args=_json_object("strategy_args", values["strategy_args"]),
+            num_rounds=values["num_rounds"], min_clients=values["min_clients"],
+            fraction_train=values["fraction_train"], fraction_evaluate=values["fraction_evaluate"],
+            round_timeout=values["round_timeout"], heartbeat_timeout=values["heartbeat_timeout"],
+            model=values["model"], run_dir=run_dir, run_id=run_id, seed=values["seed"],
+            train_config=_json_object("train_config", values["train_config"]),
+            evaluate_config=_json_object("evaluate_config", values["evaluate_config"]),
+        )
+
+    # -- fleet ---------------------------------------------------------------------------
+    def _on_register(self, request, response):
+        if not request.client_id:
+            response.accepted, response.reason = False, "client_id is empty"
+            return response
+        node_id = node_id_for(request.client_id)
+        entry = ClientEntry(
+            client_id=request.client_id, node_id=node_id, task=request.task, env_id=request.env_id,
+            num_samples=request.num_samples, instruction_action=request.instruction_action,
+            action_client=ActionClient(self, Instruction, request.instruction_action,
+                                       callback_group=self._actions_group))
+        previous = self.registry.add(entry)
+        if previous is not None:
+            previous.action_client.destroy()
+        self.get_logger().info(
+            f"{'re-' if previous else ''}registered '{request.client_id}' (node {node_id}, "
+            f"task '{request.task}', env {request.env_id}, {request.num_samples} samples) "
+            f"-> {len(self.registry)} client(s)")
+        response.accepted, response.node_id, response.run_id = True, node_id, self.config.run_id
+        response.model_topic = names.model_topic(self.get_fully_qualified_name())
+        return response
+
+    def _on_heartbeat(self, msg: Heartbeat) -> None:
+        self.registry.touch(msg.client_id)
+
+    # -- federation ----------------------------------------------------------------------
+    def run_federation(self) -> Path:
+        cfg = self.config
+        random.seed(cfg.seed)  # Flower samples clients with `random`
+        np.random.seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = cfg.run_id, SUPERLINK_NODE_ID, 1
+        strategy, model = self.strategy, self.model
+        store = RunStore(cfg.run_dir)
+        grid = RosGrid(self, self.registry, cfg.run_id, self.model_publisher, self.verdict_publisher)
+        recorder = RoundRecorder(strategy, grid, store, cfg, self.get_logger())
+        self.get_logger().info(f"run {cfg.run_id}: {type(strategy).__name__}, {cfg.num_rounds} round(s), "
+                               f"waiting for {cfg.min_clients} client(s); writing to {cfg.run_dir}")
+        result = strategy.start(
+            grid=grid, initial_arrays=ArrayRecord(model.state_dict()), num_rounds=cfg.num_rounds,
+            timeout=cfg.round_timeout, train_config=ConfigRecord(cfg.train_config),
+            evaluate_config=ConfigRecord(cfg.evaluate_config), evaluate_fn=recorder.end_of_round)
+        recorder.finish(result)
+        return cfg.run_dir
+
+
+class RoundRecorder:
+    """Writes each round's global model and metrics; hooks the strategy without changing it."""
+
+    def __init__(self, strategy, grid: RosGrid, store: RunStore, cfg: AggregatorConfig, logger):
+        self.store, self.grid, self.cfg, self.logger = store, grid, cfg, logger
+        self.train_metrics: dict[int, dict] = {}
+        self.evaluate_metrics: dict[int, dict] = {}
+        self.aggregate_s: dict[int, float] = {}
+        self._round_started = time.monotonic()
+        aggregate_train, aggregate_evaluate = strategy.aggregate_train, strategy.aggregate_evaluate
+
+        def timed_aggregate_train(server_round, replies):
+            t0 = time.perf_counter()
+            arrays, metrics = aggregate_train(server_round, replies)
+            self.aggregate_s[server_round] = time.perf_counter() - t0
+            self.train_metrics[server_round] = dict(metrics) if metrics else {}
+            return arrays, metrics
+
+        def recorded_aggregate_evaluate(server_round, replies):
+            metrics = aggregate_evaluate(server_round, replies)
+            self.evaluate_metrics[server_round] = dict(metrics) if metrics else {}
+            return metrics
+
+        strategy.aggregate_train = timed_aggregate_train
+        strategy.aggregate_evaluate = recorded_aggregate_evaluate
+
+    def end_of_round(self, server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
+        replies, pushes = self.grid.ledger.drain()
+        wall = time.monotonic() - self._round_started
+        self.store.save_model(server_round, arrays)
+        self.store.save_metrics(server_round, {
+            "round": server_round, "run_id": self.cfg.run_id, "strategy": self.cfg.strategy,
+            "wall_s": wall, "aggregate_s": self.aggregate_s.get(server_round, 0.0),
+            "train_metrics": self.train_metrics.get(server_round, {}),
+            "evaluate_metrics": self.evaluate_metrics.get(server_round, {}),
+            "replies": [asdict(r) for r in replies], "pushes": [asdict(p) for p in pushes],
+        })
+        if server_round:
+            accepted = sum(r.accepted for r in replies if r.message_type.startswith("train"))
+            rejected = [f"{r.client_id}: {r.reason}" for r in replies if not r.accepted]
+            self.logger.info(f"round {server_round}/{self.cfg.num_rounds} done in {wall:.2f} s: "
+                             f"{accepted} update(s) aggregated, train {self.train_metrics.get(server_round)}, "
+                             f"evaluate {self.evaluate_metrics.get(server_round)}"
+                             + (f"; failed or rejected: {rejected}" if rejected else ""))
+        self._round_started = time.monotonic()
+        return None
+
+    def finish(self, result) -> None:
+        self.store.save_json(self.store.run_dir / "summary.json", {
+            "run_id": self.cfg.run_id, "strategy": self.cfg.strategy, "num_rounds": self.cfg.num_rounds,
+            "train_metrics": self.train_metrics, "evaluate_metrics": self.evaluate_metrics,
+            "final_model": self.store.model_path(self.cfg.num_rounds).name,
+        })
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    try:
+        node = AggregatorNode()
+    except (ParameterError, InvalidParameterTypeException) as err:
+        rclpy.logging.get_logger("aggregator").fatal(f"bad parameter: {err}")
+        rclpy.try_shutdown()
+        return 2
+    executor = MultiThreadedExecutor(num_threads=4)
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    code = 0
+    try:
+        run_dir = node.run_federation()
+        node.get_logger().info(f"federation finished; results in {run_dir}")
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 130
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,76 @@
+"""The aggregator's view of the fleet: who registered, and who is still alive."""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+import time
+from dataclasses import dataclass, field
+
+from rclpy.action import ActionClient
+
+
+def node_id_for(client_id: str) -> int:
+    """A stable Flower node id per client id (0 and 1 are taken by Flower itself)."""
+    return int.from_bytes(hashlib.sha256(client_id.encode()).digest()[:7], "little") + 2
+
+
+@dataclass
+class ClientEntry:
+    client_id: str
+    node_id: int
+    task: str
+    env_id: int
+    num_samples: int
+    instruction_action: str
+    action_client: ActionClient
+    last_seen: float = field(default_factory=time.monotonic)
+
+
+class ClientRegistry:
+    """Thread-safe: the executor registers and refreshes, Flower's thread reads."""
+
+    def __init__(self, heartbeat_timeout: float):
+        self.heartbeat_timeout = heartbeat_timeout
+        self._by_id: dict[str, ClientEntry] = {}
+        self._lock = threading.Lock()
+
+    def add(self, entry: ClientEntry) -> ClientEntry | None:
+        """Register (or re-register) a client; returns the entry it replaces."""
+        with self._lock:
+            previous = self._by_id.get(entry.client_id)
+            self._by_id[entry.client_id] = entry
+            return previous
+
+    def touch(self, client_id: str) -> bool:
+        with self._lock:
+            entry = self._by_id.get(client_id)
+            if entry is None:
+                return False
+            entry.last_seen = time.monotonic()
+            return True
+
+    def get(self, client_id: str) -> ClientEntry | None:
+        with self._lock:
+            return self._by_id.get(client_id)
+
+    def by_node_id(self, node_id: int) -> ClientEntry | None:
+        with self._lock:
+            return next((e for e in self._by_id.values() if e.node_id == node_id), None)
+
+    def is_alive(self, entry: ClientEntry) -> bool:
+        return time.monotonic() - entry.last_seen < self.heartbeat_timeout
+
+    def silence(self, entry: ClientEntry) -> float:
+        return time.monotonic() - entry.last_seen
+
+    def alive(self) -> list[ClientEntry]:
+        """Live clients whose instruction server is up, ordered by client id so that
+        Flower's seeded sampling picks the same clients whatever the join order."""
+        with self._lock:
+            entries = sorted(self._by_id.values(), key=lambda e: e.client_id)
+        return [e for e in entries if self.is_alive(e) and e.action_client.server_is_ready()]
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._by_id)

@@ -1,0 +1,308 @@
+"""Flower's `Grid` over ROS 2: instructions are Instruction action goals to robot clients.
+
+A stock `flwr.serverapp.strategy.Strategy.start(grid=RosGrid(...))` then does sampling,
+timeouts, failure handling and aggregation exactly as under Flower's own engines. Replies
+that fail a check (checksum, sender, round, shapes, NaN/Inf) reach the strategy as Flower
+error replies: Flower logs the reason and leaves them out of the aggregate.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+from flwr.app import Error, Message, RecordDict
+from flwr.common.constant import SUPERLINK_NODE_ID
+from flwr.serverapp import Grid
+from flwr.supercore.run import Run
+from rclpy.node import Node
+
+from flame_msgs.action import Instruction
+from flame_msgs.msg import GlobalModel, Header, UpdateVerdict
+from flame_transport.codec import (Route, array_specs, decode_message, encode_array_record,
+                                   encode_message, reference_to)
+from flame_transport.errors import NodeUnavailable, PayloadError
+from flame_transport.names import AGGREGATOR_SENDER
+from flame_transport.validation import Expectation, check_arrays, check_routing
+
+from .registry import ClientEntry, ClientRegistry
+
+
+@dataclass
+class ReplyRecord:
+    """One line of a round's ledger: what came back from whom, and where the time went."""
+
+    client_id: str
+    message_type: str
+    accepted: bool
+    reason: str = ""
+    round_trip_s: float = 0.0
+    client_decode_s: float = 0.0
+    client_compute_s: float = 0.0
+    client_encode_s: float = 0.0
+    server_decode_s: float = 0.0
+
+
+@dataclass
+class _Pending:
+    instruction: Message
+    client: ClientEntry
+    expectation: Expectation
+    sent_at: float
+    goal_handle: object = None
+
+
+@dataclass
+class PushStats:
+    encode_s: float = 0.0
+    bytes_published: int = 0
+    inline_records: int = 0
+    referenced_records: int = 0
+
+
+@dataclass
+class GridLedger:
+    """Everything the grid observed, for the run store and the benchmark."""
+
+    replies: list[ReplyRecord] = field(default_factory=list)
+    pushes: list[PushStats] = field(default_factory=list)
+
+    def drain(self) -> tuple[list[ReplyRecord], list[PushStats]]:
+        replies, pushes = self.replies, self.pushes
+        self.replies, self.pushes = [], []
+        return replies, pushes
+
+
+def _round_of(content: RecordDict) -> int:
+    for record in content.config_records.values():
+        value = record.get("server-round")
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    return 0
+
+
+class RosGrid(Grid):
+    def __init__(self, node: Node, registry: ClientRegistry, run_id: int,
+                 model_publisher, verdict_publisher, poll_interval: float = 0.05):
+        self._node = node
+        self._registry = registry
+        self._run = Run.create_empty(run_id)
+        self._model_publisher = model_publisher
+        self._verdict_publisher = verdict_publisher
+        self._poll_interval = poll_interval
+        self._pending: dict[str, _Pending] = {}
+        self._replies: dict[str, Message] = {}
+        self._cond = threading.Condition()
+        self._published: dict[str, object] = {}  # sha256 -> message kept alive while latched
+        self.ledger = GridLedger()
+        self.on_progress: Callable[[str, Instruction.Feedback], None] | None = None
+
+    # -- Grid interface --------------------------------------------------------------
+    def set_run(self, run: Run) -> None:
+        self._run = run
+
+    @property
+    def run(self) -> Run:
+        return self._run
+
+    def create_message(self, content: RecordDict, message_type: str, dst_node_id: int,
+                       group_id: str, ttl: float | None = None) -> Message:
+        return Message(content, dst_node_id, message_type, ttl=ttl, group_id=group_id)
+
+    def get_node_ids(self) -> Iterable[int]:
+        return [e.node_id for e in self._registry.alive()]
+
+    def push_messages(self, messages: Iterable[Message]) -> Iterable[str]:
+        messages = list(messages)
+        stats = PushStats()
+        t0 = time.perf_counter()
+        encoders = self._array_encoders(messages, stats)
+        ids = []
+        for message in messages:
+            client = self._registry.by_node_id(message.metadata.dst_node_id)
+            if client is None:
+                raise ValueError(f"no registered client has node id {message.metadata.dst_node_id}")
+            message.metadata.__dict__["_message_id"] = str(uuid.uuid4())
+            server_round = _round_of(message.content) if message.has_content() else 0
+            goal = Instruction.Goal()
+            goal.message = encode_message(message, sender=AGGREGATOR_SENDER, server_round=server_round,
+                                          encode_arrays=encoders)
+            pending = _Pending(
+                instruction=message, client=client, sent_at=time.monotonic(),
+                expectation=Expectation(
+                    instruction_id=message.metadata.message_id, client_id=client.client_id,
+                    server_round=server_round, arrays=array_specs(message.content),
+                    expects_arrays=message.metadata.message_type.startswith("train")),
+            )
+            with self._cond:
+                self._pending[message.metadata.message_id] = pending
+            self._send_goal(pending, goal)
+            ids.append(message.metadata.message_id)
+        stats.encode_s = time.perf_counter() - t0
+        self.ledger.pushes.append(stats)
+        return ids
+
+    def pull_messages(self, message_ids: Iterable[str]) -> Iterable[Message]:
+        with self._cond:
+            ready = [self._replies.pop(i) for i in list(message_ids) if i in self._replies]
+        return ready
+
+    def send_and_receive(self, messages: Iterable[Message], *, timeout: float | None = None) -> Iterable[Message]:
+        waiting = set(self.push_messages(messages))
+        deadline = None if timeout is None else time.monotonic() + timeout
+        replies: list[Message] = []
+        while waiting:
+            with self._cond:
+                self._cond.wait(self._poll_interval)
+            got = list(self.pull_messages(waiting))
+            replies.extend(got)
+            waiting -= {m.metadata.reply_to_message_id for m in got}
+            self._fail_silent_clients(waiting)
+            if deadline is not None and time.monotonic() >= deadline and waiting:
+                self._give_up(waiting, f"no reply within the round timeout of {timeout:g} s")
+                replies.extend(self.pull_messages(waiting))
+                break
+        return replies
+
+    # -- internals -------------------------------------------------------------------
+    def _array_encoders(self, messages: list[Message], stats: PushStats):
+        """Records shared by several messages go once on the latched model topic."""
+        users: dict[int, int] = {}
+        for m in messages:
+            if m.has_content():
+                for record in m.content.array_records.values():
+                    users[id(record)] = users.get(id(record), 0) + 1
+        cache: dict[int, object] = {}
+
+        def encode(key, record):
+            if id(record) in cache:
+                return cache[id(record)]
+            full = encode_array_record(key, record)
+            if users.get(id(record), 0) < 2:
+                stats.inline_records += 1
+                cache[id(record)] = full
+                return full
+            self._publish_model(full)
+            stats.referenced_records += 1
+            stats.bytes_published += sum(len(t.data) for t in full.tensors)
+            cache[id(record)] = reference_to(full)
+            return cache[id(record)]
+
+        return encode
+
+    def _publish_model(self, record) -> None:
+        if record.sha256 in self._published:
+            return
+        msg = GlobalModel(header=Header(run_id=self._run.run_id, sender=AGGREGATOR_SENDER,
+                                        message_id=str(uuid.uuid4()), created_at=time.time(),
+                                        checksum=record.sha256),
+                          arrays=record)
+        self._model_publisher.publish(msg)
+        self._published = {record.sha256: msg}  # the topic latches it; keep no other copy
+
+    def _send_goal(self, pending: _Pending, goal) -> None:
+        future = pending.client.action_client.send_goal_async(
+            goal, feedback_callback=lambda fb, c=pending.client.client_id: self._feedback(c, fb))
+        future.add_done_callback(lambda f, p=pending: self._on_goal_response(p, f))
+
+    def _feedback(self, client_id: str, feedback_msg) -> None:
+        if self.on_progress is not None:
+            self.on_progress(client_id, feedback_msg.feedback)
+
+    def _on_goal_response(self, pending: _Pending, future) -> None:
+        goal_handle = future.result()
+        if not goal_handle.accepted:
+            self._fail(pending, NodeUnavailable.CODE,
+                       f"'{pending.client.client_id}' refused the instruction (busy or shutting down)")
+            return
+        pending.goal_handle = goal_handle
+        goal_handle.get_result_async().add_done_callback(lambda f, p=pending: self._on_result(p, f))
+
+    def _on_result(self, pending: _Pending, future) -> None:
+        round_trip = time.monotonic() - pending.sent_at
+        response = future.result()
+        result = response.result
+        record = ReplyRecord(client_id=pending.client.client_id,
+                             message_type=pending.instruction.metadata.message_type,
+                             accepted=False, round_trip_s=round_trip,
+                             client_decode_s=result.timing.decode_s,
+                             client_compute_s=result.timing.compute_s,
+                             client_encode_s=result.timing.encode_s)
+        t0 = time.perf_counter()
+        header = result.reply.header
+        try:
+            if response.status != 4:  # GoalStatus.STATUS_SUCCEEDED
+                raise PayloadError(PayloadError.MALFORMED,
+                                   f"instruction ended with action status {response.status}")
+            check_routing(pending.expectation, sender=header.sender, reply_to=header.reply_to,
+                          server_round=header.round,
+                          registered=self._registry.get(header.sender) is not None)
+            reply = decode_message(result.reply, Route(src_node_id=pending.client.node_id,
+                                                       dst_node_id=SUPERLINK_NODE_ID))
+            check_arrays(pending.expectation, reply)
+        except Exception as err:  # noqa: BLE001 - any undecodable reply is a rejected reply
+            if not isinstance(err, PayloadError):
+                err = PayloadError(PayloadError.MALFORMED, f"undecodable reply: {type(err).__name__}: {err}")
+            record.reason = err.reason
+            record.server_decode_s = time.perf_counter() - t0
+            self._node.get_logger().error(
+                f"rejected update from '{pending.client.client_id}' (round {pending.expectation.server_round}): "
+                f"{err.reason}")
+            self._publish_verdict(pending, header.message_id, accepted=False, reason=err.reason)
+            self.ledger.replies.append(record)
+            self._deliver(pending, Message(Error(code=err.code, reason=err.reason), reply_to=pending.instruction))
+            return
+        record.server_decode_s = time.perf_counter() - t0
+        record.accepted = not reply.has_error()
+        if reply.has_error():
+            record.reason = reply.error.reason
+            self._node.get_logger().warning(
+                f"'{pending.client.client_id}' replied with an error: {reply.error.reason}")
+        self._publish_verdict(pending, header.message_id, accepted=record.accepted, reason=record.reason)
+        self.ledger.replies.append(record)
+        self._deliver(pending, reply)
+
+    def _publish_verdict(self, pending: _Pending, reply_id: str, *, accepted: bool, reason: str) -> None:
+        self._verdict_publisher.publish(UpdateVerdict(
+            header=Header(run_id=self._run.run_id, round=pending.expectation.server_round,
+                          sender=AGGREGATOR_SENDER, message_id=str(uuid.uuid4()), created_at=time.time()),
+            client_id=pending.client.client_id, reply_message_id=reply_id,
+            instruction_id=pending.expectation.instruction_id, accepted=accepted, reason=reason))
+
+    def _deliver(self, pending: _Pending, reply: Message) -> None:
+        with self._cond:
+            if self._pending.pop(pending.expectation.instruction_id, None) is None:
+                return  # already given up on (timeout / silent client)
+            self._replies[pending.expectation.instruction_id] = reply
+            self._cond.notify_all()
+
+    def _fail(self, pending: _Pending, code: int, reason: str) -> None:
+        self._node.get_logger().error(f"instruction to '{pending.client.client_id}' failed: {reason}")
+        self.ledger.replies.append(ReplyRecord(client_id=pending.client.client_id,
+                                               message_type=pending.instruction.metadata.message_type,
+                                               accepted=False, reason=reason,
+                                               round_trip_s=time.monotonic() - pending.sent_at))
+        self._deliver(pending, Message(Error(code=code, reason=reason), reply_to=pending.instruction))
+
+    def _fail_silent_clients(self, waiting: set[str]) -> None:
+        with self._cond:
+            silent = [p for i, p in self._pending.items() if i in waiting and not self._registry.is_alive(p.client)]
+        for p in silent:
+            self._fail(p, NodeUnavailable.CODE,
+                       f"'{p.client.client_id}' went silent (no heartbeat for {self._registry.silence(p.client):.1f} s)")
+            self._cancel(p)
+
+    def _give_up(self, waiting: set[str], reason: str) -> None:
+        with self._cond:
+            late = [p for i, p in self._pending.items() if i in waiting]
+        for p in late:
+            self._fail(p, NodeUnavailable.CODE, f"'{p.client.client_id}': {reason}")
+            self._cancel(p)
+
+    @staticmethod
+    def _cancel(pending: _Pending) -> None:
+        if pending.goal_handle is not None:
+            pending.goal_handle.cancel_goal_async()

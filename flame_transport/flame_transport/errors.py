@@ -1,0 +1,29 @@
+"""Errors of the federation transport, with Flower error codes for error replies."""
+
+
+class PayloadError(ValueError):
+    """A payload that must not be used: malformed, tampered with, stale or unsafe.
+
+    `code` is the Flower `Error.code` the aggregator puts in the error reply it hands to
+    the strategy, so that Flower logs the reason and leaves the update out.
+    """
+
+    # Codes beyond Flower's own ErrorCode range, one per cause, stable for log parsing.
+    MALFORMED = 100
+    CHECKSUM_MISMATCH = 101
+    STALE_ROUND = 102
+    UNKNOWN_SENDER = 103
+    ARRAY_MISMATCH = 104
+    NON_FINITE = 105
+    UNKNOWN_REFERENCE = 106
+
+    def __init__(self, code: int, reason: str):
+        super().__init__(reason)
+        self.code = code
+        self.reason = reason
+
+
+class NodeUnavailable(RuntimeError):
+    """A client that vanished (no heartbeat) or refused an instruction."""
+
+    CODE = 110

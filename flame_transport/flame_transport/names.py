@@ -1,0 +1,33 @@
+"""Default names and QoS of the federation graph (DESIGN §3.2). All are remappable."""
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+AGGREGATOR_NODE = "/aggregator"
+AGGREGATOR_SENDER = "aggregator"
+
+
+def register_service(aggregator: str) -> str:
+    return f"{aggregator}/register"
+
+
+def heartbeat_topic(aggregator: str) -> str:
+    return f"{aggregator}/heartbeat"
+
+
+def model_topic(aggregator: str) -> str:
+    return f"{aggregator}/global_model"
+
+
+def verdict_topic(aggregator: str) -> str:
+    return f"{aggregator}/verdicts"
+
+
+# Late-joining clients must still get the round's weights: latch the last few models.
+MODEL_QOS = QoSProfile(
+    depth=4,
+    history=HistoryPolicy.KEEP_LAST,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+HEARTBEAT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+VERDICT_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
