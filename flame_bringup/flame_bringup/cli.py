@@ -85,6 +85,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    # Everything after `test` goes to pytest and after `run PKG EXE` to the node, verbatim.
+    if argv[:1] == ["test"]:
+        return cmd_test(argparse.Namespace(pytest_args=argv[1:]))
+    if argv[:1] == ["run"] and len(argv) >= 3:
+        return cmd_run(argparse.Namespace(package=argv[1], executable=argv[2], args=argv[3:]))
     args = build_parser().parse_args(argv)
     return args.func(args) or 0
 

@@ -102,7 +102,7 @@ def encode_array_record(key: str, record: ArrayRecord) -> ros.ArrayRecord:
     """An ArrayRecord with its tensors inline and its sha256 set."""
     out = ros.ArrayRecord(key=key)
     for name, array in record.items():
-        nd = np.ascontiguousarray(array.numpy())
+        nd = np.require(array.numpy(), requirements="C")  # ascontiguousarray would make scalars 1-d
         if nd.dtype.name not in SUPPORTED_DTYPES:
             raise PayloadError(PayloadError.MALFORMED,
                                f"array '{name}' has unsupported dtype {nd.dtype.name}")

@@ -1,0 +1,32 @@
+"""A robot client that tampers with its replies after sealing them, as an attacker or a
+broken link would. Parameter `tamper`: checksum | stale_round | sender."""
+
+import sys
+
+from flame_client.robot_client import RobotClientNode, spin
+from flame_transport.codec import seal
+
+
+class TamperingClient(RobotClientNode):
+    def __init__(self):
+        super().__init__()
+        self.tamper = self.declare_parameter("tamper", "checksum").value
+
+    def finalize_reply(self, reply):
+        if self.tamper == "checksum":
+            if not reply.content.array_records:
+                return reply  # evaluate replies carry no weights to corrupt
+            # Flip one weight byte, keep the declared checksums: corruption in transit.
+            tensor = reply.content.array_records[0].tensors[0]
+            tensor.data[0] ^= 0xFF
+        elif self.tamper == "stale_round":
+            reply.header.round -= 1  # an honest but stale update, properly sealed
+            seal(reply)
+        elif self.tamper == "sender":
+            reply.header.sender = "intruder"
+            seal(reply)
+        return reply
+
+
+if __name__ == "__main__":
+    sys.exit(spin(TamperingClient))

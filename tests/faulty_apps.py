@@ -1,0 +1,36 @@
+"""ClientApps that send back updates the aggregator must reject."""
+
+import numpy as np
+from flwr.app import Array, ArrayRecord, Context, Message, RecordDict
+from flwr.clientapp import ClientApp
+
+from flame_client.apps import toy
+
+
+def _faulty(corrupt) -> ClientApp:
+    app = ClientApp()
+
+    @app.train()
+    def train(msg: Message, context: Context) -> Message:
+        reply = toy.train(msg, context)
+        arrays = reply.content["arrays"]
+        names = list(arrays.keys())
+        corrupted = {n: Array(corrupt(i, arrays[n].numpy())) for i, n in enumerate(names)}
+        return Message(content=RecordDict({"arrays": ArrayRecord(corrupted),
+                                           "metrics": reply.content["metrics"]}), reply_to=msg)
+
+    app.evaluate()(toy.evaluate)
+    return app
+
+
+def _nan(i, a):
+    a = a.copy()
+    if i == 0:
+        a.flat[0] = np.nan
+    return a
+
+
+nan_app = _faulty(_nan)
+inf_app = _faulty(lambda i, a: np.full_like(a, np.inf) if i == 1 else a)
+wrong_shape_app = _faulty(lambda i, a: a.reshape(-1)[:-1] if i == 0 else a)
+wrong_dtype_app = _faulty(lambda i, a: a.astype(np.float64) if i == 0 else a)

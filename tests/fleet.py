@@ -1,0 +1,105 @@
+"""Start real aggregator and robot-client processes for tests, each on its own DDS domain."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from flame_bringup.cli import resolve_executable
+
+TESTS_DIR = Path(__file__).resolve().parent
+_domains = itertools.count(random.Random(os.getpid()).randrange(1, 90))
+
+
+def ros_params(**params) -> list[str]:
+    args = []
+    for key, value in params.items():
+        if isinstance(value, bool):
+            value = str(value).lower()
+        args += ["-p", f"{key}:={value}"]
+    return args
+
+
+class Process:
+    def __init__(self, name: str, argv: list[str], env: dict, log_dir: Path):
+        self.name = name
+        self.log_path = log_dir / f"{name}.log"
+        self._log = open(self.log_path, "wb")
+        self.popen = subprocess.Popen(argv, env=env, stdout=self._log, stderr=subprocess.STDOUT,
+                                      stdin=subprocess.DEVNULL, start_new_session=True)
+
+    @property
+    def log(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{self.name} still running after {timeout} s; log:\n{self.log[-4000:]}") from None
+
+    def wait_for_log(self, text: str, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if text in self.log:
+                return
+            if self.popen.poll() is not None:
+                break
+            time.sleep(0.1)
+        raise AssertionError(f"'{text}' not in the log of {self.name}:\n{self.log[-4000:]}")
+
+    def kill(self, sig=signal.SIGKILL) -> None:
+        if self.popen.poll() is None:
+            os.killpg(self.popen.pid, sig)
+
+    def stop(self) -> None:
+        if self.popen.poll() is None:
+            self.kill(signal.SIGINT)
+            try:
+                self.popen.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.kill(signal.SIGKILL)
+                self.popen.wait()
+        self._log.close()
+
+
+class Fleet:
+    """An aggregator and robot clients as separate processes on a private DDS domain."""
+
+    def __init__(self, log_dir: Path):
+        self.log_dir = log_dir
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.env = dict(os.environ)
+        self.env.update(ROS_DOMAIN_ID=str(next(_domains) % 100 + 1), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+                        PYTHONPATH=os.pathsep.join([str(TESTS_DIR), self.env.get("PYTHONPATH", "")]),
+                        PYTHONUNBUFFERED="1")
+        self.processes: list[Process] = []
+
+    def start(self, name: str, argv: list[str]) -> Process:
+        process = Process(name, argv, self.env, self.log_dir)
+        self.processes.append(process)
+        return process
+
+    def aggregator(self, **params) -> Process:
+        exe = str(resolve_executable("flame_server", "aggregator"))
+        return self.start("aggregator", [exe, "--ros-args", *ros_params(**params)])
+
+    def client(self, client_id: str, client_app: str = "flame_client.apps.toy:app", partition: int = 0,
+               node_config: str = "", script: Path | None = None, **params) -> Process:
+        config = " ".join(filter(None, [f"partition-id={partition}", node_config]))
+        argv = ([sys.executable, str(script)] if script else
+                [str(resolve_executable("flame_client", "robot_client"))])
+        return self.start(client_id, [*argv, "--ros-args", "-r", f"__ns:=/{client_id}",
+                                      *ros_params(client_id=client_id, client_app=client_app,
+                                                  node_config=config, **params)])
+
+    def close(self) -> None:
+        for process in self.processes:
+            process.stop()

@@ -1,0 +1,172 @@
+"""Flower Message <-> flame_msgs: round trips, checksums and the checks on updates."""
+
+import numpy as np
+import pytest
+from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
+from flwr.supercore.task_identity import TaskIdentity
+
+from flame_transport.codec import (Route, array_specs, decode_message, encode_array_record, encode_message,
+                                   error_reply, seal)
+from flame_transport.errors import PayloadError
+from flame_transport.validation import Expectation, check_arrays, check_routing
+
+ROUTE = Route(src_node_id=1, dst_node_id=42)
+
+
+@pytest.fixture(autouse=True)
+def flower_identity():
+    TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = 7, 1, 1
+
+
+def sample_message() -> Message:
+    rng = np.random.default_rng(0)
+    arrays = ArrayRecord({
+        "conv.weight": Array(rng.standard_normal((4, 3, 3, 3)).astype(np.float32)),
+        "steps": Array(np.array(12, dtype=np.int64)),
+        "mask": Array(np.array([True, False, True])),
+        "half": Array(rng.standard_normal(5).astype(np.float16)),
+    })
+    content = RecordDict({
+        "arrays": arrays,
+        "metrics": MetricRecord({"num-examples": 90, "loss": 0.25, "curve": [0.5, 0.25], "ids": [1, 2]}),
+        "config": ConfigRecord({"server-round": 3, "lr": 1e-4, "name": "slide", "on": True,
+                                "blob": b"\x00\xff", "tags": ["a", "b"], "flags": [True, False]}),
+    })
+    return Message(content, 42, "train", group_id="g")
+
+
+def encoded(message=None):
+    message = message or sample_message()
+    message.metadata.__dict__["_message_id"] = "m-1"
+    return encode_message(message, sender="aggregator", server_round=3)
+
+
+def test_round_trip_keeps_every_record_value_and_dtype():
+    original = sample_message()
+    decoded = decode_message(encoded(original), ROUTE)
+    assert decoded.metadata.message_type == "train" and decoded.metadata.run_id == 7
+    assert decoded.metadata.message_id == "m-1" and decoded.metadata.group_id == "g"
+    for name, array in original.content["arrays"].items():
+        got = decoded.content["arrays"][name].numpy()
+        assert got.dtype == array.numpy().dtype and got.shape == array.numpy().shape
+        np.testing.assert_array_equal(got, array.numpy())
+    assert dict(decoded.content["metrics"]) == dict(original.content["metrics"])
+    assert dict(decoded.content["config"]) == dict(original.content["config"])
+
+
+def test_tensors_travel_as_raw_little_endian_bytes():
+    a = np.arange(6, dtype=np.float32).reshape(2, 3)
+    record = encode_array_record("arrays", ArrayRecord({"w": Array(a)}))
+    tensor = record.tensors[0]
+    assert (tensor.name, tensor.dtype, list(tensor.shape)) == ("w", "float32", [2, 3])
+    assert bytes(tensor.data) == a.astype("<f4").tobytes()
+    assert len(record.sha256) == 64
+
+
+def test_a_flipped_weight_byte_is_a_checksum_mismatch():
+    msg = encoded()
+    msg.content.array_records[0].tensors[0].data[5] ^= 0x01
+    with pytest.raises(PayloadError, match="checksum mismatch in array record 'arrays'") as err:
+        decode_message(msg, ROUTE)
+    assert err.value.code == PayloadError.CHECKSUM_MISMATCH
+
+
+def test_header_changes_without_resealing_are_detected():
+    msg = encoded()
+    msg.header.round = 2
+    with pytest.raises(PayloadError, match="checksum mismatch in message m-1"):
+        decode_message(msg, ROUTE)
+    seal(msg)
+    assert decode_message(msg, ROUTE).metadata.message_id == "m-1"
+
+
+def test_metric_tampering_is_detected():
+    msg = encoded()
+    msg.content.metric_records[0].entries[0].value.integer_value = 9000
+    with pytest.raises(PayloadError, match="checksum mismatch"):
+        decode_message(msg, ROUTE)
+
+
+def test_data_length_must_match_dtype_and_shape():
+    msg = encoded()
+    tensor = msg.content.array_records[0].tensors[0]
+    tensor.shape = [4, 3, 3, 4]
+    record = msg.content.array_records[0]
+    from flame_transport.codec import tensors_digest
+    record.sha256 = tensors_digest(record.tensors)
+    seal(msg)
+    with pytest.raises(PayloadError, match=r"array 'conv.weight': 432 bytes of data, but dtype float32 and shape \(4, 3, 3, 4\) need 576"):
+        decode_message(msg, ROUTE)
+
+
+def test_unsupported_dtype_is_named():
+    record = ArrayRecord({"z": Array(np.zeros(2, dtype=np.complex64))})
+    with pytest.raises(PayloadError, match="array 'z' has unsupported dtype complex64"):
+        encode_array_record("arrays", record)
+
+
+def test_by_reference_records_need_a_resolver():
+    from flame_transport.codec import reference_to
+    msg = encoded()
+    msg.content.array_records[0] = reference_to(msg.content.array_records[0])
+    seal(msg)
+    with pytest.raises(PayloadError, match="by reference"):
+        decode_message(msg, ROUTE)
+    original = sample_message().content["arrays"]
+    decoded = decode_message(msg, ROUTE, resolve_reference=lambda sha: original)
+    assert decoded.content["arrays"] is original
+
+
+def test_error_replies_round_trip():
+    instruction = encoded()
+    reply = error_reply(instruction.header, sender="robot_1", code=200, reason="ClientApp failed")
+    decoded = decode_message(reply, ROUTE)
+    assert decoded.has_error() and decoded.error.code == 200 and decoded.error.reason == "ClientApp failed"
+    assert decoded.metadata.reply_to_message_id == "m-1"
+
+
+# -- checks on updates --------------------------------------------------------------------
+
+def expectation(content=None):
+    content = content or sample_message().content
+    return Expectation(instruction_id="m-1", client_id="robot_1", server_round=3,
+                       arrays=array_specs(content), expects_arrays=True)
+
+
+def reply_with(arrays: dict) -> Message:
+    return Message(RecordDict({"arrays": ArrayRecord({k: Array(v) for k, v in arrays.items()})}), 1, "train")
+
+
+def global_arrays():
+    return {k: v.numpy() for k, v in sample_message().content["arrays"].items()}
+
+
+def test_a_faithful_update_passes():
+    check_arrays(expectation(), reply_with(global_arrays()))
+
+
+@pytest.mark.parametrize("corrupt, reason", [
+    (lambda a: a.update({"conv.weight": a["conv.weight"].reshape(-1)}),
+     r"array 'conv.weight': shape \(108,\), global model has \(4, 3, 3, 3\)"),
+    (lambda a: a.update({"half": a["half"].astype(np.float32)}),
+     "array 'half': dtype float32, global model has float16"),
+    (lambda a: a["conv.weight"].__setitem__((0, 0, 0, 0), np.nan), r"array 'conv.weight' holds 1 NaN/Inf value\(s\)"),
+    (lambda a: a["half"].__setitem__(slice(None), np.inf), r"array 'half' holds 5 NaN/Inf value\(s\)"),
+    (lambda a: a.pop("mask"), r"names differ from the global model \(missing \['mask'\]"),
+])
+def test_bad_updates_are_rejected_with_their_cause(corrupt, reason):
+    arrays = global_arrays()
+    corrupt(arrays)
+    with pytest.raises(PayloadError, match=reason):
+        check_arrays(expectation(), reply_with(arrays))
+
+
+@pytest.mark.parametrize("kwargs, reason", [
+    (dict(sender="robot_9", reply_to="m-1", server_round=3, registered=False), "'robot_9', which is not a registered client"),
+    (dict(sender="robot_2", reply_to="m-1", server_round=3, registered=True), "claims to come from 'robot_2'"),
+    (dict(sender="robot_1", reply_to="m-1", server_round=2, registered=True), "stale round: reply is for round 2, current round is 3"),
+    (dict(sender="robot_1", reply_to="m-0", server_round=3, registered=True), "answers instruction 'm-0'"),
+])
+def test_misrouted_replies_are_rejected(kwargs, reason):
+    with pytest.raises(PayloadError, match=reason):
+        check_routing(expectation(), **kwargs)

@@ -1,0 +1,54 @@
+"""Strategies by name: every Flower strategy the issue names builds, bad names fail clearly."""
+
+import pytest
+from flwr.serverapp.strategy import FedAvg, Krum, Strategy
+from flwr.serverapp.strategy.fedopt import FedOpt
+
+from flame_server.strategies import STRATEGIES, build_strategy
+
+
+def build(name, **extra):
+    return build_strategy(name, min_clients=4, fraction_train=0.5, fraction_evaluate=0.25, extra=extra)
+
+
+REQUIRED_ARGUMENTS = {"qfedavg": {"client_learning_rate": 0.1}}
+
+
+@pytest.mark.parametrize("name", sorted(STRATEGIES))
+def test_every_named_strategy_is_a_stock_flower_strategy(name):
+    strategy = build(name, **REQUIRED_ARGUMENTS.get(name, {}))
+    assert isinstance(strategy, Strategy)
+    assert type(strategy).__module__.startswith("flwr.serverapp.strategy")
+    assert strategy.min_available_nodes == 4 and strategy.fraction_train == 0.5
+
+
+def test_fedopt_is_flowers_fedopt_which_aggregates_like_fedavg():
+    strategy = build("fedopt")
+    assert type(strategy) is FedOpt
+    assert type(strategy).aggregate_train is FedAvg.aggregate_train
+
+
+def test_strategy_arguments_are_passed_and_checked():
+    assert build("krum", num_malicious_nodes=1).num_malicious_nodes == 1
+    with pytest.raises(ValueError, match="strategy 'krum' takes no argument\\(s\\) momentum; it takes: .*num_malicious_nodes"):
+        build("krum", momentum=0.9)
+
+
+def test_a_missing_required_argument_is_named():
+    with pytest.raises(ValueError, match="strategy 'qfedavg' rejected its arguments .*client_learning_rate"):
+        build("qfedavg")
+
+
+def test_module_class_paths_are_accepted():
+    assert type(build("flwr.serverapp.strategy:Krum")) is Krum
+
+
+@pytest.mark.parametrize("name, reason", [
+    ("fedsgdx", "unknown strategy 'fedsgdx'; use one of fedavg, fedavgm"),
+    ("json:JSONDecoder", "not a flwr.serverapp.strategy.Strategy subclass"),
+    ("no_such_module:X", "cannot import module 'no_such_module'"),
+    ("flwr.serverapp.strategy:Nope", "has no attribute 'Nope'"),
+])
+def test_bad_strategy_names_fail_with_a_reason(name, reason):
+    with pytest.raises(ValueError, match=reason):
+        build(name)
