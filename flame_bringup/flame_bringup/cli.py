@@ -33,7 +33,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_test(args: argparse.Namespace) -> int:
-    command = [sys.executable, "-m", "pytest", str(REPO_ROOT / "tests"), *args.pytest_args]
+    command = [sys.executable, "-m", "pytest", *args.pytest_args]  # pytest.ini names tests/
     code = subprocess.call(command, cwd=REPO_ROOT)
     if code == 5:
         print("flame test: pytest collected no tests; that is a failure", file=sys.stderr)

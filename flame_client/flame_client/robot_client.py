@@ -13,6 +13,7 @@ import traceback
 from collections import OrderedDict
 
 import rclpy
+from rclpy._rclpy_pybind11 import RCLError
 from flwr.app import ArrayRecord, Context, Message, RecordDict
 from flwr.clientapp import ClientApp
 from flwr.common.config import parse_config_args
@@ -221,7 +222,11 @@ class RobotClientNode(Node):
 
 def spin(node_factory) -> int:
     """Run a node with a multi-threaded executor until shutdown; bad parameters exit 2."""
-    rclpy.init(args=sys.argv)
+    try:
+        rclpy.init(args=sys.argv)
+    except RCLError as err:  # an unparsable --ros-args rule
+        print(f"robot_client: bad --ros-args: {err}", file=sys.stderr)
+        return 2
     try:
         node = node_factory()
     except (StartupError, InvalidParameterTypeException) as err:

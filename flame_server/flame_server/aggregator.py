@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
+from rclpy._rclpy_pybind11 import RCLError
 import torch
 from flwr.app import ArrayRecord, ConfigRecord, MetricRecord
 from flwr.common.constant import SUPERLINK_NODE_ID
@@ -231,7 +232,11 @@ class RoundRecorder:
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
+    try:
+        rclpy.init(args=args)
+    except RCLError as err:  # an unparsable --ros-args rule
+        print(f"aggregator: bad --ros-args: {err}", file=sys.stderr)
+        return 2
     try:
         node = AggregatorNode()
     except (ParameterError, InvalidParameterTypeException) as err:

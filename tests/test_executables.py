@@ -1,0 +1,88 @@
+"""Every declared executable resolves through the ament index (as `ros2 run` does) and starts;
+bad parameters stop it at start-up with a message naming the parameter."""
+
+import os
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from flame_bringup.cli import resolve_executable
+from fleet import Fleet
+
+ROOT = Path(os.environ.get("FLAME_ROOT", Path(__file__).resolve().parents[1]))
+
+
+def declared_executables():
+    for setup in sorted(ROOT.glob("flame_*/setup.py")):
+        for name in re.findall(r'"(\w+)\s*=\s*[\w.]+:\w+"', setup.read_text()):
+            yield setup.parent.name, name
+
+
+# How each executable is started so that it must stop at once, and what it must say.
+STARTUP_CHECKS = {
+    ("flame_server", "aggregator"): (["-p", "num_rounds:=-1"], "num_rounds must be at least 1, got -1"),
+    ("flame_client", "robot_client"): ([], "parameter 'client_id' is required"),
+}
+
+
+def test_the_workspace_declares_the_nodes_of_the_design():
+    assert {("flame_server", "aggregator"), ("flame_client", "robot_client")} <= set(declared_executables())
+
+
+@pytest.mark.parametrize("package, executable", list(declared_executables()))
+def test_every_executable_resolves_and_starts(package, executable, tmp_path):
+    path = resolve_executable(package, executable)
+    assert path.parent == Path(path.parents[2]) / "lib" / package
+    assert (package, executable) in STARTUP_CHECKS, f"add a start-up check for {package}/{executable}"
+    args, message = STARTUP_CHECKS[(package, executable)]
+    env = Fleet(tmp_path).env
+    done = subprocess.run([str(path), "--ros-args", *args], env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert message in done.stderr
+
+
+def flame_run(tmp_path, *args, timeout=60):
+    env = Fleet(tmp_path).env
+    return subprocess.run([str(ROOT / "flame"), "run", *args], env=env, capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+@pytest.mark.parametrize("params, message", [
+    (["strategy:=fedsgdx"], "unknown strategy 'fedsgdx'; use one of fedavg"),
+    (["num_rounds:=-2"], "num_rounds must be at least 1, got -2"),
+    (["num_rounds:=many"], "num_rounds"),
+    (["min_clients:=0"], "min_clients must be at least 1"),
+    (["round_timeout:=0.0"], "round_timeout must be positive"),
+    (["fraction_train:=1.5"], "fraction_train must lie in [0, 1]"),
+    (["strategy_args:='{bad json'"], "parameter 'strategy_args' is not valid JSON"),
+    (["strategy_args:='[1, 2]'"], "parameter 'strategy_args' must be a JSON object, got list"),
+    (["strategy:=krum", """strategy_args:='{"momentum": 1}'"""], "strategy 'krum' takes no argument(s) momentum"),
+    (["strategy_args:={unclosed"], "bad --ros-args"),
+    (["model:=flame_client.policy:NoSuchModel"], "has no attribute 'NoSuchModel'"),
+])
+def test_bad_aggregator_parameters_fail_at_start_up(tmp_path, params, message):
+    args = [a for p in params for a in ("-p", p)]
+    done = flame_run(tmp_path, "flame_server", "aggregator", "--ros-args", *args)
+    assert done.returncode == 2, done.stderr
+    assert message in done.stderr
+
+
+@pytest.mark.parametrize("params, message", [
+    (["client_id:=robot_1"], "parameter 'client_app' is required"),
+    (["client_id:=robot_1", "client_app:=no_such_app:app"], "cannot import module 'no_such_app'"),
+    (["client_id:=robot_1", "client_app:=json:loads"], "is a function, not a flwr ClientApp"),
+])
+def test_bad_client_parameters_fail_at_start_up(tmp_path, params, message):
+    args = [a for p in params for a in ("-p", p)]
+    done = flame_run(tmp_path, "flame_client", "robot_client", "--ros-args", *args)
+    assert done.returncode == 2, done.stderr
+    assert message in done.stderr
+
+
+def test_unknown_packages_and_executables_are_named(tmp_path):
+    done = flame_run(tmp_path, "flame_server", "no_such_node")
+    assert done.returncode != 0 and "no executable 'no_such_node' in package 'flame_server' (available: aggregator)" in done.stderr
+    done = flame_run(tmp_path, "no_such_pkg", "x")
+    assert done.returncode != 0 and "package 'no_such_pkg' not found" in done.stderr

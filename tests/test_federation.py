@@ -1,0 +1,156 @@
+"""Real federations: an aggregator and robot clients as separate processes over DDS."""
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from fleet import TESTS_DIR, Fleet
+
+TOY_MODEL = "flame_client.apps.toy:make_model"
+
+
+def start_federation(fleet: Fleet, run_dir, *, rounds=2, min_clients=3, strategy="fedavg", **params):
+    return fleet.aggregator(strategy=strategy, num_rounds=rounds, min_clients=min_clients,
+                            run_dir=str(run_dir), model=TOY_MODEL, **params)
+
+
+def final_weights(run_dir, rounds) -> dict[str, np.ndarray]:
+    return {k: v.numpy() for k, v in torch.load(run_dir / f"round_{rounds:03d}.pt").items()}
+
+
+def round_metrics(run_dir, server_round) -> dict:
+    return json.loads((run_dir / f"round_{server_round:03d}.json").read_text())
+
+
+def train_replies(run_dir, server_round) -> dict[str, dict]:
+    return {r["client_id"]: r for r in round_metrics(run_dir, server_round)["replies"]
+            if r["message_type"] == "train"}
+
+
+def honest_run(tmp_path_factory, rounds=2):
+    tmp = tmp_path_factory.mktemp("honest")
+    fleet = Fleet(tmp / "logs")
+    try:
+        aggregator = start_federation(fleet, tmp / "run", rounds=rounds)
+        clients = [fleet.client(f"robot_{i}", partition=i) for i in range(3)]
+        assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
+        return tmp / "run", aggregator, clients
+    finally:
+        fleet.close()
+
+
+@pytest.fixture(scope="module")
+def honest(tmp_path_factory):
+    return honest_run(tmp_path_factory)
+
+
+def test_a_federation_runs_its_rounds_and_writes_every_round(honest):
+    run_dir, aggregator, clients = honest
+    for r in range(3):
+        assert (run_dir / f"round_{r:03d}.pt").is_file() and (run_dir / f"round_{r:03d}.json").is_file()
+    assert not list(run_dir.glob(".*.tmp")), "a temporary file was left behind"
+    for r in (1, 2):
+        replies = train_replies(run_dir, r)
+        assert sorted(replies) == ["robot_0", "robot_1", "robot_2"]
+        assert all(reply["accepted"] for reply in replies.values())
+        assert round_metrics(run_dir, r)["train_metrics"]["train_loss"] > 0
+    # The global weights went once per round on the latched model topic, not once per client.
+    pushes = round_metrics(run_dir, 1)["pushes"]
+    assert [p["referenced_records"] for p in pushes] == [1, 1] and all(p["inline_records"] == 0 for p in pushes)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["final_model"] == "round_002.pt" and set(summary["train_metrics"]) == {"1", "2"}
+    for client in clients:
+        assert "update accepted by the aggregator" in client.log
+
+
+def test_the_global_model_is_the_weighted_average_of_the_updates(honest):
+    """Toy training moves w halfway to a per-client target t_i = i + 1; FedAvg weights 10, 20, 30."""
+    run_dir, _, _ = honest
+    w = final_weights(run_dir, 0)
+    targets, weights = np.array([1.0, 2.0, 3.0]), np.array([10, 20, 30]) / 60
+    for _ in range(2):
+        w = {k: sum(wi * (v + 0.5 * (t - v)) for t, wi in zip(targets, weights)) for k, v in w.items()}
+    got = final_weights(run_dir, 2)
+    for k in w:
+        np.testing.assert_allclose(got[k], w[k], rtol=1e-6)
+
+
+@pytest.mark.parametrize("strategy", ["fedavg", "fedadam"])
+def test_ros_fleet_matches_flowers_own_engine(fleet, tmp_path, strategy):
+    reference = tmp_path / "flower.npz"
+    simulation = subprocess.Popen([sys.executable, str(TESTS_DIR / "flower_reference.py"), "--strategy", strategy,
+                                   "--rounds", "3", "--clients", "3", "--out", str(reference)],
+                                  env=fleet.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    aggregator = start_federation(fleet, tmp_path / "run", rounds=3, strategy=strategy)
+    for i in range(3):
+        fleet.client(f"robot_{i}", partition=i)
+    assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
+    output, _ = simulation.communicate(timeout=240)
+    assert simulation.returncode == 0, output[-3000:]
+    expected = dict(np.load(reference))
+    got = final_weights(tmp_path / "run", 3)
+    assert sorted(got) == sorted(expected)
+    for name in expected:
+        np.testing.assert_allclose(got[name], expected[name], rtol=1e-5, atol=1e-7)
+    assert not np.allclose(got["0.weight"], final_weights(tmp_path / "run", 0)["0.weight"])
+
+
+def test_a_client_killed_mid_round_leaves_the_round_to_the_others(fleet, tmp_path):
+    rounds = 3
+    aggregator = start_federation(fleet, tmp_path / "run", rounds=rounds, min_clients=2, round_timeout=30.0)
+    fleet.client("robot_0", partition=0)
+    fleet.client("robot_1", partition=1)
+    victim = fleet.client("robot_2", partition=2, node_config="train-delay=2.0")
+    # Kill robot_2 inside its 2-second training, in the first round that samples all three.
+    aggregator.wait_for_log("configure_train: Sampled 3 nodes", timeout=60)
+    time.sleep(0.5)
+    victim.kill()
+    started = time.monotonic()
+    assert aggregator.wait(timeout=60) == 0, aggregator.log[-3000:]
+    assert time.monotonic() - started < 30, "the round waited for the dead client until the timeout"
+    ledgers = [train_replies(tmp_path / "run", r) for r in range(1, rounds + 1)]
+    killed_in = next(r for r, replies in enumerate(ledgers, 1) if "robot_2" in replies and not replies["robot_2"]["accepted"])
+    assert killed_in < rounds, "robot_2 was killed in the last round; no round left to check"
+    assert "went silent" in ledgers[killed_in - 1]["robot_2"]["reason"]
+    assert ledgers[killed_in - 1]["robot_0"]["accepted"] and ledgers[killed_in - 1]["robot_1"]["accepted"]
+    for later in ledgers[killed_in:]:
+        assert sorted(later) == ["robot_0", "robot_1"] and all(r["accepted"] for r in later.values())
+    assert "'robot_2' went silent" in aggregator.log
+
+
+BAD_CLIENTS = {
+    # client id: (how it misbehaves, reason the aggregator must give)
+    "robot_nan": (dict(client_app="faulty_apps:nan_app"), "holds 1 NaN/Inf value(s)"),
+    "robot_inf": (dict(client_app="faulty_apps:inf_app"), "NaN/Inf value(s)"),
+    "robot_shape": (dict(client_app="faulty_apps:wrong_shape_app"), "shape (11,), global model has (3, 4)"),
+    "robot_dtype": (dict(client_app="faulty_apps:wrong_dtype_app"), "dtype float64, global model has float32"),
+    "robot_corrupt": (dict(script=TESTS_DIR / "adversary_client.py", tamper="checksum"), "checksum mismatch in array record 'arrays'"),
+    "robot_stale": (dict(script=TESTS_DIR / "adversary_client.py", tamper="stale_round"), "stale round: reply is for round"),
+    "robot_spoof": (dict(script=TESTS_DIR / "adversary_client.py", tamper="sender"), "reply from 'intruder', which is not a registered client"),
+}
+
+
+def test_bad_updates_are_rejected_logged_on_both_sides_and_never_aggregated(fleet, tmp_path, honest):
+    honest_dir, _, _ = honest
+    aggregator = start_federation(fleet, tmp_path / "run", rounds=2, min_clients=3 + len(BAD_CLIENTS))
+    for i in range(3):
+        fleet.client(f"robot_{i}", partition=i)
+    bad = {cid: fleet.client(cid, partition=4 + k, **how) for k, (cid, (how, _)) in enumerate(BAD_CLIENTS.items())}
+    assert aggregator.wait(timeout=180) == 0, aggregator.log[-3000:]
+    for server_round in (1, 2):
+        replies = train_replies(tmp_path / "run", server_round)
+        assert {c for c, r in replies.items() if r["accepted"]} == {"robot_0", "robot_1", "robot_2"}
+        for cid, (_, reason) in BAD_CLIENTS.items():
+            assert reason in replies[cid]["reason"], (cid, replies[cid]["reason"])
+    for cid, (_, reason) in BAD_CLIENTS.items():
+        assert f"rejected update from '{cid}'" in aggregator.log and reason in aggregator.log
+        bad[cid].wait_for_log("the aggregator rejected our update", timeout=10)
+        assert reason in bad[cid].log
+    expected, got = final_weights(honest_dir, 2), final_weights(tmp_path / "run", 2)
+    for name in expected:
+        np.testing.assert_allclose(got[name], expected[name], rtol=1e-6)
