@@ -12,18 +12,10 @@ import time
 from pathlib import Path
 
 from flame_bringup.cli import resolve_executable
+from flame_bringup.processes import ros_params
 
 TESTS_DIR = Path(__file__).resolve().parent
 _domains = itertools.count(random.Random(os.getpid()).randrange(1, 90))
-
-
-def ros_params(**params) -> list[str]:
-    args = []
-    for key, value in params.items():
-        if isinstance(value, bool):
-            value = str(value).lower()
-        args += ["-p", f"{key}:={value}"]
-    return args
 
 
 class Process:

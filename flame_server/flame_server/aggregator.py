@@ -74,8 +74,8 @@ def _json_object(name: str, text: str) -> dict:
 
 
 class AggregatorNode(Node):
-    def __init__(self):
-        super().__init__("aggregator")
+    def __init__(self, **node_options):
+        super().__init__("aggregator", **node_options)
         self.config = self._read_parameters()
         try:
             self.strategy = build_strategy(
@@ -104,7 +104,7 @@ class AggregatorNode(Node):
         p = {
             "strategy": "fedavg", "strategy_args": "{}", "num_rounds": 3, "min_clients": 2,
             "fraction_train": 1.0, "fraction_evaluate": 1.0, "round_timeout": 120.0,
-            "heartbeat_timeout": 3.0, "model": "flame_client.policy:BCPolicy", "run_dir": "",
+            "heartbeat_timeout": 10.0, "model": "flame_client.policy:BCPolicy", "run_dir": "",
             "run_id": 0, "seed": 0, "train_config": "{}", "evaluate_config": "{}",
         }
         values = {k: self.declare_parameter(k, v).value for k, v in p.items()}

@@ -10,6 +10,10 @@ from dataclasses import dataclass, field
 from rclpy.action import ActionClient
 
 
+# A client quiet this many heartbeat timeouts is dead even if the whole fleet is quiet.
+STARVATION_ALLOWANCE = 5
+
+
 def node_id_for(client_id: str) -> int:
     """A stable Flower node id per client id (0 and 1 are taken by Flower itself)."""
     return int.from_bytes(hashlib.sha256(client_id.encode()).digest()[:7], "little") + 2
@@ -59,10 +63,21 @@ class ClientRegistry:
             return next((e for e in self._by_id.values() if e.node_id == node_id), None)
 
     def is_alive(self, entry: ClientEntry) -> bool:
-        return time.monotonic() - entry.last_seen < self.heartbeat_timeout
+        """Quiet for `heartbeat_timeout` longer than the liveliest client, or quiet for very long.
 
-    def silence(self, entry: ClientEntry) -> float:
+        Judged against the fleet rather than the clock alone: when the aggregator itself is
+        starved of CPU (a big round on a small machine) every heartbeat is late, and no
+        client should be declared dead for that."""
+        return (self.lag(entry) < self.heartbeat_timeout
+                and self.quiet_for(entry) < STARVATION_ALLOWANCE * self.heartbeat_timeout)
+
+    def quiet_for(self, entry: ClientEntry) -> float:
         return time.monotonic() - entry.last_seen
+
+    def lag(self, entry: ClientEntry) -> float:
+        with self._lock:
+            freshest = max((e.last_seen for e in self._by_id.values()), default=entry.last_seen)
+        return max(freshest - entry.last_seen, 0.0)
 
     def alive(self) -> list[ClientEntry]:
         """Live clients whose instruction server is up, ordered by client id so that

@@ -209,6 +209,7 @@ class RosGrid(Grid):
         future.add_done_callback(lambda f, p=pending: self._on_goal_response(p, f))
 
     def _feedback(self, client_id: str, feedback_msg) -> None:
+        self._registry.touch(client_id)  # feedback is a sign of life too
         if self.on_progress is not None:
             self.on_progress(client_id, feedback_msg.feedback)
 
@@ -225,6 +226,13 @@ class RosGrid(Grid):
         round_trip = time.monotonic() - pending.sent_at
         response = future.result()
         result = response.result
+        with self._cond:
+            given_up = pending.expectation.instruction_id not in self._pending
+        if given_up:
+            reason = f"arrived {round_trip:.1f} s after the instruction, when the round had given up on it"
+            self._node.get_logger().warning(f"ignored a late reply from '{pending.client.client_id}': {reason}")
+            self._publish_verdict(pending, result.reply.header.message_id, accepted=False, reason=reason)
+            return
         record = ReplyRecord(client_id=pending.client.client_id,
                              message_type=pending.instruction.metadata.message_type,
                              accepted=False, round_trip_s=round_trip,
@@ -292,7 +300,7 @@ class RosGrid(Grid):
             silent = [p for i, p in self._pending.items() if i in waiting and not self._registry.is_alive(p.client)]
         for p in silent:
             self._fail(p, NodeUnavailable.CODE,
-                       f"'{p.client.client_id}' went silent (no heartbeat for {self._registry.silence(p.client):.1f} s)")
+                       f"'{p.client.client_id}' went silent (no heartbeat for {self._registry.quiet_for(p.client):.1f} s)")
             self._cancel(p)
 
     def _give_up(self, waiting: set[str], reason: str) -> None:

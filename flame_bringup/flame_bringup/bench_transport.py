@@ -1,0 +1,229 @@
+"""Transport benchmark: the paper's 8.7 M-parameter policy between aggregator and robot clients.
+
+    ./flame bench transport [--clients 20] [--repeats 5]
+
+1. Round trip of the model aggregator -> client -> aggregator (one client, weights inline in
+   the goal and the result), against a raw loopback TCP echo of the same bytes, same run.
+2. One FedAvg round with N clients whose training is trivial, split into serialization,
+   transport and aggregation, against raw TCP moving the same bytes to and from N peers.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from flwr.app import ArrayRecord, ConfigRecord, Message, RecordDict
+from flwr.common.constant import SUPERLINK_NODE_ID
+from flwr.serverapp.strategy import FedAvg
+from flwr.supercore.task_identity import TaskIdentity
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.parameter import Parameter
+
+from flame_bringup.processes import start_robot_client, stop_all
+from flame_client.policy import BCPolicy, num_parameters
+from flame_server.aggregator import AggregatorNode
+from flame_server.ros_grid import RosGrid
+
+ECHO_SERVER = r"""
+import socket, sys
+size, peers = int(sys.argv[1]), int(sys.argv[2])
+srv = socket.socket(); srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+srv.bind(("127.0.0.1", 0)); srv.listen(peers); print(srv.getsockname()[1], flush=True)
+conns = [srv.accept()[0] for _ in range(peers)]
+buf = bytearray(size)
+while True:
+    for c in conns:
+        view, got = memoryview(buf), 0
+        while got < size:
+            n = c.recv_into(view[got:])
+            if not n:
+                sys.exit(0)
+            got += n
+        c.sendall(buf)
+"""
+
+
+def _recv_exact(sock: socket.socket, buf: bytearray) -> None:
+    view, got = memoryview(buf), 0
+    while got < len(buf):
+        got += sock.recv_into(view[got:])
+
+
+class TcpEcho:
+    """`peers` echo connections in another process: the raw-loopback baseline."""
+
+    def __init__(self, size: int, peers: int):
+        self.size = size
+        self.proc = subprocess.Popen([sys.executable, "-c", ECHO_SERVER, str(size), str(peers)],
+                                     stdout=subprocess.PIPE, text=True)
+        port = int(self.proc.stdout.readline())
+        self.socks = [socket.create_connection(("127.0.0.1", port)) for _ in range(peers)]
+        self.buf = bytearray(size)
+
+    def round_trip(self, payload: bytes) -> float:
+        """Send the payload to every peer, then read every echo back (like one round)."""
+        t0 = time.perf_counter()
+        for s in self.socks:
+            s.sendall(payload)
+            _recv_exact(s, self.buf)
+        return time.perf_counter() - t0
+
+    def close(self) -> None:
+        for s in self.socks:
+            s.close()
+        self.proc.wait(timeout=10)
+
+
+class BenchAggregator:
+    """The real aggregator node and ROS grid, driven directly by the benchmark."""
+
+    def __init__(self, run_dir: Path):
+        self.node = AggregatorNode(parameter_overrides=[
+            Parameter("model", value="flame_client.policy:BCPolicy"), Parameter("run_dir", value=str(run_dir))])
+        self.executor = MultiThreadedExecutor(num_threads=4)
+        self.executor.add_node(self.node)
+        threading.Thread(target=self.executor.spin, daemon=True).start()
+        TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = self.node.config.run_id, SUPERLINK_NODE_ID, 1
+        self.grid = RosGrid(self.node, self.node.registry, self.node.config.run_id,
+                            self.node.model_publisher, self.node.verdict_publisher)
+
+    def wait_for_clients(self, count: int, timeout: float = 300.0) -> None:
+        deadline = time.monotonic() + timeout
+        while len(list(self.grid.get_node_ids())) < count:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"only {len(list(self.grid.get_node_ids()))} of {count} clients joined")
+            time.sleep(0.2)
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+def _payload_bytes(arrays: ArrayRecord) -> bytes:
+    return b"".join(a.numpy().tobytes() for a in arrays.values())
+
+
+def _table(rows: list[tuple[str, str]]) -> str:
+    width = max(len(r[0]) for r in rows)
+    return "\n".join(f"  {name:<{width}}  {value}" for name, value in rows)
+
+
+def bench_round_trip(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload: bytes, repeats: int) -> dict:
+    node_id = next(iter(agg.grid.get_node_ids()))
+    ros, tcp_times, parts = [], [], []
+    for i in range(repeats + 1):  # the first is a warm-up
+        message = Message(RecordDict({"arrays": arrays, "config": ConfigRecord({"server-round": 1})}), node_id, "train")
+        t0 = time.perf_counter()
+        replies = list(agg.grid.send_and_receive([message], timeout=120))
+        elapsed = time.perf_counter() - t0
+        assert replies and not replies[0].has_error(), replies[0].error if replies else "no reply"
+        (reply,), (push,) = agg.grid.ledger.drain()
+        tcp_s = tcp.round_trip(payload)
+        if i:
+            ros.append(elapsed)
+            tcp_times.append(tcp_s)
+            parts.append((push.encode_s + reply.server_decode_s, reply.client_decode_s + reply.client_encode_s,
+                          reply.client_compute_s))
+    ros_s, tcp_s = statistics.median(ros), statistics.median(tcp_times)
+    server_ser = statistics.median(p[0] for p in parts)
+    client_ser = statistics.median(p[1] for p in parts)
+    compute = statistics.median(p[2] for p in parts)
+    transport = max(ros_s - server_ser - client_ser - compute, 1e-9)
+    return dict(ros_s=ros_s, tcp_s=tcp_s, server_ser_s=server_ser, client_ser_s=client_ser, compute_s=compute,
+                transport_s=transport)
+
+
+def bench_round(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload: bytes, clients: int) -> dict:
+    strategy = FedAvg(fraction_evaluate=0.0, min_available_nodes=clients, min_train_nodes=clients)
+    aggregate = strategy.aggregate_train
+    timing = {}
+
+    def timed(server_round, replies):
+        t0 = time.perf_counter()
+        out = aggregate(server_round, replies)
+        timing["aggregate_s"] = time.perf_counter() - t0
+        return out
+
+    strategy.aggregate_train = timed
+    agg.grid.ledger.drain()
+    t0 = time.perf_counter()
+    strategy.start(grid=agg.grid, initial_arrays=arrays, num_rounds=1, timeout=300)
+    wall = time.perf_counter() - t0
+    replies, pushes = agg.grid.ledger.drain()
+    accepted = sum(r.accepted for r in replies if r.message_type.startswith("train"))
+    server_encode = sum(p.encode_s for p in pushes)
+    server_decode = sum(r.server_decode_s for r in replies)
+    slowest_client = max(r.client_decode_s + r.client_compute_s + r.client_encode_s for r in replies)
+    compute = max(r.client_compute_s for r in replies)
+    tcp_s = tcp.round_trip(payload)
+    overhead = wall - compute
+    return dict(wall_s=wall, accepted=accepted, server_encode_s=server_encode, server_decode_s=server_decode,
+                slowest_client_s=slowest_client, compute_s=compute, aggregate_s=timing.get("aggregate_s", 0.0),
+                overhead_s=overhead, tcp_s=tcp_s,
+                referenced=sum(p.referenced_records for p in pushes), published_mb=sum(p.bytes_published for p in pushes) / 1e6)
+
+
+def run_benchmark(args) -> int:
+    env = dict(os.environ)
+    env.setdefault("ROS_DOMAIN_ID", "77")
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    model = BCPolicy()
+    arrays = ArrayRecord(model.state_dict())
+    payload = _payload_bytes(arrays)
+    print(f"model: BCPolicy at 128x128, {num_parameters(model) / 1e6:.2f} M parameters, {len(payload) / 1e6:.1f} MB")
+    work = Path(tempfile.mkdtemp(prefix="flame-bench-"))
+    rclpy.init()
+    procs: list[subprocess.Popen] = []
+    agg = BenchAggregator(work / "run")
+    try:
+        print("[1/2] round trip aggregator -> client -> aggregator (1 client) ...", flush=True)
+        procs.append(start_robot_client("bench_0", "flame_client.apps.toy:app", work / "logs", env=env))
+        agg.wait_for_clients(1)
+        tcp = TcpEcho(len(payload), 1)
+        rt = bench_round_trip(agg, tcp, arrays, payload, args.repeats)
+        tcp.close()
+        mb = 2 * len(payload) / 1e6
+        print(_table([
+            ("ROS 2 round trip (end to end)", f"{rt['ros_s'] * 1e3:8.1f} ms  ({mb / rt['ros_s']:6.0f} MB/s)"),
+            ("  serialization, aggregator side", f"{rt['server_ser_s'] * 1e3:8.1f} ms"),
+            ("  serialization, client side", f"{rt['client_ser_s'] * 1e3:8.1f} ms"),
+            ("  client training (toy)", f"{rt['compute_s'] * 1e3:8.1f} ms"),
+            ("  transport (DDS)", f"{rt['transport_s'] * 1e3:8.1f} ms  ({mb / rt['transport_s']:6.0f} MB/s)"),
+            ("raw loopback TCP echo, same bytes", f"{rt['tcp_s'] * 1e3:8.1f} ms  ({mb / rt['tcp_s']:6.0f} MB/s)"),
+            ("ratio transport / TCP speed", f"{rt['tcp_s'] / rt['transport_s']:8.2f} x"),
+            ("ratio end to end / TCP speed", f"{rt['tcp_s'] / rt['ros_s']:8.2f} x"),
+        ]))
+        print(f"[2/2] one FedAvg round with {args.clients} clients (trivial training); starting clients ...", flush=True)
+        for i in range(1, args.clients):
+            procs.append(start_robot_client(f"bench_{i}", "flame_client.apps.toy:app", work / "logs", env=env,
+                                            node_config=f"partition-id={i}"))
+        agg.wait_for_clients(args.clients)
+        tcp = TcpEcho(len(payload), args.clients)
+        rd = bench_round(agg, tcp, arrays, payload, args.clients)
+        tcp.close()
+        print(_table([
+            ("round wall time", f"{rd['wall_s']:7.2f} s  ({rd['accepted']}/{args.clients} updates aggregated)"),
+            ("  global model published", f"{rd['referenced']} time(s), {rd['published_mb']:.1f} MB (not once per client)"),
+            ("  serialization, aggregator (encode + decode/verify all)", f"{rd['server_encode_s'] + rd['server_decode_s']:7.2f} s"),
+            ("  slowest client (decode + train + encode)", f"{rd['slowest_client_s']:7.2f} s"),
+            ("  aggregation (FedAvg)", f"{rd['aggregate_s']:7.2f} s"),
+            ("  overhead beyond training", f"{rd['overhead_s']:7.2f} s"),
+            ("raw loopback TCP, same bytes to and from every client", f"{rd['tcp_s']:7.2f} s"),
+            ("ratio round overhead / TCP", f"{rd['overhead_s'] / rd['tcp_s']:7.2f} x"),
+        ]))
+    finally:
+        stop_all(procs)
+        agg.close()
+        rclpy.try_shutdown()
+    return 0

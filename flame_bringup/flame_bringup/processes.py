@@ -1,0 +1,57 @@
+"""Starting fleet processes (robot clients, aggregators) from tools such as the demo and benchmarks."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+from pathlib import Path
+
+from flame_bringup.cli import resolve_executable
+
+
+def ros_param_value(value) -> str:
+    """A parameter value as the YAML that `-p name:=value` expects; strings stay strings."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, (int, float)):
+        return repr(value)
+    text = str(value)
+    return "'" + text.replace("'", "''") + "'"
+
+
+def ros_params(**params) -> list[str]:
+    return [a for key, value in params.items() for a in ("-p", f"{key}:={ros_param_value(value)}")]
+
+
+def ros_args(namespace: str | None = None, **params) -> list[str]:
+    remap = ["-r", f"__ns:={namespace}"] if namespace else []
+    return ["--ros-args", *remap, *ros_params(**params)]
+
+
+def start_node(package: str, executable: str, log_path: Path, env: dict | None = None,
+               namespace: str | None = None, **params) -> subprocess.Popen:
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    exe = resolve_executable(package, executable)
+    with open(log_path, "wb") as log:
+        return subprocess.Popen([str(exe), *ros_args(namespace, **params)], stdout=log, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL, env=env or dict(os.environ), start_new_session=True)
+
+
+def start_robot_client(client_id: str, client_app: str, log_dir: Path, env: dict | None = None,
+                       node_config: str = "", **params) -> subprocess.Popen:
+    return start_node("flame_client", "robot_client", log_dir / f"{client_id}.log", env=env,
+                      namespace=f"/{client_id}", client_id=client_id, client_app=client_app,
+                      node_config=node_config, **params)
+
+
+def stop_all(processes: list[subprocess.Popen], timeout: float = 5.0) -> None:
+    for p in processes:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGINT)
+    for p in processes:
+        try:
+            p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
