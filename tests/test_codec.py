@@ -25,6 +25,8 @@ def sample_message() -> Message:
         "steps": Array(np.array(12, dtype=np.int64)),
         "mask": Array(np.array([True, False, True])),
         "half": Array(rng.standard_normal(5).astype(np.float16)),
+        "empty": Array(np.zeros((0, 3), dtype=np.float32)),
+        "fortran": Array(np.asfortranarray(rng.standard_normal((3, 2)))),
     })
     content = RecordDict({
         "arrays": arrays,

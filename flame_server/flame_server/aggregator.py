@@ -152,6 +152,12 @@ class AggregatorNode(Node):
         response.model_topic = names.model_topic(self.get_fully_qualified_name())
         return response
 
+    def _log_progress(self, client_id: str, feedback) -> None:
+        detail = f" epoch {feedback.epoch}/{feedback.total_epochs}" if feedback.total_epochs else ""
+        if feedback.loss == feedback.loss:  # not NaN
+            detail += f" loss {feedback.loss:.4g}"
+        self.get_logger().debug(f"{client_id}: {feedback.stage}{detail} ({feedback.progress:.0%})")
+
     def _on_heartbeat(self, msg: Heartbeat) -> None:
         self.registry.touch(msg.client_id)
 
@@ -165,6 +171,7 @@ class AggregatorNode(Node):
         strategy, model = self.strategy, self.model
         store = RunStore(cfg.run_dir)
         grid = RosGrid(self, self.registry, cfg.run_id, self.model_publisher, self.verdict_publisher)
+        grid.on_progress = self._log_progress
         recorder = RoundRecorder(strategy, grid, store, cfg, self.get_logger())
         self.get_logger().info(f"run {cfg.run_id}: {type(strategy).__name__}, {cfg.num_rounds} round(s), "
                                f"waiting for {cfg.min_clients} client(s); writing to {cfg.run_dir}")

@@ -8,7 +8,9 @@ recomputes both and raises `PayloadError` naming what does not match.
 
 from __future__ import annotations
 
+import array as array_module
 import hashlib
+import io
 import math
 import struct
 import time
@@ -17,6 +19,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
+from flwr.common.constant import SType
 from flwr.app import Array, ArrayRecord, ConfigRecord, Error, Message, Metadata, MetricRecord, RecordDict
 
 from flame_msgs import msg as ros
@@ -98,17 +101,45 @@ def message_checksum(header: ros.Header, content: ros.RecordDict, error: ros.Err
 
 # ----------------------------------------------------------------------------- arrays
 
+def ndarray_view(array: Array) -> np.ndarray:
+    """A read-only view of a Flower Array's elements, without the copy `Array.numpy()` makes."""
+    buffer = io.BytesIO(array.data)
+    read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                   (2, 0): np.lib.format.read_array_header_2_0}.get(np.lib.format.read_magic(buffer))
+    if read_header is None:
+        return array.numpy()
+    shape, fortran_order, dtype = read_header(buffer)
+    if fortran_order or dtype.hasobject:
+        return array.numpy()
+    return np.frombuffer(array.data, dtype=dtype, offset=buffer.tell(), count=math.prod(shape)).reshape(shape)
+
+
+def ndarray_to_array(nd: np.ndarray) -> Array:
+    """A Flower Array (NumPy .npy bytes) from an array, in one copy instead of np.save's two."""
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, np.lib.format.header_data_from_array_1_0(nd))
+    return Array(dtype=str(nd.dtype), shape=tuple(nd.shape), stype=SType.NUMPY,
+                 data=b"".join([header.getvalue(), _raw_bytes(nd)]))
+
+
+def _raw_bytes(nd: np.ndarray) -> np.ndarray:
+    """The elements as a flat uint8 array (no copy when already C-contiguous)."""
+    return np.ascontiguousarray(nd).reshape(-1).view(np.uint8)
+
+
 def encode_array_record(key: str, record: ArrayRecord) -> ros.ArrayRecord:
     """An ArrayRecord with its tensors inline and its sha256 set."""
     out = ros.ArrayRecord(key=key)
     for name, array in record.items():
-        nd = np.require(array.numpy(), requirements="C")  # ascontiguousarray would make scalars 1-d
+        nd = np.require(ndarray_view(array), requirements="C")  # ascontiguousarray would make scalars 1-d
         if nd.dtype.name not in SUPPORTED_DTYPES:
             raise PayloadError(PayloadError.MALFORMED,
                                f"array '{name}' has unsupported dtype {nd.dtype.name}")
         nd = nd.astype(nd.dtype.newbyteorder("<"), copy=False)
         tensor = ros.Tensor(name=name, dtype=nd.dtype.name, shape=list(nd.shape))
-        tensor.data = nd.tobytes()  # bytes assignment is a buffer copy; a list would be slow
+        data = array_module.array("B")
+        data.frombytes(_raw_bytes(nd))  # one buffer copy; a list would be slow
+        tensor.data = data
         out.tensors.append(tensor)
     out.sha256 = tensors_digest(out.tensors)
     return out
@@ -146,7 +177,7 @@ def decode_array_record(record: ros.ArrayRecord) -> ArrayRecord:
     names = [t.name for t in record.tensors]
     if len(set(names)) != len(names):
         raise PayloadError(PayloadError.MALFORMED, f"array record '{record.key}' repeats array names")
-    return ArrayRecord({t.name: Array(tensor_to_ndarray(t)) for t in record.tensors})
+    return ArrayRecord({t.name: ndarray_to_array(tensor_to_ndarray(t)) for t in record.tensors})
 
 
 # ----------------------------------------------------------------------------- values

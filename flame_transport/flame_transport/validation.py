@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from flwr.app import Message
 
+from .codec import ndarray_view
 from .errors import PayloadError
 
 ArraySpecs = dict[str, list[tuple[str, str, tuple[int, ...]]]]
@@ -57,7 +58,7 @@ def check_arrays(expect: Expectation, reply: Message) -> None:
             got = [(name, a.dtype, tuple(a.shape)) for name, a in record.items()]
             _compare(key, sent, got)
         for name, array in record.items():
-            nd = array.numpy()
+            nd = ndarray_view(array)
             if nd.dtype.kind in "fc":
                 bad = int(nd.size - np.count_nonzero(np.isfinite(nd)))
                 if bad:
