@@ -3,8 +3,9 @@ broken link would. Parameter `tamper`: checksum | stale_round | sender."""
 
 import sys
 
-from flame_client.robot_client import RobotClientNode, spin
+from flame_client.robot_client import RobotClientNode
 from flame_transport.codec import seal
+from flame_transport.node_runner import run_node
 
 
 class TamperingClient(RobotClientNode):
@@ -29,4 +30,4 @@ class TamperingClient(RobotClientNode):
 
 
 if __name__ == "__main__":
-    sys.exit(spin(TamperingClient))
+    sys.exit(run_node("robot_client", TamperingClient))

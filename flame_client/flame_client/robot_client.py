@@ -12,8 +12,6 @@ import time
 import traceback
 from collections import OrderedDict
 
-import rclpy
-from rclpy._rclpy_pybind11 import RCLError
 from flwr.app import ArrayRecord, Context, Message, RecordDict
 from flwr.clientapp import ClientApp
 from flwr.common.config import parse_config_args
@@ -21,8 +19,6 @@ from flwr.common.constant import SUPERLINK_NODE_ID
 from flwr.supercore.task_identity import TaskIdentity
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.exceptions import InvalidParameterTypeException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 
 from flame_msgs.action import Instruction
@@ -32,15 +28,12 @@ from flame_transport import names
 from flame_transport.codec import Route, decode_array_record, decode_message, encode_message, error_reply
 from flame_transport.errors import PayloadError
 from flame_transport.loading import load_object
+from flame_transport.node_runner import StartupError, run_node
 
 from .progress import Progress, reporting_to
 
 CLIENT_APP_FAILED = 200
 MODELS_KEPT = 4
-
-
-class StartupError(ValueError):
-    """A bad robot-client parameter, reported before joining the federation."""
 
 
 class RobotClientNode(Node):
@@ -220,34 +213,8 @@ class RobotClientNode(Node):
         return self._contexts[run_id]
 
 
-def spin(node_factory) -> int:
-    """Run a node with a multi-threaded executor until shutdown; bad parameters exit 2."""
-    try:
-        rclpy.init(args=sys.argv)
-    except RCLError as err:  # an unparsable --ros-args rule
-        print(f"robot_client: bad --ros-args: {err}", file=sys.stderr)
-        return 2
-    try:
-        node = node_factory()
-    except (StartupError, InvalidParameterTypeException) as err:
-        rclpy.logging.get_logger("robot_client").fatal(f"bad parameter: {err}")
-        rclpy.try_shutdown()
-        return 2
-    executor = MultiThreadedExecutor(num_threads=4)
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
-
-
 def main() -> int:
-    return spin(RobotClientNode)
+    return run_node("robot_client", RobotClientNode)
 
 
 if __name__ == "__main__":

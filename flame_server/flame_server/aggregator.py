@@ -9,40 +9,31 @@ from __future__ import annotations
 import json
 import random
 import sys
-import threading
 import time
 import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import rclpy
-from rclpy._rclpy_pybind11 import RCLError
 import torch
 from flwr.app import ArrayRecord, ConfigRecord, MetricRecord
 from flwr.common.constant import SUPERLINK_NODE_ID
 from flwr.supercore.task_identity import TaskIdentity
 from rclpy.action import ActionClient
 from rclpy.callback_groups import ReentrantCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 
 from flame_msgs.action import Instruction
 from flame_msgs.msg import GlobalModel, Heartbeat, UpdateVerdict
 from flame_msgs.srv import RegisterClient
 from flame_transport import names
+from flame_transport.loading import load_object
+from flame_transport.node_runner import StartupError, run_node
 
 from .registry import ClientEntry, ClientRegistry, node_id_for
 from .ros_grid import RosGrid
 from .run_store import RunStore
-from flame_transport.loading import load_object
-
 from .strategies import build_strategy
-
-
-class ParameterError(ValueError):
-    """A bad aggregator parameter: reported at start-up, before any client is contacted."""
 
 
 @dataclass(frozen=True)
@@ -67,9 +58,9 @@ def _json_object(name: str, text: str) -> dict:
     try:
         value = json.loads(text or "{}")
     except json.JSONDecodeError as err:
-        raise ParameterError(f"parameter '{name}' is not valid JSON: {err}") from None
+        raise StartupError(f"parameter '{name}' is not valid JSON: {err}") from None
     if not isinstance(value, dict):
-        raise ParameterError(f"parameter '{name}' must be a JSON object, got {type(value).__name__}")
+        raise StartupError(f"parameter '{name}' must be a JSON object, got {type(value).__name__}")
     return value
 
 
@@ -84,9 +75,9 @@ class AggregatorNode(Node):
                 extra=self.config.strategy_args)
             self.model = load_object(self.config.model, "model")()
         except ValueError as err:
-            raise ParameterError(str(err)) from None
+            raise StartupError(str(err)) from None
         if not isinstance(self.model, torch.nn.Module):
-            raise ParameterError(f"model '{self.config.model}' returned {type(self.model).__name__}, "
+            raise StartupError(f"model '{self.config.model}' returned {type(self.model).__name__}, "
                                  "not a torch.nn.Module")
         self.registry = ClientRegistry(self.config.heartbeat_timeout)
         self._actions_group = ReentrantCallbackGroup()
@@ -109,15 +100,15 @@ class AggregatorNode(Node):
         }
         values = {k: self.declare_parameter(k, v).value for k, v in p.items()}
         if values["num_rounds"] < 1:
-            raise ParameterError(f"num_rounds must be at least 1, got {values['num_rounds']}")
+            raise StartupError(f"num_rounds must be at least 1, got {values['num_rounds']}")
         if values["min_clients"] < 1:
-            raise ParameterError(f"min_clients must be at least 1, got {values['min_clients']}")
+            raise StartupError(f"min_clients must be at least 1, got {values['min_clients']}")
         for name in ("round_timeout", "heartbeat_timeout"):
             if not values[name] > 0:
-                raise ParameterError(f"{name} must be positive (seconds), got {values[name]}")
+                raise StartupError(f"{name} must be positive (seconds), got {values[name]}")
         for name in ("fraction_train", "fraction_evaluate"):
             if not 0.0 <= values[name] <= 1.0:
-                raise ParameterError(f"{name} must lie in [0, 1], got {values[name]}")
+                raise StartupError(f"{name} must lie in [0, 1], got {values[name]}")
         run_dir = Path(values["run_dir"] or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
         run_id = values["run_id"] or uuid.uuid4().int >> 65
         return AggregatorConfig(
@@ -238,33 +229,13 @@ class RoundRecorder:
         })
 
 
-def main(args=None) -> int:
-    try:
-        rclpy.init(args=args)
-    except RCLError as err:  # an unparsable --ros-args rule
-        print(f"aggregator: bad --ros-args: {err}", file=sys.stderr)
-        return 2
-    try:
-        node = AggregatorNode()
-    except (ParameterError, InvalidParameterTypeException) as err:
-        rclpy.logging.get_logger("aggregator").fatal(f"bad parameter: {err}")
-        rclpy.try_shutdown()
-        return 2
-    executor = MultiThreadedExecutor(num_threads=4)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    code = 0
-    try:
-        run_dir = node.run_federation()
-        node.get_logger().info(f"federation finished; results in {run_dir}")
-    except (KeyboardInterrupt, ExternalShutdownException):
-        code = 130
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+def _federate(node: AggregatorNode) -> None:
+    run_dir = node.run_federation()
+    node.get_logger().info(f"federation finished; results in {run_dir}")
+
+
+def main() -> int:
+    return run_node("aggregator", AggregatorNode, main_thread=_federate)
 
 
 if __name__ == "__main__":
