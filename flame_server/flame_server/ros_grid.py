@@ -171,6 +171,7 @@ class RosGrid(Grid):
     def _array_encoders(self, messages: list[Message], stats: PushStats):
         """Records shared by several messages go once on the latched model topic."""
         users: dict[int, int] = {}
+        server_round = max((_round_of(m.content) for m in messages if m.has_content()), default=0)
         for m in messages:
             if m.has_content():
                 for record in m.content.array_records.values():
@@ -185,7 +186,7 @@ class RosGrid(Grid):
                 stats.inline_records += 1
                 cache[id(record)] = full
                 return full
-            self._publish_model(full)
+            self._publish_model(full, server_round)
             stats.referenced_records += 1
             stats.bytes_published += sum(len(t.data) for t in full.tensors)
             cache[id(record)] = reference_to(full)
@@ -193,10 +194,10 @@ class RosGrid(Grid):
 
         return encode
 
-    def _publish_model(self, record) -> None:
+    def _publish_model(self, record, server_round: int) -> None:
         if record.sha256 in self._published:
             return
-        msg = GlobalModel(header=Header(run_id=self._run.run_id, sender=AGGREGATOR_SENDER,
+        msg = GlobalModel(header=Header(run_id=self._run.run_id, round=server_round, sender=AGGREGATOR_SENDER,
                                         message_id=str(uuid.uuid4()), created_at=time.time(),
                                         checksum=record.sha256),
                           arrays=record)
