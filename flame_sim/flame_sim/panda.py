@@ -1,0 +1,157 @@
+"""A Franka Emika Panda in MJCF, built from its published kinematics.
+
+Geometry is our own (capsules and boxes); the kinematics are the manufacturer's modified
+Denavit-Hartenberg parameters, so joint angles mean on this arm what they mean on the
+real robot. Joint names follow franka_ros2 (`panda_joint1..7`, `panda_finger_joint1/2`);
+the prefix is configurable (e.g. `fr3_`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# Modified DH (Craig): a_{i-1}, d_i, alpha_{i-1} for joints 1..7, then the flange.
+DH = [
+    (0.0, 0.333, 0.0),
+    (0.0, 0.0, -math.pi / 2),
+    (0.0, 0.316, math.pi / 2),
+    (0.0825, 0.0, math.pi / 2),
+    (-0.0825, 0.384, -math.pi / 2),
+    (0.0, 0.0, math.pi / 2),
+    (0.088, 0.0, math.pi / 2),
+]
+FLANGE = (0.0, 0.107, 0.0)
+# Hand mounted -45 degrees about the flange's z; fingertip centre 0.1034 m below the flange.
+HAND_YAW = -math.pi / 4
+TCP_OFFSET = 0.1034
+
+JOINT_LIMITS = np.array([
+    (-2.8973, 2.8973), (-1.7628, 1.7628), (-2.8973, 2.8973), (-3.0718, -0.0698),
+    (-2.8973, 2.8973), (-0.0175, 3.7525), (-2.8973, 2.8973),
+])
+VELOCITY_LIMITS = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
+FINGER_OPEN = 0.04  # metres per finger
+HOME = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4])
+
+# Visual radius of each link's capsule and a colour close to the real arm's.
+_LINK_RADIUS = [0.06, 0.06, 0.06, 0.055, 0.055, 0.05, 0.045]
+_WHITE = "0.95 0.95 0.95 1"
+_DARK = "0.15 0.15 0.15 1"
+
+
+@dataclass(frozen=True)
+class PandaNames:
+    prefix: str = "panda_"
+
+    def joint(self, i: int) -> str:
+        return f"{self.prefix}joint{i}"
+
+    def finger(self, i: int) -> str:
+        return f"{self.prefix}finger_joint{i}"
+
+    @property
+    def arm_joints(self) -> list[str]:
+        return [self.joint(i) for i in range(1, 8)]
+
+    @property
+    def finger_joints(self) -> list[str]:
+        return [self.finger(1), self.finger(2)]
+
+    @property
+    def tcp_site(self) -> str:
+        return f"{self.prefix}tcp"
+
+
+def _rot_x_quat(alpha: float) -> str:
+    return f"{math.cos(alpha / 2):.12g} {math.sin(alpha / 2):.12g} 0 0"
+
+
+def _body_frame(a: float, d: float, alpha: float) -> tuple[str, str]:
+    """Position and orientation of a modified-DH frame in its parent, before the joint turns."""
+    pos = (a, -d * math.sin(alpha), d * math.cos(alpha))
+    return " ".join(f"{v:.12g}" for v in pos), _rot_x_quat(alpha)
+
+
+def mjcf(names: PandaNames = PandaNames(), base_pos=(0.0, 0.0, 0.0)) -> tuple[str, str]:
+    """(worldbody XML, actuator XML) of the arm and gripper, to be placed in a scene."""
+    body_xml = []
+    close = []
+    for i, ((a, d, alpha), radius) in enumerate(zip(DH, _LINK_RADIUS), start=1):
+        pos, quat = _body_frame(a, d, alpha)
+        lo, hi = JOINT_LIMITS[i - 1]
+        nxt_a, nxt_d, nxt_alpha = DH[i] if i < 7 else FLANGE
+        # A capsule from this frame's origin towards the next frame's origin.
+        end = np.array([nxt_a, -nxt_d * math.sin(nxt_alpha), nxt_d * math.cos(nxt_alpha)])
+        segment = "" if np.linalg.norm(end) < 1e-6 else (
+            f'<geom type="capsule" fromto="0 0 0 {end[0]:.6g} {end[1]:.6g} {end[2]:.6g}" '
+            f'size="{radius}" rgba="{_WHITE}" class="arm_visual"/>')
+        body_xml.append(
+            f'<body name="{names.prefix}link{i}" pos="{pos}" quat="{quat}" gravcomp="1">'
+            f'<inertial pos="0 0 0" mass="{max(3.5 - 0.4 * i, 0.5):.2f}" diaginertia="0.02 0.02 0.02"/>'
+            f'<joint name="{names.joint(i)}" range="{lo} {hi}" class="arm_joint"/>'
+            f'<geom type="cylinder" size="{radius} {radius}" rgba="{_WHITE}" class="arm_visual"/>{segment}')
+        close.append("</body>")
+    fpos, fquat = _body_frame(*FLANGE)
+    hand_quat = f"{math.cos(HAND_YAW / 2):.12g} 0 0 {math.sin(HAND_YAW / 2):.12g}"
+    finger = lambda i, sign: (  # noqa: E731
+        f'<body name="{names.prefix}leftfinger" pos="0 0 0.0584">' if i == 1 else
+        f'<body name="{names.prefix}rightfinger" pos="0 0 0.0584">') + (
+        f'<inertial pos="0 0 0.03" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>'
+        f'<joint name="{names.finger(i)}" type="slide" axis="0 {sign} 0" range="0 {FINGER_OPEN}" class="finger_joint"/>'
+        f'<geom type="box" pos="0 {sign * 0.008} 0.025" size="0.01 0.008 0.025" rgba="{_WHITE}" class="pad"/>'
+        f'<geom type="box" pos="0 {sign * 0.004} 0.0445" size="0.0085 0.004 0.0095" rgba="{_DARK}" class="pad"/>'
+        "</body>")
+    hand = (
+        f'<body name="{names.prefix}link8" pos="{fpos}" quat="{fquat}" gravcomp="1">'
+        f'<body name="{names.prefix}hand" quat="{hand_quat}" gravcomp="1">'
+        f'<inertial pos="0 0 0.03" mass="0.7" diaginertia="0.002 0.002 0.002"/>'
+        f'<geom type="box" pos="0 0 0.03" size="0.025 0.1 0.03" rgba="{_WHITE}" class="hand"/>'
+        f'<geom type="cylinder" pos="0 0 0.005" size="0.04 0.01" rgba="{_DARK}" class="arm_visual"/>'
+        f'{finger(1, 1)}{finger(2, -1)}'
+        f'<site name="{names.tcp_site}" pos="0 0 {TCP_OFFSET}" size="0.005" rgba="1 0 0 0"/>'
+        "</body></body>")
+    base = (f'<body name="{names.prefix}link0" pos="{" ".join(map(str, base_pos))}">'
+            f'<geom type="cylinder" pos="0 0 0.05" size="0.09 0.05" rgba="{_WHITE}" class="arm_visual"/>')
+    worldbody = base + "".join(body_xml) + hand + "".join(close) + "</body>"
+    kp = [600, 600, 500, 500, 250, 200, 150]
+    actuators = "".join(
+        f'<intvelocity name="{names.joint(i)}_velocity" joint="{names.joint(i)}" kp="{kp[i - 1]}" '
+        f'ctrlrange="{-VELOCITY_LIMITS[i - 1]} {VELOCITY_LIMITS[i - 1]}" actrange="{JOINT_LIMITS[i - 1][0]} {JOINT_LIMITS[i - 1][1]}"/>'
+        for i in range(1, 8))
+    actuators += (f'<position name="{names.prefix}gripper" joint="{names.finger(1)}" kp="300" '
+                  f'ctrlrange="0 {FINGER_OPEN}" forcerange="-40 40"/>')
+    return worldbody, actuators
+
+
+def mjcf_defaults() -> str:
+    return (
+        '<default class="arm_joint"><joint damping="8" armature="0.1"/></default>'
+        '<default class="finger_joint"><joint damping="10" armature="0.01"/></default>'
+        '<default class="arm_visual"><geom contype="0" conaffinity="0" group="1"/></default>'
+        '<default class="hand"><geom contype="2" conaffinity="1" group="1" friction="1 0.05 0.001"/></default>'
+        '<default class="pad"><geom contype="2" conaffinity="1" group="1" friction="1.5 0.05 0.001" '
+        'solref="0.005 1" solimp="0.95 0.99 0.001" priority="1"/></default>'
+    )
+
+
+def mjcf_equality(names: PandaNames = PandaNames()) -> str:
+    """The two fingers move together, as on the real gripper."""
+    return f'<joint joint1="{names.finger(1)}" joint2="{names.finger(2)}" polycoef="0 1 0 0 0"/>'
+
+
+def dh_forward_kinematics(q: np.ndarray) -> np.ndarray:
+    """4x4 pose of the tool centre point in the arm's base frame, from the DH table alone."""
+    def link(a, d, alpha, theta):
+        ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(theta), math.sin(theta)
+        return np.array([[ct, -st, 0, a], [st * ca, ct * ca, -sa, -d * sa], [st * sa, ct * sa, ca, d * ca], [0, 0, 0, 1]])
+
+    pose = np.eye(4)
+    for (a, d, alpha), theta in zip(DH, q):
+        pose = pose @ link(a, d, alpha, theta)
+    pose = pose @ link(*FLANGE, HAND_YAW)
+    tcp = np.eye(4)
+    tcp[2, 3] = TCP_OFFSET
+    return pose @ tcp

@@ -1,0 +1,90 @@
+"""Assembles the MJCF of one environment: table, lights, camera, Panda and the task's objects."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import panda
+from .factors import Factors
+from .textures import texture
+
+ROBOT_BASE = (-0.55, 0.0, 0.0)
+TABLE_HALF = (0.75, 0.6, 0.02)
+# The front camera faces the robot across the table, as RLBench's `front` camera does.
+CAMERA_POS = np.array([0.9, 0.0, 0.95])
+CAMERA_TARGET = np.array([-0.3, 0.0, 0.3])
+
+
+def _fmt(values) -> str:
+    return " ".join(f"{float(v):.6g}" for v in values)
+
+
+def camera_xyaxes(offset, rotation) -> tuple[str, str]:
+    """Position and xyaxes of the front camera after the environment's pose perturbation."""
+    pos = CAMERA_POS + np.asarray(offset)
+    forward = CAMERA_TARGET - CAMERA_POS
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    rx, ry, rz = rotation
+    rot = _rotation(rx, ry, rz)
+    # Camera frame: x right, y up, looking along -z.
+    frame = rot @ np.stack([right, up, -forward], axis=1)
+    return _fmt(pos), _fmt(np.concatenate([frame[:, 0], frame[:, 1]]))
+
+
+def _rotation(rx, ry, rz) -> np.ndarray:
+    cx, sx, cy, sy, cz, sz = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry), math.cos(rz), math.sin(rz)
+    x = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    y = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    z = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return z @ y @ x
+
+
+def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames) -> str:
+    arm, actuators = panda.mjcf(names, base_pos=ROBOT_BASE)
+    background, table_tex, object_tex = (texture(i) for i in
+                                         (factors.background_texture, factors.table_texture, factors.object_texture))
+    cam_pos, cam_axes = camera_xyaxes(factors.camera_offset, factors.camera_rotation)
+    light = _fmt(factors.light_color)
+    return f"""
+<mujoco model="flame_{task.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="0.002" cone="elliptic" impratio="10" integrator="implicitfast"/>
+  <visual>
+    <quality shadowsize="0" offsamples="0"/>
+    <global offwidth="{image_size}" offheight="{image_size}" fovy="55"/>
+    <headlight ambient="0.35 0.35 0.35" diffuse="0.25 0.25 0.25" specular="0 0 0"/>
+  </visual>
+  <default>{panda.mjcf_defaults()}
+    <default class="object"><geom contype="1" conaffinity="3" group="2" friction="0.8 0.01 0.001" condim="4"/></default>
+    <default class="static"><geom contype="1" conaffinity="3" group="2" friction="0.8 0.01 0.001"/></default>
+    <default class="marker"><geom contype="0" conaffinity="0" group="2"/></default>
+  </default>
+  <asset>
+    {background.mjcf("background_tex")}
+    {table_tex.mjcf("table_tex")}
+    {object_tex.mjcf("object_tex")}
+    <material name="background" texture="background_tex" texrepeat="{background.repeat * 2} {background.repeat * 2}"/>
+    <material name="table" texture="table_tex" texrepeat="{table_tex.repeat} {table_tex.repeat}" rgba="{_fmt(factors.table_color)} 1"/>
+    <material name="object" texture="object_tex" texrepeat="1 1" texuniform="true" rgba="{_fmt(factors.object_color)} 1"/>
+    {task.assets_xml(factors)}
+  </asset>
+  <worldbody>
+    <light name="key" pos="0.3 -0.6 2.0" dir="-0.1 0.3 -1" diffuse="{light}" specular="0.1 0.1 0.1" castshadow="false"/>
+    <light name="fill" pos="0.3 0.8 1.6" dir="0 -0.4 -1" diffuse="{light}" specular="0 0 0" castshadow="false"/>
+    <geom name="floor" type="plane" pos="0 0 -0.76" size="4 4 0.1" material="background" class="marker"/>
+    <geom name="backdrop" type="box" pos="-1.6 0 0.5" size="0.01 3 1.5" material="background" class="marker"/>
+    <geom name="table" type="box" pos="0 0 {-TABLE_HALF[2]}" size="{_fmt(TABLE_HALF)}" material="table" class="static"/>
+    <camera name="front" pos="{cam_pos}" xyaxes="{cam_axes}"/>
+    {arm}
+    <body name="task_base" mocap="true" pos="0 0 0">{task.base_xml(factors)}</body>
+    {task.objects_xml(factors)}
+  </worldbody>
+  <equality>{panda.mjcf_equality(names)}</equality>
+  <actuator>{actuators}</actuator>
+</mujoco>
+"""

@@ -1,0 +1,142 @@
+"""One simulated FLAME environment: the Panda, a task and its variation factors, in MuJoCo.
+
+Actions follow ELSA/FLAME: 7 joint velocities (rad/s) and a gripper command (1 open, 0
+closed), applied for one control step (lockstep). Observations: the front RGB image and the
+8-dim state (7 joint positions + gripper-open flag).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from . import panda
+from .factors import Factors
+from .scene import build_mjcf
+from .tasks.base import WORKSPACE_X, WORKSPACE_Y, Task, yaw_quat
+
+CONTROL_DT = 0.05  # seconds per action (20 Hz)
+
+
+class CommandError(ValueError):
+    """A command the sim cannot execute (wrong length, NaN, out of range)."""
+
+
+@dataclass
+class Observation:
+    image: np.ndarray          # (H, W, 3) uint8
+    state: np.ndarray          # (8,) float32: joint positions + gripper open flag
+    joint_positions: np.ndarray   # (9,) arm + fingers
+    joint_velocities: np.ndarray  # (9,)
+
+
+class FlameSim:
+    def __init__(self, task: Task, factors: Factors, image_size: int = 128, prefix: str = "panda_"):
+        self.task, self.factors, self.image_size = task, factors, image_size
+        self.names = panda.PandaNames(prefix)
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(task, factors, image_size, self.names))
+        self.data = mujoco.MjData(self.model)
+        self.substeps = int(round(CONTROL_DT / self.model.opt.timestep))
+        joint = lambda n: self.model.joint(n)  # noqa: E731
+        self._arm_qpos = np.array([joint(n).qposadr[0] for n in self.names.arm_joints])
+        self._arm_dof = np.array([joint(n).dofadr[0] for n in self.names.arm_joints])
+        self._finger_qpos = np.array([joint(n).qposadr[0] for n in self.names.finger_joints])
+        self._finger_dof = np.array([joint(n).dofadr[0] for n in self.names.finger_joints])
+        self._arm_act = np.array([self.model.actuator(f"{n}_velocity").id for n in self.names.arm_joints])
+        self._gripper_act = self.model.actuator(f"{prefix}gripper").id
+        self._tcp = self.model.site(self.names.tcp_site).id
+        self._mocap = self.model.body("task_base").mocapid[0]
+        self._renderer = None
+        self.gripper_command = 1.0
+        self.steps = 0
+        self.base_pos = np.zeros(3)
+        self.base_yaw = 0.0
+
+    # -- episode ---------------------------------------------------------------------------
+    def reset(self, seed: int) -> Observation:
+        rng = np.random.default_rng(seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self._arm_qpos] = panda.HOME
+        self.data.act[self.model.actuator_actadr[self._arm_act]] = panda.HOME
+        self.data.qpos[self._finger_qpos] = panda.FINGER_OPEN
+        self.gripper_command = 1.0
+        self.data.ctrl[self._gripper_act] = panda.FINGER_OPEN
+        self.base_pos = np.array([rng.uniform(*WORKSPACE_X), rng.uniform(*WORKSPACE_Y), 0.0])
+        self.base_yaw = float(rng.uniform(*self.task.yaw_range))
+        self.data.mocap_pos[self._mocap] = self.base_pos
+        self.data.mocap_quat[self._mocap] = yaw_quat(self.base_yaw)
+        mujoco.mj_forward(self.model, self.data)
+        self.task.place_objects(self, rng)
+        mujoco.mj_forward(self.model, self.data)
+        for _ in range(10):  # let objects settle on the table
+            mujoco.mj_step(self.model, self.data)
+        self.steps = 0
+        return self.observation()
+
+    def step(self, joint_velocities, gripper: float) -> Observation:
+        qdot = np.asarray(joint_velocities, dtype=float)
+        if qdot.shape != (7,):
+            raise CommandError(f"expected 7 joint velocities, got shape {qdot.shape}")
+        if not np.all(np.isfinite(qdot)) or not math.isfinite(gripper):
+            raise CommandError("command holds NaN or Inf")
+        self.data.ctrl[self._arm_act] = np.clip(qdot, -panda.VELOCITY_LIMITS, panda.VELOCITY_LIMITS)
+        self.gripper_command = 1.0 if gripper >= 0.5 else 0.0
+        self.data.ctrl[self._gripper_act] = panda.FINGER_OPEN * self.gripper_command
+        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        self.steps += 1
+        return self.observation()
+
+    @property
+    def done(self) -> bool:
+        return self.steps >= self.task.max_steps or self.success()
+
+    def success(self) -> bool:
+        return self.task.success(self)
+
+    # -- observations ----------------------------------------------------------------------
+    def state(self) -> np.ndarray:
+        return np.append(self.data.qpos[self._arm_qpos], self.gripper_command).astype(np.float32)
+
+    def observation(self) -> Observation:
+        return Observation(
+            image=self.render(), state=self.state(),
+            joint_positions=np.concatenate([self.data.qpos[self._arm_qpos], self.data.qpos[self._finger_qpos]]),
+            joint_velocities=np.concatenate([self.data.qvel[self._arm_dof], self.data.qvel[self._finger_dof]]),
+        )
+
+    def render(self, camera: str = "front") -> np.ndarray:
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+        self._renderer.update_scene(self.data, camera)
+        return self._renderer.render()
+
+    # -- helpers for tasks and experts -------------------------------------------------------
+    def body_pos(self, name: str) -> np.ndarray:
+        return self.data.body(name).xpos.copy()
+
+    def body_quat(self, name: str) -> np.ndarray:
+        return self.data.body(name).xquat.copy()
+
+    def set_free_pose(self, joint: str, pos, yaw: float) -> None:
+        adr = self.model.joint(joint).qposadr[0]
+        self.data.qpos[adr:adr + 3] = pos
+        self.data.qpos[adr + 3:adr + 7] = yaw_quat(yaw)
+
+    def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.data.site_xpos[self._tcp].copy(), self.data.site_xmat[self._tcp].reshape(3, 3).copy()
+
+    def tcp_jacobian(self) -> np.ndarray:
+        jacp, jacr = np.zeros((3, self.model.nv)), np.zeros((3, self.model.nv))
+        mujoco.mj_jacSite(self.model, self.data, jacp, jacr, self._tcp)
+        return np.vstack([jacp[:, self._arm_dof], jacr[:, self._arm_dof]])
+
+    def arm_positions(self) -> np.ndarray:
+        return self.data.qpos[self._arm_qpos].copy()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

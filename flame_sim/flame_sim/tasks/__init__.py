@@ -1,0 +1,16 @@
+"""The four FLAME tasks, by name (DESIGN §4)."""
+
+from .base import Task, Waypoint
+from .slide_block_to_target import SlideBlockToTarget
+
+TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (SlideBlockToTarget,)}
+
+
+def make_task(name: str) -> Task:
+    try:
+        return TASKS[name]()
+    except KeyError:
+        raise ValueError(f"unknown task '{name}'; known: {', '.join(TASKS)}") from None
+
+
+__all__ = ["TASKS", "Task", "Waypoint", "make_task"]

@@ -1,0 +1,67 @@
+"""What every FLAME task defines: its objects, their random placement, success and expert."""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..factors import Factors
+
+# Where the task base may be placed on the table, in front of the robot (world frame, metres).
+WORKSPACE_X = (-0.12, 0.12)
+WORKSPACE_Y = (-0.2, 0.2)
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """A tool-centre-point target in the world frame, gripper pointing down, and the gripper command."""
+
+    position: tuple[float, float, float]
+    yaw: float
+    gripper: float            # 1 open, 0 closed (ELSA's action convention)
+    tolerance: float = 0.01   # metres: when the TCP is this close, go on
+    settle_steps: int = 0     # control steps to hold here before going on (e.g. to let the gripper close)
+    max_speed: float = 0.25   # m/s
+
+
+class Task(ABC):
+    name: str
+    max_steps: int
+    scale_range: tuple[float, float] = (1.0, 1.0)
+    yaw_range: tuple[float, float] = (-math.pi, math.pi)
+
+    def assets_xml(self, factors: Factors) -> str:
+        return ""
+
+    @abstractmethod
+    def base_xml(self, factors: Factors) -> str:
+        """Static geoms (and hinged parts) fixed to the task base, in its frame."""
+
+    def objects_xml(self, factors: Factors) -> str:
+        """Free bodies (direct children of the world)."""
+        return ""
+
+    @abstractmethod
+    def place_objects(self, sim, rng: np.random.Generator) -> None:
+        """Set the free objects' poses for a new episode, after the base was placed."""
+
+    @abstractmethod
+    def success(self, sim) -> bool:
+        ...
+
+    @abstractmethod
+    def expert_waypoints(self, sim) -> list[Waypoint]:
+        """The scripted expert's plan for the scene as it is at the start of the episode."""
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+def rotate_z(vec, yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    x, y = vec[0], vec[1]
+    return np.array([c * x - s * y, s * x + c * y, *vec[2:]])

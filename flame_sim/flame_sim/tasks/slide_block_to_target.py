@@ -1,0 +1,53 @@
+"""slide_block_to_target: push a 5.6 cm cube onto a 10x10 cm target (RLBench semantics)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..factors import Factors
+from .base import Task, Waypoint, rotate_z
+
+BLOCK_HALF = 0.028
+BLOCK_START = np.array([0.025, -0.025])
+TARGET = np.array([0.025, 0.15])
+TARGET_HALF = 0.05
+
+
+class SlideBlockToTarget(Task):
+    name = "slide_block_to_target"
+    max_steps = 200
+
+    def base_xml(self, factors: Factors) -> str:
+        return (f'<geom name="target" type="box" pos="{TARGET[0]} {TARGET[1]} 0.0005" '
+                f'size="{TARGET_HALF} {TARGET_HALF} 0.0005" rgba="0.1 0.8 0.2 1" class="marker"/>')
+
+    def objects_xml(self, factors: Factors) -> str:
+        return (f'<body name="block" pos="0 0 {BLOCK_HALF}"><freejoint name="block_joint"/>'
+                f'<geom name="block" type="box" size="{BLOCK_HALF} {BLOCK_HALF} {BLOCK_HALF}" mass="0.36" '
+                f'material="object" class="object"/></body>')
+
+    def place_objects(self, sim, rng: np.random.Generator) -> None:
+        xy = sim.base_pos[:2] + rotate_z(BLOCK_START, sim.base_yaw)
+        sim.set_free_pose("block_joint", [*xy, BLOCK_HALF], sim.base_yaw)
+
+    def _in_base(self, sim, world_xy) -> np.ndarray:
+        return rotate_z(np.asarray(world_xy) - sim.base_pos[:2], -sim.base_yaw)
+
+    def success(self, sim) -> bool:
+        block = self._in_base(sim, sim.body_pos("block")[:2])
+        return bool(np.all(np.abs(block - TARGET) <= TARGET_HALF - 0.01))
+
+    def expert_waypoints(self, sim) -> list[Waypoint]:
+        yaw = sim.base_yaw
+        to_world = lambda x, y, z: (*(sim.base_pos[:2] + rotate_z([x, y], yaw)), z)  # noqa: E731
+        x0, y0 = self._in_base(sim, sim.body_pos("block")[:2])
+        behind = y0 - BLOCK_HALF - 0.05
+        push_to = TARGET[1] - 0.01 - BLOCK_HALF
+        # Closed fingers across the push direction (yaw + 90 degrees) make a flat pusher.
+        grip_yaw = yaw + np.pi / 2
+        return [
+            Waypoint(to_world(x0, behind, 0.12), grip_yaw, 0.0, tolerance=0.02),
+            Waypoint(to_world(x0, behind, 0.025), grip_yaw, 0.0, max_speed=0.2),
+            Waypoint(to_world(x0, push_to, 0.025), grip_yaw, 0.0, tolerance=0.008, max_speed=0.12),
+            Waypoint(to_world(x0, push_to - 0.05, 0.10), grip_yaw, 0.0, tolerance=0.02),
+        ]
