@@ -22,6 +22,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/UpdateVerdict.msg"
   "msg/Timing.msg"
   "srv/RegisterClient.srv"
+  "srv/ResetEpisode.srv"
   "action/Instruction.action"
   DEPENDENCIES builtin_interfaces action_msgs
 )

@@ -24,11 +24,13 @@ def declared_executables():
 STARTUP_CHECKS = {
     ("flame_server", "aggregator"): (["-p", "num_rounds:=-1"], "num_rounds must be at least 1, got -1"),
     ("flame_client", "robot_client"): ([], "parameter 'client_id' is required"),
+    ("flame_sim", "sim_node"): (["-p", "task:=fly_to_moon"], "unknown task 'fly_to_moon'"),
 }
 
 
 def test_the_workspace_declares_the_nodes_of_the_design():
-    assert {("flame_server", "aggregator"), ("flame_client", "robot_client")} <= set(declared_executables())
+    assert {("flame_server", "aggregator"), ("flame_client", "robot_client"),
+            ("flame_sim", "sim_node")} <= set(declared_executables())
 
 
 @pytest.mark.parametrize("package, executable", list(declared_executables()))

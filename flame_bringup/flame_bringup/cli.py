@@ -55,6 +55,30 @@ def cmd_bench(args: argparse.Namespace) -> int:
     raise SystemExit(f"flame bench: unknown suite '{args.suite}' (available: transport)")
 
 
+def cmd_envs(args: argparse.Namespace) -> int:
+    import json
+
+    from flame_sim.envs import make_index
+
+    try:
+        text = json.dumps(make_index(args.task, args.count, args.seed), indent=1)
+    except ValueError as err:
+        raise SystemExit(f"flame envs: {err}")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+        print(f"wrote {args.count} {args.task} environments to {args.out}", file=sys.stderr)
+    else:
+        print(text)
+    return 0
+
+
+def cmd_experts(args: argparse.Namespace) -> int:
+    from flame_sim.evaluate_experts import print_expert_table
+
+    return print_expert_table(args.tasks, args.episodes, args.seed)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flame", description="FLAME-ROS: federated imitation learning on a ROS 2 fleet.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -75,6 +99,19 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--strategy", default="fedavg")
     demo.add_argument("--out", type=Path, default=None, help="run folder (default runs/<timestamp>)")
     demo.set_defaults(func=cmd_demo)
+
+    envs = sub.add_parser("envs", help="write the environment index (JSON) of a task")
+    envs.add_argument("--task", required=True)
+    envs.add_argument("--count", type=int, default=420)
+    envs.add_argument("--seed", type=int, default=0)
+    envs.add_argument("--out", type=Path, default=None, help="file to write (default: standard output)")
+    envs.set_defaults(func=cmd_envs)
+
+    experts = sub.add_parser("experts", help="success rate of the scripted experts, per task")
+    experts.add_argument("--tasks", nargs="+", default=None)
+    experts.add_argument("--episodes", type=int, default=50)
+    experts.add_argument("--seed", type=int, default=0)
+    experts.set_defaults(func=cmd_experts)
 
     bench = sub.add_parser("bench", help="speed benchmarks")
     bench.add_argument("suite", choices=["transport"])

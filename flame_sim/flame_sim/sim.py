@@ -8,15 +8,18 @@ closed), applied for one control step (lockstep). Observations: the front RGB im
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
-import mujoco
-import numpy as np
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; must precede `import mujoco`
 
-from . import panda
-from .factors import Factors
-from .scene import build_mjcf
-from .tasks.base import WORKSPACE_X, WORKSPACE_Y, Task, yaw_quat
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from . import panda  # noqa: E402
+from .factors import Factors  # noqa: E402
+from .scene import build_mjcf  # noqa: E402
+from .tasks.base import WORKSPACE_X, WORKSPACE_Y, Task, yaw_quat  # noqa: E402
 
 CONTROL_DT = 0.05  # seconds per action (20 Hz)
 

@@ -1,0 +1,194 @@
+"""The sim node: a simulated Panda behind the same ROS 2 contract as a real robot driver.
+
+    ./flame run flame_sim sim_node --ros-args -r __ns:=/robot_1 -p env_id:=3 -p task:=slide_block_to_target
+
+Topics (relative to the namespace): joint_states, camera/front/image_raw, camera/front/camera_info,
+~/task_success (std_msgs/Bool) and ~/errors (std_msgs/String) out; forward_velocity_controller/commands
+(std_msgs/Float64MultiArray, 7 joint velocities in rad/s) and gripper/command (std_msgs/Float64,
+1 open, 0 closed) in; service ~/reset (flame_msgs/srv/ResetEpisode). In lockstep mode each
+velocity command advances the physics by exactly one control step and the clock is published
+on /clock; in realtime mode a timer steps at the control rate with the latest command.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import Bool, Float64, Float64MultiArray, String
+
+from flame_msgs.srv import ResetEpisode
+from flame_transport.node_runner import StartupError, run_node
+
+from .envs import EnvSpec, load_index, make_env
+from .sim import CONTROL_DT, CommandError, FlameSim
+from .tasks import TASKS, make_task
+
+STALE_COMMAND_S = 0.2  # realtime mode: a velocity command older than this counts as zero
+
+
+class SimNode(Node):
+    def __init__(self):
+        super().__init__("sim_node")
+        self.task_name = self.declare_parameter("task", "slide_block_to_target").value
+        env_id = self.declare_parameter("env_id", 0).value
+        index_path = self.declare_parameter("env_index", "").value
+        self.index_seed = self.declare_parameter("index_seed", 0).value
+        self.image_size = self.declare_parameter("image_size", 128).value
+        self.mode = self.declare_parameter("mode", "lockstep").value
+        self.prefix = self.declare_parameter("joint_prefix", "panda_").value
+        seed = self.declare_parameter("seed", 0).value
+        if self.task_name not in TASKS:
+            raise StartupError(f"unknown task '{self.task_name}'; known: {', '.join(TASKS)}")
+        if self.mode not in ("lockstep", "realtime"):
+            raise StartupError(f"mode must be 'lockstep' or 'realtime', got '{self.mode}'")
+        if self.image_size < 8 or self.image_size % 8:
+            raise StartupError(f"image_size must be a positive multiple of 8, got {self.image_size}")
+        try:
+            self.index = load_index(Path(index_path)) if index_path else None
+        except ValueError as err:
+            raise StartupError(str(err)) from None
+
+        group = MutuallyExclusiveCallbackGroup()  # the physics is touched by one callback at a time
+        self.joint_pub = self.create_publisher(JointState, "joint_states", 10)
+        self.image_pub = self.create_publisher(Image, "camera/front/image_raw", 10)
+        self.info_pub = self.create_publisher(CameraInfo, "camera/front/camera_info", 10)
+        self.success_pub = self.create_publisher(Bool, "~/task_success", 10)
+        self.error_pub = self.create_publisher(String, "~/errors", 10)
+        self.clock_pub = self.create_publisher(Clock, "/clock", 10) if self.mode == "lockstep" else None
+        self.create_subscription(Float64MultiArray, "forward_velocity_controller/commands", self._on_velocity, 10,
+                                 callback_group=group)
+        self.create_subscription(Float64, "gripper/command", self._on_gripper, 10, callback_group=group)
+        self.create_service(ResetEpisode, "~/reset", self._on_reset, callback_group=group)
+        self.gripper = 1.0
+        self.velocity = np.zeros(7)
+        self.velocity_at = 0.0
+        self.sim: FlameSim | None = None
+        self.env: EnvSpec | None = None
+        try:
+            self._load(env_id, seed)
+        except ValueError as err:
+            raise StartupError(str(err)) from None
+        if self.mode == "realtime":
+            self.create_timer(CONTROL_DT, self._tick, callback_group=group)
+        self.get_logger().info(f"{self.task_name} env {env_id} ({self.mode}); "
+                               f"commands on {self.resolve_topic_name('forward_velocity_controller/commands')}")
+
+    # -- environments ----------------------------------------------------------------------
+    def _spec(self, env_id: int) -> EnvSpec:
+        if self.index is not None:
+            if env_id not in self.index:
+                raise ValueError(f"env id {env_id} is not in the environment index "
+                                 f"({len(self.index)} environments, ids {min(self.index)}..{max(self.index)})")
+            return self.index[env_id]
+        if env_id < 0:
+            raise ValueError(f"env id must be non-negative, got {env_id}")
+        return make_env(self.task_name, env_id, self.index_seed)
+
+    def _load(self, env_id: int, seed: int) -> None:
+        spec = self._spec(env_id)
+        if self.env is None or spec.env_id != self.env.env_id or spec.task != self.env.task:
+            if self.sim is not None:
+                self.sim.close()
+            self.sim = FlameSim(make_task(spec.task), spec.factors, self.image_size, self.prefix)
+            self.env = spec
+        self.sim.reset(seed)
+        self.gripper, self.velocity = 1.0, np.zeros(7)
+        self._publish()
+
+    def _on_reset(self, request, response):
+        try:
+            self._load(request.env_id, request.seed)
+        except ValueError as err:
+            response.success, response.message = False, str(err)
+            self._error(f"reset refused: {err}")
+            return response
+        response.success, response.task = True, self.env.task
+        response.message = f"env {request.env_id}, seed {request.seed}"
+        return response
+
+    # -- commands --------------------------------------------------------------------------
+    def _on_velocity(self, msg: Float64MultiArray) -> None:
+        velocity = np.asarray(msg.data, dtype=float)
+        if velocity.shape != (7,) or not np.all(np.isfinite(velocity)):
+            self._error(f"ignored velocity command {list(msg.data)}: expected 7 finite joint velocities (rad/s)")
+            return
+        self.velocity, self.velocity_at = velocity, time.monotonic()
+        if self.mode == "lockstep":
+            self._advance()
+
+    def _on_gripper(self, msg: Float64) -> None:
+        if not math.isfinite(msg.data) or not 0.0 <= msg.data <= 1.0:
+            self._error(f"ignored gripper command {msg.data}: expected 1 (open) or 0 (closed)")
+            return
+        self.gripper = msg.data
+
+    def _tick(self) -> None:
+        if time.monotonic() - self.velocity_at > STALE_COMMAND_S:
+            self.velocity = np.zeros(7)
+        self._advance()
+
+    def _advance(self) -> None:
+        try:
+            self.sim.step(self.velocity, self.gripper)
+        except CommandError as err:
+            self._error(str(err))
+            return
+        self._publish()
+
+    def _error(self, text: str) -> None:
+        self.get_logger().error(text)
+        self.error_pub.publish(String(data=text))
+
+    # -- state out -------------------------------------------------------------------------
+    def _stamp(self) -> Time:
+        if self.mode == "lockstep":
+            t = self.sim.data.time
+            return Time(sec=int(t), nanosec=int((t % 1) * 1e9))
+        return self.get_clock().now().to_msg()
+
+    def _publish(self) -> None:
+        obs = self.sim.observation()
+        stamp = self._stamp()
+        if self.clock_pub is not None:
+            self.clock_pub.publish(Clock(clock=stamp))
+        joints = JointState()
+        joints.header.stamp = stamp
+        joints.name = self.sim.names.arm_joints + self.sim.names.finger_joints
+        joints.position, joints.velocity = obs.joint_positions.tolist(), obs.joint_velocities.tolist()
+        self.joint_pub.publish(joints)
+        image = Image(height=obs.image.shape[0], width=obs.image.shape[1], encoding="rgb8",
+                      step=obs.image.shape[1] * 3)
+        image.header.stamp, image.header.frame_id = stamp, "front_camera"
+        image.data = obs.image.tobytes()
+        self.image_pub.publish(image)
+        self.info_pub.publish(self._camera_info(stamp))
+        self.success_pub.publish(Bool(data=self.sim.success()))
+
+    def _camera_info(self, stamp) -> CameraInfo:
+        size = self.image_size
+        fovy = math.radians(self.sim.model.vis.global_.fovy)
+        f = size / (2 * math.tan(fovy / 2))
+        info = CameraInfo(height=size, width=size, distortion_model="plumb_bob")
+        info.header.stamp, info.header.frame_id = stamp, "front_camera"
+        info.k = [f, 0.0, size / 2, 0.0, f, size / 2, 0.0, 0.0, 1.0]
+        info.p = [f, 0.0, size / 2, 0.0, 0.0, f, size / 2, 0.0, 0.0, 0.0, 1.0, 0.0]
+        info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        info.d = [0.0] * 5
+        return info
+
+
+def main() -> int:
+    return run_node("sim_node", SimNode)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,161 @@
+"""flame_sim in-process: kinematics, determinism of environments, the expert, bad commands."""
+
+import json
+import subprocess
+
+import mujoco
+import numpy as np
+import pytest
+
+from flame_sim import panda
+from flame_sim.envs import make_env, make_index, split_of
+from flame_sim.evaluate_experts import run_expert_episode
+from flame_sim.factors import NEUTRAL
+from flame_sim.scene import ROBOT_BASE
+from flame_sim.sim import CommandError, FlameSim
+from flame_sim.tasks import TASKS, make_task
+from flame_sim.textures import CATALOGUE_SIZE, texture
+
+TASK = "slide_block_to_target"
+
+
+@pytest.fixture(scope="module")
+def sim():
+    s = FlameSim(make_task(TASK), NEUTRAL)
+    yield s
+    s.close()
+
+
+def test_the_arm_has_the_real_pandas_kinematics(sim):
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        q = rng.uniform(panda.JOINT_LIMITS[:, 0], panda.JOINT_LIMITS[:, 1])
+        sim.data.qpos[sim._arm_qpos] = q
+        mujoco.mj_forward(sim.model, sim.data)
+        pos, rot = sim.tcp_pose()
+        expected = panda.dh_forward_kinematics(q)
+        np.testing.assert_allclose(pos - np.array(ROBOT_BASE), expected[:3, 3], atol=1e-9)
+        np.testing.assert_allclose(rot, expected[:3, :3], atol=1e-9)
+
+
+def test_joint_names_limits_and_prefix():
+    fr3 = FlameSim(make_task(TASK), NEUTRAL, prefix="fr3_")
+    names = [fr3.model.joint(i).name for i in range(fr3.model.njnt)]
+    assert [f"fr3_joint{i}" for i in range(1, 8)] + ["fr3_finger_joint1", "fr3_finger_joint2"] == \
+        [n for n in names if n.startswith("fr3_")]
+    np.testing.assert_allclose(fr3.model.jnt_range[[fr3.model.joint(f"fr3_joint{i}").id for i in range(1, 8)]],
+                               panda.JOINT_LIMITS)
+
+
+def test_the_arm_holds_still_at_zero_velocity(sim):
+    sim.reset(0)
+    for _ in range(40):
+        sim.step(np.zeros(7), 1.0)
+    assert np.abs(sim.arm_positions() - panda.HOME).max() < 5e-3
+
+
+def test_velocity_commands_move_the_joints(sim):
+    sim.reset(0)
+    for _ in range(10):
+        sim.step([0.5, 0, 0, 0, 0, 0, -0.5], 1.0)
+    moved = sim.arm_positions() - panda.HOME
+    assert moved[0] == pytest.approx(0.25, abs=0.03) and moved[6] == pytest.approx(-0.25, abs=0.03)
+
+
+@pytest.mark.parametrize("command, reason", [
+    (np.zeros(6), "expected 7 joint velocities"),
+    ([0, 0, np.nan, 0, 0, 0, 0], "NaN or Inf"),
+])
+def test_bad_commands_are_refused_and_the_sim_goes_on(sim, command, reason):
+    sim.reset(0)
+    with pytest.raises(CommandError, match=reason):
+        sim.step(command, 1.0)
+    sim.step(np.zeros(7), 1.0)
+    assert sim.steps == 1
+
+
+def first_frame(task, env_id, seed=0):
+    env = make_env(task, env_id)
+    s = FlameSim(make_task(task), env.factors)
+    frame = s.reset(seed).image
+    s.close()
+    return frame
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_an_env_id_is_the_same_scene_bit_for_bit_and_env_ids_differ(task):
+    a, b = first_frame(task, 7), first_frame(task, 7)
+    assert a.shape == (128, 128, 3) and a.dtype == np.uint8
+    assert np.array_equal(a, b)
+    other = first_frame(task, 8)
+    assert np.abs(a.astype(int) - other.astype(int)).mean() > 10, "two environments look alike"
+
+
+def test_the_same_seed_gives_the_same_demonstration():
+    env = make_env(TASK, 3)
+    runs = []
+    for _ in range(2):
+        s = FlameSim(make_task(TASK), env.factors)
+        ok, steps = run_expert_episode(s, seed=11)
+        runs.append((ok, steps, s.arm_positions(), s.body_pos("block")))
+        s.close()
+    assert runs[0][:2] == runs[1][:2]
+    np.testing.assert_array_equal(runs[0][2], runs[1][2])
+    np.testing.assert_array_equal(runs[0][3], runs[1][3])
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_the_expert_solves_varied_environments(task):
+    successes = 0
+    for env_id in range(8):
+        env = make_env(task, env_id)
+        s = FlameSim(make_task(task), env.factors)
+        ok, steps = run_expert_episode(s, seed=env.seed)
+        assert steps <= s.task.max_steps
+        successes += ok
+        s.close()
+    assert successes >= 7
+
+
+def test_success_is_false_before_the_task_is_done(sim):
+    for seed in range(5):
+        sim.reset(seed)
+        assert not sim.success()
+
+
+def test_environment_index_follows_flames_split_and_factor_ranges():
+    index = make_index(TASK, 420, seed=0)
+    envs = index["environments"]
+    assert len(envs) == 420 and [e["env_id"] for e in envs] == list(range(420))
+    assert [split_of(i, 420) for i in (0, 399, 400, 409, 410, 419)] == \
+        ["train", "train", "validation", "validation", "test", "test"]
+    assert make_index(TASK, 420, seed=0) == index and make_index(TASK, 420, seed=1) != index
+    f = np.array([e["factors"]["table_color"] for e in envs])
+    assert f.min() >= 0.25 and f.max() <= 1.0
+    light = np.array([e["factors"]["light_color"] for e in envs])
+    assert light.min() >= 0 and light.max() <= 0.5
+    cam = np.array([e["factors"]["camera_offset"] + e["factors"]["camera_rotation"] for e in envs])
+    assert np.abs(cam).max() <= 0.05
+    assert len({e["factors"]["object_texture"] for e in envs}) > 150
+
+
+def test_the_texture_catalogue_is_rich_and_fixed():
+    entries = [texture(i) for i in range(CATALOGUE_SIZE)]
+    assert CATALOGUE_SIZE >= 200 and len(set(entries)) == CATALOGUE_SIZE
+    assert texture(17) == texture(17)
+    with pytest.raises(ValueError, match="outside the catalogue"):
+        texture(CATALOGUE_SIZE)
+
+
+def test_envs_command_writes_the_index(tmp_path):
+    out = tmp_path / "index.json"
+    subprocess.run(["./flame", "envs", "--task", TASK, "--count", "12", "--seed", "3", "--out", str(out)],
+                   check=True, capture_output=True)
+    assert json.loads(out.read_text()) == json.loads(json.dumps(make_index(TASK, 12, seed=3)))
+    done = subprocess.run(["./flame", "envs", "--task", "fly_to_moon", "--count", "3"], capture_output=True, text=True)
+    assert done.returncode != 0 and "unknown task 'fly_to_moon'" in done.stderr
+
+
+def test_unknown_tasks_are_named():
+    with pytest.raises(ValueError, match="unknown task 'stack_cups'; known: slide_block_to_target"):
+        make_task("stack_cups")
