@@ -187,7 +187,8 @@ class SimNode(Node):
 
 
 def main() -> int:
-    return run_node("sim_node", SimNode)
+    # One thread: the renderer's EGL context belongs to the thread that created it.
+    return run_node("sim_node", SimNode, threads=1)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ from collections.abc import Callable
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.exceptions import InvalidParameterTypeException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 
 EXIT_BAD_PARAMETER = 2
@@ -24,11 +24,13 @@ class StartupError(ValueError):
     """A bad node parameter, reported at start-up."""
 
 
-def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node], None] | None = None) -> int:
+def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node], None] | None = None,
+             threads: int = 4) -> int:
     """Build the node and spin it on a multi-threaded executor until shutdown.
 
     With `main_thread`, the executor spins in the background while `main_thread(node)` runs
-    (the aggregator's federation); the process ends when it returns.
+    (the aggregator's federation); the process ends when it returns. `threads=1` runs every
+    callback on the thread that built the node (needed where a GL context is bound to it).
     """
     try:
         rclpy.init(args=sys.argv)
@@ -41,7 +43,7 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         rclpy.logging.get_logger(name).fatal(f"bad parameter: {err}")
         rclpy.try_shutdown()
         return EXIT_BAD_PARAMETER
-    executor = MultiThreadedExecutor(num_threads=4)
+    executor = SingleThreadedExecutor() if threads == 1 else MultiThreadedExecutor(num_threads=threads)
     executor.add_node(node)
     try:
         if main_thread is None:
