@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 from . import panda  # noqa: E402
 from .factors import Factors  # noqa: E402
 from .scene import build_mjcf  # noqa: E402
-from .tasks.base import WORKSPACE_X, WORKSPACE_Y, Task, yaw_quat  # noqa: E402
+from .tasks.base import Task, yaw_quat  # noqa: E402
 
 CONTROL_DT = 0.05  # seconds per action (20 Hz)
 
@@ -67,7 +67,7 @@ class FlameSim:
         self.data.qpos[self._finger_qpos] = panda.FINGER_OPEN
         self.gripper_command = 1.0
         self.data.ctrl[self._gripper_act] = panda.FINGER_OPEN
-        self.base_pos = np.array([rng.uniform(*WORKSPACE_X), rng.uniform(*WORKSPACE_Y), 0.0])
+        self.base_pos = np.array([rng.uniform(*self.task.workspace_x), rng.uniform(*self.task.workspace_y), 0.0])
         self.base_yaw = float(rng.uniform(*self.task.yaw_range))
         self.data.mocap_pos[self._mocap] = self.base_pos
         self.data.mocap_quat[self._mocap] = yaw_quat(self.base_yaw)

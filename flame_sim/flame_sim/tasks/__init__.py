@@ -1,9 +1,10 @@
 """The four FLAME tasks, by name (DESIGN §4)."""
 
 from .base import Task, Waypoint
+from .close_box import CloseBox
 from .slide_block_to_target import SlideBlockToTarget
 
-TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (SlideBlockToTarget,)}
+TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (SlideBlockToTarget, CloseBox)}
 
 
 def make_task(name: str) -> Task:

@@ -32,6 +32,8 @@ class Task(ABC):
     max_steps: int
     scale_range: tuple[float, float] = (1.0, 1.0)
     yaw_range: tuple[float, float] = (-math.pi, math.pi)
+    workspace_x: tuple[float, float] = WORKSPACE_X
+    workspace_y: tuple[float, float] = WORKSPACE_Y
 
     def assets_xml(self, factors: Factors) -> str:
         return ""
@@ -55,6 +57,15 @@ class Task(ABC):
     @abstractmethod
     def expert_waypoints(self, sim) -> list[Waypoint]:
         """The scripted expert's plan for the scene as it is at the start of the episode."""
+
+
+def base_to_world(sim, x: float, y: float, z: float) -> tuple[float, float, float]:
+    """A point given in the task base's frame, in world coordinates."""
+    return (*(sim.base_pos[:2] + rotate_z([x, y], sim.base_yaw)), z)
+
+
+def world_to_base_xy(sim, world_xy) -> np.ndarray:
+    return rotate_z(np.asarray(world_xy) - sim.base_pos[:2], -sim.base_yaw)
 
 
 def yaw_quat(yaw: float) -> np.ndarray:

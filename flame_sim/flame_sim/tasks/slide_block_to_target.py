@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..factors import Factors
-from .base import Task, Waypoint, rotate_z
+from .base import Task, Waypoint, base_to_world, rotate_z, world_to_base_xy
 
 BLOCK_HALF = 0.028
 BLOCK_START = np.array([0.025, -0.025])
@@ -30,17 +30,14 @@ class SlideBlockToTarget(Task):
         xy = sim.base_pos[:2] + rotate_z(BLOCK_START, sim.base_yaw)
         sim.set_free_pose("block_joint", [*xy, BLOCK_HALF], sim.base_yaw)
 
-    def _in_base(self, sim, world_xy) -> np.ndarray:
-        return rotate_z(np.asarray(world_xy) - sim.base_pos[:2], -sim.base_yaw)
-
     def success(self, sim) -> bool:
-        block = self._in_base(sim, sim.body_pos("block")[:2])
+        block = world_to_base_xy(sim, sim.body_pos("block")[:2])
         return bool(np.all(np.abs(block - TARGET) <= TARGET_HALF - 0.01))
 
     def expert_waypoints(self, sim) -> list[Waypoint]:
         yaw = sim.base_yaw
-        to_world = lambda x, y, z: (*(sim.base_pos[:2] + rotate_z([x, y], yaw)), z)  # noqa: E731
-        x0, y0 = self._in_base(sim, sim.body_pos("block")[:2])
+        to_world = lambda x, y, z: base_to_world(sim, x, y, z)  # noqa: E731
+        x0, y0 = world_to_base_xy(sim, sim.body_pos("block")[:2])
         behind = y0 - BLOCK_HALF - 0.05
         push_to = TARGET[1] - 0.01 - BLOCK_HALF
         # Closed fingers across the push direction (yaw + 90 degrees) make a flat pusher.

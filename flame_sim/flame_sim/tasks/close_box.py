@@ -1,0 +1,85 @@
+"""close_box: swing a box's free hinged lid shut (RLBench semantics).
+
+The lid hinges along x on the box's -y edge, which faces the robot; it starts fully open
+(2.365 rad), leaning out over that side, and is shut at -0.253 rad.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..factors import Factors
+from .base import Task, Waypoint, base_to_world
+
+BOX = np.array([0.36, 0.26, 0.15])  # outer size at scale 1
+WALL = 0.01
+LID = np.array([0.35, 0.27, 0.01])
+HINGE_RANGE = (-0.253, 2.365)
+SHUT_BELOW = -0.235
+
+
+class CloseBox(Task):
+    name = "close_box"
+    max_steps = 250
+    scale_range = (0.75, 1.15)
+    # The hinge side faces the robot: base -y points to world -x.
+    yaw_range = (-math.pi / 2 - math.pi / 8, -math.pi / 2 + math.pi / 8)
+    workspace_x = (0.08, 0.16)
+    workspace_y = (-0.12, 0.12)
+
+    def _size(self, factors: Factors) -> tuple[np.ndarray, np.ndarray]:
+        return BOX * factors.object_scale, LID * np.array([factors.object_scale, factors.object_scale, 1.0])
+
+    def base_xml(self, factors: Factors) -> str:
+        box, lid = self._size(factors)
+        hx, hy, h = box[0] / 2, box[1] / 2, box[2]
+        walls = [
+            ("box_bottom", (0, 0, WALL / 2), (hx, hy, WALL / 2)),
+            ("box_front", (0, -hy + WALL / 2, h / 2), (hx, WALL / 2, h / 2)),
+            ("box_back", (0, hy - WALL / 2, h / 2), (hx, WALL / 2, h / 2)),
+            ("box_left", (-hx + WALL / 2, 0, h / 2), (WALL / 2, hy, h / 2)),
+            ("box_right", (hx - WALL / 2, 0, h / 2), (WALL / 2, hy, h / 2)),
+        ]
+        geoms = "".join(f'<geom name="{n}" type="box" pos="{p[0]} {p[1]} {p[2]}" size="{s[0]} {s[1]} {s[2]}" '
+                        f'material="object" class="static"/>' for n, p, s in walls)
+        # The lid body is defined shut; the hinge's ref makes that pose the joint's -0.253.
+        lid_geom = (f'<geom name="lid" type="box" pos="0 {lid[1] / 2} {lid[2] / 2}" '
+                    f'size="{lid[0] / 2} {lid[1] / 2} {lid[2] / 2}" mass="0.94" material="object" class="object"/>'
+                    f'<geom name="lid_handle" type="box" pos="0 {lid[1] - 0.01} {lid[2] + 0.005}" size="0.03 0.008 0.005" '
+                    f'rgba="0.2 0.2 0.2 1" class="object"/>')
+        return (geoms + f'<body name="lid" pos="0 {-hy} {h}">'
+                f'<joint name="lid_hinge" type="hinge" axis="1 0 0" ref="{HINGE_RANGE[0]}" '
+                f'range="{HINGE_RANGE[0]} {HINGE_RANGE[1]}" damping="0.05"/>{lid_geom}</body>')
+
+    def place_objects(self, sim, rng: np.random.Generator) -> None:
+        sim.data.qpos[sim.model.joint("lid_hinge").qposadr[0]] = HINGE_RANGE[1]
+
+    def hinge_angle(self, sim) -> float:
+        return float(sim.data.qpos[sim.model.joint("lid_hinge").qposadr[0]])
+
+    def success(self, sim) -> bool:
+        return self.hinge_angle(sim) < SHUT_BELOW
+
+    def expert_waypoints(self, sim) -> list[Waypoint]:
+        box, lid = self._size(sim.factors)
+        hinge_y, hinge_z = -box[1] / 2, box[2]
+        length = lid[1]
+        grip_yaw = sim.base_yaw  # fingers' opening axis along the hinge: a wide pusher
+        start = self.hinge_angle(sim) - HINGE_RANGE[0]  # angle from shut
+
+        def on_arc(phi: float, radius: float) -> tuple[float, float, float]:
+            y = hinge_y + radius * math.cos(phi)
+            z = hinge_z + radius * math.sin(phi)
+            return base_to_world(sim, 0.0, y, z)
+
+        outside = length + 0.03
+        plan = [Waypoint(on_arc(start + 0.12, outside + 0.05), grip_yaw, 0.0, tolerance=0.02),
+                Waypoint(on_arc(start + 0.12, length - 0.01), grip_yaw, 0.0, tolerance=0.01, max_speed=0.15)]
+        for phi in np.linspace(start, math.radians(70), 9):
+            plan.append(Waypoint(on_arc(phi, length - 0.02), grip_yaw, 0.0, tolerance=0.02, max_speed=0.2))
+        plan.append(Waypoint(on_arc(math.radians(70), length + 0.08), grip_yaw, 0.0, tolerance=0.03))
+        plan.append(Waypoint(base_to_world(sim, 0.0, hinge_y - 0.15, hinge_z + 0.25), grip_yaw, 0.0,
+                             tolerance=0.03, settle_steps=25))
+        return plan
