@@ -15,6 +15,8 @@ ORIENTATION_GAIN = 3.0
 MAX_ANGULAR = 1.5
 DAMPING = 0.05
 NULLSPACE_GAIN = 0.5
+WRIST_MARGIN = 0.3  # rad kept free at each end of joint 7's range
+ORIENTATION_TOLERANCE = 0.05  # rad: a waypoint is reached only when the tool is turned as asked too
 
 
 def top_down(yaw: float) -> np.ndarray:
@@ -23,11 +25,20 @@ def top_down(yaw: float) -> np.ndarray:
     return np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]]) @ np.diag([1.0, 1.0, 1.0])
 
 
-def _closest_yaw(yaw: float, current: np.ndarray) -> float:
-    """The gripper is symmetric: of yaw and yaw + pi, take the one nearer the current pose."""
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def _closest_yaw(yaw: float, current: np.ndarray, q7: float) -> float:
+    """The gripper is symmetric: of yaw and yaw + pi, take the smaller turn, unless it would
+    drive the wrist (joint 7, which turns the tool the other way about its pointing-down
+    axis) into its limits."""
     current_yaw = math.atan2(current[1, 0], current[0, 0])
-    options = [yaw, yaw + math.pi]
-    return min(options, key=lambda y: abs((y - current_yaw + math.pi) % (2 * math.pi) - math.pi))
+    options = sorted((current_yaw + _wrap(y - current_yaw) for y in (yaw, yaw + math.pi)),
+                     key=lambda y: abs(y - current_yaw))
+    low, high = panda.JOINT_LIMITS[6] + np.array([WRIST_MARGIN, -WRIST_MARGIN])
+    fits = [y for y in options if low <= q7 - (y - current_yaw) <= high]
+    return (fits or options)[0]
 
 
 def orientation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
@@ -41,7 +52,11 @@ def orientation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
 
 
 class WaypointExpert:
-    def __init__(self, sim, waypoints: list[Waypoint]):
+    """Follows a plan of Waypoints; a plan item may instead be a function of the sim that
+    returns the next waypoints, evaluated when reached (to plan from where objects really are,
+    e.g. after a grasp)."""
+
+    def __init__(self, sim, waypoints: list):
         self.sim, self.waypoints = sim, list(waypoints)
         self.index, self._held = 0, 0
         self._yaws = {}
@@ -55,11 +70,15 @@ class WaypointExpert:
         if self.finished:
             return np.zeros(7), self.waypoints[-1].gripper if self.waypoints else 1.0
         wp = self.waypoints[self.index]
+        if callable(wp):
+            self.waypoints[self.index:self.index + 1] = list(wp(self.sim))
+            return self.act()
         pos, rot = self.sim.tcp_pose()
         if self.index not in self._yaws:
-            self._yaws[self.index] = _closest_yaw(wp.yaw, rot)
+            self._yaws[self.index] = _closest_yaw(wp.yaw, rot, self.sim.arm_positions()[6])
         error = np.asarray(wp.position) - pos
-        if np.linalg.norm(error) < wp.tolerance:
+        turn = orientation_error(top_down(self._yaws[self.index]), rot)
+        if np.linalg.norm(error) < wp.tolerance and np.linalg.norm(turn) < ORIENTATION_TOLERANCE:
             if self._held >= wp.settle_steps:
                 self.index, self._held = self.index + 1, 0
                 return self.act()
@@ -68,7 +87,7 @@ class WaypointExpert:
         speed = np.linalg.norm(linear)
         if speed > wp.max_speed:
             linear *= wp.max_speed / speed
-        angular = ORIENTATION_GAIN * orientation_error(top_down(self._yaws[self.index]), rot)
+        angular = ORIENTATION_GAIN * turn
         norm = np.linalg.norm(angular)
         if norm > MAX_ANGULAR:
             angular *= MAX_ANGULAR / norm

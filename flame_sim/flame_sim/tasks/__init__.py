@@ -2,9 +2,10 @@
 
 from .base import Task, Waypoint
 from .close_box import CloseBox
+from .insert_onto_square_peg import InsertOntoSquarePeg
 from .slide_block_to_target import SlideBlockToTarget
 
-TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (SlideBlockToTarget, CloseBox)}
+TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (SlideBlockToTarget, CloseBox, InsertOntoSquarePeg)}
 
 
 def make_task(name: str) -> Task:

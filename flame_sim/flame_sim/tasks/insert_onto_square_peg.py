@@ -1,0 +1,114 @@
+"""insert_onto_square_peg: put a square ring onto the colour-coded target peg (RLBench semantics)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..factors import Factors
+from .base import Task, Waypoint, base_to_world, rotate_z, world_to_base_xy
+
+BASE = np.array([0.4, 0.1, 0.02])
+PEG_X = (-0.125, 0.0, 0.125)
+PEG_HALF, PEG_HEIGHT = 0.0125, 0.12
+RING_OUTER, RING_BAR, RING_HEIGHT = 0.05, 0.01, 0.012  # at scale 1; the opening is 3 cm
+GRASP_HEIGHT = 0.011  # TCP height at which the fingertip pads cover the ring without touching the table
+# The 20 colours a target peg can take (RLBench's colour variations); the other pegs stay grey.
+PEG_COLOURS = [
+    (1, 0, 0), (0.5, 0, 0), (0, 1, 0), (0, 0.5, 0), (0, 0, 1), (0, 0, 0.5), (1, 1, 0), (0.5, 0.5, 0),
+    (0, 1, 1), (0, 0.5, 0.5), (1, 0, 1), (0.5, 0, 0.5), (1, 0.5, 0), (0.5, 0.25, 0), (0.5, 0, 1),
+    (1, 0.4, 0.7), (0.6, 0.3, 0.1), (0.2, 0.2, 0.2), (1, 1, 1), (0.6, 0.9, 0.2),
+]
+
+
+def _yaw_of(quat) -> float:
+    w, x, y, z = quat
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _wrap_quarter(angle: float) -> float:
+    """The square ring looks the same every quarter turn: wrap to (-pi/4, pi/4]."""
+    return (angle + math.pi / 4) % (math.pi / 2) - math.pi / 4
+
+
+class InsertOntoSquarePeg(Task):
+    name = "insert_onto_square_peg"
+    max_steps = 300
+    scale_range = (1.0, 1.5)
+    yaw_range = (-math.pi / 4, math.pi / 4)
+    workspace_x = (-0.15, -0.05)
+    workspace_y = (-0.1, 0.1)
+
+    def __init__(self):
+        self.target_peg = 0
+
+    def assets_xml(self, factors: Factors) -> str:
+        return "".join(f'<material name="peg_colour_{i}" rgba="{r} {g} {b} 1"/>' for i, (r, g, b) in enumerate(PEG_COLOURS))
+
+    def base_xml(self, factors: Factors) -> str:
+        pegs = "".join(
+            f'<geom name="peg_{i}" type="box" pos="{x} 0 {BASE[2] + PEG_HEIGHT / 2}" '
+            f'size="{PEG_HALF} {PEG_HALF} {PEG_HEIGHT / 2}" rgba="0.6 0.6 0.6 1" class="static"/>'
+            for i, x in enumerate(PEG_X))
+        return (f'<geom name="peg_base" type="box" pos="0 0 {BASE[2] / 2}" size="{BASE[0] / 2} {BASE[1] / 2} {BASE[2] / 2}" '
+                f'rgba="0.35 0.25 0.15 1" class="static"/>' + pegs)
+
+    def objects_xml(self, factors: Factors) -> str:
+        s = factors.object_scale
+        outer, bar, h = RING_OUTER * s, RING_BAR * s, RING_HEIGHT
+        off = outer / 2 - bar / 2
+        bars = [(0, off, outer / 2, bar / 2), (0, -off, outer / 2, bar / 2),
+                (off, 0, bar / 2, outer / 2 - bar), (-off, 0, bar / 2, outer / 2 - bar)]
+        geoms = "".join(f'<geom name="ring_{k}" type="box" pos="{x} {y} 0" size="{sx} {sy} {h / 2}" mass="0.01" '
+                        f'material="object" class="object"/>' for k, (x, y, sx, sy) in enumerate(bars))
+        return f'<body name="ring" pos="0 0 {h / 2}"><freejoint name="ring_joint"/>{geoms}</body>'
+
+    def place_objects(self, sim, rng: np.random.Generator) -> None:
+        self.target_peg = int(rng.integers(0, 3))
+        colour = int(rng.integers(0, len(PEG_COLOURS)))
+        for i in range(3):
+            geom = sim.model.geom(f"peg_{i}")
+            geom.rgba = (*PEG_COLOURS[colour], 1) if i == self.target_peg else (0.6, 0.6, 0.6, 1)
+        # In front of the pegs (towards the robot), far enough that the hand, turned with the
+        # ring by up to 45 degrees, clears them.
+        local = np.array([rng.uniform(-0.15, 0.15), -rng.uniform(0.11, 0.19)])
+        xy = sim.base_pos[:2] + rotate_z(local, sim.base_yaw)
+        sim.set_free_pose("ring_joint", [*xy, RING_HEIGHT / 2], sim.base_yaw + rng.uniform(-math.pi, math.pi))
+
+    def success(self, sim) -> bool:
+        ring = sim.body_pos("ring")
+        local = world_to_base_xy(sim, ring[:2]) - np.array([PEG_X[self.target_peg], 0.0])
+        opening = RING_OUTER * sim.factors.object_scale / 2 - RING_BAR * sim.factors.object_scale
+        around = np.all(np.abs(local) < opening - PEG_HALF + 0.003)
+        return bool(around and ring[2] < BASE[2] + 0.03)
+
+    def expert_waypoints(self, sim) -> list:
+        ring = sim.body_pos("ring")
+        # Pinch the ring by two opposite outer sides (at most 7.5 cm, the hand opens to 8), the
+        # hand's long axis along the peg row so that it keeps clear of the 12 cm pegs.
+        along_row = sim.base_yaw + math.pi / 2  # top_down(yaw) opens the fingers across yaw
+        grip_yaw = along_row + _wrap_quarter(_yaw_of(sim.body_quat("ring")) - along_row)
+        peg = np.array(base_to_world(sim, PEG_X[self.target_peg], 0.0, 0.0))
+        top = BASE[2] + PEG_HEIGHT
+
+        def over_peg(sim) -> list[Waypoint]:
+            # Plan from where the ring sits in the hand now; squeezed, it is square to the fingers.
+            tcp, rot = sim.tcp_pose()
+            hand_yaw = math.atan2(rot[1, 0], rot[0, 0])
+            place_yaw = hand_yaw + _wrap_quarter(sim.base_yaw + math.pi / 2 - hand_yaw)
+            offset = rotate_z((sim.body_pos("ring") - tcp)[:2], place_yaw - hand_yaw)
+            target = peg[:2] - offset
+            return [Waypoint((*target, top + 0.09), place_yaw, 0.0, tolerance=0.01),
+                    Waypoint((*target, top + 0.03), place_yaw, 0.0, tolerance=0.003, max_speed=0.06, settle_steps=4),
+                    Waypoint((*target, top + 0.03), place_yaw, 1.0, tolerance=0.01, settle_steps=10),
+                    Waypoint((*target, top + 0.12), place_yaw, 1.0, tolerance=0.02)]
+
+        return [
+            Waypoint((*ring[:2], top + 0.1), grip_yaw, 1.0, tolerance=0.02),  # over the pegs, not through them
+            Waypoint((*ring[:2], 0.08), grip_yaw, 1.0, tolerance=0.005),
+            Waypoint((*ring[:2], GRASP_HEIGHT), grip_yaw, 1.0, tolerance=0.003, max_speed=0.1),
+            Waypoint((*ring[:2], GRASP_HEIGHT), grip_yaw, 0.0, tolerance=0.01, settle_steps=8),
+            Waypoint((*ring[:2], top + 0.09), grip_yaw, 0.0, tolerance=0.015),
+            over_peg,
+        ]
