@@ -16,7 +16,6 @@ MAX_ANGULAR = 1.5
 DAMPING = 0.05
 NULLSPACE_GAIN = 0.5
 WRIST_MARGIN = 0.3  # rad kept free at each end of joint 7's range
-ORIENTATION_TOLERANCE = 0.05  # rad: a waypoint is reached only when the tool is turned as asked too
 
 
 def top_down(yaw: float) -> np.ndarray:
@@ -58,7 +57,7 @@ class WaypointExpert:
 
     def __init__(self, sim, waypoints: list):
         self.sim, self.waypoints = sim, list(waypoints)
-        self.index, self._held = 0, 0
+        self.index, self._held, self._spent = 0, 0, 0
         self._yaws = {}
 
     @property
@@ -78,9 +77,11 @@ class WaypointExpert:
             self._yaws[self.index] = _closest_yaw(wp.yaw, rot, self.sim.arm_positions()[6])
         error = np.asarray(wp.position) - pos
         turn = orientation_error(top_down(self._yaws[self.index]), rot)
-        if np.linalg.norm(error) < wp.tolerance and np.linalg.norm(turn) < ORIENTATION_TOLERANCE:
-            if self._held >= wp.settle_steps:
-                self.index, self._held = self.index + 1, 0
+        self._spent += 1
+        timed_out = wp.give_up_after is not None and self._spent > wp.give_up_after
+        if timed_out or (np.linalg.norm(error) < wp.tolerance and np.linalg.norm(turn) < wp.orientation_tolerance):
+            if timed_out or self._held >= wp.settle_steps:
+                self.index, self._held, self._spent = self.index + 1, 0, 0
                 return self.act()
             self._held += 1
         linear = POSITION_GAIN * error

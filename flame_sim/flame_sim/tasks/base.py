@@ -25,6 +25,8 @@ class Waypoint:
     tolerance: float = 0.01   # metres: when the TCP is this close, go on
     settle_steps: int = 0     # control steps to hold here before going on (e.g. to let the gripper close)
     max_speed: float = 0.25   # m/s
+    orientation_tolerance: float = 0.05  # rad; pushing waypoints may not care
+    give_up_after: int | None = None  # control steps; for pushes where contact stops short of the point
 
 
 class Task(ABC):
@@ -57,6 +59,16 @@ class Task(ABC):
     @abstractmethod
     def expert_waypoints(self, sim) -> list[Waypoint]:
         """The scripted expert's plan for the scene as it is at the start of the episode."""
+
+
+# Horizontal distance from the robot's base that the hand reaches at table height.
+REACH = (0.36, 0.74)
+
+
+def within_reach(world_xy) -> bool:
+    from ..scene import ROBOT_BASE
+
+    return REACH[0] <= float(np.hypot(world_xy[0] - ROBOT_BASE[0], world_xy[1] - ROBOT_BASE[1])) <= REACH[1]
 
 
 def base_to_world(sim, x: float, y: float, z: float) -> tuple[float, float, float]:

@@ -78,7 +78,9 @@ class CloseBox(Task):
         plan = [Waypoint(on_arc(start + 0.12, outside + 0.05), grip_yaw, 0.0, tolerance=0.02),
                 Waypoint(on_arc(start + 0.12, length - 0.01), grip_yaw, 0.0, tolerance=0.01, max_speed=0.15)]
         for phi in np.linspace(start, math.radians(70), 9):
-            plan.append(Waypoint(on_arc(phi, length - 0.02), grip_yaw, 0.0, tolerance=0.02, max_speed=0.2))
+            # The lid pushes back and twists the hand: close enough is enough.
+            plan.append(Waypoint(on_arc(phi, length - 0.02), grip_yaw, 0.0, tolerance=0.025, max_speed=0.2,
+                                 orientation_tolerance=1.0, give_up_after=20))
         plan.append(Waypoint(on_arc(math.radians(70), length + 0.08), grip_yaw, 0.0, tolerance=0.03))
         plan.append(Waypoint(base_to_world(sim, 0.0, hinge_y - 0.15, hinge_z + 0.25), grip_yaw, 0.0,
                              tolerance=0.03, settle_steps=25))

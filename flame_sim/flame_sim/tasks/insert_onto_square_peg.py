@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from ..factors import Factors
-from .base import Task, Waypoint, base_to_world, rotate_z, world_to_base_xy
+from .base import Task, Waypoint, base_to_world, rotate_z, within_reach, world_to_base_xy
 
 BASE = np.array([0.4, 0.1, 0.02])
 PEG_X = (-0.125, 0.0, 0.125)
@@ -71,9 +71,12 @@ class InsertOntoSquarePeg(Task):
             geom = sim.model.geom(f"peg_{i}")
             geom.rgba = (*PEG_COLOURS[colour], 1) if i == self.target_peg else (0.6, 0.6, 0.6, 1)
         # In front of the pegs (towards the robot), far enough that the hand, turned with the
-        # ring by up to 45 degrees, clears them.
-        local = np.array([rng.uniform(-0.15, 0.15), -rng.uniform(0.11, 0.19)])
-        xy = sim.base_pos[:2] + rotate_z(local, sim.base_yaw)
+        # ring by up to 45 degrees, clears them, and where the arm reaches the table.
+        while True:
+            local = np.array([rng.uniform(-0.15, 0.15), -rng.uniform(0.11, 0.19)])
+            xy = sim.base_pos[:2] + rotate_z(local, sim.base_yaw)
+            if within_reach(xy):
+                break
         sim.set_free_pose("ring_joint", [*xy, RING_HEIGHT / 2], sim.base_yaw + rng.uniform(-math.pi, math.pi))
 
     def success(self, sim) -> bool:
