@@ -58,7 +58,7 @@ class WaypointExpert:
     def __init__(self, sim, waypoints: list):
         self.sim, self.waypoints = sim, list(waypoints)
         self.index, self._held, self._spent = 0, 0, 0
-        self._yaws = {}
+        self._targets: dict[int, np.ndarray] = {}  # tool orientation per waypoint, fixed when first reached
 
     @property
     def finished(self) -> bool:
@@ -73,10 +73,11 @@ class WaypointExpert:
             self.waypoints[self.index:self.index + 1] = list(wp(self.sim))
             return self.act()
         pos, rot = self.sim.tcp_pose()
-        if self.index not in self._yaws:
-            self._yaws[self.index] = _closest_yaw(wp.yaw, rot, self.sim.arm_positions()[6])
+        if self.index not in self._targets:
+            self._targets[self.index] = (np.asarray(wp.rotation, dtype=float) if wp.rotation is not None else
+                                         top_down(_closest_yaw(wp.yaw, rot, self.sim.arm_positions()[6])))
         error = np.asarray(wp.position) - pos
-        turn = orientation_error(top_down(self._yaws[self.index]), rot)
+        turn = orientation_error(self._targets[self.index], rot)
         self._spent += 1
         timed_out = wp.give_up_after is not None and self._spent > wp.give_up_after
         if timed_out or (np.linalg.norm(error) < wp.tolerance and np.linalg.norm(turn) < wp.orientation_tolerance):

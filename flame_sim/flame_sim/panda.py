@@ -132,7 +132,7 @@ def mjcf_defaults() -> str:
         '<default class="finger_joint"><joint damping="10" armature="0.01"/></default>'
         '<default class="arm_visual"><geom contype="0" conaffinity="0" group="1"/></default>'
         '<default class="hand"><geom contype="2" conaffinity="1" group="1" friction="1 0.05 0.001"/></default>'
-        '<default class="pad"><geom contype="2" conaffinity="1" group="1" friction="1.5 0.05 0.001" '
+        '<default class="pad"><geom contype="2" conaffinity="1" group="1" friction="1.5 0.05 0.001" condim="4" '
         'solref="0.005 1" solimp="0.95 0.99 0.001" priority="1"/></default>'
     )
 

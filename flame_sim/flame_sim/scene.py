@@ -84,7 +84,10 @@ def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames)
     <body name="task_base" mocap="true" pos="0 0 0">{task.base_xml(factors)}</body>
     {task.objects_xml(factors)}
   </worldbody>
-  <equality>{panda.mjcf_equality(names)}</equality>
+  <contact>{task.contact_xml(factors)}</contact>
+  <equality>{panda.mjcf_equality(names)}{"".join(
+      f'<weld name="attach_{b}" body1="{names.prefix}hand" body2="{b}" active="false" solref="0.004 1"/>'
+      for b in task.attach_on_grasp)}</equality>
   <actuator>{actuators}</actuator>
 </mujoco>
 """

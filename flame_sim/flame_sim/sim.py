@@ -52,6 +52,10 @@ class FlameSim:
         self._gripper_act = self.model.actuator(f"{prefix}gripper").id
         self._tcp = self.model.site(self.names.tcp_site).id
         self._mocap = self.model.body("task_base").mocapid[0]
+        self._attachments = [(self.model.equality(f"attach_{b}").id, self.model.body(b).id)
+                             for b in task.attach_on_grasp]
+        self._hand = self.model.body(f"{prefix}hand").id
+        self._fingers = {self.model.body(f"{prefix}{side}finger").id for side in ("left", "right")}
         self._renderer = None
         self.gripper_command = 1.0
         self.steps = 0
@@ -62,6 +66,7 @@ class FlameSim:
     def reset(self, seed: int) -> Observation:
         rng = np.random.default_rng(seed)
         mujoco.mj_resetData(self.model, self.data)
+        self.data.eq_active[[eq for eq, _ in self._attachments]] = 0
         self.data.qpos[self._arm_qpos] = panda.HOME
         self.data.act[self.model.actuator_actadr[self._arm_act]] = panda.HOME
         self.data.qpos[self._finger_qpos] = panda.FINGER_OPEN
@@ -89,6 +94,7 @@ class FlameSim:
         self.gripper_command = 1.0 if gripper >= 0.5 else 0.0
         self.data.ctrl[self._gripper_act] = panda.FINGER_OPEN * self.gripper_command
         mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        self._update_attachments()
         self.steps += 1
         return self.observation()
 
@@ -98,6 +104,32 @@ class FlameSim:
 
     def success(self) -> bool:
         return self.task.success(self)
+
+    def fingers_touching(self, body: int) -> bool:
+        """Both fingers in contact with `body`."""
+        touching = set()
+        for c in self.data.contact[:self.data.ncon]:
+            pair = {self.model.geom_bodyid[c.geom1], self.model.geom_bodyid[c.geom2]}
+            if body in pair:
+                touching |= pair & self._fingers
+        return touching == self._fingers
+
+    def _update_attachments(self) -> None:
+        for eq, body in self._attachments:
+            active = bool(self.data.eq_active[eq])
+            if self.gripper_command < 0.5 and not active and self.fingers_touching(body):
+                # Hold the body where it is now relative to the hand.
+                hand_pos, hand_quat = self.data.xpos[self._hand], self.data.xquat[self._hand]
+                inv = np.zeros(4)
+                mujoco.mju_negQuat(inv, hand_quat)
+                rel_pos, rel_quat = np.zeros(3), np.zeros(4)
+                mujoco.mju_rotVecQuat(rel_pos, self.data.xpos[body] - hand_pos, inv)
+                mujoco.mju_mulQuat(rel_quat, inv, self.data.xquat[body])
+                self.model.eq_data[eq, 3:6], self.model.eq_data[eq, 6:10] = rel_pos, rel_quat
+                self.model.eq_data[eq, 10] = 1.0
+                self.data.eq_active[eq] = 1
+            elif self.gripper_command >= 0.5 and active:
+                self.data.eq_active[eq] = 0
 
     # -- observations ----------------------------------------------------------------------
     def state(self) -> np.ndarray:

@@ -27,6 +27,7 @@ class Waypoint:
     max_speed: float = 0.25   # m/s
     orientation_tolerance: float = 0.05  # rad; pushing waypoints may not care
     give_up_after: int | None = None  # control steps; for pushes where contact stops short of the point
+    rotation: tuple | None = None  # a full 3x3 tool orientation instead of top-down at `yaw`
 
 
 class Task(ABC):
@@ -34,6 +35,9 @@ class Task(ABC):
     max_steps: int
     scale_range: tuple[float, float] = (1.0, 1.0)
     yaw_range: tuple[float, float] = (-math.pi, math.pi)
+    # Bodies that stick to the hand once both fingers close on them, as RLBench (PyRep) attaches a
+    # grasped object to the gripper: for tools that must not turn in the hand.
+    attach_on_grasp: tuple[str, ...] = ()
     workspace_x: tuple[float, float] = WORKSPACE_X
     workspace_y: tuple[float, float] = WORKSPACE_Y
 
@@ -46,6 +50,10 @@ class Task(ABC):
 
     def objects_xml(self, factors: Factors) -> str:
         """Free bodies (direct children of the world)."""
+        return ""
+
+    def contact_xml(self, factors: Factors) -> str:
+        """Explicit contact pairs (e.g. a low-friction pair for a part that must slide)."""
         return ""
 
     @abstractmethod
