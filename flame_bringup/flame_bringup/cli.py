@@ -52,7 +52,25 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from flame_bringup.bench_transport import run_benchmark
 
         return run_benchmark(args)
-    raise SystemExit(f"flame bench: unknown suite '{args.suite}' (available: transport)")
+    from flame_sim.bench import run_sim_benchmark
+
+    return run_sim_benchmark()
+
+
+def cmd_pictures(args: argparse.Namespace) -> int:
+    from flame_sim.pictures import render_episode, render_grid
+    from flame_sim.tasks import TASKS
+
+    tasks = args.tasks or list(TASKS)
+    if args.kind == "grid":
+        out = render_grid(tasks, args.envs, args.out or Path("runs/pictures/first_frames.png"))
+        print(f"wrote {out}")
+        return 0
+    for task in tasks:
+        out, ok = render_episode(task, args.envs[0], args.seed,
+                                 (args.out or Path("runs/pictures")) / f"{task}_env{args.envs[0]}.gif")
+        print(f"wrote {out} ({'success' if ok else 'FAILED'})")
+    return 0
 
 
 def cmd_envs(args: argparse.Namespace) -> int:
@@ -113,8 +131,16 @@ def build_parser() -> argparse.ArgumentParser:
     experts.add_argument("--seed", type=int, default=0)
     experts.set_defaults(func=cmd_experts)
 
+    pictures = sub.add_parser("pictures", help="first-frame grid (PNG) or expert episodes (GIF)")
+    pictures.add_argument("kind", choices=["grid", "episode"])
+    pictures.add_argument("--tasks", nargs="+", default=None)
+    pictures.add_argument("--envs", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    pictures.add_argument("--seed", type=int, default=0)
+    pictures.add_argument("--out", type=Path, default=None, help="PNG file (grid) or folder (episode)")
+    pictures.set_defaults(func=cmd_pictures)
+
     bench = sub.add_parser("bench", help="speed benchmarks")
-    bench.add_argument("suite", choices=["transport"])
+    bench.add_argument("suite", choices=["transport", "sim"])
     bench.add_argument("--clients", type=int, default=20, help="clients in the FedAvg round benchmark")
     bench.add_argument("--repeats", type=int, default=5)
     bench.set_defaults(func=cmd_bench)

@@ -28,15 +28,16 @@ def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
-def _closest_yaw(yaw: float, current: np.ndarray, q7: float) -> float:
+def _closest_yaw(yaw: float, current: np.ndarray, q7: float, holding: bool) -> float:
     """The gripper is symmetric: of yaw and yaw + pi, take the smaller turn, unless it would
     drive the wrist (joint 7, which turns the tool the other way about its pointing-down
-    axis) into its limits."""
+    axis) into its limits. Holding something, always the smaller turn: a half turn would
+    swing what is held."""
     current_yaw = math.atan2(current[1, 0], current[0, 0])
     options = sorted((current_yaw + _wrap(y - current_yaw) for y in (yaw, yaw + math.pi)),
                      key=lambda y: abs(y - current_yaw))
     low, high = panda.JOINT_LIMITS[6] + np.array([WRIST_MARGIN, -WRIST_MARGIN])
-    fits = [y for y in options if low <= q7 - (y - current_yaw) <= high]
+    fits = [y for y in options if holding or low <= q7 - (y - current_yaw) <= high]
     return (fits or options)[0]
 
 
@@ -75,7 +76,8 @@ class WaypointExpert:
         pos, rot = self.sim.tcp_pose()
         if self.index not in self._targets:
             self._targets[self.index] = (np.asarray(wp.rotation, dtype=float) if wp.rotation is not None else
-                                         top_down(_closest_yaw(wp.yaw, rot, self.sim.arm_positions()[6])))
+                                         top_down(_closest_yaw(wp.yaw, rot, self.sim.arm_positions()[6],
+                                                              holding=wp.gripper < 0.5)))
         error = np.asarray(wp.position) - pos
         turn = orientation_error(self._targets[self.index], rot)
         self._spent += 1

@@ -70,7 +70,7 @@ class Task(ABC):
 
 
 # Horizontal distance from the robot's base that the hand reaches at table height.
-REACH = (0.36, 0.74)
+REACH = (0.40, 0.72)
 
 
 def within_reach(world_xy) -> bool:

@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from ..factors import Factors
+from ..panda import JOINT_LIMITS
 from .base import Task, Waypoint, base_to_world, rotate_z, within_reach, world_to_base_xy
 
 BASE = np.array([0.4, 0.1, 0.02])
@@ -99,11 +100,17 @@ class InsertOntoSquarePeg(Task):
             # Plan from where the ring sits in the hand now; squeezed, it is square to the fingers.
             tcp, rot = sim.tcp_pose()
             hand_yaw = math.atan2(rot[1, 0], rot[0, 0])
-            place_yaw = hand_yaw + _wrap_quarter(sim.base_yaw + math.pi / 2 - hand_yaw)
+            # The square ring fits the peg every quarter turn: take the smallest turn the wrist allows.
+            nearest = hand_yaw + _wrap_quarter(sim.base_yaw + math.pi / 2 - hand_yaw)
+            q7 = sim.arm_positions()[6]
+            low, high = JOINT_LIMITS[6] + np.array([0.3, -0.3])
+            options = sorted((nearest + k * math.pi / 2 for k in (-1, 0, 1)), key=lambda y: abs(y - hand_yaw))
+            place_yaw = next((y for y in options if low <= q7 - (y - hand_yaw) <= high), options[0])
             offset = rotate_z((sim.body_pos("ring") - tcp)[:2], place_yaw - hand_yaw)
             target = peg[:2] - offset
             return [Waypoint((*target, top + 0.09), place_yaw, 0.0, tolerance=0.01),
-                    Waypoint((*target, top + 0.03), place_yaw, 0.0, tolerance=0.003, max_speed=0.06, settle_steps=4),
+                    Waypoint((*target, top + 0.03), place_yaw, 0.0, tolerance=0.003, max_speed=0.06, settle_steps=4,
+                             orientation_tolerance=0.08, give_up_after=60),
                     Waypoint((*target, top + 0.03), place_yaw, 1.0, tolerance=0.01, settle_steps=10),
                     Waypoint((*target, top + 0.12), place_yaw, 1.0, tolerance=0.02)]
 
