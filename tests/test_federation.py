@@ -82,16 +82,17 @@ def test_the_global_model_is_the_weighted_average_of_the_updates(honest):
 
 @pytest.mark.parametrize("strategy", ["fedavg", "fedadam"])
 def test_ros_fleet_matches_flowers_own_engine(fleet, tmp_path, strategy):
-    reference = tmp_path / "flower.npz"
-    simulation = subprocess.Popen([sys.executable, str(TESTS_DIR / "flower_reference.py"), "--strategy", strategy,
-                                   "--rounds", "3", "--clients", "3", "--out", str(reference)],
-                                  env=fleet.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     aggregator = start_federation(fleet, tmp_path / "run", rounds=3, strategy=strategy)
     for i in range(3):
         fleet.client(f"robot_{i}", partition=i)
     assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
-    output, _ = simulation.communicate(timeout=240)
-    assert simulation.returncode == 0, output[-3000:]
+    # Then the same federation under Flower's own engine (one after the other: 2 cores).
+    reference, log = tmp_path / "flower.npz", tmp_path / "flower.log"
+    with open(log, "wb") as out:
+        done = subprocess.run([sys.executable, str(TESTS_DIR / "flower_reference.py"), "--strategy", strategy,
+                               "--rounds", "3", "--clients", "3", "--out", str(reference)],
+                              env=fleet.env, stdout=out, stderr=subprocess.STDOUT, timeout=240)
+    assert done.returncode == 0, log.read_text()[-3000:]
     expected = dict(np.load(reference))
     got = final_weights(tmp_path / "run", 3)
     assert sorted(got) == sorted(expected)

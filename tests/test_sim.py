@@ -159,3 +159,15 @@ def test_envs_command_writes_the_index(tmp_path):
 def test_unknown_tasks_are_named():
     with pytest.raises(ValueError, match="unknown task 'stack_cups'; known: slide_block_to_target"):
         make_task("stack_cups")
+
+
+def test_pictures_grid_and_episode(tmp_path):
+    from PIL import Image
+
+    from flame_sim.pictures import LABEL_HEIGHT, render_episode, render_grid
+
+    grid = Image.open(render_grid(["slide_block_to_target", "close_box"], [0, 1], tmp_path / "grid.png"))
+    assert grid.size == (2 * 128, 2 * (128 + LABEL_HEIGHT))
+    gif, ok = render_episode(TASK, 2, seed=make_env(TASK, 2).seed, out=tmp_path / "ep.gif", image_size=64, every=5)
+    animation = Image.open(gif)
+    assert ok and animation.n_frames > 10
