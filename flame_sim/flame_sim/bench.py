@@ -1,12 +1,14 @@
 """`./flame bench sim`: how fast the simulated robot runs, against bare MuJoCo on the same model.
 
-Physics: control steps through FlameSim (25 physics substeps each) vs a bare `mj_step` loop.
+Physics: control steps through FlameSim (25 physics substeps each, no rendering) vs a bare
+`mj_step` loop over the same model and state.
 Rendering: FlameSim.render() vs a bare `mujoco.Renderer` loop, 128x128, one core.
 Lockstep over ROS 2: velocity command -> one control step -> joint_states back, between processes.
 """
 
 from __future__ import annotations
 
+import copy
 import os
 import subprocess
 import sys
@@ -35,8 +37,10 @@ def _physics(task: str) -> tuple[float, float]:
     for _ in range(PHYSICS_STEPS):
         sim.step(zero, 1.0)
     ours = PHYSICS_STEPS * sim.substeps / (time.perf_counter() - t0)
-    model, data = sim.model, mujoco.MjData(sim.model)
-    mujoco.mj_resetData(model, data)
+    model = sim.model
+    sim.reset(env.seed)
+    data = copy.copy(sim.data)  # the same scene and state, stepped by a bare loop
+    data.ctrl[:] = sim.data.ctrl
     t0 = time.perf_counter()
     for _ in range(PHYSICS_STEPS * sim.substeps):
         mujoco.mj_step(model, data)
@@ -90,11 +94,13 @@ def _lockstep_over_ros(task: str, steps: int = 300) -> float:
     threading.Thread(target=executor.spin, daemon=True).start()
     try:
         deadline = time.monotonic() + 60
-        while pub.get_subscription_count() == 0 or not got.is_set():
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the sim node did not come up; see {log}")
-            time.sleep(0.05)
         command = Float64MultiArray(data=[0.0] * 7)
+        while not got.is_set():  # until the sim answers a command (discovery takes a moment)
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the sim node did not answer; see {log}")
+            if pub.get_subscription_count():
+                pub.publish(command)
+            got.wait(0.2)
         t0 = time.perf_counter()
         for _ in range(steps):
             got.clear()

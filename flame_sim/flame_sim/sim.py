@@ -84,7 +84,9 @@ class FlameSim:
         self.steps = 0
         return self.observation()
 
-    def step(self, joint_velocities, gripper: float) -> Observation:
+    def step(self, joint_velocities, gripper: float) -> None:
+        """One control step. Rendering is left to `observation()`: experts and physics-only
+        loops need no image, and a frame costs more than the physics."""
         qdot = np.asarray(joint_velocities, dtype=float)
         if qdot.shape != (7,):
             raise CommandError(f"expected 7 joint velocities, got shape {qdot.shape}")
@@ -96,7 +98,6 @@ class FlameSim:
         mujoco.mj_step(self.model, self.data, nstep=self.substeps)
         self._update_attachments()
         self.steps += 1
-        return self.observation()
 
     @property
     def done(self) -> bool:
