@@ -94,7 +94,7 @@ class BenchAggregator:
         threading.Thread(target=self.executor.spin, daemon=True).start()
         TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = self.node.config.run_id, SUPERLINK_NODE_ID, 1
         self.grid = RosGrid(self.node, self.node.registry, self.node.config.run_id,
-                            self.node.model_publisher, self.node.verdict_publisher)
+                            self.node.model_publisher, self.node.verdict_publisher, self.node.actions_group)
 
     def wait_for_clients(self, count: int, timeout: float = 300.0) -> None:
         deadline = time.monotonic() + timeout

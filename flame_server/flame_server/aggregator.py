@@ -20,7 +20,7 @@ from flwr.app import ArrayRecord, ConfigRecord, MetricRecord
 from flwr.common.constant import SUPERLINK_NODE_ID
 from flwr.supercore.task_identity import TaskIdentity
 from rclpy.action import ActionClient
-from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 
 from flame_msgs.action import Instruction
@@ -80,7 +80,7 @@ class AggregatorNode(Node):
             raise StartupError(f"model '{self.config.model}' returned {type(self.model).__name__}, "
                                  "not a torch.nn.Module")
         self.registry = ClientRegistry(self.config.heartbeat_timeout)
-        self._actions_group = ReentrantCallbackGroup()
+        self.actions_group = MutuallyExclusiveCallbackGroup()  # see RosGrid: sends must not interleave
         self.create_service(RegisterClient, names.register_service(self.get_fully_qualified_name()),
                             self._on_register)
         self.create_subscription(Heartbeat, names.heartbeat_topic(self.get_fully_qualified_name()),
@@ -131,7 +131,7 @@ class AggregatorNode(Node):
             client_id=request.client_id, node_id=node_id, task=request.task, env_id=request.env_id,
             num_samples=request.num_samples, instruction_action=request.instruction_action,
             action_client=ActionClient(self, Instruction, request.instruction_action,
-                                       callback_group=self._actions_group))
+                                       callback_group=self.actions_group))
         previous = self.registry.add(entry)
         if previous is not None:
             previous.action_client.destroy()
@@ -161,7 +161,8 @@ class AggregatorNode(Node):
         TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = cfg.run_id, SUPERLINK_NODE_ID, 1
         strategy, model = self.strategy, self.model
         store = RunStore(cfg.run_dir)
-        grid = RosGrid(self, self.registry, cfg.run_id, self.model_publisher, self.verdict_publisher)
+        grid = RosGrid(self, self.registry, cfg.run_id, self.model_publisher, self.verdict_publisher,
+                       self.actions_group)
         grid.on_progress = self._log_progress
         recorder = RoundRecorder(strategy, grid, store, cfg, self.get_logger())
         self.get_logger().info(f"run {cfg.run_id}: {type(strategy).__name__}, {cfg.num_rounds} round(s), "

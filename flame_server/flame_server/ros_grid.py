@@ -8,6 +8,7 @@ error replies: Flower logs the reason and leaves them out of the aggregate.
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 import uuid
@@ -86,8 +87,14 @@ def _round_of(content: RecordDict) -> int:
 
 class RosGrid(Grid):
     def __init__(self, node: Node, registry: ClientRegistry, run_id: int,
-                 model_publisher, verdict_publisher, poll_interval: float = 0.05):
+                 model_publisher, verdict_publisher, actions_group, poll_interval: float = 0.05):
         self._node = node
+        # rclpy's ActionClient sends a request, then files its future: if the executor takes
+        # the response in between, the response is dropped ("Ignoring unexpected goal
+        # response") and the goal hangs. So every send runs on the executor, in the mutually
+        # exclusive callback group of the action clients, where no response can interleave.
+        self._dispatch_queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._dispatcher = node.create_guard_condition(self._run_dispatched, callback_group=actions_group)
         self._registry = registry
         self._run = Run.create_empty(run_id)
         self._model_publisher = model_publisher
@@ -204,10 +211,25 @@ class RosGrid(Grid):
         self._model_publisher.publish(msg)
         self._published = {record.sha256: msg}  # the topic latches it; keep no other copy
 
+    def _dispatch(self, call) -> None:
+        self._dispatch_queue.put(call)
+        self._dispatcher.trigger()
+
+    def _run_dispatched(self) -> None:
+        while True:
+            try:
+                call = self._dispatch_queue.get_nowait()
+            except queue.Empty:
+                return
+            call()
+
     def _send_goal(self, pending: _Pending, goal) -> None:
-        future = pending.client.action_client.send_goal_async(
-            goal, feedback_callback=lambda fb, c=pending.client.client_id: self._feedback(c, fb))
-        future.add_done_callback(lambda f, p=pending: self._on_goal_response(p, f))
+        def send():
+            future = pending.client.action_client.send_goal_async(
+                goal, feedback_callback=lambda fb, c=pending.client.client_id: self._feedback(c, fb))
+            future.add_done_callback(lambda f, p=pending: self._on_goal_response(p, f))
+
+        self._dispatch(send)
 
     def _feedback(self, client_id: str, feedback_msg) -> None:
         self._registry.touch(client_id)  # feedback is a sign of life too
@@ -221,7 +243,8 @@ class RosGrid(Grid):
                        f"'{pending.client.client_id}' refused the instruction (busy or shutting down)")
             return
         pending.goal_handle = goal_handle
-        goal_handle.get_result_async().add_done_callback(lambda f, p=pending: self._on_result(p, f))
+        self._dispatch(lambda: goal_handle.get_result_async().add_done_callback(
+            lambda f, p=pending: self._on_result(p, f)))
 
     def _on_result(self, pending: _Pending, future) -> None:
         round_trip = time.monotonic() - pending.sent_at
@@ -311,7 +334,6 @@ class RosGrid(Grid):
             self._fail(p, NodeUnavailable.CODE, f"'{p.client.client_id}': {reason}")
             self._cancel(p)
 
-    @staticmethod
-    def _cancel(pending: _Pending) -> None:
+    def _cancel(self, pending: _Pending) -> None:
         if pending.goal_handle is not None:
-            pending.goal_handle.cancel_goal_async()
+            self._dispatch(pending.goal_handle.cancel_goal_async)

@@ -40,7 +40,7 @@ def print_expert_table(tasks: list[str] | None, episodes: int, seed: int) -> int
             print(f"\r{task}: {episode + 1}/{episodes} episodes, {successes} successes", end="", file=sys.stderr)
         print(file=sys.stderr)
         rows.append((task, successes / episodes, sum(lengths) / len(lengths), time.perf_counter() - started))
-    print(f"| task | success | mean steps | wall s |\n|---|---|---|---|")
+    print("| task | success | mean steps | wall s |\n|---|---|---|---|")
     for task, rate, steps, wall in rows:
         print(f"| {task} | {rate:.0%} | {steps:.1f} | {wall:.1f} |")
     return 0

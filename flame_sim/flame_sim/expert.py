@@ -8,7 +8,6 @@ import math
 import numpy as np
 
 from . import panda
-from .tasks.base import Waypoint
 
 POSITION_GAIN = 4.0
 ORIENTATION_GAIN = 3.0

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from ..factors import Factors
-from .base import Task, Waypoint, base_to_world, rotate_z, within_reach
+from .base import Task, Waypoint, rotate_z
 
 BLADE = np.array([0.12, 0.13, 0.002])  # at scale 1
 # A bevelled front edge, a ramp from the blade's top down to just below the table top. It
