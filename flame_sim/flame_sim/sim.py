@@ -72,8 +72,11 @@ class FlameSim:
         self.data.qpos[self._finger_qpos] = panda.FINGER_OPEN
         self.gripper_command = 1.0
         self.data.ctrl[self._gripper_act] = panda.FINGER_OPEN
-        self.base_pos = np.array([rng.uniform(*self.task.workspace_x), rng.uniform(*self.task.workspace_y), 0.0])
-        self.base_yaw = float(rng.uniform(*self.task.yaw_range))
+        for _ in range(100):  # the seed decides: the same seed, the same draw
+            self.base_pos = np.array([rng.uniform(*self.task.workspace_x), rng.uniform(*self.task.workspace_y), 0.0])
+            self.base_yaw = float(rng.uniform(*self.task.yaw_range))
+            if self.task.base_ok(self):
+                break
         self.data.mocap_pos[self._mocap] = self.base_pos
         self.data.mocap_quat[self._mocap] = yaw_quat(self.base_yaw)
         mujoco.mj_forward(self.model, self.data)

@@ -56,6 +56,10 @@ class Task(ABC):
         """Explicit contact pairs (e.g. a low-friction pair for a part that must slide)."""
         return ""
 
+    def base_ok(self, sim) -> bool:
+        """Whether the freshly drawn base pose suits the task (e.g. all it needs is in reach)."""
+        return True
+
     @abstractmethod
     def place_objects(self, sim, rng: np.random.Generator) -> None:
         """Set the free objects' poses for a new episode, after the base was placed."""
@@ -73,10 +77,10 @@ class Task(ABC):
 REACH = (0.40, 0.72)
 
 
-def within_reach(world_xy) -> bool:
+def within_reach(world_xy, reach: tuple[float, float] = REACH) -> bool:
     from ..scene import ROBOT_BASE
 
-    return REACH[0] <= float(np.hypot(world_xy[0] - ROBOT_BASE[0], world_xy[1] - ROBOT_BASE[1])) <= REACH[1]
+    return reach[0] <= float(np.hypot(world_xy[0] - ROBOT_BASE[0], world_xy[1] - ROBOT_BASE[1])) <= reach[1]
 
 
 def base_to_world(sim, x: float, y: float, z: float) -> tuple[float, float, float]:

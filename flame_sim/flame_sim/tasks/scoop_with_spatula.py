@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from ..factors import Factors
-from .base import Task, Waypoint, rotate_z
+from .base import Task, Waypoint, rotate_z, within_reach
 
 BLADE = np.array([0.12, 0.13, 0.002])  # at scale 1
 # A bevelled front edge, a ramp from the blade's top down to just below the table top. It
@@ -77,6 +77,14 @@ class ScoopWithSpatula(Task):
         # A smooth blade on the table: the held spatula slides rather than dragging and tipping.
         return '<pair geom1="blade" geom2="table" condim="3" friction="0.1 0.1 0.005 0.0001 0.0001"/>'
 
+    def base_ok(self, sim) -> bool:
+        blade = self._blade(sim.factors)
+        along = blade[1] / 2 + RISER_LENGTH * math.cos(RISER_PITCH) + GRASP_ALONG_GRIP
+        grasp = sim.base_pos[:2] + rotate_z([0.0, along], sim.base_yaw)
+        cube = sim.base_pos[:2] + rotate_z([0.0, -blade[1] / 2 - LIP_LENGTH - CUBE_GAP], sim.base_yaw)
+        # The handle is gripped low and pulled back: keep it well inside the arm's reach.
+        return within_reach(grasp, (0.40, 0.64)) and within_reach(cube)
+
     def place_objects(self, sim, rng: np.random.Generator) -> None:
         blade = self._blade(sim.factors)
         sim.set_free_pose("spatula_joint", [*sim.base_pos[:2], blade[2] / 2], sim.base_yaw)
@@ -125,7 +133,7 @@ class ScoopWithSpatula(Task):
         return [
             Waypoint((*grasp, height + 0.12), yaw, 1.0, tolerance=0.01),
             Waypoint((*grasp, height), yaw, 1.0, tolerance=0.003, max_speed=0.1),
-            Waypoint((*grasp, height), yaw, 0.0, tolerance=0.01, settle_steps=8),
+            Waypoint((*grasp, height), yaw, 0.0, tolerance=0.01, settle_steps=8, give_up_after=20),
             scoop,
         ]
 
