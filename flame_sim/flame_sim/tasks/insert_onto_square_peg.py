@@ -15,6 +15,9 @@ PEG_X = (-0.125, 0.0, 0.125)
 PEG_HALF, PEG_HEIGHT = 0.0125, 0.12
 RING_OUTER, RING_BAR, RING_HEIGHT = 0.05, 0.01, 0.012  # at scale 1; the opening is 3 cm
 GRASP_HEIGHT = 0.011  # TCP height at which the fingertip pads cover the ring without touching the table
+# The held ring's centre (the TCP) comes down level with the peg top before letting go: the peg
+# is then already inside the ring, so a few millimetres of error no longer leave it on top.
+INSERT_DEPTH = 0.0
 # The 20 colours a target peg can take (RLBench's colour variations); the other pegs stay grey.
 PEG_COLOURS = [
     (1, 0, 0), (0.5, 0, 0), (0, 1, 0), (0, 0.5, 0), (0, 0, 1), (0, 0, 0.5), (1, 1, 0), (0.5, 0.5, 0),
@@ -109,9 +112,9 @@ class InsertOntoSquarePeg(Task):
             offset = rotate_z((sim.body_pos("ring") - tcp)[:2], place_yaw - hand_yaw)
             target = peg[:2] - offset
             return [Waypoint((*target, top + 0.09), place_yaw, 0.0, tolerance=0.01),
-                    Waypoint((*target, top + 0.03), place_yaw, 0.0, tolerance=0.003, max_speed=0.06, settle_steps=4,
+                    Waypoint((*target, top + INSERT_DEPTH), place_yaw, 0.0, tolerance=0.003, max_speed=0.06, settle_steps=4,
                              orientation_tolerance=0.08, give_up_after=60),
-                    Waypoint((*target, top + 0.03), place_yaw, 1.0, tolerance=0.01, settle_steps=10),
+                    Waypoint((*target, top + INSERT_DEPTH), place_yaw, 1.0, tolerance=0.01, settle_steps=10),
                     Waypoint((*target, top + 0.12), place_yaw, 1.0, tolerance=0.02)]
 
         return [
