@@ -130,3 +130,26 @@ def test_bad_commands_get_a_clear_error_and_the_sim_keeps_running(driver):
     assert not response.success and "env id must be non-negative" in response.message
     d.step(np.zeros(7), 1.0)  # still running, still answering
     assert sim.popen.poll() is None
+
+
+def test_realtime_mode_steps_on_its_own_clock(fleet):
+    from flame_bringup.cli import resolve_executable
+    from flame_bringup.processes import ros_params
+    fleet.start("sim_node", [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r", "__ns:=/robot_2",
+                             *ros_params(task=TASK, env_id=1, mode="realtime")])
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    d = Driver("/robot_2", int(fleet.env["ROS_DOMAIN_ID"]))
+    try:
+        d.wait(lambda: len(d.joints) >= 5, timeout=60, what="joint_states without any command")
+        start, t0 = len(d.joints), time.monotonic()
+        time.sleep(1.0)
+        rate = (len(d.joints) - start) / (time.monotonic() - t0)
+        assert 10 <= rate <= 30, f"{rate:.1f} steps/s; the control rate is 20 Hz"
+        before = d.joints[-1].position[0]
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:  # a teleoperator streaming commands
+            d.velocity.publish(Float64MultiArray(data=[0.4, 0, 0, 0, 0, 0, 0]))
+            time.sleep(0.05)
+        assert d.joints[-1].position[0] - before > 0.2
+    finally:
+        d.close()
