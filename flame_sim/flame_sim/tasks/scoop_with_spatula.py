@@ -24,6 +24,7 @@ PRESS = 0.01
 CUBE_HALF = 0.01
 CUBE_GAP = 0.06  # between the blade's front edge and the cube
 LIFT = 0.125
+LIFTED = 0.105  # success: the cube's underside about 11 cm above the table
 
 
 class ScoopWithSpatula(Task):
@@ -77,10 +78,13 @@ class ScoopWithSpatula(Task):
         # A smooth blade on the table: the held spatula slides rather than dragging and tipping.
         return '<pair geom1="blade" geom2="table" condim="3" friction="0.1 0.1 0.005 0.0001 0.0001"/>'
 
+    def _grasp_along(self, factors: Factors) -> float:
+        """Distance from the blade's centre, along the spatula, to where the hand grips the handle."""
+        return self._blade(factors)[1] / 2 + RISER_LENGTH * math.cos(RISER_PITCH) + GRASP_ALONG_GRIP
+
     def base_ok(self, sim) -> bool:
         blade = self._blade(sim.factors)
-        along = blade[1] / 2 + RISER_LENGTH * math.cos(RISER_PITCH) + GRASP_ALONG_GRIP
-        grasp = sim.base_pos[:2] + rotate_z([0.0, along], sim.base_yaw)
+        grasp = sim.base_pos[:2] + rotate_z([0.0, self._grasp_along(sim.factors)], sim.base_yaw)
         cube = sim.base_pos[:2] + rotate_z([0.0, -blade[1] / 2 - LIP_LENGTH - CUBE_GAP], sim.base_yaw)
         # The handle is gripped low and pulled back: keep it well inside the arm's reach.
         return within_reach(grasp, (0.40, 0.64)) and within_reach(cube)
@@ -91,17 +95,16 @@ class ScoopWithSpatula(Task):
         cube_local = np.array([rng.uniform(-0.02, 0.02), -blade[1] / 2 - LIP_LENGTH - CUBE_GAP - CUBE_HALF])
         sim.set_free_pose("cube_joint", [*(sim.base_pos[:2] + rotate_z(cube_local, sim.base_yaw)), CUBE_HALF],
                           sim.base_yaw + rng.uniform(-0.3, 0.3))
-        self._cube_start = sim.body_pos("cube")[2]
 
     def _held(self, sim) -> bool:
         return sim.fingers_touching(sim.model.body("spatula").id)
 
     def success(self, sim) -> bool:
-        return bool(sim.body_pos("cube")[2] - CUBE_HALF >= 0.11 - 0.005 and self._held(sim))
+        return bool(sim.body_pos("cube")[2] - CUBE_HALF >= LIFTED and self._held(sim))
 
     def expert_waypoints(self, sim) -> list:
         blade = self._blade(sim.factors)
-        along = blade[1] / 2 + RISER_LENGTH * math.cos(RISER_PITCH) + GRASP_ALONG_GRIP
+        along = self._grasp_along(sim.factors)
         height = HANDLE_RADIUS + RISER_LENGTH * math.sin(RISER_PITCH)
         spatula = sim.body_pos("spatula")
         grasp = spatula[:2] + rotate_z([0.0, along], sim.base_yaw)
