@@ -103,7 +103,7 @@ class RosGrid(Grid):
         self._pending: dict[str, _Pending] = {}
         self._replies: dict[str, Message] = {}
         self._cond = threading.Condition()
-        self._published: dict[str, object] = {}  # sha256 -> message kept alive while latched
+        self._latched_sha256 = ""  # the record now latched on the model topic
         self.ledger = GridLedger()
         self.on_progress: Callable[[str, Instruction.Feedback], None] | None = None
 
@@ -193,23 +193,24 @@ class RosGrid(Grid):
                 stats.inline_records += 1
                 cache[id(record)] = full
                 return full
-            self._publish_model(full, server_round)
+            stats.bytes_published += self._publish_model(full, server_round)
             stats.referenced_records += 1
-            stats.bytes_published += sum(len(t.data) for t in full.tensors)
             cache[id(record)] = reference_to(full)
             return cache[id(record)]
 
         return encode
 
-    def _publish_model(self, record, server_round: int) -> None:
-        if record.sha256 in self._published:
-            return
+    def _publish_model(self, record, server_round: int) -> int:
+        """Latch `record` on the model topic unless it is latched already; the bytes sent."""
+        if record.sha256 == self._latched_sha256:
+            return 0
         msg = GlobalModel(header=Header(run_id=self._run.run_id, round=server_round, sender=AGGREGATOR_SENDER,
                                         message_id=str(uuid.uuid4()), created_at=time.time(),
                                         checksum=record.sha256),
                           arrays=record)
         self._model_publisher.publish(msg)
-        self._published = {record.sha256: msg}  # the topic latches it; keep no other copy
+        self._latched_sha256 = record.sha256
+        return sum(len(t.data) for t in record.tensors)
 
     def _dispatch(self, call) -> None:
         self._dispatch_queue.put(call)

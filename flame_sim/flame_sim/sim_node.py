@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
@@ -57,17 +56,15 @@ class SimNode(Node):
         except ValueError as err:
             raise StartupError(str(err)) from None
 
-        group = MutuallyExclusiveCallbackGroup()  # the physics is touched by one callback at a time
         self.joint_pub = self.create_publisher(JointState, "joint_states", 10)
         self.image_pub = self.create_publisher(Image, "camera/front/image_raw", 10)
         self.info_pub = self.create_publisher(CameraInfo, "camera/front/camera_info", 10)
         self.success_pub = self.create_publisher(Bool, "~/task_success", 10)
         self.error_pub = self.create_publisher(String, "~/errors", 10)
         self.clock_pub = self.create_publisher(Clock, "/clock", 10) if self.mode == "lockstep" else None
-        self.create_subscription(Float64MultiArray, "forward_velocity_controller/commands", self._on_velocity, 10,
-                                 callback_group=group)
-        self.create_subscription(Float64, "gripper/command", self._on_gripper, 10, callback_group=group)
-        self.create_service(ResetEpisode, "~/reset", self._on_reset, callback_group=group)
+        self.create_subscription(Float64MultiArray, "forward_velocity_controller/commands", self._on_velocity, 10)
+        self.create_subscription(Float64, "gripper/command", self._on_gripper, 10)
+        self.create_service(ResetEpisode, "~/reset", self._on_reset)
         self.gripper = 1.0
         self.velocity = np.zeros(7)
         self.velocity_at = 0.0
@@ -78,7 +75,7 @@ class SimNode(Node):
         except ValueError as err:
             raise StartupError(str(err)) from None
         if self.mode == "realtime":
-            self.create_timer(CONTROL_DT, self._tick, callback_group=group)
+            self.create_timer(CONTROL_DT, self._tick)
         self.get_logger().info(f"{self.task_name} env {env_id} ({self.mode}); "
                                f"commands on {self.resolve_topic_name('forward_velocity_controller/commands')}")
 
