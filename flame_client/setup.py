@@ -16,5 +16,8 @@ setup(
     maintainer_email="maintainers@flame-ros.dev",
     description="FLAME robot-client node hosting a Flower ClientApp; policies and ClientApps.",
     license="Apache-2.0",
-    entry_points={"console_scripts": ["robot_client = flame_client.robot_client:main"]},
+    entry_points={"console_scripts": [
+        "robot_client = flame_client.robot_client:main",
+        "demo_recorder = flame_client.recorder:main",
+    ]},
 )

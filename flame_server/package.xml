@@ -11,6 +11,7 @@
   <exec_depend>flame_msgs</exec_depend>
   <exec_depend>flame_transport</exec_depend>
   <exec_depend>flame_client</exec_depend>
+  <exec_depend>flame_sim</exec_depend>
 
   <export>
     <build_type>ament_python</build_type>

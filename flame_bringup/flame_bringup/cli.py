@@ -97,6 +97,15 @@ def cmd_experts(args: argparse.Namespace) -> int:
     return print_expert_table(args.tasks, args.episodes, args.seed)
 
 
+def add_run_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", choices=["smoke", "default", "paper"], default="default",
+                        help="smoke: CI, under 5 minutes; default: under 20 minutes on 2 cores; paper: the paper's setup")
+    parser.add_argument("--bags", default="bags", help="demonstration folder, reused across runs (default bags/)")
+    parser.add_argument("--eval-over-ros", action="store_true",
+                        help="online evaluation through a sim node over ROS 2 instead of in the aggregator's process")
+    parser.add_argument("--seed", type=int, default=0)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flame", description="FLAME-ROS: federated imitation learning on a ROS 2 fleet.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -111,11 +120,15 @@ def build_parser() -> argparse.ArgumentParser:
     test.add_argument("pytest_args", nargs=argparse.REMAINDER)
     test.set_defaults(func=cmd_test)
 
-    demo = sub.add_parser("demo", help="a live federation: aggregator and robot clients as separate processes")
-    demo.add_argument("--clients", type=int, default=3)
-    demo.add_argument("--rounds", type=int, default=3)
-    demo.add_argument("--strategy", default="fedavg")
+    demo = sub.add_parser("demo", help="the FLAME benchmark end to end: record demos, federate, evaluate, report")
+    add_run_options(demo)
     demo.add_argument("--out", type=Path, default=None, help="run folder (default runs/<timestamp>)")
+    demo.add_argument("--task", default=None, help="one of the four FLAME tasks (default: the preset's)")
+    demo.add_argument("--strategy", default=None, help="a Flower strategy name (default: the preset's)")
+    demo.add_argument("--clients", type=int, default=None, help="number of robots")
+    demo.add_argument("--demos", type=int, default=None, help="demonstrations per robot")
+    demo.add_argument("--epochs", type=int, default=None, help="local epochs per round")
+    demo.add_argument("--rounds", type=int, default=None, help="aggregation rounds")
     demo.set_defaults(func=cmd_demo)
 
     envs = sub.add_parser("envs", help="write the environment index (JSON) of a task")

@@ -16,6 +16,8 @@ def ros_param_value(value) -> str:
         return str(value).lower()
     if isinstance(value, (int, float)):
         return repr(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(ros_param_value(v) for v in value) + "]"
     text = str(value)
     return "'" + text.replace("'", "''") + "'"
 

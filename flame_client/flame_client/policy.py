@@ -44,3 +44,9 @@ class BCPolicy(nn.Module):
 
 def num_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+def make_policy(image_size: int = 128) -> BCPolicy:
+    """The policy at `image_size`, seeded so every process builds the same initial weights."""
+    torch.manual_seed(0)
+    return BCPolicy(PolicyConfig(image_size=image_size))

@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import random
 import sys
@@ -26,10 +27,12 @@ from rclpy.node import Node
 from flame_msgs.action import Instruction
 from flame_msgs.msg import GlobalModel, Heartbeat, UpdateVerdict
 from flame_msgs.srv import RegisterClient
+from flame_sim.pictures import save_gif
 from flame_transport import names
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError, run_node
 
+from .evaluation import CentralEvaluator, EvaluationConfig, best_round, summary
 from .registry import ClientEntry, ClientRegistry, node_id_for
 from .ros_grid import RosGrid
 from .run_store import RunStore
@@ -47,11 +50,13 @@ class AggregatorConfig:
     round_timeout: float
     heartbeat_timeout: float
     model: str
+    model_args: dict
     run_dir: Path
     run_id: int
     seed: int
     train_config: dict
     evaluate_config: dict
+    evaluation: EvaluationConfig | None
 
 
 def _json_object(name: str, text: str) -> dict:
@@ -73,8 +78,9 @@ class AggregatorNode(Node):
                 self.config.strategy, min_clients=self.config.min_clients,
                 fraction_train=self.config.fraction_train, fraction_evaluate=self.config.fraction_evaluate,
                 extra=self.config.strategy_args)
-            self.model = load_object(self.config.model, "model")()
-        except ValueError as err:
+            self.make_model = functools.partial(load_object(self.config.model, "model"), **self.config.model_args)
+            self.model = self.make_model()
+        except (ValueError, TypeError) as err:
             raise StartupError(str(err)) from None
         if not isinstance(self.model, torch.nn.Module):
             raise StartupError(f"model '{self.config.model}' returned {type(self.model).__name__}, "
@@ -95,8 +101,9 @@ class AggregatorNode(Node):
         p = {
             "strategy": "fedavg", "strategy_args": "{}", "num_rounds": 3, "min_clients": 2,
             "fraction_train": 1.0, "fraction_evaluate": 1.0, "round_timeout": 120.0,
-            "heartbeat_timeout": 10.0, "model": "flame_client.policy:BCPolicy", "run_dir": "",
-            "run_id": 0, "seed": 0, "train_config": "{}", "evaluate_config": "{}",
+            "heartbeat_timeout": 10.0, "model": "flame_client.policy:make_policy", "model_args": "{}",
+            "run_dir": "", "run_id": 0, "seed": 0, "train_config": "{}", "evaluate_config": "{}",
+            "evaluation": "",
         }
         values = {k: self.declare_parameter(k, v).value for k, v in p.items()}
         if values["num_rounds"] < 1:
@@ -111,14 +118,20 @@ class AggregatorNode(Node):
                 raise StartupError(f"{name} must lie in [0, 1], got {values[name]}")
         run_dir = Path(values["run_dir"] or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
         run_id = values["run_id"] or uuid.uuid4().int >> 65
+        try:
+            evaluation = (EvaluationConfig.from_json(_json_object("evaluation", values["evaluation"]))
+                          if values["evaluation"] else None)
+        except ValueError as err:
+            raise StartupError(str(err)) from None
         return AggregatorConfig(
             strategy=values["strategy"], strategy_args=_json_object("strategy_args", values["strategy_args"]),
             num_rounds=values["num_rounds"], min_clients=values["min_clients"],
             fraction_train=values["fraction_train"], fraction_evaluate=values["fraction_evaluate"],
             round_timeout=values["round_timeout"], heartbeat_timeout=values["heartbeat_timeout"],
-            model=values["model"], run_dir=run_dir, run_id=run_id, seed=values["seed"],
+            model=values["model"], model_args=_json_object("model_args", values["model_args"]), run_dir=run_dir, run_id=run_id, seed=values["seed"],
             train_config=_json_object("train_config", values["train_config"]),
             evaluate_config=_json_object("evaluate_config", values["evaluate_config"]),
+            evaluation=evaluation,
         )
 
     # -- fleet ---------------------------------------------------------------------------
@@ -164,7 +177,9 @@ class AggregatorNode(Node):
         grid = RosGrid(self, self.registry, cfg.run_id, self.model_publisher, self.verdict_publisher,
                        self.actions_group)
         grid.on_progress = self._log_progress
-        recorder = RoundRecorder(strategy, grid, store, cfg, self.get_logger())
+        evaluator = (CentralEvaluator(cfg.evaluation, self.make_model, log=self.get_logger().info)
+                     if cfg.evaluation else None)
+        recorder = RoundRecorder(strategy, grid, store, cfg, self.get_logger(), evaluator)
         self.get_logger().info(f"run {cfg.run_id}: {type(strategy).__name__}, {cfg.num_rounds} round(s), "
                                f"waiting for {cfg.min_clients} client(s); writing to {cfg.run_dir}")
         result = strategy.start(
@@ -178,8 +193,11 @@ class AggregatorNode(Node):
 class RoundRecorder:
     """Writes each round's global model and metrics; hooks the strategy without changing it."""
 
-    def __init__(self, strategy, grid: RosGrid, store: RunStore, cfg: AggregatorConfig, logger):
+    def __init__(self, strategy, grid: RosGrid, store: RunStore, cfg: AggregatorConfig, logger,
+                 evaluator: CentralEvaluator | None = None):
         self.store, self.grid, self.cfg, self.logger = store, grid, cfg, logger
+        self.evaluator = evaluator
+        self.central: dict[int, dict] = {}
         self.train_metrics: dict[int, dict] = {}
         self.evaluate_metrics: dict[int, dict] = {}
         self.aggregate_s: dict[int, float] = {}
@@ -205,12 +223,15 @@ class RoundRecorder:
         replies, pushes = self.grid.ledger.drain()
         wall = time.monotonic() - self._round_started
         self.store.save_model(server_round, arrays)
+        if self.evaluator is not None:
+            self.central[server_round] = self.evaluator.evaluate_round(arrays, server_round)
         self.store.save_metrics(server_round, {
             "round": server_round, "run_id": self.cfg.run_id, "strategy": self.cfg.strategy,
             "wall_s": wall, "aggregate_s": self.aggregate_s.get(server_round, 0.0),
             "train_metrics": self.train_metrics.get(server_round, {}),
             "evaluate_metrics": self.evaluate_metrics.get(server_round, {}),
             "replies": [asdict(r) for r in replies], "pushes": [asdict(p) for p in pushes],
+            "central": self.central.get(server_round, {}), "evaluate_s": time.monotonic() - self._round_started - wall,
         })
         if server_round:
             accepted = sum(r.accepted for r in replies if r.message_type.startswith("train"))
@@ -220,14 +241,33 @@ class RoundRecorder:
                              f"evaluate {self.evaluate_metrics.get(server_round)}"
                              + (f"; failed or rejected: {rejected}" if rejected else ""))
         self._round_started = time.monotonic()
-        return None
+        return MetricRecord(summary(self.central[server_round])) if server_round in self.central else None
 
     def finish(self, result) -> None:
+        if self.evaluator is not None:
+            self._evaluate_best_round()
         self.store.save_json(self.store.run_dir / "summary.json", {
             "run_id": self.cfg.run_id, "strategy": self.cfg.strategy, "num_rounds": self.cfg.num_rounds,
             "train_metrics": self.train_metrics, "evaluate_metrics": self.evaluate_metrics,
             "final_model": self.store.model_path(self.cfg.num_rounds).name,
         })
+
+    def _evaluate_best_round(self) -> None:
+        """FLAME's protocol: the round best on validation is the one reported on test."""
+        best = best_round(self.central)
+        self.logger.info(f"best round on validation: {best}; rolling it out on the test environments")
+        state_dict = torch.load(self.store.model_path(best), weights_only=True)
+        started = time.perf_counter()
+        success, frames = self.evaluator.evaluate_test(state_dict)
+        report = {"validation": self.central[best]["validation"],
+                  "test": {**self.central[best]["test"], "success": success}}
+        gif = save_gif(frames["images"], self.store.run_dir / f"best_policy_test_env{frames['env_id']}.gif")
+        self.store.save_json(self.store.run_dir / "evaluation.json", {
+            "best_round": best, "task": self.cfg.evaluation.task, "episodes_per_env": self.cfg.evaluation.episodes,
+            "mode": self.cfg.evaluation.mode, "report": report, "summary": summary(report), "gif": gif.name,
+            "test_rollout_s": time.perf_counter() - started})
+        self.logger.info(f"test at round {best}: {summary(report)}")
+        self.evaluator.close()
 
 
 def _federate(node: AggregatorNode) -> None:

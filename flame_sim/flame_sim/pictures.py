@@ -10,7 +10,7 @@ from PIL import Image, ImageDraw
 
 from .envs import make_env
 from .expert import WaypointExpert
-from .sim import FlameSim
+from .sim import CONTROL_DT, FlameSim
 from .tasks import make_task
 
 LABEL_HEIGHT = 14
@@ -53,8 +53,14 @@ def render_episode(task: str, env_id: int, seed: int, out: Path, image_size: int
         if sim.steps % every == 0:
             frames.append(Image.fromarray(sim.render()))
     success = sim.success()
-    frames += [frames[-1]] * 10  # hold the last frame
     sim.close()
+    return save_gif(frames, out, every), success
+
+
+def save_gif(frames: list, out: Path, every: int = 1) -> Path:
+    """An animated GIF at the control rate (one frame kept out of `every` steps), holding the last frame."""
+    frames = [f if isinstance(f, Image.Image) else Image.fromarray(f) for f in frames]
+    frames += [frames[-1]] * 10
     out.parent.mkdir(parents=True, exist_ok=True)
-    frames[0].save(out, save_all=True, append_images=frames[1:], duration=int(1000 * 0.05 * every), loop=0)
-    return out, success
+    frames[0].save(out, save_all=True, append_images=frames[1:], duration=int(1000 * CONTROL_DT * every), loop=0)
+    return out

@@ -62,8 +62,10 @@ class SimNode(Node):
         self.success_pub = self.create_publisher(Bool, "~/task_success", 10)
         self.error_pub = self.create_publisher(String, "~/errors", 10)
         self.clock_pub = self.create_publisher(Clock, "/clock", 10) if self.mode == "lockstep" else None
-        self.create_subscription(Float64MultiArray, "forward_velocity_controller/commands", self._on_velocity, 10)
+        # Gripper first: when both commands wait, the executor takes them in creation order, and a
+        # lockstep velocity command must step with the gripper command sent just before it.
         self.create_subscription(Float64, "gripper/command", self._on_gripper, 10)
+        self.create_subscription(Float64MultiArray, "forward_velocity_controller/commands", self._on_velocity, 10)
         self.create_service(ResetEpisode, "~/reset", self._on_reset)
         self.gripper = 1.0
         self.velocity = np.zeros(7)

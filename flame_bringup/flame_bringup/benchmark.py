@@ -1,0 +1,192 @@
+"""One FLAME run on this machine: record (or reuse) demonstrations, federate, evaluate, report.
+
+Every robot is its own pair of processes (a sim node and, while recording, a demo recorder;
+then a robot client), the aggregator another; they talk over ROS 2 only.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from flame_client.bags import env_dir, list_bags, read_description
+from flame_bringup.presets import Preset
+from flame_bringup.processes import start_node, start_robot_client, stop_all
+from flame_bringup.report import write_report
+
+RECORDERS_AT_ONCE = 2  # robots recording at the same time (one core each)
+EVAL_ROBOT = "/eval_recorder"
+
+
+def _now() -> str:
+    return time.strftime("%H:%M:%S")
+
+
+class Progress:
+    """One line rewritten in place on a terminal; plain lines, less often, in a log."""
+
+    def __init__(self):
+        self.tty = sys.stdout.isatty()
+        self._last = 0.0
+
+    def update(self, text: str) -> None:
+        if self.tty:
+            print(f"\r{text}\033[K", end="", flush=True)
+        elif time.monotonic() - self._last > 10:
+            print(text, flush=True)
+            self._last = time.monotonic()
+
+    def done(self, text: str) -> None:
+        print(f"\r{text}\033[K" if self.tty else text, flush=True)
+
+
+def _complete(bag_root: Path, task: str, env_id: int) -> int:
+    return len(list_bags(env_dir(bag_root, task, env_id)).complete)
+
+
+def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float:
+    """Make sure every environment has its demonstrations; returns the seconds spent."""
+    wanted = {e: preset.demos_per_client for e in preset.train_envs}
+    wanted.update({e: preset.eval_demos for e in preset.validation_env_ids + preset.test_env_ids})
+    missing = {e: n for e, n in wanted.items() if _complete(bag_root, preset.task, e) < n}
+    total = sum(wanted.values())
+    if not missing:
+        print(f"[{_now()}] demonstrations: all {total} found under {bag_root}/{preset.task}, reused")
+        return 0.0
+    # Each training robot records its own environment; one extra robot records the held-out ones.
+    jobs = [(f"/robot_{e}", [e], wanted[e]) for e in preset.train_envs if e in missing]
+    held_out = [e for e in preset.validation_env_ids + preset.test_env_ids if e in missing]
+    if held_out:
+        jobs.append((EVAL_ROBOT, held_out, preset.eval_demos))
+    print(f"[{_now()}] recording {sum(n - _complete(bag_root, preset.task, e) for e, n in missing.items())} "
+          f"expert demonstrations through {len(jobs)} robot(s), {RECORDERS_AT_ONCE} at a time -> {bag_root}")
+    started, running, progress = time.monotonic(), [], Progress()
+    try:
+        while jobs or running:
+            while jobs and len(running) < RECORDERS_AT_ONCE:
+                namespace, env_ids, demos = jobs.pop(0)
+                name = namespace.strip("/")
+                sim = start_node("flame_sim", "sim_node", logs / f"{name}_sim.log", env=env, namespace=namespace,
+                                 task=preset.task, env_id=env_ids[0])
+                recorder = start_node("flame_client", "demo_recorder", logs / f"{name}_recorder.log", env=env,
+                                      namespace=namespace, task=preset.task, env_ids=env_ids, demos=demos,
+                                      bag_root=str(bag_root))
+                running.append((name, sim, recorder))
+            for job in list(running):
+                name, sim, recorder = job
+                if recorder.poll() is not None:
+                    stop_all([sim])
+                    running.remove(job)
+                    if recorder.returncode != 0:
+                        raise RuntimeError(f"the demo recorder of {name} failed (exit {recorder.returncode}); "
+                                           f"see {logs / (name + '_recorder.log')}")
+            have = sum(min(_complete(bag_root, preset.task, e), n) for e, n in wanted.items())
+            progress.update(f"[{_now()}] demonstrations {have}/{total} "
+                            f"({time.monotonic() - started:.0f} s; recording: {', '.join(j[0] for j in running)})")
+            time.sleep(0.5)
+    finally:
+        for _name, sim, recorder in running:
+            stop_all([recorder, sim])
+    elapsed = time.monotonic() - started
+    progress.done(f"[{_now()}] demonstrations {total}/{total} recorded in {elapsed:.0f} s")
+    return elapsed
+
+
+def _num_samples(bag_dir: Path) -> int:
+    return sum(read_description(b)["steps"] for b in list_bags(bag_dir).complete)
+
+
+def _row(cells) -> str:
+    return "  ".join(str(c).rjust(w) for c, w in zip(cells, WIDTHS))
+
+
+HEADER = ("round", "updates", "train loss", "client val RMSE", "val RMSE", "test RMSE", "val success", "round s")
+WIDTHS = (5, 7, 10, 15, 8, 9, 11, 7)
+
+
+def _fmt(value) -> str:
+    return f"{value:.4f}" if isinstance(value, float) else "—"
+
+
+def _round_line(metrics: dict) -> str:
+    from flame_server.evaluation import summary
+
+    train = [r for r in metrics["replies"] if r["message_type"].startswith("train")]
+    central = summary(metrics.get("central", {}))
+    return _row((metrics["round"], sum(r["accepted"] for r in train) if metrics["round"] else "—",
+                 _fmt(metrics["train_metrics"].get("train_loss")), _fmt(metrics["evaluate_metrics"].get("val_rmse")),
+                 _fmt(central.get("val_rmse")), _fmt(central.get("test_rmse")), _fmt(central.get("val_success")),
+                 f"{metrics['wall_s'] + metrics.get('evaluate_s', 0.0):.1f}"))
+
+
+def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, seed: int = 0) -> float:
+    evaluation = {"task": preset.task, "validation_envs": preset.validation_env_ids,
+                  "test_envs": preset.test_env_ids, "bag_root": str(bag_root), "episodes": preset.rollouts_per_env,
+                  "mode": preset.eval_mode}
+    train_config = {"local-epochs": preset.local_epochs, "batch-size": preset.batch_size,
+                    "learning-rate": preset.learning_rate, "weight-decay": preset.weight_decay}
+    fraction = preset.clients_per_round / preset.clients
+    processes = []
+    if preset.eval_mode == "ros":
+        processes.append(start_node("flame_sim", "sim_node", logs / "evaluator_sim.log", env=env,
+                                    namespace="/evaluator", task=preset.task, env_id=preset.validation_env_ids[0]))
+    aggregator = start_node(
+        "flame_server", "aggregator", logs / "aggregator.log", env=env, strategy=preset.strategy,
+        num_rounds=preset.rounds, min_clients=preset.clients, fraction_train=fraction, fraction_evaluate=fraction,
+        strategy_args=json.dumps({"min_train_nodes": preset.clients_per_round,
+                                  "min_evaluate_nodes": preset.clients_per_round}),
+        round_timeout=preset.round_timeout, run_dir=str(out), seed=seed,
+        model="flame_client.policy:make_policy", model_args=json.dumps({"image_size": preset.image_size}),
+        train_config=json.dumps(train_config), evaluation=json.dumps(evaluation))
+    processes.append(aggregator)
+    # Robots share the cores: one torch thread each keeps them from fighting over them.
+    for e in preset.train_envs:
+        bag_dir = env_dir(bag_root, preset.task, e)
+        processes.append(start_robot_client(
+            f"robot_{e}", "flame_client.apps.bc:app", logs, env=env, task=preset.task, env_id=e,
+            num_samples=_num_samples(bag_dir),
+            node_config=f"bag-dir='{bag_dir}' image-size={preset.image_size} seed={seed + e} torch-threads=1"))
+    print(f"[{_now()}] federation: {preset.strategy}, {preset.rounds} rounds, {preset.clients_per_round} of "
+          f"{preset.clients} robots per round, {preset.local_epochs} local epochs; logs in {logs}")
+    print(_row(HEADER), flush=True)
+    started, shown, progress = time.monotonic(), 0, Progress()
+    try:
+        while True:
+            path = out / f"round_{shown:03d}.json"
+            if path.exists():
+                progress.done(_round_line(json.loads(path.read_text())))
+                shown += 1
+                continue
+            if aggregator.poll() is not None:
+                break
+            stage = ("evaluating the initial model" if shown == 0 else f"round {shown}: training and evaluating"
+                     if shown <= preset.rounds else "rolling the best round out on the test environments")
+            progress.update(f"  {stage}… {time.monotonic() - started:.0f} s")
+            time.sleep(0.5)
+    finally:
+        stop_all(processes)
+    if aggregator.returncode != 0:
+        raise RuntimeError(f"the aggregator exited with {aggregator.returncode}; see {logs / 'aggregator.log'}")
+    return time.monotonic() - started
+
+
+def run_benchmark(preset: Preset, out: Path, bag_root: Path, seed: int = 0) -> dict:
+    """Record, federate, evaluate and report one preset; returns the run's evaluation summary."""
+    out = out.resolve()
+    logs = out / "logs"
+    out.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    (out / "preset.json").write_text(json.dumps(asdict(preset), indent=1) + "\n")
+    print(f"[{_now()}] FLAME {preset.name}: {preset.task}, {preset.strategy}; run folder {out}")
+    started = time.monotonic()
+    record_s = record_demos(preset, bag_root.resolve(), logs, env)
+    federate_s = federate(preset, bag_root.resolve(), out, logs, env, seed)
+    timings = {"record_s": record_s, "federate_s": federate_s, "total_s": time.monotonic() - started}
+    report = write_report(out, preset, timings)
+    print(f"[{_now()}] report: {report}")
+    return json.loads((out / "evaluation.json").read_text())

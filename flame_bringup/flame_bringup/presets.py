@@ -1,0 +1,83 @@
+"""Benchmark presets: how big a FLAME run is (DESIGN §8 for the paper's own setup)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+from flame_sim.envs import FLAME_ENVS_PER_TASK, HELD_OUT
+
+VALIDATION_START = FLAME_ENVS_PER_TASK - 2 * HELD_OUT  # env 400: FLAME's first validation environment
+TEST_START = FLAME_ENVS_PER_TASK - HELD_OUT            # env 410: the first test environment
+
+
+@dataclass(frozen=True)
+class Preset:
+    name: str
+    task: str
+    strategy: str
+    clients: int              # robots, one training environment each (env ids 0..clients-1)
+    clients_per_round: int    # sampled for training (and local evaluation) every round
+    demos_per_client: int
+    eval_demos: int           # demonstrations per validation/test environment (offline RMSE)
+    rounds: int
+    local_epochs: int
+    batch_size: int
+    learning_rate: float
+    weight_decay: float
+    image_size: int
+    validation_envs: int      # from env 400
+    test_envs: int            # from env 410
+    rollouts_per_env: int     # online episodes per validation/test environment
+    eval_mode: str = "inprocess"
+    round_timeout: float = 3600.0
+
+    def __post_init__(self):
+        checks = {
+            "clients": self.clients >= 1, "clients_per_round": 1 <= self.clients_per_round <= self.clients,
+            "demos_per_client": self.demos_per_client >= 2,  # one held out for local validation
+            "eval_demos": self.eval_demos >= 1, "rounds": self.rounds >= 1, "local_epochs": self.local_epochs >= 1,
+            "clients (at most the 400 training environments)": self.clients <= VALIDATION_START,
+            "validation_envs": 1 <= self.validation_envs <= HELD_OUT, "test_envs": 1 <= self.test_envs <= HELD_OUT,
+            "rollouts_per_env": self.rollouts_per_env >= 1, "image_size": self.image_size % 8 == 0,
+            "eval_mode": self.eval_mode in ("inprocess", "ros"),
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError(f"preset '{self.name}': bad value for {', '.join(bad)}: {asdict(self)}")
+
+    @property
+    def train_envs(self) -> list[int]:
+        return list(range(self.clients))
+
+    @property
+    def validation_env_ids(self) -> list[int]:
+        return list(range(VALIDATION_START, VALIDATION_START + self.validation_envs))
+
+    @property
+    def test_env_ids(self) -> list[int]:
+        return list(range(TEST_START, TEST_START + self.test_envs))
+
+    def with_overrides(self, **overrides) -> "Preset":
+        given = {k: v for k, v in overrides.items() if v is not None}
+        if "clients" in given and "clients_per_round" not in given:
+            given["clients_per_round"] = min(self.clients_per_round, given["clients"]) \
+                if self.clients_per_round < self.clients else given["clients"]
+        return replace(self, **given)
+
+
+PRESETS = {
+    # CI: every stage runs once, on the smallest data that still has a validation split.
+    "smoke": Preset(name="smoke", task="close_box", strategy="fedavg", clients=2, clients_per_round=2,
+                    demos_per_client=2, eval_demos=1, rounds=2, local_epochs=1, batch_size=32, learning_rate=1e-3,
+                    weight_decay=1e-5, image_size=64, validation_envs=1, test_envs=1, rollouts_per_env=1),
+    # `./flame demo`: at most 20 minutes on 2 CPU cores, long enough to show learning.
+    "default": Preset(name="default", task="close_box", strategy="fedavg", clients=8, clients_per_round=8,
+                      demos_per_client=10, eval_demos=2, rounds=8, local_epochs=5, batch_size=32,
+                      learning_rate=1e-3, weight_decay=1e-5, image_size=64, validation_envs=5, test_envs=10,
+                      rollouts_per_env=2),
+    # The paper's setup (DESIGN §8), for a machine with a GPU: days on 2 CPU cores.
+    "paper": Preset(name="paper", task="close_box", strategy="fedavg", clients=400, clients_per_round=20,
+                    demos_per_client=100, eval_demos=10, rounds=30, local_epochs=50, batch_size=32,
+                    learning_rate=1e-4, weight_decay=0.0, image_size=128, validation_envs=10, test_envs=10,
+                    rollouts_per_env=5, round_timeout=86400.0),
+}

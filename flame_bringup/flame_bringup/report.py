@@ -1,0 +1,119 @@
+"""The run folder's report: report.md (a Table-II-style table and the per-round figures) and
+the per-round RMSE and success plots, from what the aggregator wrote."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no display
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+from flame_bringup.paper import method_name, paper_cell  # noqa: E402
+from flame_server.evaluation import mean_std, summary  # noqa: E402
+
+
+def load_rounds(run_dir: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted(run_dir.glob("round_*.json"))]
+
+
+def test_cells(evaluation: dict) -> dict:
+    """RMSE x1e-2 and success at the best validation round, each mean ± std over test environments."""
+    test = evaluation["report"]["test"]
+    rmse = mean_std(100 * v for v in test["rmse"].values())
+    success = mean_std(np.mean(s) for s in test["success"].values())
+    return {"rmse": rmse, "success": success, "best_round": evaluation["best_round"],
+            "episodes": sum(len(s) for s in test["success"].values()), "envs": len(test["success"])}
+
+
+def _plot(rounds: list[dict], out: Path, series: dict[str, tuple[str, str]], ylabel: str, title: str,
+          best: int | None = None, best_value: float | None = None) -> Path:
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
+    for label, (source, key) in series.items():
+        xs, ys = [], []
+        for r in rounds:
+            value = (summary(r.get("central", {})) if source == "central" else r.get(source, {})).get(key)
+            if value is not None:
+                xs.append(r["round"])
+                ys.append(value)
+        if xs:
+            ax.plot(xs, ys, marker="o", label=label)
+    if best is not None and best_value is not None:
+        ax.scatter([best], [best_value], marker="*", s=180, color="crimson", zorder=5, label=f"test, round {best}")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("round")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def write_report(run_dir: Path, preset, timings: dict) -> Path:
+    rounds = load_rounds(run_dir)
+    evaluation = json.loads((run_dir / "evaluation.json").read_text())
+    cells = test_cells(evaluation)
+    best = cells["best_round"]
+    title = f"{preset.task}, {method_name(preset.strategy)}"
+    rmse_png = _plot(rounds, run_dir / "rmse_per_round.png", {
+        "clients' local validation": ("evaluate_metrics", "val_rmse"),
+        "validation environments": ("central", "val_rmse"), "test environments": ("central", "test_rmse")},
+        "action RMSE (normalised)", f"Offline: {title}")
+    success_png = _plot(rounds, run_dir / "success_per_round.png", {
+        "validation environments": ("central", "val_success")},
+        "success rate", f"Online: {title}", best, cells["success"][0])
+    paper_rmse, paper_success = paper_cell(preset.strategy, preset.task)
+    lines = [
+        f"# FLAME on ROS 2 — {title} ({preset.name} preset)", "",
+        f"{time.strftime('%Y-%m-%d %H:%M')}; record {timings['record_s']:.0f} s, federation and evaluation "
+        f"{timings['federate_s']:.0f} s, total **{timings['total_s'] / 60:.1f} min**.", "",
+        f"{preset.clients} robots ({preset.clients_per_round} per round) × {preset.demos_per_client} demonstrations, "
+        f"{preset.rounds} rounds × {preset.local_epochs} local epochs, {preset.image_size}×{preset.image_size} images, "
+        f"lr {preset.learning_rate:g}, weight decay {preset.weight_decay:g}. Validation envs "
+        f"{preset.validation_env_ids[0]}–{preset.validation_env_ids[-1]}, test envs {preset.test_env_ids[0]}–"
+        f"{preset.test_env_ids[-1]}, {preset.rollouts_per_env} rollout(s) per environment "
+        f"({evaluation['mode']}).", "",
+        "## Result (Table II layout)", "",
+        f"Best round on validation: **{best}**, reported on test ({cells['envs']} environments, "
+        f"{cells['episodes']} episodes). ± is the standard deviation over test environments.", "",
+        "| method | RMSE ×1e−2 (test) | success (test) | paper RMSE ×1e−2 | paper success |",
+        "|---|---|---|---|---|",
+        f"| {method_name(preset.strategy)} | {cells['rmse'][0]:.2f} ± {cells['rmse'][1]:.2f} | "
+        f"{cells['success'][0]:.2f} ± {cells['success'][1]:.2f} | {paper_rmse} | {paper_success} |", "",
+        "The paper's numbers come from 400 clients × 100 demonstrations, 30 rounds × 50 epochs (DESIGN §8); "
+        "RMSE here is over actions scaled to [−1, 1] by the Panda's velocity limits.", "",
+        "## Rounds", "",
+        "| round | updates | train loss | clients' val RMSE | val RMSE | test RMSE | val success | wall s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    fmt = lambda v: f"{v:.4f}" if isinstance(v, float) else "—"  # noqa: E731
+    for r in rounds:
+        central = summary(r.get("central", {}))
+        updates = sum(x["accepted"] for x in r["replies"] if x["message_type"].startswith("train"))
+        lines.append(f"| {r['round']} | {updates if r['round'] else '—'} | {fmt(r['train_metrics'].get('train_loss'))} "
+                     f"| {fmt(r['evaluate_metrics'].get('val_rmse'))} | {fmt(central.get('val_rmse'))} | "
+                     f"{fmt(central.get('test_rmse'))} | {fmt(central.get('val_success'))} | "
+                     f"{r['wall_s'] + r.get('evaluate_s', 0.0):.1f} |")
+    per_env = evaluation["report"]["test"]
+    lines += ["", "## Test environments at the best round", "", "| env | RMSE ×1e−2 | successes |", "|---|---|---|"]
+    for env, rmse in per_env["rmse"].items():
+        outcomes = per_env["success"].get(env, [])
+        lines.append(f"| {env} | {100 * rmse:.2f} | {sum(outcomes)}/{len(outcomes)} |")
+    lines += ["", f"![offline]({rmse_png.name})", f"![online]({success_png.name})", "",
+              f"Best policy on a test environment: ![rollout]({evaluation['gif']})", "",
+              f"Checkpoints: `round_000.pt` … `round_{len(rounds) - 1:03d}.pt` (torch state_dicts of "
+              f"`flame_client.policy.make_policy(image_size={preset.image_size})`); metrics per round in "
+              "`round_*.json`, the evaluation in `evaluation.json`, the preset in `preset.json`.", "",
+              "```", json.dumps(asdict(preset)), "```", ""]
+    out = run_dir / "report.md"
+    out.write_text("\n".join(lines))
+    return out

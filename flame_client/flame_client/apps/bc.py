@@ -1,0 +1,69 @@
+"""The FLAME ClientApp: behaviour cloning of the robot's own demonstrations.
+
+Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
+  bag-dir         the robot's demonstration bags (required)
+  image-size      policy input size (default 128; bags are resampled to it)
+  train-fraction  share of episodes trained on, the rest is the local validation split (0.9)
+  seed            split and shuffling seed (0)
+  torch-threads   threads torch may use in this process (0: torch's default)
+Train config from the strategy: local-epochs, batch-size, learning-rate, weight-decay.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import torch
+from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
+from flwr.clientapp import ClientApp
+
+from flame_client.dataset import ClientData, load_client_data
+from flame_client.policy import make_policy
+from flame_client.progress import report
+from flame_client.training import TrainConfig, action_rmse, train
+
+app = ClientApp()
+
+
+@functools.lru_cache(maxsize=8)
+def _client_data(bag_dir: str, image_size: int, train_fraction: float, seed: int) -> ClientData:
+    return load_client_data(bag_dir, image_size, train_fraction, seed)
+
+
+def _setup(msg: Message, context: Context):
+    config = context.node_config
+    if "bag-dir" not in config:
+        raise ValueError("node_config has no 'bag-dir' (the robot's demonstration folder)")
+    threads = int(config.get("torch-threads", 0))
+    if threads:
+        torch.set_num_threads(threads)
+    image_size = int(config.get("image-size", 128))
+    seed = int(config.get("seed", 0))
+    data = _client_data(str(config["bag-dir"]), image_size, float(config.get("train-fraction", 0.9)), seed)
+    model = make_policy(image_size)
+    model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
+    return model, data, seed
+
+
+@app.train()
+def train_policy(msg: Message, context: Context) -> Message:
+    model, data, seed = _setup(msg, context)
+    flower_config = msg.content["config"] if "config" in msg.content else {}
+    server_round = int(flower_config.get("server-round", 0))
+    config = TrainConfig.from_flower(flower_config, seed=seed * 100_003 + server_round)
+    loss = train(model, data.train, config, on_epoch=lambda epoch, loss: report(
+        stage="training", epoch=epoch, total_epochs=config.local_epochs, loss=loss,
+        fraction=epoch / config.local_epochs))
+    metrics = {"num-examples": len(data.train), "train_loss": loss}
+    return Message(content=RecordDict({"arrays": ArrayRecord(model.state_dict()),
+                                       "metrics": MetricRecord(metrics)}), reply_to=msg)
+
+
+@app.evaluate()
+def evaluate_policy(msg: Message, context: Context) -> Message:
+    model, data, _seed = _setup(msg, context)
+    if not len(data.validation):
+        raise ValueError(f"{context.node_config['bag-dir']} has too few demonstrations for a validation split "
+                         "(at least 2 are needed)")
+    metrics = {"num-examples": len(data.validation), "val_rmse": action_rmse(model, data.validation)}
+    return Message(content=RecordDict({"metrics": MetricRecord(metrics)}), reply_to=msg)

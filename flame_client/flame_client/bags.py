@@ -1,0 +1,121 @@
+"""Demonstration bags: one rosbag2 bag (MCAP storage, the Jazzy default) per expert episode.
+
+    bags/<task>/env_<id>/episode_<k>/{metadata.yaml, episode_<k>.mcap}
+
+A bag is written under `env_<id>/.partial/` and moved into place only once the episode has
+ended in success and the writer has closed it, so a bag in `env_<id>/` is always complete;
+whatever a killed recorder leaves behind stays in `.partial/` and is reported, never read.
+The environment's factors and seeds go into the bag's `custom_data` (metadata.yaml).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+PARTIAL_DIR = ".partial"
+METADATA_KEY = "flame"  # custom_data key holding the episode's JSON description
+
+# Robot-contract topics recorded in every bag (relative to the robot's namespace).
+IMAGE, CAMERA_INFO, JOINT_STATES = "camera/front/image_raw", "camera/front/camera_info", "joint_states"
+VELOCITY, GRIPPER, SUCCESS = "forward_velocity_controller/commands", "gripper/command", "sim_node/task_success"
+TOPIC_TYPES = {
+    IMAGE: "sensor_msgs/msg/Image", CAMERA_INFO: "sensor_msgs/msg/CameraInfo",
+    JOINT_STATES: "sensor_msgs/msg/JointState", VELOCITY: "std_msgs/msg/Float64MultiArray",
+    GRIPPER: "std_msgs/msg/Float64", SUCCESS: "std_msgs/msg/Bool",
+}
+
+
+class BagError(ValueError):
+    """A bag or bag folder that cannot be used, with the reason."""
+
+
+def env_dir(root: Path, task: str, env_id: int) -> Path:
+    return Path(root) / task / f"env_{env_id}"
+
+
+def episode_name(episode: int) -> str:
+    return f"episode_{episode:03d}"
+
+
+@dataclass(frozen=True)
+class BagListing:
+    complete: list[Path]
+    half_written: list[Path]
+
+
+def list_bags(directory: Path) -> BagListing:
+    """The complete episode bags of one environment, in episode order, and any half-written ones."""
+    directory = Path(directory)
+    complete = sorted(p for p in directory.glob("episode_*") if p.is_dir() and (p / "metadata.yaml").is_file())
+    half = sorted(p for p in directory.glob("episode_*") if p.is_dir() and not (p / "metadata.yaml").is_file())
+    partial = directory / PARTIAL_DIR
+    if partial.is_dir():
+        half += sorted(p for p in partial.iterdir())
+    return BagListing(complete, half)
+
+
+def read_description(bag: Path) -> dict:
+    """The FLAME description (task, env, seeds, factors, outcome) stored in a bag's metadata."""
+    try:
+        info = yaml.safe_load((Path(bag) / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        return json.loads(info["custom_data"][METADATA_KEY])
+    except FileNotFoundError:
+        raise BagError(f"{bag} has no metadata.yaml (a half-written bag?)") from None
+    except (KeyError, TypeError, json.JSONDecodeError, yaml.YAMLError) as err:
+        raise BagError(f"{bag}: metadata.yaml holds no FLAME description ({type(err).__name__}: {err})") from None
+
+
+class EpisodeBag:
+    """Writes one episode; `commit()` publishes it, `discard()` (or an exception) removes it."""
+
+    def __init__(self, directory: Path, episode: int, description: dict, namespace: str = ""):
+        self.final = Path(directory) / episode_name(episode)
+        if self.final.exists():
+            raise BagError(f"{self.final} already exists; not overwriting a recorded demonstration")
+        self.path = Path(directory) / PARTIAL_DIR / episode_name(episode)
+        if self.path.exists():  # left by a recorder that was killed; it was never complete
+            shutil.rmtree(self.path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.description = dict(description)
+        self._writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        self._writer.open()
+        # Recorded under their full names on the ROS graph, as `ros2 bag record` would.
+        prefix = namespace.rstrip("/")
+        self._connections = {topic: self._writer.add_connection(f"{prefix}/{topic}", msgtype, typestore=TYPESTORE)
+                             for topic, msgtype in TOPIC_TYPES.items()}
+        self.messages = 0
+
+    def write(self, topic: str, stamp_ns: int, serialized: bytes) -> None:
+        """`serialized`: the CDR bytes of the message, as they travelled over DDS."""
+        self._writer.write(self._connections[topic], stamp_ns, serialized)
+        self.messages += 1
+
+    def commit(self, **outcome) -> Path:
+        self.description.update(outcome)
+        self._writer.set_custom_data(METADATA_KEY, json.dumps(self.description, sort_keys=True))
+        self._writer.close()
+        self.path.rename(self.final)
+        self._cleanup_partial_dir()
+        return self.final
+
+    def discard(self) -> None:
+        try:
+            self._writer.close()
+        finally:
+            shutil.rmtree(self.path, ignore_errors=True)
+            self._cleanup_partial_dir()
+
+    def _cleanup_partial_dir(self) -> None:
+        try:
+            self.path.parent.rmdir()
+        except OSError:
+            pass  # other partial bags (another recorder, or a killed one) are still there
+

@@ -1,0 +1,215 @@
+"""The demo recorder: a scripted expert teleoperates the robot over ROS 2 and the robot's
+topics are recorded, as they travel, into one rosbag2 (MCAP) bag per successful episode.
+
+    ./flame run flame_client demo_recorder --ros-args -r __ns:=/robot_3 \
+        -p task:=close_box -p env_ids:=[3] -p demos:=10 -p bag_root:=bags
+
+It talks to the sim node of its namespace (or, later, to a real robot's driver with the same
+contract). The expert plans in its own copy of the scene (a physics-only FlameSim of the same
+environment and seed): the scene is deterministic, so the copy tracks the robot exactly, and
+the recorder checks that it does at every step — a robot that drifts from the copy (a lost or
+reordered command) ends the episode, which is then not kept. Failed episodes are not kept
+either; a fresh seed is tried instead.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import Bool, Float64, Float64MultiArray
+
+from flame_msgs.srv import ResetEpisode
+from flame_sim.envs import EnvSpec, load_index, make_env
+from flame_sim.expert import WaypointExpert
+from flame_sim.sim import FlameSim
+from flame_sim.tasks import TASKS, make_task
+from flame_transport.node_runner import StartupError, run_node
+
+from . import bags
+
+DRIFT_TOLERANCE = 1e-6  # rad between the robot's joints and the expert's copy of the scene
+OBSERVED = {bags.IMAGE: Image, bags.CAMERA_INFO: CameraInfo, bags.JOINT_STATES: JointState, bags.SUCCESS: Bool}
+
+
+class RecordingError(RuntimeError):
+    """The robot did not behave as a lockstep robot should (no reply, or drift)."""
+
+
+def episode_seed(env_seed: int, attempt: int) -> int:
+    digest = hashlib.sha256(f"demo/{env_seed}/{attempt}".encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+class DemoRecorder(Node):
+    def __init__(self):
+        super().__init__("demo_recorder")
+        self.task = self.declare_parameter("task", "slide_block_to_target").value
+        self.env_ids = list(self.declare_parameter("env_ids", [0]).value)
+        self.demos = self.declare_parameter("demos", 10).value
+        self.bag_root = Path(self.declare_parameter("bag_root", "bags").value)
+        self.index_seed = self.declare_parameter("index_seed", 0).value
+        index_path = self.declare_parameter("env_index", "").value
+        self.max_attempts = self.declare_parameter("max_attempts", 3).value  # per demo wanted
+        self.step_timeout = self.declare_parameter("step_timeout", 10.0).value
+        sim = self.declare_parameter("sim_node", "sim_node").value
+        if self.task not in TASKS:
+            raise StartupError(f"unknown task '{self.task}'; known: {', '.join(TASKS)}")
+        if self.demos < 1:
+            raise StartupError(f"demos must be at least 1, got {self.demos}")
+        if not self.env_ids or min(self.env_ids) < 0:
+            raise StartupError(f"env_ids must list non-negative environment ids, got {self.env_ids}")
+        try:
+            self.index = load_index(Path(index_path)) if index_path else None
+        except ValueError as err:
+            raise StartupError(str(err)) from None
+
+        qos = QoSProfile(depth=50)
+        self._received: dict[str, list[bytes]] = {topic: [] for topic in OBSERVED}
+        self._arrived = threading.Condition()
+        for topic, msg_type in OBSERVED.items():
+            self.create_subscription(msg_type, topic if topic != bags.SUCCESS else f"{sim}/task_success",
+                                     lambda raw, t=topic: self._on_message(t, raw), qos, raw=True)
+        self.velocity_pub = self.create_publisher(Float64MultiArray, bags.VELOCITY, qos)
+        self.gripper_pub = self.create_publisher(Float64, bags.GRIPPER, qos)
+        self.reset_client = self.create_client(ResetEpisode, f"{sim}/reset")
+        self.namespace = self.get_namespace()
+
+    def _on_message(self, topic: str, raw: bytes) -> None:
+        with self._arrived:
+            self._received[topic].append(raw)
+            self._arrived.notify_all()
+
+    # -- the whole job ---------------------------------------------------------------------
+    def record_all(self) -> None:
+        if not self.reset_client.wait_for_service(timeout_sec=60.0):
+            raise RecordingError(f"no sim node answers {self.reset_client.srv_name} (is it running in "
+                                 f"namespace {self.namespace}?)")
+        for env_id in self.env_ids:
+            self._record_env(self._spec(env_id))
+
+    def _spec(self, env_id: int) -> EnvSpec:
+        if self.index is not None:
+            if env_id not in self.index:
+                raise RecordingError(f"env id {env_id} is not in the environment index")
+            return self.index[env_id]
+        return make_env(self.task, env_id, self.index_seed)
+
+    def _record_env(self, spec: EnvSpec) -> None:
+        directory = bags.env_dir(self.bag_root, spec.task, spec.env_id)
+        listing = bags.list_bags(directory)
+        for half in listing.half_written:
+            self.get_logger().warning(f"ignoring half-written bag {half} (its recorder was stopped)")
+        have = len(listing.complete)
+        attempt = max((bags.read_description(b)["attempt"] + 1 for b in listing.complete), default=0)
+        shadow = FlameSim(make_task(spec.task), spec.factors)  # physics only: never rendered
+        failures = 0
+        while have < self.demos:
+            if failures >= self.max_attempts * self.demos:
+                raise RecordingError(f"env {spec.env_id}: {failures} failed expert episodes, only {have} of "
+                                     f"{self.demos} demonstrations recorded")
+            seed = episode_seed(spec.seed, attempt)
+            started = time.perf_counter()
+            steps = self._record_episode(spec, shadow, directory, have, attempt, seed)
+            attempt += 1
+            if steps is None:
+                failures += 1
+                continue
+            have += 1
+            print(f"{spec.task} env {spec.env_id}: demonstration {have}/{self.demos} recorded "
+                  f"({steps} steps, {time.perf_counter() - started:.1f} s)", flush=True)
+        shadow.close()
+
+    def _record_episode(self, spec: EnvSpec, shadow: FlameSim, directory: Path, episode: int, attempt: int,
+                        seed: int) -> int | None:
+        """Record one episode; its number of steps if it succeeded and was kept, else None."""
+        with self._arrived:
+            for queue in self._received.values():
+                queue.clear()
+        future = self.reset_client.call_async(ResetEpisode.Request(env_id=spec.env_id, seed=seed))
+        while not future.done():
+            time.sleep(0.001)
+        if not future.result().success:
+            raise RecordingError(f"the sim node refused reset to env {spec.env_id}: {future.result().message}")
+        shadow.reset(seed)
+        expert = WaypointExpert(shadow, shadow.task.expert_waypoints(shadow))
+        bag = bags.EpisodeBag(directory, episode, {
+            **spec.to_json(), "index_seed": self.index_seed, "episode": episode, "attempt": attempt,
+            "episode_seed": seed, "namespace": self.namespace, "expert": "flame_sim.expert.WaypointExpert"},
+            namespace=self.namespace)
+        try:
+            step, success = 0, False
+            while True:
+                joints, success, stamp = self._observe(bag, step)
+                drift = float(np.max(np.abs(joints[:7] - shadow.arm_positions())))
+                if drift > DRIFT_TOLERANCE:
+                    raise RecordingError(f"env {spec.env_id} seed {seed} step {step}: the robot drifted "
+                                         f"{drift:.2e} rad from the expert's copy of the scene")
+                if success or shadow.done or expert.finished:
+                    break
+                velocity, gripper = expert.act()
+                self._command(bag, stamp, velocity, gripper)
+                shadow.step(velocity, gripper)
+                step += 1
+        except BaseException as err:
+            bag.discard()
+            if isinstance(err, RecordingError) and "drifted" in str(err):
+                self.get_logger().error(f"{err}; episode not kept")
+                return None
+            raise
+        if not (success and shadow.success()):
+            bag.discard()
+            self.get_logger().warning(f"env {spec.env_id} seed {seed}: the expert failed after {step} steps; "
+                                      "episode not kept")
+            return None
+        bag.commit(success=True, steps=step)
+        return step
+
+    def _observe(self, bag: bags.EpisodeBag, step: int) -> tuple[np.ndarray, bool, int]:
+        """Wait for the robot's state after `step` commands; write it to the bag as received."""
+        deadline = time.monotonic() + self.step_timeout
+        with self._arrived:
+            while any(len(q) <= step for q in self._received.values()):
+                if not self._arrived.wait(timeout=max(0.0, deadline - time.monotonic())):
+                    missing = [t for t, q in self._received.items() if len(q) <= step]
+                    raise RecordingError(f"the robot published no {', '.join(missing)} for step {step} "
+                                         f"within {self.step_timeout:g} s")
+            raw = {topic: queue[step] for topic, queue in self._received.items()}
+        joints = deserialize_message(raw[bags.JOINT_STATES], JointState)
+        stamp = joints.header.stamp.sec * 1_000_000_000 + joints.header.stamp.nanosec
+        for topic, data in raw.items():
+            bag.write(topic, stamp, data)
+        return np.asarray(joints.position), deserialize_message(raw[bags.SUCCESS], Bool).data, stamp
+
+    def _command(self, bag: bags.EpisodeBag, stamp: int, velocity: np.ndarray, gripper: float) -> None:
+        gripper_msg = Float64(data=float(gripper))
+        velocity_msg = Float64MultiArray(data=[float(v) for v in velocity])
+        bag.write(bags.GRIPPER, stamp, serialize_message(gripper_msg))
+        bag.write(bags.VELOCITY, stamp, serialize_message(velocity_msg))
+        # The sim applies the latest gripper command when a velocity command steps it.
+        self.gripper_pub.publish(gripper_msg)
+        self.velocity_pub.publish(velocity_msg)
+
+
+def _record(node: DemoRecorder) -> None:
+    try:
+        node.record_all()
+    except RecordingError as err:
+        node.get_logger().fatal(str(err))
+        raise SystemExit(1) from None
+
+
+def main() -> int:
+    return run_node("demo_recorder", DemoRecorder, main_thread=_record, threads=1)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,164 @@
+"""Central evaluation of the global policy, as FLAME judges it (DESIGN §8).
+
+Offline: action RMSE (normalised units) on the demonstration bags of the validation and test
+environments. Online: success over rollouts in those environments, the policy in the loop of
+the sim (in this process, or over ROS 2 through a sim node). Validation is measured every
+round; the best round on validation is then rolled out on test.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flame_client import bags
+from flame_client.controller import PolicyController
+from flame_client.dataset import Samples, load_episodes, samples_from
+from flame_client.training import action_rmse
+from flame_sim.envs import make_env
+from flame_sim.tasks import TASKS, make_task
+
+from .rollout import RosRobot, SimRobot, rollout_seed, run_episode
+
+SPLITS = ("validation", "test")
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    task: str
+    validation_envs: tuple[int, ...]
+    test_envs: tuple[int, ...]
+    bag_root: str = "bags"
+    episodes: int = 1              # online rollouts per environment
+    mode: str = "inprocess"        # or "ros": through the sim node in `sim_namespace`
+    sim_namespace: str = "/evaluator"
+    index_seed: int = 0
+    online_validation: bool = True  # roll out on validation every round (else offline only)
+
+    @classmethod
+    def from_json(cls, data: dict) -> "EvaluationConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"evaluation: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        missing = [k for k in ("task", "validation_envs", "test_envs") if k not in data]
+        if missing:
+            raise ValueError(f"evaluation: missing key(s) {', '.join(missing)}")
+        if data["task"] not in TASKS:
+            raise ValueError(f"evaluation: unknown task '{data['task']}'; known: {', '.join(TASKS)}")
+        values = dict(data)
+        for key in ("validation_envs", "test_envs"):
+            envs = values[key]
+            if not isinstance(envs, list) or not envs or not all(isinstance(e, int) and e >= 0 for e in envs):
+                raise ValueError(f"evaluation: {key} must be a non-empty list of environment ids, got {envs!r}")
+            values[key] = tuple(envs)
+        if values.get("mode", "inprocess") not in ("inprocess", "ros"):
+            raise ValueError(f"evaluation: mode must be 'inprocess' or 'ros', got {values['mode']!r}")
+        if not isinstance(values.get("episodes", 1), int) or values.get("episodes", 1) < 1:
+            raise ValueError(f"evaluation: episodes must be a positive integer, got {values['episodes']!r}")
+        return cls(**values)
+
+    def envs(self, split: str) -> tuple[int, ...]:
+        return self.validation_envs if split == "validation" else self.test_envs
+
+
+def mean_std(values) -> tuple[float, float]:
+    values = np.asarray(list(values), dtype=float)
+    return (float(values.mean()), float(values.std())) if len(values) else (math.nan, math.nan)
+
+
+class CentralEvaluator:
+    def __init__(self, config: EvaluationConfig, make_model, log=print):
+        self.config, self.make_model, self.log = config, make_model, log
+        self.max_steps = make_task(config.task).max_steps
+        self._samples: dict[tuple[str, int], Samples] = {}
+        self._robot = None
+
+    # -- offline ---------------------------------------------------------------------------
+    def _held_out_samples(self, env_id: int, image_size: int) -> Samples:
+        key = (env_id, image_size)
+        if key not in self._samples:  # decoded once per run
+            directory = bags.env_dir(Path(self.config.bag_root), self.config.task, env_id)
+            self._samples[key] = samples_from(load_episodes(directory), image_size)
+        return self._samples[key]
+
+    def offline(self, model: torch.nn.Module, split: str) -> dict[int, float]:
+        return {env: action_rmse(model, self._held_out_samples(env, model.config.image_size))
+                for env in self.config.envs(split)}
+
+    # -- online ----------------------------------------------------------------------------
+    @property
+    def robot(self):
+        if self._robot is None:
+            self._robot = (RosRobot(self.config.sim_namespace) if self.config.mode == "ros"
+                           else SimRobot(self.config.task, self.config.index_seed))
+        return self._robot
+
+    def online(self, model: torch.nn.Module, split: str, frames: dict | None = None) -> dict[int, list[bool]]:
+        """Success of each rollout per environment. `frames`, if given, receives the camera
+        frames of the first rollout of the first environment."""
+        controller = PolicyController(model)
+        results = {}
+        for i, env in enumerate(self.config.envs(split)):
+            env_seed = make_env(self.config.task, env, self.config.index_seed).seed
+            results[env] = []
+            for episode in range(self.config.episodes):
+                keep = frames is not None and i == 0 and episode == 0
+                if keep:
+                    frames["env_id"], frames["images"] = env, []
+                success, _ = run_episode(self.robot, controller, env, rollout_seed(env_seed, episode),
+                                         self.max_steps, frames["images"] if keep else None)
+                results[env].append(success)
+        return results
+
+    # -- per round and at the end ----------------------------------------------------------
+    def evaluate_round(self, arrays, server_round: int) -> dict:
+        model = self._model(arrays)
+        started = time.perf_counter()
+        report = {split: {"rmse": self.offline(model, split)} for split in SPLITS}
+        # Round 0 is the untrained model: its rollouts would only run out the clock.
+        if self.config.online_validation and server_round > 0:
+            report["validation"]["success"] = self.online(model, "validation")
+        self.log(f"central evaluation, round {server_round}: " + ", ".join(
+            f"{name} {value:.4f}" for name, value in summary(report).items()) +
+            f" ({time.perf_counter() - started:.1f} s)")
+        return report
+
+    def evaluate_test(self, arrays) -> tuple[dict[int, list[bool]], dict]:
+        frames: dict = {}
+        return self.online(self._model(arrays), "test", frames), frames
+
+    def _model(self, arrays) -> torch.nn.Module:
+        model = self.make_model()
+        model.load_state_dict(arrays.to_torch_state_dict() if hasattr(arrays, "to_torch_state_dict") else arrays)
+        return model.eval()
+
+    def close(self) -> None:
+        if self._robot is not None:
+            self._robot.close()
+            self._robot = None
+
+
+def summary(report: dict) -> dict[str, float]:
+    """Means over environments: val_rmse, test_rmse, and val_success / test_success where rolled out."""
+    out = {}
+    for split, short in (("validation", "val"), ("test", "test")):
+        part = report.get(split, {})
+        if "rmse" in part:
+            out[f"{short}_rmse"] = mean_std(part["rmse"].values())[0]
+        if "success" in part:
+            out[f"{short}_success"] = mean_std(np.mean(s) for s in part["success"].values())[0]
+    return out
+
+
+def best_round(rounds: dict[int, dict]) -> int:
+    """The round with the highest validation success, ties (and rounds without rollouts) broken
+    by the lowest validation RMSE. Round 0, the untrained model, only when it is all there is."""
+    candidates = {r: s for r, s in rounds.items() if r > 0} or rounds
+    key = lambda r: (-summary(candidates[r]).get("val_success", 0.0), summary(candidates[r])["val_rmse"])  # noqa: E731
+    return min(candidates, key=key)
