@@ -25,6 +25,7 @@ STARTUP_CHECKS = {
     ("flame_server", "aggregator"): (["-p", "num_rounds:=-1"], "num_rounds must be at least 1, got -1"),
     ("flame_client", "robot_client"): ([], "parameter 'client_id' is required"),
     ("flame_sim", "sim_node"): (["-p", "task:=fly_to_moon"], "unknown task 'fly_to_moon'"),
+    ("flame_client", "demo_recorder"): (["-p", "demos:=0"], "demos must be at least 1, got 0"),
 }
 
 
@@ -63,6 +64,14 @@ def flame_run(tmp_path, *args, timeout=60):
     (["strategy:=krum", """strategy_args:='{"momentum": 1}'"""], "strategy 'krum' takes no argument(s) momentum"),
     (["strategy_args:={unclosed"], "bad --ros-args"),
     (["model:=flame_client.policy:NoSuchModel"], "has no attribute 'NoSuchModel'"),
+    (["""model_args:='{"image_size": 60}'"""], "image_size must be a multiple of 8, got 60"),
+    (["""evaluation:='{"task": "close_box", "test_envs": [410]}'"""], "evaluation: missing key(s) validation_envs"),
+    (["""evaluation:='{"task": "close_box", "validation_envs": [400], "test_envs": [], "mode": "ros"}'"""],
+     "evaluation: test_envs must be a non-empty list of environment ids, got []"),
+    (["""evaluation:='{"task": "close_box", "validation_envs": [400], "test_envs": [410], "mode": "gpu"}'"""],
+     "evaluation: mode must be 'inprocess' or 'ros', got 'gpu'"),
+    (["""evaluation:='{"task": "close_box", "validation_envs": [400], "test_envs": [410], "episode": 3}'"""],
+     "evaluation: unknown key(s) episode"),
 ])
 def test_bad_aggregator_parameters_fail_at_start_up(tmp_path, params, message):
     args = [a for p in params for a in ("-p", p)]
@@ -79,6 +88,18 @@ def test_bad_aggregator_parameters_fail_at_start_up(tmp_path, params, message):
 def test_bad_client_parameters_fail_at_start_up(tmp_path, params, message):
     args = [a for p in params for a in ("-p", p)]
     done = flame_run(tmp_path, "flame_client", "robot_client", "--ros-args", *args)
+    assert done.returncode == 2, done.stderr
+    assert message in done.stderr
+
+
+@pytest.mark.parametrize("params, message", [
+    (["task:=fly_to_moon"], "unknown task 'fly_to_moon'"),
+    (["env_ids:=[-1]"], "env_ids must list non-negative environment ids, got [-1]"),
+    (["env_index:=/no/such/index.json"], "environment index /no/such/index.json does not exist"),
+])
+def test_bad_recorder_parameters_fail_at_start_up(tmp_path, params, message):
+    args = [a for p in params for a in ("-p", p)]
+    done = flame_run(tmp_path, "flame_client", "demo_recorder", "--ros-args", *args)
     assert done.returncode == 2, done.stderr
     assert message in done.stderr
 

@@ -60,11 +60,14 @@ class DemoRecorder(Node):
         index_path = self.declare_parameter("env_index", "").value
         self.max_attempts = self.declare_parameter("max_attempts", 3).value  # per demo wanted
         self.step_timeout = self.declare_parameter("step_timeout", 10.0).value
+        self.max_steps = self.declare_parameter("max_steps", 0).value  # 0: the task's own step limit
         sim = self.declare_parameter("sim_node", "sim_node").value
         if self.task not in TASKS:
             raise StartupError(f"unknown task '{self.task}'; known: {', '.join(TASKS)}")
         if self.demos < 1:
             raise StartupError(f"demos must be at least 1, got {self.demos}")
+        if self.max_steps < 0:
+            raise StartupError(f"max_steps must be 0 (the task's limit) or positive, got {self.max_steps}")
         if not self.env_ids or min(self.env_ids) < 0:
             raise StartupError(f"env_ids must list non-negative environment ids, got {self.env_ids}")
         try:
@@ -153,7 +156,7 @@ class DemoRecorder(Node):
                 if drift > DRIFT_TOLERANCE:
                     raise RecordingError(f"env {spec.env_id} seed {seed} step {step}: the robot drifted "
                                          f"{drift:.2e} rad from the expert's copy of the scene")
-                if success or shadow.done or expert.finished:
+                if success or shadow.done or expert.finished or 0 < self.max_steps <= step:
                     break
                 velocity, gripper = expert.act()
                 self._command(bag, stamp, velocity, gripper)

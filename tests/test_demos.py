@@ -1,0 +1,193 @@
+"""Expert demonstrations recorded over ROS 2 into rosbag2 MCAP bags, and the dataset read from them."""
+
+import shutil
+import signal
+import time
+import warnings
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rosbags.rosbag2 import Reader
+
+from flame_bringup.cli import resolve_executable
+from flame_bringup.processes import ros_params
+from flame_client import bags
+from flame_client.dataset import (decode_bag, load_client_data, load_episodes, normalize_action, normalize_state,
+                                  split_episodes)
+from flame_client.recorder import episode_seed
+from flame_sim.envs import make_env
+from flame_sim.factors import Factors
+from flame_sim.expert import WaypointExpert
+from flame_sim.sim import FlameSim
+from flame_sim.tasks import make_task
+
+TASK = "slide_block_to_target"
+
+
+def start_robot(fleet, namespace, env_id, bag_root, demos, name="robot", **recorder_params):
+    sim = fleet.start(f"{name}_sim", [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r",
+                                      f"__ns:={namespace}", *ros_params(task=TASK, env_id=env_id)])
+    recorder = fleet.start(f"{name}_recorder", [
+        str(resolve_executable("flame_client", "demo_recorder")), "--ros-args", "-r", f"__ns:={namespace}",
+        *ros_params(task=TASK, env_ids=[env_id], demos=demos, bag_root=str(bag_root), **recorder_params)])
+    return sim, recorder
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """Two demonstrations of env 3, recorded by a sim node and a demo recorder in /robot_3."""
+    from fleet import Fleet
+
+    root = tmp_path_factory.mktemp("bags")
+    fleet = Fleet(root.parent / "recording_logs")
+    try:
+        _sim, recorder = start_robot(fleet, "/robot_3", 3, root, demos=2)
+        assert recorder.wait(120) == 0, recorder.log
+        log = recorder.log
+    finally:
+        fleet.close()
+    return root, log
+
+
+def test_a_recorded_episode_is_a_rosbag2_mcap_bag_with_the_environment_in_its_metadata(recorded):
+    root, log = recorded
+    assert "demonstration 2/2 recorded" in log
+    directory = bags.env_dir(root, TASK, 3)
+    listing = bags.list_bags(directory)
+    assert [p.name for p in listing.complete] == ["episode_000", "episode_001"] and not listing.half_written
+    assert not (directory / bags.PARTIAL_DIR).exists()
+    spec = make_env(TASK, 3)
+    for k, bag in enumerate(listing.complete):
+        description = bags.read_description(bag)
+        assert Factors.from_json(description["factors"]) == spec.factors
+        assert (description["env_id"], description["seed"], description["split"]) == (3, spec.seed, "train")
+        assert description["episode_seed"] == episode_seed(spec.seed, description["attempt"])
+        assert description["success"] is True and description["steps"] > 10
+        with Reader(bag) as reader:
+            counts = {c.topic: c.msgcount for c in reader.connections}
+        steps = description["steps"]
+        assert counts == {"/robot_3/camera/front/image_raw": steps + 1, "/robot_3/camera/front/camera_info": steps + 1,
+                          "/robot_3/joint_states": steps + 1, "/robot_3/sim_node/task_success": steps + 1,
+                          "/robot_3/forward_velocity_controller/commands": steps, "/robot_3/gripper/command": steps}
+
+
+def test_bags_open_with_the_independent_mcap_library(recorded):
+    root, _ = recorded
+    bag = bags.list_bags(bags.env_dir(root, TASK, 3)).complete[0]
+    topics, last_success = {}, None
+    with Reader(bag) as rosbags_reader:
+        expected = sum(c.msgcount for c in rosbags_reader.connections)
+    with open(next(bag.glob("*.mcap")), "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        assert reader.get_summary().statistics.message_count == expected
+        for schema, channel, _message, decoded in reader.iter_decoded_messages():
+            topics[channel.topic] = schema.name
+            if channel.topic.endswith("camera/front/image_raw"):
+                assert (decoded.height, decoded.width, decoded.encoding) == (128, 128, "rgb8")
+            if channel.topic.endswith("task_success"):
+                last_success = decoded.data
+    assert topics["/robot_3/joint_states"] == "sensor_msgs/msg/JointState"
+    assert topics["/robot_3/forward_velocity_controller/commands"] == "std_msgs/msg/Float64MultiArray"
+    assert last_success is True
+
+
+def test_a_demonstration_is_the_experts_episode_in_that_environment_and_seed(recorded):
+    """Recorded through ROS 2 = the expert run in-process on the same environment and seed."""
+    root, _ = recorded
+    bag = bags.list_bags(bags.env_dir(root, TASK, 3)).complete[1]
+    episode = decode_bag(bag)
+    spec = make_env(TASK, 3)
+    sim = FlameSim(make_task(TASK), spec.factors)
+    sim.reset(episode.description["episode_seed"])
+    expert = WaypointExpert(sim, sim.task.expert_waypoints(sim))
+    velocities, grippers, positions = [], [], [sim.arm_positions()]
+    while not sim.success():
+        velocity, gripper = expert.act()
+        sim.step(velocity, gripper)
+        velocities.append(velocity)
+        grippers.append(gripper)
+        positions.append(sim.arm_positions())
+    first_image = sim.reset(episode.description["episode_seed"]).image
+    sim.close()
+    assert episode.steps == len(velocities)
+    np.testing.assert_allclose(episode.velocities, np.array(velocities), atol=1e-12)
+    np.testing.assert_array_equal(episode.gripper, grippers)
+    np.testing.assert_allclose(episode.arm_positions, np.array(positions), atol=1e-9)
+    np.testing.assert_array_equal(episode.images[0], first_image)
+    # Samples pair the state before each command with that command; the gripper starts open.
+    np.testing.assert_allclose(episode.actions(), normalize_action(np.array(velocities), np.array(grippers)))
+    states = episode.states()
+    assert states.shape == (episode.steps, 8) and states[0, 7] == 1.0
+    np.testing.assert_allclose(states[1:, 7], 2 * np.array(grippers[:-1]) - 1)
+    np.testing.assert_allclose(states[:, :7], normalize_state(np.array(positions[:-1]), np.ones(episode.steps))[:, :7])
+    assert np.abs(episode.actions()).max() <= 1.0 and np.abs(states).max() <= 1.0
+
+
+def test_client_data_splits_by_episode_and_resamples_images(recorded):
+    root, _ = recorded
+    data = load_client_data(bags.env_dir(root, TASK, 3), image_size=32, train_fraction=0.9)
+    episodes = load_episodes(bags.env_dir(root, TASK, 3))
+    assert (data.train_episodes, data.validation_episodes) == (1, 1)
+    assert len(data.train) + len(data.validation) == sum(e.steps for e in episodes)
+    assert data.train.images.shape[1:] == (3, 32, 32) and data.train.images.dtype.is_floating_point is False
+    assert data.train.states.shape == (len(data.train), 8) and data.train.actions.shape == (len(data.train), 8)
+
+
+def test_split_keeps_a_validation_episode_and_refuses_bad_fractions():
+    items = list(range(10))
+    train, validation = split_episodes(items, 0.1, seed=0)
+    assert (len(train), len(validation)) == (9, 1) and sorted(train + validation) == items
+    assert split_episodes(items, 0.1, seed=0) == (train, validation)  # seeded
+    assert split_episodes([7], 0.1, seed=0) == ([7], [])
+    with pytest.raises(ValueError, match="validation fraction must lie in"):
+        split_episodes(items, 1.0, seed=0)
+
+
+def test_a_damaged_bag_is_refused_with_its_name(recorded, tmp_path):
+    root, _ = recorded
+    source = bags.list_bags(bags.env_dir(root, TASK, 3)).complete[0]
+    damaged = tmp_path / "env_3" / "episode_000"
+    shutil.copytree(source, damaged)
+    mcap = next(damaged.glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
+    with pytest.raises(bags.BagError, match="episode_000"):
+        decode_bag(damaged)
+    (damaged / "metadata.yaml").unlink()
+    with pytest.raises(bags.BagError, match="holds no complete demonstration bag"):
+        load_episodes(damaged.parent)
+    with pytest.raises(bags.BagError, match="no demonstration folder"):
+        load_episodes(tmp_path / "nowhere")
+
+
+def test_a_killed_recorder_leaves_a_bag_that_is_detected_and_not_trained_on(fleet, tmp_path):
+    directory = bags.env_dir(tmp_path, TASK, 5)
+    _sim, recorder = start_robot(fleet, "/robot_5", 5, tmp_path, demos=30)
+    recorder.wait_for_log("demonstration 1/30 recorded", timeout=90)
+    partial = directory / bags.PARTIAL_DIR
+    deadline = time.monotonic() + 30
+    while not (partial.is_dir() and any(partial.iterdir())):
+        assert time.monotonic() < deadline, "no bag in progress to kill the recorder on"
+        time.sleep(0.01)
+    recorder.kill(signal.SIGKILL)
+    recorder.wait(10)
+    listing = bags.list_bags(directory)
+    assert listing.half_written and all(bags.PARTIAL_DIR in str(p) for p in listing.half_written)
+    with pytest.raises(bags.BagError):
+        decode_bag(listing.half_written[0])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        episodes = load_episodes(directory)
+    assert len(episodes) == len(listing.complete) >= 1
+    assert any("skipping half-written bag" in str(w.message) for w in caught)
+
+
+def test_failed_expert_episodes_are_not_kept(fleet, tmp_path):
+    """Capped at 5 steps no episode can succeed: nothing is kept and the recorder says why."""
+    _sim, recorder = start_robot(fleet, "/robot_6", 6, tmp_path, demos=1, max_steps=5, max_attempts=2)
+    assert recorder.wait(90) == 1
+    assert "the expert failed after 5 steps; episode not kept" in recorder.log
+    assert "2 failed expert episodes, only 0 of 1 demonstrations recorded" in recorder.log
+    directory = bags.env_dir(tmp_path, TASK, 6)
+    assert bags.list_bags(directory) == bags.BagListing([], [])
