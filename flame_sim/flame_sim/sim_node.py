@@ -73,7 +73,9 @@ class SimNode(Node):
         self.sim: FlameSim | None = None
         self.env: EnvSpec | None = None
         try:
-            self._load(env_id, seed)
+            # Not published: a lockstep driver that subscribed early would take this state for
+            # that of the episode it asks for; an episode's first state follows its reset.
+            self._load(env_id, seed, publish=False)
         except ValueError as err:
             raise StartupError(str(err)) from None
         if self.mode == "realtime":
@@ -92,7 +94,7 @@ class SimNode(Node):
             raise ValueError(f"env id must be non-negative, got {env_id}")
         return make_env(self.task_name, env_id, self.index_seed)
 
-    def _load(self, env_id: int, seed: int) -> None:
+    def _load(self, env_id: int, seed: int, publish: bool = True) -> None:
         spec = self._spec(env_id)
         if self.env is None or spec.env_id != self.env.env_id or spec.task != self.env.task:
             if self.sim is not None:
@@ -101,7 +103,8 @@ class SimNode(Node):
             self.env = spec
         self.sim.reset(seed)
         self.gripper, self.velocity = 1.0, np.zeros(7)
-        self._publish()
+        if publish:
+            self._publish()
 
     def _on_reset(self, request, response):
         try:

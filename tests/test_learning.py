@@ -1,0 +1,181 @@
+"""Local behaviour cloning in the ClientApp, and central evaluation (offline and online)."""
+
+import numpy as np
+import pytest
+import torch
+from flwr.app import ArrayRecord, ConfigRecord, Context, Message, RecordDict
+from flwr.app.message_type import MessageType
+from flwr.common.constant import SUPERLINK_NODE_ID
+from flwr.supercore.task_identity import TaskIdentity
+
+from flame_bringup.cli import resolve_executable
+from flame_bringup.processes import ros_params
+from flame_client import bags
+from flame_client.apps.bc import app as bc_app
+from flame_client.controller import PolicyController
+from flame_client.dataset import load_client_data, load_episodes, samples_from
+from flame_client.policy import make_policy
+from flame_client.training import TrainConfig, action_rmse, train
+from flame_server.evaluation import CentralEvaluator, EvaluationConfig, best_round, summary
+from flame_server.rollout import SimRobot, run_episode
+
+TASK = "slide_block_to_target"
+ENV = 4
+
+
+@pytest.fixture(scope="module")
+def bag_root(tmp_path_factory):
+    """Three demonstrations of env 4 and one of a held-out env, recorded over ROS 2."""
+    from fleet import Fleet
+
+    root = tmp_path_factory.mktemp("bags")
+    fleet = Fleet(root.parent / "logs")
+    try:
+        fleet.start("sim", [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r", "__ns:=/r",
+                            *ros_params(task=TASK, env_id=ENV)])
+        recorder = fleet.start("recorder", [str(resolve_executable("flame_client", "demo_recorder")), "--ros-args",
+                                            "-r", "__ns:=/r", *ros_params(task=TASK, env_ids=[ENV], demos=3,
+                                                                          bag_root=str(root))])
+        assert recorder.wait(120) == 0, recorder.log
+        recorder = fleet.start("recorder_held_out", [
+            str(resolve_executable("flame_client", "demo_recorder")), "--ros-args", "-r", "__ns:=/r",
+            *ros_params(task=TASK, env_ids=[410], demos=1, bag_root=str(root))])
+        assert recorder.wait(120) == 0, recorder.log
+    finally:
+        fleet.close()
+    return root
+
+
+def test_local_training_fits_the_demonstrations(bag_root):
+    data = load_client_data(bags.env_dir(bag_root, TASK, ENV), image_size=32)
+    model = make_policy(32)
+    before = action_rmse(model, data.train)
+    losses = []
+    train(model, data.train, TrainConfig(local_epochs=15, learning_rate=1e-3, seed=1),
+          on_epoch=lambda epoch, loss: losses.append((epoch, loss)))
+    assert [e for e, _ in losses] == list(range(1, 16))
+    assert action_rmse(model, data.train) < 0.5 * before
+    assert losses[-1][1] < losses[0][1]
+
+
+def test_training_is_deterministic_for_a_seed(bag_root):
+    data = load_client_data(bags.env_dir(bag_root, TASK, ENV), image_size=32)
+    a, b = make_policy(32), make_policy(32)
+    train(a, data.train, TrainConfig(local_epochs=2, seed=5))
+    train(b, data.train, TrainConfig(local_epochs=2, seed=5))
+    for (name, pa), pb in zip(a.state_dict().items(), b.state_dict().values()):
+        assert torch.equal(pa, pb), name
+
+
+def _message(kind: str, model, config: dict) -> Message:
+    TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = 1, SUPERLINK_NODE_ID, 1
+    content = RecordDict({"arrays": ArrayRecord(model.state_dict()), "config": ConfigRecord(config)})
+    return Message(content=content, dst_node_id=1, message_type=kind)
+
+
+def _context(node_config: dict) -> Context:
+    return Context(run_id=1, node_id=1, node_config=node_config, state=RecordDict(), run_config={})
+
+
+def test_the_client_app_trains_and_evaluates_on_the_robots_bags(bag_root):
+    node_config = {"bag-dir": str(bags.env_dir(bag_root, TASK, ENV)), "image-size": 32}
+    model = make_policy(32)
+    reply = bc_app(_message(MessageType.TRAIN, model, {"server-round": 1, "local-epochs": 2, "learning-rate": 1e-3}),
+                   _context(node_config))
+    assert not reply.has_error(), reply.error
+    metrics = reply.content["metrics"]
+    data = load_client_data(node_config["bag-dir"], 32)
+    assert metrics["num-examples"] == len(data.train) and metrics["train_loss"] > 0
+    trained = reply.content["arrays"].to_torch_state_dict()
+    assert trained.keys() == model.state_dict().keys()
+    assert any(not torch.equal(trained[k], v) for k, v in model.state_dict().items())
+    model.load_state_dict(trained)
+    reply = bc_app(_message(MessageType.EVALUATE, model, {"server-round": 1}), _context(node_config))
+    assert reply.content["metrics"]["num-examples"] == len(data.validation)
+    assert reply.content["metrics"]["val_rmse"] == pytest.approx(action_rmse(model, data.validation), rel=1e-5)
+
+
+def test_the_client_app_names_what_is_missing(tmp_path):
+    """The robot client turns these into error replies naming the cause (see test_federation)."""
+    model = make_policy(32)
+    with pytest.raises(ValueError, match="node_config has no 'bag-dir'"):
+        bc_app(_message(MessageType.TRAIN, model, {}), _context({"image-size": 32}))
+    with pytest.raises(bags.BagError, match="holds no complete demonstration bag"):
+        bc_app(_message(MessageType.TRAIN, model, {}), _context({"bag-dir": str(tmp_path), "image-size": 32}))
+    with pytest.raises(ValueError, match="learning_rate must be positive"):
+        TrainConfig.from_flower({"learning-rate": 0.0}, seed=0)
+
+
+def test_central_offline_evaluation_reads_the_held_out_bags(bag_root):
+    config = EvaluationConfig.from_json({"task": TASK, "validation_envs": [ENV], "test_envs": [410],
+                                         "bag_root": str(bag_root)})
+    evaluator = CentralEvaluator(config, lambda: make_policy(32))
+    model = make_policy(32)
+    report = evaluator.evaluate_round(ArrayRecord(model.state_dict()), server_round=0)
+    held_out = samples_from(load_episodes(bags.env_dir(bag_root, TASK, 410)), 32)
+    assert report["test"]["rmse"][410] == pytest.approx(action_rmse(model, held_out), rel=1e-5)
+    assert "success" not in report["validation"]  # no rollouts of the untrained round-0 model
+    assert set(summary(report)) == {"val_rmse", "test_rmse"}
+    evaluator.close()
+
+
+def test_rollouts_are_deterministic_and_end_at_the_step_limit():
+    controller = PolicyController(make_policy(32))
+    robot = SimRobot(TASK)
+    trajectories = []
+    for _ in range(2):
+        frames = []
+        success, steps = run_episode(robot, controller, 410, seed=3, max_steps=12, frames=frames)
+        trajectories.append((success, steps, robot.sim.arm_positions(), frames[-1]))
+    robot.close()
+    (s1, n1, q1, f1), (s2, n2, q2, f2) = trajectories
+    assert (s1, n1) == (s2, n2) == (False, 12)
+    np.testing.assert_array_equal(q1, q2)
+    np.testing.assert_array_equal(f1, f2)
+
+
+def test_online_evaluation_over_ros_matches_the_in_process_one(fleet):
+    """The same policy, environment and seed: the same episode through a sim node over ROS 2."""
+    import os
+
+    import rclpy
+
+    from flame_server.rollout import RosRobot
+
+    fleet.start("evaluator_sim", [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r",
+                                  "__ns:=/evaluator", *ros_params(task=TASK, env_id=410)])
+    torch.manual_seed(7)
+    model = make_policy(32)
+    with torch.no_grad():  # a policy that moves: larger output weights than at initialisation
+        model.head[-2].weight.mul_(30.0)
+    os.environ["ROS_DOMAIN_ID"] = fleet.env["ROS_DOMAIN_ID"]
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    rclpy.init()
+    try:
+        results = {}
+        for name, robot in (("ros", RosRobot("/evaluator")), ("inprocess", SimRobot(TASK))):
+            frames = []
+            success, steps = run_episode(robot, PolicyController(model), 410, seed=11, max_steps=40, frames=frames)
+            results[name] = (success, steps, np.stack(frames))
+            robot.close()
+    finally:
+        rclpy.shutdown()
+    ros, local = results["ros"], results["inprocess"]
+    assert ros[:2] == local[:2]
+    assert np.abs(ros[2][-1].astype(int) - ros[2][0].astype(int)).mean() > 0.5  # the arm moved
+    np.testing.assert_array_equal(ros[2], local[2])
+
+
+def test_evaluation_config_and_best_round():
+    with pytest.raises(ValueError, match="unknown task 'fly'"):
+        EvaluationConfig.from_json({"task": "fly", "validation_envs": [1], "test_envs": [2]})
+    with pytest.raises(ValueError, match="episodes must be a positive integer"):
+        EvaluationConfig.from_json({"task": TASK, "validation_envs": [1], "test_envs": [2], "episodes": 0})
+    rounds = {
+        0: {"validation": {"rmse": {400: 0.1}}},
+        1: {"validation": {"rmse": {400: 0.3}, "success": {400: [True, False]}}},
+        2: {"validation": {"rmse": {400: 0.2}, "success": {400: [True, False]}}},
+        3: {"validation": {"rmse": {400: 0.1}, "success": {400: [False, False]}}},
+    }
+    assert best_round(rounds) == 2  # best success, then the lower RMSE; never the untrained round 0
+    assert best_round({0: rounds[0]}) == 0
