@@ -47,6 +47,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(args)
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from flame_bringup.experiment import run_experiment
+
+    return run_experiment(args)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.suite == "transport":
         from flame_bringup.bench_transport import run_benchmark
@@ -130,6 +136,17 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--epochs", type=int, default=None, help="local epochs per round")
     demo.add_argument("--rounds", type=int, default=None, help="aggregation rounds")
     demo.set_defaults(func=cmd_demo)
+
+    experiment = sub.add_parser("experiment", help="the grid methods x tasks (Table II) and ablation curves (Fig. 5)")
+    add_run_options(experiment)
+    experiment.add_argument("--tasks", nargs="+", required=True)
+    experiment.add_argument("--strategies", nargs="+", default=["fedavg"])
+    experiment.add_argument("--out", type=Path, default=None, help="experiment folder (default runs/experiment-<ts>)")
+    for flag, what in (("clients", "numbers of robots"), ("demos", "demonstrations per robot"),
+                       ("epochs", "local epochs"), ("rounds", "aggregation rounds")):
+        experiment.add_argument(f"--{flag}", nargs="+", type=int, default=None,
+                                help=f"{what}; several values make an ablation curve")
+    experiment.set_defaults(func=cmd_experiment)
 
     envs = sub.add_parser("envs", help="write the environment index (JSON) of a task")
     envs.add_argument("--task", required=True)

@@ -1,0 +1,89 @@
+"""`./flame demo` and `./flame experiment` as a newcomer runs them (the smoke preset)."""
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+import torch
+from PIL import Image
+
+from flame_client.policy import make_policy
+from fleet import Fleet
+
+ROOT = Path(os.environ.get("FLAME_ROOT", Path(__file__).resolve().parents[1]))
+
+
+def flame(tmp_path, *args, timeout=600):
+    env = Fleet(tmp_path / "fleet").env
+    return subprocess.run([str(ROOT / "flame"), *args], env=env, capture_output=True, text=True, timeout=timeout,
+                          cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("demo")
+    done = flame(tmp, "demo", "--preset", "smoke", "--out", str(tmp / "run"), "--bags", str(tmp / "bags"))
+    return tmp, done
+
+
+def test_the_smoke_demo_writes_a_report_plots_a_gif_and_checkpoints(smoke_run):
+    tmp, done = smoke_run
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    run = tmp / "run"
+    assert "recording 6 expert demonstrations" in done.stdout and "best round" in done.stdout
+    report = (run / "report.md").read_text()
+    assert "| method | RMSE ×1e−2 (test) | success (test) | paper RMSE ×1e−2 | paper success |" in report
+    assert "| FedAvg |" in report and "6.24 ± 0.79" in report  # the paper's close_box FedAvg beside ours
+    for png in ("rmse_per_round.png", "success_per_round.png"):
+        assert Image.open(run / png).format == "PNG" and f"({png})" in report
+    evaluation = json.loads((run / "evaluation.json").read_text())
+    assert evaluation["best_round"] in (1, 2) and evaluation["mode"] == "inprocess"
+    gif = Image.open(run / evaluation["gif"])
+    assert gif.format == "GIF" and gif.n_frames > 10
+    rounds = [json.loads((run / f"round_{r:03d}.json").read_text()) for r in range(3)]
+    assert sum(r["accepted"] for r in rounds[2]["replies"] if r["message_type"].startswith("train")) == 2
+    assert rounds[2]["train_metrics"]["train_loss"] > 0 and rounds[2]["evaluate_metrics"]["val_rmse"] > 0
+    assert all(0 < r["central"]["test"]["rmse"]["410"] < 1 for r in rounds)
+    # The aggregator's checkpoints are the policy's state_dicts; training changed them.
+    model = make_policy(64)
+    first, last = (torch.load(run / f"round_{r:03d}.pt", weights_only=True) for r in (0, 2))
+    model.load_state_dict(last)
+    assert any(not torch.equal(first[k], last[k]) for k in first)
+
+
+def test_a_second_run_reuses_the_demonstrations_and_can_evaluate_over_ros(smoke_run):
+    tmp, first = smoke_run
+    assert first.returncode == 0
+    done = flame(tmp, "demo", "--preset", "smoke", "--rounds", "1", "--eval-over-ros", "--out", str(tmp / "ros"),
+                 "--bags", str(tmp / "bags"))
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "demonstrations: all 6 found" in done.stdout
+    evaluation = json.loads((tmp / "ros" / "evaluation.json").read_text())
+    assert evaluation["mode"] == "ros" and evaluation["best_round"] == 1
+
+
+def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
+    tmp, first = smoke_run
+    assert first.returncode == 0
+    done = flame(tmp, "experiment", "--preset", "smoke", "--tasks", "close_box", "--strategies", "fedavg",
+                 "fedavgm", "--rounds", "1", "2", "--out", str(tmp / "grid"), "--bags", str(tmp / "bags"))
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    table = (tmp / "grid" / "table.md").read_text()
+    rows = [line for line in table.splitlines() if line.startswith("| FedAvg") or line.startswith("| FedAvgM")]
+    assert len(rows) == 4 and all(line.count("±") == 2 for line in rows)
+    assert "*paper FedAvgM*" in table and "11.90 ± 1.03" in table
+    assert Image.open(tmp / "grid" / "ablation_rounds.png").format == "PNG"
+    assert len(json.loads((tmp / "grid" / "results.json").read_text())) == 4
+
+
+@pytest.mark.parametrize("args, message", [
+    (["demo", "--preset", "smoke", "--clients", "0"], "bad value for clients"),
+    (["demo", "--preset", "smoke", "--demos", "1"], "bad value for demos_per_client"),
+    (["demo", "--preset", "huge"], "invalid choice: 'huge'"),
+    (["experiment", "--tasks", "fly_to_moon"], "unknown task(s) fly_to_moon"),
+])
+def test_bad_demo_arguments_are_named(tmp_path, args, message):
+    done = flame(tmp_path, *args, timeout=120)
+    assert done.returncode != 0 and message in done.stderr
