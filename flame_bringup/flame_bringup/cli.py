@@ -58,6 +58,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from flame_bringup.bench_transport import run_benchmark
 
         return run_benchmark(args)
+    if args.suite == "train":
+        from flame_client.bench import run_train_benchmark
+
+        return run_train_benchmark(args.repeats)
     from flame_sim.bench import run_sim_benchmark
 
     return run_sim_benchmark()
@@ -170,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     pictures.set_defaults(func=cmd_pictures)
 
     bench = sub.add_parser("bench", help="speed benchmarks")
-    bench.add_argument("suite", choices=["transport", "sim"])
+    bench.add_argument("suite", choices=["transport", "sim", "train"])
     bench.add_argument("--clients", type=int, default=20, help="clients in the FedAvg round benchmark")
     bench.add_argument("--repeats", type=int, default=5)
     bench.set_defaults(func=cmd_bench)
