@@ -103,7 +103,7 @@ def test_ros_fleet_matches_flowers_own_engine(fleet, tmp_path, strategy):
 
 def test_a_client_killed_mid_round_leaves_the_round_to_the_others(fleet, tmp_path):
     # Every round takes a second of "training", so a client that joins late misses one round at most.
-    rounds = 4
+    rounds = 6
     aggregator = start_federation(fleet, tmp_path / "run", rounds=rounds, min_clients=2, round_timeout=30.0,
                                   heartbeat_timeout=3.0)
     fleet.client("robot_0", partition=0, node_config="train-delay=1.0")
