@@ -109,7 +109,9 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         outcomes = per_env["success"].get(env, [])
         lines.append(f"| {env} | {100 * rmse:.2f} | {sum(outcomes)}/{len(outcomes)} |")
     lines += ["", f"![offline]({rmse_png.name})", f"![online]({success_png.name})", "",
-              f"Best policy on a test environment: ![rollout]({evaluation['gif']})", "",
+              f"The best round's policy on test environment {evaluation['gif_episode']['env_id']} "
+              f"({'success' if evaluation['gif_episode']['success'] else 'failure'} after "
+              f"{evaluation['gif_episode']['steps']} steps): ![rollout]({evaluation['gif']})", "",
               f"Checkpoints: `round_000.pt` … `round_{len(rounds) - 1:03d}.pt` (torch state_dicts of "
               f"`flame_client.policy.make_policy(image_size={preset.image_size})`); metrics per round in "
               "`round_*.json`, the evaluation in `evaluation.json`, the preset in `preset.json`.", "",

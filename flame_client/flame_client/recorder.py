@@ -41,7 +41,11 @@ OBSERVED = {bags.IMAGE: Image, bags.CAMERA_INFO: CameraInfo, bags.JOINT_STATES: 
 
 
 class RecordingError(RuntimeError):
-    """The robot did not behave as a lockstep robot should (no reply, or drift)."""
+    """The robot did not behave as a lockstep robot should; recording cannot go on."""
+
+
+class DriftError(RecordingError):
+    """The robot left the expert's copy of the scene; only this episode is lost."""
 
 
 def episode_seed(env_seed: int, attempt: int) -> int:
@@ -154,7 +158,7 @@ class DemoRecorder(Node):
                 joints, success, stamp = self._observe(bag, step)
                 drift = float(np.max(np.abs(joints[:7] - shadow.arm_positions())))
                 if drift > DRIFT_TOLERANCE:
-                    raise RecordingError(f"env {spec.env_id} seed {seed} step {step}: the robot drifted "
+                    raise DriftError(f"env {spec.env_id} seed {seed} step {step}: the robot drifted "
                                          f"{drift:.2e} rad from the expert's copy of the scene")
                 if success or shadow.done or expert.finished or 0 < self.max_steps <= step:
                     break
@@ -162,11 +166,12 @@ class DemoRecorder(Node):
                 self._command(bag, stamp, velocity, gripper)
                 shadow.step(velocity, gripper)
                 step += 1
-        except BaseException as err:
+        except DriftError as err:
             bag.discard()
-            if isinstance(err, RecordingError) and "drifted" in str(err):
-                self.get_logger().error(f"{err}; episode not kept")
-                return None
+            self.get_logger().error(f"{err}; episode not kept")
+            return None
+        except BaseException:
+            bag.discard()
             raise
         if not (success and shadow.success()):
             bag.discard()

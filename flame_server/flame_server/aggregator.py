@@ -261,10 +261,12 @@ class RoundRecorder:
         success, frames = self.evaluator.evaluate_test(state_dict)
         report = {"validation": self.central[best]["validation"],
                   "test": {**self.central[best]["test"], "success": success}}
-        gif = save_gif(frames["images"], self.store.run_dir / f"best_policy_test_env{frames['env_id']}.gif")
+        outcome = "success" if frames["success"] else "failure"
+        gif = save_gif(frames.pop("images"), self.store.run_dir / f"best_policy_test_env{frames['env_id']}_{outcome}.gif")
         self.store.save_json(self.store.run_dir / "evaluation.json", {
             "best_round": best, "task": self.cfg.evaluation.task, "episodes_per_env": self.cfg.evaluation.episodes,
             "mode": self.cfg.evaluation.mode, "report": report, "summary": summary(report), "gif": gif.name,
+            "gif_episode": frames,
             "test_rollout_s": time.perf_counter() - started})
         self.logger.info(f"test at round {best}: {summary(report)}")
         self.evaluator.close()

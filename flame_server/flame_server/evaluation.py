@@ -99,22 +99,15 @@ class CentralEvaluator:
                            else SimRobot(self.config.task, self.config.index_seed))
         return self._robot
 
-    def online(self, model: torch.nn.Module, split: str, frames: dict | None = None) -> dict[int, list[bool]]:
-        """Success of each rollout per environment. `frames`, if given, receives the camera
-        frames of the first rollout of the first environment."""
+    def online(self, model: torch.nn.Module, split: str) -> dict[int, list[bool]]:
+        """Success of each rollout, per environment."""
         controller = PolicyController(model)
-        results = {}
-        for i, env in enumerate(self.config.envs(split)):
-            env_seed = make_env(self.config.task, env, self.config.index_seed).seed
-            results[env] = []
-            for episode in range(self.config.episodes):
-                keep = frames is not None and i == 0 and episode == 0
-                if keep:
-                    frames["env_id"], frames["images"] = env, []
-                success, _ = run_episode(self.robot, controller, env, rollout_seed(env_seed, episode),
-                                         self.max_steps, frames["images"] if keep else None)
-                results[env].append(success)
-        return results
+        return {env: [self._rollout(controller, env, episode)[0] for episode in range(self.config.episodes)]
+                for env in self.config.envs(split)}
+
+    def _rollout(self, controller: PolicyController, env: int, episode: int, frames: list | None = None):
+        env_seed = make_env(self.config.task, env, self.config.index_seed).seed
+        return run_episode(self.robot, controller, env, rollout_seed(env_seed, episode), self.max_steps, frames)
 
     # -- per round and at the end ----------------------------------------------------------
     def evaluate_round(self, arrays, server_round: int) -> dict:
@@ -130,8 +123,15 @@ class CentralEvaluator:
         return report
 
     def evaluate_test(self, arrays) -> tuple[dict[int, list[bool]], dict]:
-        frames: dict = {}
-        return self.online(self._model(arrays), "test", frames), frames
+        """Test rollouts, and the camera frames of one of them to look at: the first success if
+        there is one (rollouts are deterministic, so replaying it costs one episode)."""
+        model = self._model(arrays)
+        results = self.online(model, "test")
+        successes = [(env, k) for env, outcomes in results.items() for k, ok in enumerate(outcomes) if ok]
+        env, episode = successes[0] if successes else (self.config.test_envs[0], 0)
+        frames: list = []
+        success, steps = self._rollout(PolicyController(model), env, episode, frames)
+        return results, {"env_id": env, "episode": episode, "success": success, "steps": steps, "images": frames}
 
     def _model(self, arrays) -> torch.nn.Module:
         model = self.make_model()
