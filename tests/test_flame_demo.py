@@ -68,7 +68,8 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     tmp, first = smoke_run
     assert first.returncode == 0
     done = flame(tmp, "experiment", "--preset", "smoke", "--tasks", "close_box", "--strategies", "fedavg",
-                 "fedavgm", "--rounds", "1", "2", "--out", str(tmp / "grid"), "--bags", str(tmp / "bags"))
+                 "fedavgm", "--strategy-args", '{"fedavgm": {"server_momentum": 0.9}}', "--rounds", "1", "2",
+                 "--out", str(tmp / "grid"), "--bags", str(tmp / "bags"))
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     table = (tmp / "grid" / "table.md").read_text()
     rows = [line for line in table.splitlines() if line.startswith("| FedAvg") or line.startswith("| FedAvgM")]
@@ -76,12 +77,15 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     assert "*paper FedAvgM*" in table and "11.90 ± 1.03" in table
     assert Image.open(tmp / "grid" / "ablation_rounds.png").format == "PNG"
     assert len(json.loads((tmp / "grid" / "results.json").read_text())) == 4
+    preset = json.loads((tmp / "grid" / "close_box-fedavgm-rounds2" / "preset.json").read_text())
+    assert json.loads(preset["strategy_args"]) == {"server_momentum": 0.9}
 
 
 @pytest.mark.parametrize("args, message", [
     (["demo", "--preset", "smoke", "--clients", "0"], "bad value for clients"),
     (["demo", "--preset", "smoke", "--demos", "1"], "bad value for demos_per_client"),
     (["demo", "--preset", "huge"], "invalid choice: 'huge'"),
+    (["demo", "--preset", "smoke", "--strategy-args", "[1]"], "bad value for strategy_args (a JSON object)"),
     (["experiment", "--tasks", "fly_to_moon"], "unknown task(s) fly_to_moon"),
 ])
 def test_bad_demo_arguments_are_named(tmp_path, args, message):

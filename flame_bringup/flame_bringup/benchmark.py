@@ -138,7 +138,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
         "flame_server", "aggregator", logs / "aggregator.log", env=env, strategy=preset.strategy,
         num_rounds=preset.rounds, min_clients=preset.clients, fraction_train=fraction, fraction_evaluate=fraction,
         strategy_args=json.dumps({"min_train_nodes": preset.clients_per_round,
-                                  "min_evaluate_nodes": preset.clients_per_round}),
+                                  "min_evaluate_nodes": preset.clients_per_round, **json.loads(preset.strategy_args)}),
         round_timeout=preset.round_timeout, run_dir=str(out), seed=seed,
         model="flame_client.policy:make_policy", model_args=json.dumps({"image_size": preset.image_size}),
         train_config=json.dumps(train_config), evaluation=json.dumps(evaluation))

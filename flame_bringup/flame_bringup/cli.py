@@ -1,6 +1,7 @@
 """The `flame` command line (the bash wrapper `./flame` bootstraps, then calls this)."""
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -84,8 +85,6 @@ def cmd_pictures(args: argparse.Namespace) -> int:
 
 
 def cmd_envs(args: argparse.Namespace) -> int:
-    import json
-
     from flame_sim.envs import make_index
 
     try:
@@ -135,6 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", type=Path, default=None, help="run folder (default runs/<timestamp>)")
     demo.add_argument("--task", default=None, help="one of the four FLAME tasks (default: the preset's)")
     demo.add_argument("--strategy", default=None, help="a Flower strategy name (default: the preset's)")
+    demo.add_argument("--strategy-args", default=None, help="""JSON arguments of the strategy, e.g. '{"server_momentum": 0.9}'""")
     demo.add_argument("--clients", type=int, default=None, help="number of robots")
     demo.add_argument("--demos", type=int, default=None, help="demonstrations per robot")
     demo.add_argument("--epochs", type=int, default=None, help="local epochs per round")
@@ -145,6 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_options(experiment)
     experiment.add_argument("--tasks", nargs="+", required=True)
     experiment.add_argument("--strategies", nargs="+", default=["fedavg"])
+    experiment.add_argument("--strategy-args", type=json.loads, default={},
+                            help="""JSON object: strategy name -> its arguments, e.g. '{"fedavgm": {"server_momentum": 0.9}}'""")
     experiment.add_argument("--out", type=Path, default=None, help="experiment folder (default runs/experiment-<ts>)")
     for flag, what in (("clients", "numbers of robots"), ("demos", "demonstrations per robot"),
                        ("epochs", "local epochs"), ("rounds", "aggregation rounds")):

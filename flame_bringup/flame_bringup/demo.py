@@ -14,7 +14,8 @@ def preset_from_args(args) -> Preset:
     try:
         return PRESETS[args.preset].with_overrides(
             task=args.task, strategy=args.strategy, clients=args.clients, demos_per_client=args.demos,
-            local_epochs=args.epochs, rounds=args.rounds, eval_mode="ros" if args.eval_over_ros else None)
+            local_epochs=args.epochs, rounds=args.rounds, eval_mode="ros" if args.eval_over_ros else None,
+            strategy_args=args.strategy_args)
     except ValueError as err:
         raise SystemExit(f"flame: {err}")
 

@@ -51,6 +51,7 @@ def run_experiment(args) -> int:
         knobs = dict(zip(axes, values))
         try:
             preset = base.with_overrides(task=task, strategy=strategy, eval_mode="ros" if args.eval_over_ros else None,
+                                         strategy_args=json.dumps(args.strategy_args.get(strategy, {})),
                                          **{ABLATIONS[k]: v for k, v in knobs.items()})
         except ValueError as err:
             raise SystemExit(f"flame experiment: {err}")

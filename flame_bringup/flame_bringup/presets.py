@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass, replace
 
 from flame_sim.envs import FLAME_ENVS_PER_TASK, HELD_OUT
@@ -30,6 +31,7 @@ class Preset:
     rollouts_per_env: int     # online episodes per validation/test environment
     eval_mode: str = "inprocess"
     round_timeout: float = 3600.0
+    strategy_args: str = "{}"  # JSON: the strategy's own arguments (e.g. FedAvgM's server_momentum)
 
     def __post_init__(self):
         checks = {
@@ -40,6 +42,7 @@ class Preset:
             "validation_envs": 1 <= self.validation_envs <= HELD_OUT, "test_envs": 1 <= self.test_envs <= HELD_OUT,
             "rollouts_per_env": self.rollouts_per_env >= 1, "image_size": self.image_size % 8 == 0,
             "eval_mode": self.eval_mode in ("inprocess", "ros"),
+            "strategy_args (a JSON object)": _is_json_object(self.strategy_args),
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -63,6 +66,13 @@ class Preset:
             given["clients_per_round"] = min(self.clients_per_round, given["clients"]) \
                 if self.clients_per_round < self.clients else given["clients"]
         return replace(self, **given)
+
+
+def _is_json_object(text: str) -> bool:
+    try:
+        return isinstance(json.loads(text), dict)
+    except json.JSONDecodeError:
+        return False
 
 
 PRESETS = {
