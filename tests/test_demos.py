@@ -133,6 +133,11 @@ def test_client_data_splits_by_episode_and_resamples_images(recorded):
     assert len(data.train) + len(data.validation) == sum(e.steps for e in episodes)
     assert data.train.images.shape[1:] == (3, 32, 32) and data.train.images.dtype.is_floating_point is False
     assert data.train.states.shape == (len(data.train), 8) and data.train.actions.shape == (len(data.train), 8)
+    # An ablation over demonstrations per robot uses the first ones of a larger recording.
+    first = load_client_data(bags.env_dir(root, TASK, 3), image_size=32, demos=1)
+    assert (first.train_episodes, first.validation_episodes, len(first.train)) == (1, 0, episodes[0].steps)
+    with pytest.raises(bags.BagError, match="holds 2 complete demonstration bag"):
+        load_episodes(bags.env_dir(root, TASK, 3), limit=5)
 
 
 def test_split_keeps_a_validation_episode_and_refuses_bad_fractions():

@@ -171,6 +171,8 @@ def test_evaluation_config_and_best_round():
         EvaluationConfig.from_json({"task": "fly", "validation_envs": [1], "test_envs": [2]})
     with pytest.raises(ValueError, match="episodes must be a positive integer"):
         EvaluationConfig.from_json({"task": TASK, "validation_envs": [1], "test_envs": [2], "episodes": 0})
+    with pytest.raises(ValueError, match="demos_per_env must be a non-negative integer"):
+        EvaluationConfig.from_json({"task": TASK, "validation_envs": [1], "test_envs": [2], "demos_per_env": -1})
     rounds = {
         0: {"validation": {"rmse": {400: 0.1}}},
         1: {"validation": {"rmse": {400: 0.3}, "success": {400: [True, False]}}},

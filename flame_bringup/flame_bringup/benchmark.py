@@ -13,10 +13,10 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from flame_client.bags import env_dir, list_bags, read_description
 from flame_bringup.presets import Preset
 from flame_bringup.processes import start_node, start_robot_client, stop_all
 from flame_bringup.report import write_report
+from flame_client.bags import env_dir, list_bags, read_description
 
 RECORDERS_AT_ONCE = 2  # robots recording at the same time (one core each)
 EVAL_ROBOT = "/eval_recorder"
@@ -96,8 +96,8 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
     return elapsed
 
 
-def _num_samples(bag_dir: Path) -> int:
-    return sum(read_description(b)["steps"] for b in list_bags(bag_dir).complete)
+def _num_samples(bag_dir: Path, demos: int) -> int:
+    return sum(read_description(b)["steps"] for b in list_bags(bag_dir).complete[:demos])
 
 
 def _row(cells) -> str:
@@ -126,7 +126,7 @@ def _round_line(metrics: dict) -> str:
 def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, seed: int = 0) -> float:
     evaluation = {"task": preset.task, "validation_envs": preset.validation_env_ids,
                   "test_envs": preset.test_env_ids, "bag_root": str(bag_root), "episodes": preset.rollouts_per_env,
-                  "mode": preset.eval_mode}
+                  "demos_per_env": preset.eval_demos, "mode": preset.eval_mode}
     train_config = {"local-epochs": preset.local_epochs, "batch-size": preset.batch_size,
                     "learning-rate": preset.learning_rate, "weight-decay": preset.weight_decay}
     fraction = preset.clients_per_round / preset.clients
@@ -148,8 +148,9 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
         bag_dir = env_dir(bag_root, preset.task, e)
         processes.append(start_robot_client(
             f"robot_{e}", "flame_client.apps.bc:app", logs, env=env, task=preset.task, env_id=e,
-            num_samples=_num_samples(bag_dir),
-            node_config=f"bag-dir='{bag_dir}' image-size={preset.image_size} seed={seed + e} torch-threads=1"))
+            num_samples=_num_samples(bag_dir, preset.demos_per_client),
+            node_config=f"bag-dir='{bag_dir}' demos={preset.demos_per_client} image-size={preset.image_size} "
+                        f"seed={seed + e} torch-threads=1"))
     print(f"[{_now()}] federation: {preset.strategy}, {preset.rounds} rounds, {preset.clients_per_round} of "
           f"{preset.clients} robots per round, {preset.local_epochs} local epochs; logs in {logs}")
     print(_row(HEADER), flush=True)

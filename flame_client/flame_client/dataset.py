@@ -144,8 +144,9 @@ def samples_from(episodes: list[Episode], image_size: int) -> Samples:
     )
 
 
-def load_episodes(directory: Path) -> list[Episode]:
-    """Every complete episode bag of one environment folder; half-written bags are reported and skipped."""
+def load_episodes(directory: Path, limit: int | None = None) -> list[Episode]:
+    """The complete episode bags of one environment folder, in episode order (the first `limit`
+    of them if given); half-written bags are reported and skipped."""
     directory = Path(directory)
     if not directory.is_dir():
         raise bags.BagError(f"no demonstration folder {directory} (record demos with demo_recorder)")
@@ -154,7 +155,10 @@ def load_episodes(directory: Path) -> list[Episode]:
         warnings.warn(f"skipping half-written bag {half}", stacklevel=2)
     if not listing.complete:
         raise bags.BagError(f"{directory} holds no complete demonstration bag")
-    return [decode_bag(b) for b in listing.complete]
+    if limit is not None and len(listing.complete) < limit:
+        raise bags.BagError(f"{directory} holds {len(listing.complete)} complete demonstration bag(s), "
+                            f"{limit} wanted")
+    return [decode_bag(b) for b in listing.complete[:limit]]
 
 
 @dataclass(frozen=True)
@@ -175,7 +179,8 @@ def split_episodes(episodes: list[Episode], validation_fraction: float, seed: in
     return [episodes[i] for i in sorted(order[held_out:])], [episodes[i] for i in sorted(order[:held_out])]
 
 
-def load_client_data(directory: Path, image_size: int, train_fraction: float = 0.9, seed: int = 0) -> ClientData:
-    train, validation = split_episodes(load_episodes(directory), 1.0 - train_fraction, seed)
+def load_client_data(directory: Path, image_size: int, train_fraction: float = 0.9, seed: int = 0,
+                     demos: int | None = None) -> ClientData:
+    train, validation = split_episodes(load_episodes(directory, demos), 1.0 - train_fraction, seed)
     return ClientData(samples_from(train, image_size), samples_from(validation, image_size), len(train),
                       len(validation))

@@ -35,6 +35,7 @@ class EvaluationConfig:
     test_envs: tuple[int, ...]
     bag_root: str = "bags"
     episodes: int = 1              # online rollouts per environment
+    demos_per_env: int = 0         # demonstrations used for offline RMSE, the first ones (0: all)
     mode: str = "inprocess"        # or "ros": through the sim node in `sim_namespace`
     sim_namespace: str = "/evaluator"
     index_seed: int = 0
@@ -61,6 +62,9 @@ class EvaluationConfig:
             raise ValueError(f"evaluation: mode must be 'inprocess' or 'ros', got {values['mode']!r}")
         if not isinstance(values.get("episodes", 1), int) or values.get("episodes", 1) < 1:
             raise ValueError(f"evaluation: episodes must be a positive integer, got {values['episodes']!r}")
+        demos = values.get("demos_per_env", 0)
+        if not isinstance(demos, int) or demos < 0:
+            raise ValueError(f"evaluation: demos_per_env must be a non-negative integer (0: all), got {demos!r}")
         return cls(**values)
 
     def envs(self, split: str) -> tuple[int, ...]:
@@ -84,7 +88,7 @@ class CentralEvaluator:
         key = (env_id, image_size)
         if key not in self._samples:  # decoded once per run
             directory = bags.env_dir(Path(self.config.bag_root), self.config.task, env_id)
-            self._samples[key] = samples_from(load_episodes(directory), image_size)
+            self._samples[key] = samples_from(load_episodes(directory, self.config.demos_per_env or None), image_size)
         return self._samples[key]
 
     def offline(self, model: torch.nn.Module, split: str) -> dict[int, float]:

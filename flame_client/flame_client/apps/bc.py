@@ -2,6 +2,7 @@
 
 Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
   bag-dir         the robot's demonstration bags (required)
+  demos           how many of them to use, the first ones (default: all)
   image-size      policy input size (default 128; bags are resampled to it)
   train-fraction  share of episodes trained on, the rest is the local validation split (0.9)
   seed            split and shuffling seed (0)
@@ -26,8 +27,8 @@ app = ClientApp()
 
 
 @functools.lru_cache(maxsize=8)
-def _client_data(bag_dir: str, image_size: int, train_fraction: float, seed: int) -> ClientData:
-    return load_client_data(bag_dir, image_size, train_fraction, seed)
+def _client_data(bag_dir: str, image_size: int, train_fraction: float, seed: int, demos: int | None) -> ClientData:
+    return load_client_data(bag_dir, image_size, train_fraction, seed, demos)
 
 
 def _setup(msg: Message, context: Context):
@@ -39,7 +40,8 @@ def _setup(msg: Message, context: Context):
         torch.set_num_threads(threads)
     image_size = int(config.get("image-size", 128))
     seed = int(config.get("seed", 0))
-    data = _client_data(str(config["bag-dir"]), image_size, float(config.get("train-fraction", 0.9)), seed)
+    demos = int(config["demos"]) if "demos" in config else None
+    data = _client_data(str(config["bag-dir"]), image_size, float(config.get("train-fraction", 0.9)), seed, demos)
     model = make_policy(image_size)
     model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
     return model, data, seed
