@@ -123,6 +123,23 @@ def _round_line(metrics: dict) -> str:
                  f"{metrics['wall_s'] + metrics.get('evaluate_s', 0.0):.1f}"))
 
 
+def _robots_line(out: Path, preset: Preset) -> str:
+    """What the robots said last in this round (their Instruction feedback, via the aggregator)."""
+    try:
+        clients = json.loads((out / "progress.json").read_text())["clients"]
+    except (FileNotFoundError, json.JSONDecodeError, KeyError):
+        clients = {}
+    training = [c for c in clients.values() if c["stage"] == "training"]
+    done = sum(c["stage"] == "replying" for c in clients.values())
+    line = f"{done}/{preset.clients_per_round} robots trained"
+    if training:
+        slowest = min(training, key=lambda c: c["epoch"])
+        line += f", slowest at epoch {slowest['epoch']}/{slowest['total_epochs']} (loss {slowest['loss']:.4f})"
+    elif done >= preset.clients_per_round:
+        line += ", aggregating and evaluating"
+    return line
+
+
 def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, seed: int = 0) -> float:
     evaluation = {"task": preset.task, "validation_envs": preset.validation_env_ids,
                   "test_envs": preset.test_env_ids, "bag_root": str(bag_root), "episodes": preset.rollouts_per_env,
@@ -164,7 +181,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
                 continue
             if aggregator.poll() is not None:
                 break
-            stage = ("evaluating the initial model" if shown == 0 else f"round {shown}: training and evaluating"
+            stage = ("evaluating the initial model" if shown == 0 else f"round {shown}: {_robots_line(out, preset)}"
                      if shown <= preset.rounds else "rolling the best round out on the test environments")
             progress.update(f"  {stage}… {time.monotonic() - started:.0f} s")
             time.sleep(0.5)

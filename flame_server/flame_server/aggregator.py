@@ -156,6 +156,16 @@ class AggregatorNode(Node):
         response.model_topic = names.model_topic(self.get_fully_qualified_name())
         return response
 
+    def _on_progress(self, client_id: str, feedback) -> None:
+        self._progress[client_id] = {"stage": feedback.stage, "epoch": feedback.epoch,
+                                     "total_epochs": feedback.total_epochs, "loss": feedback.loss,
+                                     "fraction": feedback.progress}
+        self._log_progress(client_id, feedback)
+
+    def _write_progress(self, store: RunStore) -> None:
+        """The clients' latest feedback in the running round, for dashboards such as `flame demo`."""
+        store.save_json(store.run_dir / "progress.json", {"time": time.time(), "clients": dict(self._progress)})
+
     def _log_progress(self, client_id: str, feedback) -> None:
         detail = f" epoch {feedback.epoch}/{feedback.total_epochs}" if feedback.total_epochs else ""
         if feedback.loss == feedback.loss:  # not NaN
@@ -176,10 +186,13 @@ class AggregatorNode(Node):
         store = RunStore(cfg.run_dir)
         grid = RosGrid(self, self.registry, cfg.run_id, self.model_publisher, self.verdict_publisher,
                        self.actions_group)
-        grid.on_progress = self._log_progress
+        self._progress: dict[str, dict] = {}
+        grid.on_progress = self._on_progress
+        self.create_timer(2.0, lambda: self._write_progress(store))
         evaluator = (CentralEvaluator(cfg.evaluation, self.make_model, log=self.get_logger().info)
                      if cfg.evaluation else None)
         recorder = RoundRecorder(strategy, grid, store, cfg, self.get_logger(), evaluator)
+        recorder.on_round_end = self._progress.clear
         self.get_logger().info(f"run {cfg.run_id}: {type(strategy).__name__}, {cfg.num_rounds} round(s), "
                                f"waiting for {cfg.min_clients} client(s); writing to {cfg.run_dir}")
         result = strategy.start(
@@ -198,6 +211,7 @@ class RoundRecorder:
         self.store, self.grid, self.cfg, self.logger = store, grid, cfg, logger
         self.evaluator = evaluator
         self.central: dict[int, dict] = {}
+        self.on_round_end = lambda: None
         self.train_metrics: dict[int, dict] = {}
         self.evaluate_metrics: dict[int, dict] = {}
         self.aggregate_s: dict[int, float] = {}
@@ -241,6 +255,7 @@ class RoundRecorder:
                              f"evaluate {self.evaluate_metrics.get(server_round)}"
                              + (f"; failed or rejected: {rejected}" if rejected else ""))
         self._round_started = time.monotonic()
+        self.on_round_end()
         return MetricRecord(summary(self.central[server_round])) if server_round in self.central else None
 
     def finish(self, result) -> None:

@@ -120,7 +120,8 @@ class RosGrid(Grid):
         return Message(content, dst_node_id, message_type, ttl=ttl, group_id=group_id)
 
     def get_node_ids(self) -> Iterable[int]:
-        return [e.node_id for e in self._registry.alive()]
+        # Sorted: Flower samples from this list, and registration order is a race.
+        return sorted(e.node_id for e in self._registry.alive())
 
     def push_messages(self, messages: Iterable[Message]) -> Iterable[str]:
         messages = list(messages)
@@ -158,7 +159,8 @@ class RosGrid(Grid):
         return ready
 
     def send_and_receive(self, messages: Iterable[Message], *, timeout: float | None = None) -> Iterable[Message]:
-        waiting = set(self.push_messages(messages))
+        sent = list(self.push_messages(messages))
+        waiting = set(sent)
         deadline = None if timeout is None else time.monotonic() + timeout
         replies: list[Message] = []
         while waiting:
@@ -172,7 +174,10 @@ class RosGrid(Grid):
                 self._give_up(waiting, f"no reply within the round timeout of {timeout:g} s")
                 replies.extend(self.pull_messages(waiting))
                 break
-        return replies
+        # In the order the instructions were sent, not the order the replies arrived: float sums
+        # depend on the order, and the same seeds should give the same global model.
+        order = {message_id: i for i, message_id in enumerate(sent)}
+        return sorted(replies, key=lambda m: order[m.metadata.reply_to_message_id])
 
     # -- internals -------------------------------------------------------------------
     def _array_encoders(self, messages: list[Message], stats: PushStats):
