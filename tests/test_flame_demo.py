@@ -3,6 +3,7 @@
 import json
 import os
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -15,10 +16,40 @@ from fleet import Fleet
 ROOT = Path(os.environ.get("FLAME_ROOT", Path(__file__).resolve().parents[1]))
 
 
-def flame(tmp_path, *args, timeout=600):
+def flame(tmp_path, *args, timeout=600) -> subprocess.CompletedProcess:
     env = Fleet(tmp_path / "fleet").env
-    return subprocess.run([str(ROOT / "flame"), *args], env=env, capture_output=True, text=True, timeout=timeout,
-                          cwd=ROOT)
+    with subprocess.Popen([str(ROOT / "flame"), *args], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                          text=True, cwd=ROOT) as process:
+        try:
+            stdout, stderr = process.communicate(timeout=timeout)
+        except BaseException:  # a timeout, here or pytest's: SIGTERM lets flame stop its fleet
+            process.terminate()
+            process.communicate(timeout=60)
+            raise
+    return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
+
+
+def test_sigterm_stops_the_whole_fleet(tmp_path):
+    env = Fleet(tmp_path / "fleet").env
+    process = subprocess.Popen([str(ROOT / "flame"), "demo", "--preset", "smoke", "--rounds", "5", "--out",
+                                str(tmp_path / "run"), "--bags", str(tmp_path / "bags")], env=env,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    deadline = time.monotonic() + 240
+    while not (tmp_path / "run" / "round_000.json").exists():
+        assert time.monotonic() < deadline and process.poll() is None, process.communicate()
+        time.sleep(0.2)
+    process.terminate()
+    _out, err = process.communicate(timeout=60)
+    assert process.returncode == 130 and "the fleet's processes were stopped" in err
+    survivors = []  # processes of this fleet: they carry its private ROS_DOMAIN_ID
+    for pid in Path("/proc").glob("[0-9]*"):
+        try:
+            environ = (pid / "environ").read_bytes()
+        except OSError:
+            continue
+        if f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}".encode() in environ.split(b"\0"):
+            survivors.append(pid.name)
+    assert not survivors, f"processes left running after SIGTERM: {survivors}"
 
 
 @pytest.fixture(scope="module")

@@ -3,6 +3,7 @@
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -42,16 +43,32 @@ def cmd_test(args: argparse.Namespace) -> int:
     return code
 
 
+def _stopping_the_fleet_on_sigterm(run, args: argparse.Namespace) -> int:
+    """Run a command that starts a fleet of processes; SIGTERM, like Ctrl-C, stops them all
+    (each lives in its own session, so nothing else would)."""
+    def interrupt(_signum, _frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        return run(args)
+    except KeyboardInterrupt:
+        print("\nflame: interrupted; the fleet's processes were stopped", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from flame_bringup.demo import run_demo
 
-    return run_demo(args)
+    return _stopping_the_fleet_on_sigterm(run_demo, args)
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from flame_bringup.experiment import run_experiment
 
-    return run_experiment(args)
+    return _stopping_the_fleet_on_sigterm(run_experiment, args)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
