@@ -93,6 +93,9 @@ def test_a_second_run_reuses_the_demonstrations_and_can_evaluate_over_ros(smoke_
     assert "demonstrations: all 6 found" in done.stdout
     evaluation = json.loads((tmp / "ros" / "evaluation.json").read_text())
     assert evaluation["mode"] == "ros" and evaluation["best_round"] == 1
+    # The same demonstrations and seeds give the same federation, bit for bit.
+    first_run, second_run = (torch.load(tmp / run / "round_001.pt", weights_only=True) for run in ("run", "ros"))
+    assert all(torch.equal(first_run[k], second_run[k]) for k in first_run)
 
 
 def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
