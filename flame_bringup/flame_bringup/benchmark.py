@@ -15,7 +15,7 @@ from pathlib import Path
 
 from flame_bringup.presets import Preset
 from flame_bringup.processes import start_node, start_robot_client, stop_all
-from flame_bringup.report import write_report
+from flame_bringup.report import ROUND_COLUMNS, round_cells, write_report
 from flame_client.bags import env_dir, list_bags, read_description
 
 RECORDERS_AT_ONCE = 2  # robots recording at the same time (one core each)
@@ -26,7 +26,7 @@ def _now() -> str:
     return time.strftime("%H:%M:%S")
 
 
-class Progress:
+class StatusLine:
     """One line rewritten in place on a terminal; plain lines, less often, in a log."""
 
     def __init__(self):
@@ -64,7 +64,7 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
         jobs.append((EVAL_ROBOT, held_out, preset.eval_demos))
     print(f"[{_now()}] recording {sum(n - _complete(bag_root, preset.task, e) for e, n in missing.items())} "
           f"expert demonstrations through {len(jobs)} robot(s), {RECORDERS_AT_ONCE} at a time -> {bag_root}")
-    started, running, progress = time.monotonic(), [], Progress()
+    started, running, status = time.monotonic(), [], StatusLine()
     try:
         while jobs or running:
             while jobs and len(running) < RECORDERS_AT_ONCE:
@@ -85,14 +85,14 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
                         raise RuntimeError(f"the demo recorder of {name} failed (exit {recorder.returncode}); "
                                            f"see {logs / (name + '_recorder.log')}")
             have = sum(min(_complete(bag_root, preset.task, e), n) for e, n in wanted.items())
-            progress.update(f"[{_now()}] demonstrations {have}/{total} "
+            status.update(f"[{_now()}] demonstrations {have}/{total} "
                             f"({time.monotonic() - started:.0f} s; recording: {', '.join(j[0] for j in running)})")
             time.sleep(0.5)
     finally:
         for _name, sim, recorder in running:
             stop_all([recorder, sim])
     elapsed = time.monotonic() - started
-    progress.done(f"[{_now()}] demonstrations {total}/{total} recorded in {elapsed:.0f} s")
+    status.done(f"[{_now()}] demonstrations {total}/{total} recorded in {elapsed:.0f} s")
     return elapsed
 
 
@@ -100,27 +100,11 @@ def _num_samples(bag_dir: Path, demos: int) -> int:
     return sum(read_description(b)["steps"] for b in list_bags(bag_dir).complete[:demos])
 
 
+WIDTHS = (5, 7, 10, 17, 8, 9, 11, 7)
+
+
 def _row(cells) -> str:
     return "  ".join(str(c).rjust(w) for c, w in zip(cells, WIDTHS))
-
-
-HEADER = ("round", "updates", "train loss", "client val RMSE", "val RMSE", "test RMSE", "val success", "round s")
-WIDTHS = (5, 7, 10, 15, 8, 9, 11, 7)
-
-
-def _fmt(value) -> str:
-    return f"{value:.4f}" if isinstance(value, float) else "—"
-
-
-def _round_line(metrics: dict) -> str:
-    from flame_server.evaluation import summary
-
-    train = [r for r in metrics["replies"] if r["message_type"].startswith("train")]
-    central = summary(metrics.get("central", {}))
-    return _row((metrics["round"], sum(r["accepted"] for r in train) if metrics["round"] else "—",
-                 _fmt(metrics["train_metrics"].get("train_loss")), _fmt(metrics["evaluate_metrics"].get("val_rmse")),
-                 _fmt(central.get("val_rmse")), _fmt(central.get("test_rmse")), _fmt(central.get("val_success")),
-                 f"{metrics['wall_s'] + metrics.get('evaluate_s', 0.0):.1f}"))
 
 
 def _robots_line(out: Path, preset: Preset) -> str:
@@ -170,20 +154,20 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
                         f"seed={seed + e} torch-threads=1"))
     print(f"[{_now()}] federation: {preset.strategy}, {preset.rounds} rounds, {preset.clients_per_round} of "
           f"{preset.clients} robots per round, {preset.local_epochs} local epochs; logs in {logs}")
-    print(_row(HEADER), flush=True)
-    started, shown, progress = time.monotonic(), 0, Progress()
+    print(_row(ROUND_COLUMNS), flush=True)
+    started, shown, status = time.monotonic(), 0, StatusLine()
     try:
         while True:
             path = out / f"round_{shown:03d}.json"
             if path.exists():
-                progress.done(_round_line(json.loads(path.read_text())))
+                status.done(_row(round_cells(json.loads(path.read_text()))))
                 shown += 1
                 continue
             if aggregator.poll() is not None:
                 break
             stage = ("evaluating the initial model" if shown == 0 else f"round {shown}: {_robots_line(out, preset)}"
                      if shown <= preset.rounds else "rolling the best round out on the test environments")
-            progress.update(f"  {stage}… {time.monotonic() - started:.0f} s")
+            status.update(f"  {stage}… {time.monotonic() - started:.0f} s")
             time.sleep(0.5)
     finally:
         stop_all(processes)

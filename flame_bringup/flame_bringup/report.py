@@ -19,6 +19,21 @@ from flame_bringup.paper import method_name, paper_cell  # noqa: E402
 from flame_server.evaluation import mean_std, summary  # noqa: E402
 
 
+ROUND_COLUMNS = ("round", "updates", "train loss", "clients' val RMSE", "val RMSE", "test RMSE", "val success",
+                 "wall s")
+
+
+def round_cells(metrics: dict) -> list[str]:
+    """One round_NNN.json as the cells of ROUND_COLUMNS (the live table and report.md)."""
+    fmt = lambda v: f"{v:.4f}" if isinstance(v, float) else "—"  # noqa: E731
+    central = summary(metrics.get("central", {}))
+    updates = sum(r["accepted"] for r in metrics["replies"] if r["message_type"].startswith("train"))
+    return [str(metrics["round"]), str(updates) if metrics["round"] else "—",
+            fmt(metrics["train_metrics"].get("train_loss")), fmt(metrics["evaluate_metrics"].get("val_rmse")),
+            fmt(central.get("val_rmse")), fmt(central.get("test_rmse")), fmt(central.get("val_success")),
+            f"{metrics['wall_s'] + metrics.get('evaluate_s', 0.0):.1f}"]
+
+
 def load_rounds(run_dir: Path) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(run_dir.glob("round_*.json"))]
 
@@ -92,17 +107,9 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         "The paper's numbers come from 400 clients × 100 demonstrations, 30 rounds × 50 epochs (DESIGN §8); "
         "RMSE here is over actions scaled to [−1, 1] by the Panda's velocity limits.", "",
         "## Rounds", "",
-        "| round | updates | train loss | clients' val RMSE | val RMSE | test RMSE | val success | wall s |",
-        "|---|---|---|---|---|---|---|---|",
+        "| " + " | ".join(ROUND_COLUMNS) + " |", "|" + "---|" * len(ROUND_COLUMNS),
     ]
-    fmt = lambda v: f"{v:.4f}" if isinstance(v, float) else "—"  # noqa: E731
-    for r in rounds:
-        central = summary(r.get("central", {}))
-        updates = sum(x["accepted"] for x in r["replies"] if x["message_type"].startswith("train"))
-        lines.append(f"| {r['round']} | {updates if r['round'] else '—'} | {fmt(r['train_metrics'].get('train_loss'))} "
-                     f"| {fmt(r['evaluate_metrics'].get('val_rmse'))} | {fmt(central.get('val_rmse'))} | "
-                     f"{fmt(central.get('test_rmse'))} | {fmt(central.get('val_success'))} | "
-                     f"{r['wall_s'] + r.get('evaluate_s', 0.0):.1f} |")
+    lines += ["| " + " | ".join(round_cells(r)) + " |" for r in rounds]
     per_env = evaluation["report"]["test"]
     lines += ["", "## Test environments at the best round", "", "| env | RMSE ×1e−2 | successes |", "|---|---|---|"]
     for env, rmse in per_env["rmse"].items():

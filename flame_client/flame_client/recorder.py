@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -35,6 +34,7 @@ from flame_sim.tasks import TASKS, make_task
 from flame_transport.node_runner import StartupError, run_node
 
 from . import bags
+from .lockstep import StepInbox, call
 
 DRIFT_TOLERANCE = 1e-6  # rad between the robot's joints and the expert's copy of the scene
 OBSERVED = {bags.IMAGE: Image, bags.CAMERA_INFO: CameraInfo, bags.JOINT_STATES: JointState, bags.SUCCESS: Bool}
@@ -80,20 +80,13 @@ class DemoRecorder(Node):
             raise StartupError(str(err)) from None
 
         qos = QoSProfile(depth=50)
-        self._received: dict[str, list[bytes]] = {topic: [] for topic in OBSERVED}
-        self._arrived = threading.Condition()
-        for topic, msg_type in OBSERVED.items():
-            self.create_subscription(msg_type, topic if topic != bags.SUCCESS else f"{sim}/task_success",
-                                     lambda raw, t=topic: self._on_message(t, raw), qos, raw=True)
+        # Raw: recorded as the bytes that travelled, keyed by their contract topic.
+        self.inbox = StepInbox(self, {topic: (msg_type, topic if topic != bags.SUCCESS else f"{sim}/task_success")
+                                      for topic, msg_type in OBSERVED.items()}, qos, raw=True)
         self.velocity_pub = self.create_publisher(Float64MultiArray, bags.VELOCITY, qos)
         self.gripper_pub = self.create_publisher(Float64, bags.GRIPPER, qos)
         self.reset_client = self.create_client(ResetEpisode, f"{sim}/reset")
         self.namespace = self.get_namespace()
-
-    def _on_message(self, topic: str, raw: bytes) -> None:
-        with self._arrived:
-            self._received[topic].append(raw)
-            self._arrived.notify_all()
 
     # -- the whole job ---------------------------------------------------------------------
     def record_all(self) -> None:
@@ -138,14 +131,13 @@ class DemoRecorder(Node):
     def _record_episode(self, spec: EnvSpec, shadow: FlameSim, directory: Path, episode: int, attempt: int,
                         seed: int) -> int | None:
         """Record one episode; its number of steps if it succeeded and was kept, else None."""
-        with self._arrived:
-            for queue in self._received.values():
-                queue.clear()
-        future = self.reset_client.call_async(ResetEpisode.Request(env_id=spec.env_id, seed=seed))
-        while not future.done():
-            time.sleep(0.001)
-        if not future.result().success:
-            raise RecordingError(f"the sim node refused reset to env {spec.env_id}: {future.result().message}")
+        self.inbox.clear()
+        try:
+            response = call(self.reset_client, ResetEpisode.Request(env_id=spec.env_id, seed=seed), self.step_timeout)
+        except TimeoutError as err:
+            raise RecordingError(str(err)) from None
+        if not response.success:
+            raise RecordingError(f"the sim node refused reset to env {spec.env_id}: {response.message}")
         shadow.reset(seed)
         expert = WaypointExpert(shadow, shadow.task.expert_waypoints(shadow))
         bag = bags.EpisodeBag(directory, episode, {
@@ -183,14 +175,10 @@ class DemoRecorder(Node):
 
     def _observe(self, bag: bags.EpisodeBag, step: int) -> tuple[np.ndarray, bool, int]:
         """Wait for the robot's state after `step` commands; write it to the bag as received."""
-        deadline = time.monotonic() + self.step_timeout
-        with self._arrived:
-            while any(len(q) <= step for q in self._received.values()):
-                if not self._arrived.wait(timeout=max(0.0, deadline - time.monotonic())):
-                    missing = [t for t, q in self._received.items() if len(q) <= step]
-                    raise RecordingError(f"the robot published no {', '.join(missing)} for step {step} "
-                                         f"within {self.step_timeout:g} s")
-            raw = {topic: queue[step] for topic, queue in self._received.items()}
+        try:
+            raw = self.inbox.wait(step, self.step_timeout)
+        except TimeoutError as err:
+            raise RecordingError(str(err)) from None
         joints = deserialize_message(raw[bags.JOINT_STATES], JointState)
         stamp = joints.header.stamp.sec * 1_000_000_000 + joints.header.stamp.nanosec
         for topic, data in raw.items():

@@ -160,10 +160,18 @@ class AggregatorNode(Node):
         self._progress[client_id] = {"stage": feedback.stage, "epoch": feedback.epoch,
                                      "total_epochs": feedback.total_epochs, "loss": feedback.loss,
                                      "fraction": feedback.progress}
+        self._progress_changed = True
         self._log_progress(client_id, feedback)
+
+    def _clear_progress(self) -> None:
+        self._progress.clear()
+        self._progress_changed = True
 
     def _write_progress(self, store: RunStore) -> None:
         """The clients' latest feedback in the running round, for dashboards such as `flame demo`."""
+        if not self._progress_changed:
+            return
+        self._progress_changed = False
         store.save_json(store.run_dir / "progress.json", {"time": time.time(), "clients": dict(self._progress)})
 
     def _log_progress(self, client_id: str, feedback) -> None:
@@ -187,12 +195,13 @@ class AggregatorNode(Node):
         grid = RosGrid(self, self.registry, cfg.run_id, self.model_publisher, self.verdict_publisher,
                        self.actions_group)
         self._progress: dict[str, dict] = {}
+        self._progress_changed = False
         grid.on_progress = self._on_progress
         self.create_timer(2.0, lambda: self._write_progress(store))
         evaluator = (CentralEvaluator(cfg.evaluation, self.make_model, log=self.get_logger().info)
                      if cfg.evaluation else None)
         recorder = RoundRecorder(strategy, grid, store, cfg, self.get_logger(), evaluator)
-        recorder.on_round_end = self._progress.clear
+        recorder.on_round_end = self._clear_progress
         self.get_logger().info(f"run {cfg.run_id}: {type(strategy).__name__}, {cfg.num_rounds} round(s), "
                                f"waiting for {cfg.min_clients} client(s); writing to {cfg.run_dir}")
         result = strategy.start(

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import threading
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +20,7 @@ from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Bool, Float64, Float64MultiArray
 
 from flame_client.controller import PolicyController
+from flame_client.lockstep import StepInbox, call
 from flame_msgs.srv import ResetEpisode
 from flame_sim.envs import make_env
 from flame_sim.sim import FlameSim
@@ -80,11 +80,9 @@ class RosRobot:
         self._velocity = self.node.create_publisher(Float64MultiArray, "forward_velocity_controller/commands", qos)
         self._gripper = self.node.create_publisher(Float64, "gripper/command", qos)
         self._reset = self.node.create_client(ResetEpisode, f"{sim_node}/reset")
-        self._received = {"joints": [], "image": [], "success": []}
-        self._arrived = threading.Condition()
-        for key, msg_type, topic in (("joints", JointState, "joint_states"), ("image", Image, "camera/front/image_raw"),
-                                     ("success", Bool, f"{sim_node}/task_success")):
-            self.node.create_subscription(msg_type, topic, lambda m, k=key: self._on_message(k, m), qos)
+        self._inbox = StepInbox(self.node, {"joints": (JointState, "joint_states"),
+                                            "image": (Image, "camera/front/image_raw"),
+                                            "success": (Bool, f"{sim_node}/task_success")}, qos)
         # A single-threaded executor of its own: lockstep traffic is latency-bound.
         self._executor = SingleThreadedExecutor()
         self._executor.add_node(self.node)
@@ -92,25 +90,13 @@ class RosRobot:
         self._spinner.start()
         self._step = 0
 
-    def _on_message(self, key: str, msg) -> None:
-        with self._arrived:
-            self._received[key].append(msg)
-            self._arrived.notify_all()
-
     def reset(self, env_id: int, seed: int) -> Frame:
         if not self._reset.wait_for_service(timeout_sec=60.0):
             raise RuntimeError(f"no sim node answers {self._reset.srv_name}")
-        with self._arrived:
-            for queue in self._received.values():
-                queue.clear()
-        future = self._reset.call_async(ResetEpisode.Request(env_id=env_id, seed=seed))
-        deadline = time.monotonic() + self.timeout
-        while not future.done():
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"{self._reset.srv_name} did not answer within {self.timeout:g} s")
-            time.sleep(0.001)
-        if not future.result().success:
-            raise RuntimeError(f"the sim node refused reset to env {env_id}: {future.result().message}")
+        self._inbox.clear()
+        response = call(self._reset, ResetEpisode.Request(env_id=env_id, seed=seed), self.timeout)
+        if not response.success:
+            raise RuntimeError(f"the sim node refused reset to env {env_id}: {response.message}")
         self._step = 0
         return self._frame()
 
@@ -121,12 +107,8 @@ class RosRobot:
         return self._frame()
 
     def _frame(self) -> Frame:
-        step = self._step
-        with self._arrived:
-            if not self._arrived.wait_for(lambda: all(len(q) > step for q in self._received.values()),
-                                          timeout=self.timeout):
-                raise RuntimeError(f"the robot sent no state for step {step} within {self.timeout:g} s")
-            joints, image, success = (self._received[k][step] for k in ("joints", "image", "success"))
+        state = self._inbox.wait(self._step, self.timeout)
+        joints, image, success = state["joints"], state["image"], state["success"]
         pixels = np.frombuffer(image.data, dtype=np.uint8).reshape(image.height, image.width, 3)
         return Frame(pixels, np.asarray(joints.position[:7]), bool(success.data))
 
