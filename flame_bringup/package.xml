@@ -8,8 +8,12 @@
   <license>Apache-2.0</license>
 
   <exec_depend>rclpy</exec_depend>
-  <exec_depend>flame_server</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>flame_transport</exec_depend>
+  <exec_depend>flame_sim</exec_depend>
+  <exec_depend>flame_learning</exec_depend>
   <exec_depend>flame_client</exec_depend>
+  <exec_depend>flame_server</exec_depend>
 
   <export>
     <build_type>ament_python</build_type>

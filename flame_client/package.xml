@@ -3,7 +3,7 @@
 <package format="3">
   <name>flame_client</name>
   <version>0.1.0</version>
-  <description>FLAME robot-client node hosting a Flower ClientApp; policies and ClientApps.</description>
+  <description>FLAME robot-client node hosting a Flower ClientApp, the demo recorder, and the BC and toy ClientApps.</description>
   <maintainer email="maintainers@flame-ros.dev">FLAME-ROS maintainers</maintainer>
   <license>Apache-2.0</license>
 
@@ -11,8 +11,7 @@
   <exec_depend>flame_msgs</exec_depend>
   <exec_depend>flame_transport</exec_depend>
   <exec_depend>flame_sim</exec_depend>
-  <exec_depend>sensor_msgs</exec_depend>
-  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>flame_learning</exec_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -14,7 +14,7 @@ setup(
     zip_safe=True,
     maintainer="FLAME-ROS maintainers",
     maintainer_email="maintainers@flame-ros.dev",
-    description="FLAME robot-client node hosting a Flower ClientApp; policies and ClientApps.",
+    description="FLAME robot-client node hosting a Flower ClientApp, the demo recorder, and the BC and toy ClientApps.",
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "robot_client = flame_client.robot_client:main",

@@ -11,8 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from flame_bringup.cli import resolve_executable
-from flame_bringup.processes import ros_params
+from flame_bringup.processes import resolve_executable, ros_params
 
 TESTS_DIR = Path(__file__).resolve().parent
 _domains = itertools.count(random.Random(os.getpid()).randrange(1, 90))

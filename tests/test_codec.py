@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
-from flwr.supercore.task_identity import TaskIdentity
 
 from flame_transport.codec import (Route, array_specs, decode_message, encode_array_record, encode_message,
                                    error_reply, seal)
 from flame_transport.errors import PayloadError
+from flame_transport.flower_compat import set_task_identity
 from flame_transport.validation import Expectation, check_arrays, check_routing
 
 ROUTE = Route(src_node_id=1, dst_node_id=42)
@@ -15,7 +15,7 @@ ROUTE = Route(src_node_id=1, dst_node_id=42)
 
 @pytest.fixture(autouse=True)
 def flower_identity():
-    TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = 7, 1, 1
+    set_task_identity(run_id=7, node_id=1)
 
 
 def sample_message() -> Message:
@@ -161,6 +161,19 @@ def test_bad_updates_are_rejected_with_their_cause(corrupt, reason):
     corrupt(arrays)
     with pytest.raises(PayloadError, match=reason):
         check_arrays(expectation(), reply_with(arrays))
+
+
+def test_a_positional_array_record_is_refused_with_how_to_fix_it():
+    """Flower's list form (ArrayRecord of a list of arrays) names arrays '0'..'N-1'."""
+    positional = ArrayRecord(list(global_arrays().values()))
+    assert list(positional.keys()) == [str(i) for i in range(len(global_arrays()))]
+    reply = Message(RecordDict({"arrays": positional}), 1, "train")
+    with pytest.raises(PayloadError, match="names differ from the global model") as refused:
+        check_arrays(expectation(), reply)
+    assert "Flower's list form" in refused.value.reason and "ArrayRecord(model.state_dict())" in refused.value.reason
+    with pytest.raises(PayloadError) as other:  # a wrong name that is not the list form: no such hint
+        check_arrays(expectation(), reply_with({**global_arrays(), "extra": np.zeros(1)}))
+    assert "list form" not in other.value.reason
 
 
 @pytest.mark.parametrize("kwargs, reason", [

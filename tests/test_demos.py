@@ -11,12 +11,11 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.rosbag2 import Reader
 
-from flame_bringup.cli import resolve_executable
-from flame_bringup.processes import ros_params
-from flame_client import bags
-from flame_client.dataset import (decode_bag, load_client_data, load_episodes, normalize_action, normalize_state,
-                                  split_episodes)
+from flame_bringup.processes import resolve_executable, ros_params
 from flame_client.recorder import episode_seed
+from flame_learning import bags
+from flame_learning.dataset import decode_bag, load_client_data, load_episodes, split_episodes
+from flame_learning.normalization import normalize_action, normalize_state
 from flame_sim.envs import make_env
 from flame_sim.factors import Factors
 from flame_sim.expert import WaypointExpert
@@ -69,7 +68,7 @@ def test_a_recorded_episode_is_a_rosbag2_mcap_bag_with_the_environment_in_its_me
             counts = {c.topic: c.msgcount for c in reader.connections}
         steps = description["steps"]
         assert counts == {"/robot_3/camera/front/image_raw": steps + 1, "/robot_3/camera/front/camera_info": steps + 1,
-                          "/robot_3/joint_states": steps + 1, "/robot_3/sim_node/task_success": steps + 1,
+                          "/robot_3/joint_states": steps + 1, "/robot_3/task_success": steps + 1,
                           "/robot_3/forward_velocity_controller/commands": steps, "/robot_3/gripper/command": steps}
 
 

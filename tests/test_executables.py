@@ -1,6 +1,7 @@
 """Every declared executable resolves through the ament index (as `ros2 run` does) and starts;
 bad parameters stop it at start-up with a message naming the parameter."""
 
+import importlib.metadata
 import os
 import re
 import subprocess
@@ -8,16 +9,20 @@ from pathlib import Path
 
 import pytest
 
-from flame_bringup.cli import resolve_executable
+from flame_bringup.processes import resolve_executable
 from fleet import Fleet
 
 ROOT = Path(os.environ.get("FLAME_ROOT", Path(__file__).resolve().parents[1]))
 
 
+def declared_entry_points() -> dict[tuple[str, str], str]:
+    """(package, executable) -> 'module:function', as each setup.py declares its console scripts."""
+    return {(setup.parent.name, name): target for setup in sorted(ROOT.glob("flame_*/setup.py"))
+            for name, target in re.findall(r'"(\w+)\s*=\s*([\w.]+:\w+)"', setup.read_text())}
+
+
 def declared_executables():
-    for setup in sorted(ROOT.glob("flame_*/setup.py")):
-        for name in re.findall(r'"(\w+)\s*=\s*[\w.]+:\w+"', setup.read_text()):
-            yield setup.parent.name, name
+    return list(declared_entry_points())
 
 
 # How each executable is started so that it must stop at once, and what it must say.
@@ -34,10 +39,15 @@ def test_the_workspace_declares_the_nodes_of_the_design():
             ("flame_sim", "sim_node")} <= set(declared_executables())
 
 
-@pytest.mark.parametrize("package, executable", list(declared_executables()))
+@pytest.mark.parametrize("package, executable", declared_executables())
 def test_every_executable_resolves_and_starts(package, executable, tmp_path):
     path = resolve_executable(package, executable)
-    assert path.parent == Path(path.parents[2]) / "lib" / package
+    # This workspace's build, not another prefix earlier on AMENT_PREFIX_PATH, and it runs what
+    # setup.py declares (a stale install would run an older entry point, or none).
+    assert path == ROOT / "install" / package / "lib" / package / executable
+    installed = {e.name: e.value for e in importlib.metadata.distribution(package.replace("_", "-")).entry_points
+                 if e.group == "console_scripts"}
+    assert installed.get(executable) == declared_entry_points()[(package, executable)]
     assert (package, executable) in STARTUP_CHECKS, f"add a start-up check for {package}/{executable}"
     args, message = STARTUP_CHECKS[(package, executable)]
     env = Fleet(tmp_path).env
@@ -63,7 +73,7 @@ def flame_run(tmp_path, *args, timeout=60):
     (["strategy_args:='[1, 2]'"], "parameter 'strategy_args' must be a JSON object, got list"),
     (["strategy:=krum", """strategy_args:='{"momentum": 1}'"""], "strategy 'krum' takes no argument(s) momentum"),
     (["strategy_args:={unclosed"], "bad --ros-args"),
-    (["model:=flame_client.policy:NoSuchModel"], "has no attribute 'NoSuchModel'"),
+    (["model:=flame_learning.policy:NoSuchModel"], "has no attribute 'NoSuchModel'"),
     (["""model_args:='{"image_size": 60}'"""], "image_size must be a multiple of 8, got 60"),
     (["""evaluation:='{"task": "close_box", "test_envs": [410]}'"""], "evaluation: missing key(s) validation_envs"),
     (["""evaluation:='{"task": "close_box", "validation_envs": [400], "test_envs": [], "mode": "ros"}'"""],

@@ -4,12 +4,15 @@ import json
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from flame_server.run_records import ReplyRecord, RoundRecord, RunSummary, load_model
 from fleet import TESTS_DIR, Fleet
+from quickstart_app import make_net
 
 TOY_MODEL = "flame_client.apps.toy:make_model"
 
@@ -20,16 +23,15 @@ def start_federation(fleet: Fleet, run_dir, *, rounds=2, min_clients=3, strategy
 
 
 def final_weights(run_dir, rounds) -> dict[str, np.ndarray]:
-    return {k: v.numpy() for k, v in torch.load(run_dir / f"round_{rounds:03d}.pt").items()}
+    return {k: v.numpy() for k, v in load_model(run_dir, rounds).items()}
 
 
-def round_metrics(run_dir, server_round) -> dict:
-    return json.loads((run_dir / f"round_{server_round:03d}.json").read_text())
+def round_record(run_dir, server_round) -> RoundRecord:
+    return RoundRecord.load(RoundRecord.path(run_dir, server_round))
 
 
-def train_replies(run_dir, server_round) -> dict[str, dict]:
-    return {r["client_id"]: r for r in round_metrics(run_dir, server_round)["replies"]
-            if r["message_type"] == "train"}
+def train_replies(run_dir, server_round) -> dict[str, ReplyRecord]:
+    return round_record(run_dir, server_round).train_replies()
 
 
 def honest_run(tmp_path_factory, rounds=2):
@@ -57,13 +59,13 @@ def test_a_federation_runs_its_rounds_and_writes_every_round(honest):
     for r in (1, 2):
         replies = train_replies(run_dir, r)
         assert sorted(replies) == ["robot_0", "robot_1", "robot_2"]
-        assert all(reply["accepted"] for reply in replies.values())
-        assert round_metrics(run_dir, r)["train_metrics"]["train_loss"] > 0
+        assert all(reply.accepted for reply in replies.values())
+        assert round_record(run_dir, r).train_metrics["train_loss"] > 0
     # The global weights went once per round on the latched model topic, not once per client.
-    pushes = round_metrics(run_dir, 1)["pushes"]
-    assert [p["referenced_records"] for p in pushes] == [1, 1] and all(p["inline_records"] == 0 for p in pushes)
-    summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["final_model"] == "round_002.pt" and set(summary["train_metrics"]) == {"1", "2"}
+    pushes = round_record(run_dir, 1).pushes
+    assert [p.referenced_records for p in pushes] == [1, 1] and all(p.inline_records == 0 for p in pushes)
+    summary = RunSummary.load(run_dir)
+    assert summary.final_model == "round_002.pt" and set(summary.train_metrics) == {1, 2}
     for client in clients:
         assert "update accepted by the aggregator" in client.log
 
@@ -89,7 +91,7 @@ def test_ros_fleet_matches_flowers_own_engine(fleet, tmp_path, strategy):
     # Then the same federation under Flower's own engine (one after the other: 2 cores).
     reference, log = tmp_path / "flower.npz", tmp_path / "flower.log"
     with open(log, "wb") as out:
-        done = subprocess.run([sys.executable, str(TESTS_DIR / "flower_reference.py"), "--strategy", strategy,
+        done = subprocess.run([sys.executable, str(TESTS_DIR / "flower_reference.py"), "toy", "--strategy", strategy,
                                "--rounds", "3", "--clients", "3", "--out", str(reference)],
                               env=fleet.env, stdout=out, stderr=subprocess.STDOUT, timeout=240)
     assert done.returncode == 0, log.read_text()[-3000:]
@@ -117,12 +119,12 @@ def test_a_client_killed_mid_round_leaves_the_round_to_the_others(fleet, tmp_pat
     assert aggregator.wait(timeout=60) == 0, aggregator.log[-3000:]
     assert time.monotonic() - started < 30, "the round waited for the dead client until the timeout"
     ledgers = [train_replies(tmp_path / "run", r) for r in range(1, rounds + 1)]
-    killed_in = next(r for r, replies in enumerate(ledgers, 1) if "robot_2" in replies and not replies["robot_2"]["accepted"])
+    killed_in = next(r for r, replies in enumerate(ledgers, 1) if "robot_2" in replies and not replies["robot_2"].accepted)
     assert killed_in < rounds, "robot_2 was killed in the last round; no round left to check"
-    assert "went silent" in ledgers[killed_in - 1]["robot_2"]["reason"]
-    assert ledgers[killed_in - 1]["robot_0"]["accepted"] and ledgers[killed_in - 1]["robot_1"]["accepted"]
+    assert "went silent" in ledgers[killed_in - 1]["robot_2"].reason
+    assert ledgers[killed_in - 1]["robot_0"].accepted and ledgers[killed_in - 1]["robot_1"].accepted
     for later in ledgers[killed_in:]:
-        assert sorted(later) == ["robot_0", "robot_1"] and all(r["accepted"] for r in later.values())
+        assert sorted(later) == ["robot_0", "robot_1"] and all(r.accepted for r in later.values())
     assert "'robot_2' went silent" in aggregator.log
 
 
@@ -147,9 +149,9 @@ def test_bad_updates_are_rejected_logged_on_both_sides_and_never_aggregated(flee
     assert aggregator.wait(timeout=180) == 0, aggregator.log[-3000:]
     for server_round in (1, 2):
         replies = train_replies(tmp_path / "run", server_round)
-        assert {c for c, r in replies.items() if r["accepted"]} == {"robot_0", "robot_1", "robot_2"}
+        assert {c for c, r in replies.items() if r.accepted} == {"robot_0", "robot_1", "robot_2"}
         for cid, (_, reason) in BAD_CLIENTS.items():
-            assert reason in replies[cid]["reason"], (cid, replies[cid]["reason"])
+            assert reason in replies[cid].reason, (cid, replies[cid].reason)
     for cid, (_, reason) in BAD_CLIENTS.items():
         assert f"rejected update from '{cid}'" in aggregator.log and reason in aggregator.log
         bad[cid].wait_for_log("the aggregator rejected our update", timeout=10)
@@ -157,3 +159,35 @@ def test_bad_updates_are_rejected_logged_on_both_sides_and_never_aggregated(flee
     expected, got = final_weights(honest_dir, 2), final_weights(tmp_path / "run", 2)
     for name in expected:
         np.testing.assert_allclose(got[name], expected[name], rtol=1e-6)
+
+
+def test_the_aggregator_hosts_a_quickstart_style_server_app_like_flowers_own_engine(fleet, tmp_path):
+    """A ServerApp + ClientApp pair that knows nothing of ROS (tests/quickstart_app.py): hosted by the
+    aggregator and three robot clients, and under Flower's simulation engine, the same final weights."""
+    ros_out, flower_out = tmp_path / "ros.pt", tmp_path / "flower.pt"
+    aggregator = fleet.aggregator(server_app="quickstart_app:server_app", run_dir=str(tmp_path / "run"),
+                                  run_config="num-server-rounds=3 lr=0.1", out=str(ros_out))
+    for i in range(3):
+        fleet.client(f"robot_{i}", client_app="quickstart_app:client_app", partition=i)
+    assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
+    assert "hosting quickstart_app:server_app" in aggregator.log
+    log = tmp_path / "flower.log"
+    with open(log, "wb") as out:
+        done = subprocess.run([sys.executable, str(TESTS_DIR / "flower_reference.py"), "apps", "--server-app",
+                               "quickstart_app:server_app", "--client-app", "quickstart_app:client_app",
+                               "--supernodes", "3"], env={**fleet.env, "QUICKSTART_OUT": str(flower_out)},
+                              stdout=out, stderr=subprocess.STDOUT, timeout=240)
+    assert done.returncode == 0, log.read_text()[-3000:]
+    ros, flower = torch.load(ros_out), torch.load(flower_out)
+    assert sorted(ros) == sorted(flower)
+    initial = make_net().state_dict()
+    for name in flower:
+        np.testing.assert_allclose(ros[name].numpy(), flower[name].numpy(), rtol=1e-5, atol=1e-7)
+        assert not torch.equal(ros[name], initial[name]), f"{name} never trained"
+    # The ServerApp's central evaluate_fn ran every round in both, to the same losses.
+    ros_central, flower_central = (json.loads(Path(f"{p}.json").read_text())["central_loss"]
+                                   for p in (ros_out, flower_out))
+    assert sorted(ros_central) == ["0", "1", "2", "3"]
+    for r in ros_central:
+        assert ros_central[r] == pytest.approx(flower_central[r], rel=1e-5)
+    assert ros_central["3"] < ros_central["0"]

@@ -10,7 +10,8 @@ import pytest
 import torch
 from PIL import Image
 
-from flame_client.policy import make_policy
+from flame_learning.policy import make_policy
+from flame_server.run_records import FinalEvaluation, RoundRecord, load_model
 from fleet import Fleet
 
 ROOT = Path(os.environ.get("FLAME_ROOT", Path(__file__).resolve().parents[1]))
@@ -35,7 +36,7 @@ def test_sigterm_stops_the_whole_fleet(tmp_path):
                                 str(tmp_path / "run"), "--bags", str(tmp_path / "bags")], env=env,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     deadline = time.monotonic() + 240
-    while not (tmp_path / "run" / "round_000.json").exists():
+    while not RoundRecord.path(tmp_path / "run", 0).exists():
         assert time.monotonic() < deadline and process.poll() is None, process.communicate()
         time.sleep(0.2)
     process.terminate()
@@ -69,17 +70,17 @@ def test_the_smoke_demo_writes_a_report_plots_a_gif_and_checkpoints(smoke_run):
     assert "| FedAvg |" in report and "6.24 ± 0.79" in report  # the paper's close_box FedAvg beside ours
     for png in ("rmse_per_round.png", "success_per_round.png"):
         assert Image.open(run / png).format == "PNG" and f"({png})" in report
-    evaluation = json.loads((run / "evaluation.json").read_text())
-    assert evaluation["best_round"] in (1, 2) and evaluation["mode"] == "inprocess"
-    gif = Image.open(run / evaluation["gif"])
+    evaluation = FinalEvaluation.load(run)
+    assert evaluation.best_round in (1, 2) and evaluation.mode == "inprocess"
+    gif = Image.open(run / evaluation.gif)
     assert gif.format == "GIF" and gif.n_frames > 10
-    rounds = [json.loads((run / f"round_{r:03d}.json").read_text()) for r in range(3)]
-    assert sum(r["accepted"] for r in rounds[2]["replies"] if r["message_type"].startswith("train")) == 2
-    assert rounds[2]["train_metrics"]["train_loss"] > 0 and rounds[2]["evaluate_metrics"]["val_rmse"] > 0
-    assert all(0 < r["central"]["test"]["rmse"]["410"] < 1 for r in rounds)
+    rounds = [RoundRecord.load(RoundRecord.path(run, r)) for r in range(3)]
+    assert rounds[2].updates_aggregated == 2
+    assert rounds[2].train_metrics["train_loss"] > 0 and rounds[2].evaluate_metrics["val_rmse"] > 0
+    assert all(0 < r.central.test.rmse[410] < 1 for r in rounds)
     # The aggregator's checkpoints are the policy's state_dicts; training changed them.
     model = make_policy(64)
-    first, last = (torch.load(run / f"round_{r:03d}.pt", weights_only=True) for r in (0, 2))
+    first, last = (load_model(run, r) for r in (0, 2))
     model.load_state_dict(last)
     assert any(not torch.equal(first[k], last[k]) for k in first)
 
@@ -91,10 +92,10 @@ def test_a_second_run_reuses_the_demonstrations_and_can_evaluate_over_ros(smoke_
                  "--bags", str(tmp / "bags"))
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "demonstrations: all 6 found" in done.stdout
-    evaluation = json.loads((tmp / "ros" / "evaluation.json").read_text())
-    assert evaluation["mode"] == "ros" and evaluation["best_round"] == 1
+    evaluation = FinalEvaluation.load(tmp / "ros")
+    assert evaluation.mode == "ros" and evaluation.best_round == 1
     # The same demonstrations and seeds give the same federation, bit for bit.
-    first_run, second_run = (torch.load(tmp / run / "round_001.pt", weights_only=True) for run in ("run", "ros"))
+    first_run, second_run = (load_model(tmp / run, 1) for run in ("run", "ros"))
     assert all(torch.equal(first_run[k], second_run[k]) for k in first_run)
 
 

@@ -5,19 +5,17 @@ import pytest
 import torch
 from flwr.app import ArrayRecord, ConfigRecord, Context, Message, RecordDict
 from flwr.app.message_type import MessageType
-from flwr.common.constant import SUPERLINK_NODE_ID
-from flwr.supercore.task_identity import TaskIdentity
 
-from flame_bringup.cli import resolve_executable
-from flame_bringup.processes import ros_params
-from flame_client import bags
+from flame_bringup.processes import resolve_executable, ros_params
 from flame_client.apps.bc import app as bc_app
-from flame_client.controller import PolicyController
-from flame_client.dataset import load_client_data, load_episodes, samples_from
-from flame_client.policy import make_policy
-from flame_client.training import TrainConfig, action_rmse, train
-from flame_server.evaluation import CentralEvaluator, EvaluationConfig, best_round, summary
-from flame_server.rollout import SimRobot, run_episode
+from flame_learning import bags
+from flame_learning.controller import PolicyController
+from flame_learning.dataset import load_client_data, load_episodes, samples_from
+from flame_learning.evaluation import CentralEvaluator, EvaluationConfig, EvaluationReport, SplitResult, best_round
+from flame_learning.policy import make_policy
+from flame_learning.rollout import SimRobot, run_episode
+from flame_learning.training import TrainConfig, action_rmse, train
+from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
 
 TASK = "slide_block_to_target"
 ENV = 4
@@ -68,7 +66,7 @@ def test_training_is_deterministic_for_a_seed(bag_root):
 
 
 def _message(kind: str, model, config: dict) -> Message:
-    TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = 1, SUPERLINK_NODE_ID, 1
+    set_task_identity(run_id=1, node_id=SUPERLINK_NODE_ID)
     content = RecordDict({"arrays": ArrayRecord(model.state_dict()), "config": ConfigRecord(config)})
     return Message(content=content, dst_node_id=1, message_type=kind)
 
@@ -113,9 +111,9 @@ def test_central_offline_evaluation_reads_the_held_out_bags(bag_root):
     model = make_policy(32)
     report = evaluator.evaluate_round(ArrayRecord(model.state_dict()), server_round=0)
     held_out = samples_from(load_episodes(bags.env_dir(bag_root, TASK, 410)), 32)
-    assert report["test"]["rmse"][410] == pytest.approx(action_rmse(model, held_out), rel=1e-5)
-    assert "success" not in report["validation"]  # no rollouts of the untrained round-0 model
-    assert set(summary(report)) == {"val_rmse", "test_rmse"}
+    assert report.test.rmse[410] == pytest.approx(action_rmse(model, held_out), rel=1e-5)
+    assert report.validation.success is None  # no rollouts of the untrained round-0 model
+    assert set(report.summary()) == {"val_rmse", "test_rmse"}
     evaluator.close()
 
 
@@ -134,13 +132,11 @@ def test_rollouts_are_deterministic_and_end_at_the_step_limit():
     np.testing.assert_array_equal(f1, f2)
 
 
-def test_online_evaluation_over_ros_matches_the_in_process_one(fleet):
+def test_online_evaluation_over_ros_matches_the_in_process_one(fleet, monkeypatch):
     """The same policy, environment and seed: the same episode through a sim node over ROS 2."""
-    import os
-
     import rclpy
 
-    from flame_server.rollout import RosRobot
+    from flame_learning.rollout import RosRobot
 
     fleet.start("evaluator_sim", [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r",
                                   "__ns:=/evaluator", *ros_params(task=TASK, env_id=410)])
@@ -148,8 +144,8 @@ def test_online_evaluation_over_ros_matches_the_in_process_one(fleet):
     model = make_policy(32)
     with torch.no_grad():  # a policy that moves: larger output weights than at initialisation
         model.head[-2].weight.mul_(30.0)
-    os.environ["ROS_DOMAIN_ID"] = fleet.env["ROS_DOMAIN_ID"]
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    monkeypatch.setenv("ROS_DOMAIN_ID", fleet.env["ROS_DOMAIN_ID"])
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     rclpy.init()
     try:
         results = {}
@@ -173,11 +169,11 @@ def test_evaluation_config_and_best_round():
         EvaluationConfig.from_json({"task": TASK, "validation_envs": [1], "test_envs": [2], "episodes": 0})
     with pytest.raises(ValueError, match="demos_per_env must be a non-negative integer"):
         EvaluationConfig.from_json({"task": TASK, "validation_envs": [1], "test_envs": [2], "demos_per_env": -1})
-    rounds = {
-        0: {"validation": {"rmse": {400: 0.1}}},
-        1: {"validation": {"rmse": {400: 0.3}, "success": {400: [True, False]}}},
-        2: {"validation": {"rmse": {400: 0.2}, "success": {400: [True, False]}}},
-        3: {"validation": {"rmse": {400: 0.1}, "success": {400: [False, False]}}},
-    }
+    def report(rmse, success=None):
+        return EvaluationReport(SplitResult({400: rmse}, None if success is None else {400: success}),
+                                SplitResult({410: 0.5}))
+
+    rounds = {0: report(0.1), 1: report(0.3, [True, False]), 2: report(0.2, [True, False]),
+              3: report(0.1, [False, False])}
     assert best_round(rounds) == 2  # best success, then the lower RMSE; never the untrained round 0
     assert best_round({0: rounds[0]}) == 0

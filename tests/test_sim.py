@@ -1,7 +1,9 @@
 """flame_sim in-process: kinematics, determinism of environments, the expert, bad commands."""
 
 import json
+import os
 import subprocess
+import sys
 
 import mujoco
 import numpy as np
@@ -140,9 +142,14 @@ def test_environment_index_follows_flames_split_and_factor_ranges():
 
 
 def test_the_texture_catalogue_is_rich_and_fixed():
-    entries = [texture(i) for i in range(CATALOGUE_SIZE)]
-    assert CATALOGUE_SIZE >= 200 and len(set(entries)) == CATALOGUE_SIZE
-    assert texture(17) == texture(17)
+    entries = [texture(i).mjcf("t") for i in range(CATALOGUE_SIZE)]
+    assert len(set(entries)) >= 200, "fewer than 200 distinct textures (Colosseum has 212)"
+    # The same on every machine and in every process: another interpreter writes the same MJCF.
+    script = ("import sys; from flame_sim.textures import CATALOGUE_SIZE, texture; "
+              "sys.stdout.write('\\n'.join(texture(i).mjcf('t') for i in range(CATALOGUE_SIZE)))")
+    other = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True,
+                           env={**os.environ, "PYTHONHASHSEED": "123"})
+    assert other.stdout.split("\n") == entries
     with pytest.raises(ValueError, match="outside the catalogue"):
         texture(CATALOGUE_SIZE)
 

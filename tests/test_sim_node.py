@@ -1,6 +1,5 @@
 """The sim node driven over ROS 2 from another process, like a real robot driver."""
 
-import os
 import threading
 import time
 
@@ -8,15 +7,13 @@ import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import QoSProfile
-from sensor_msgs.msg import CameraInfo, Image, JointState
-from std_msgs.msg import Bool, Float64, Float64MultiArray, String
+from std_msgs.msg import Float64, Float64MultiArray, String
 
-from flame_msgs.srv import ResetEpisode
 from flame_sim.envs import make_env
 from flame_sim.expert import WaypointExpert
 from flame_sim.sim import FlameSim
 from flame_sim.tasks import make_task
+from flame_transport import robot_contract as contract
 
 TASK, ENV_ID, SEED = "slide_block_to_target", 5, 21
 
@@ -28,15 +25,17 @@ class Driver:
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain_id)
         self.node = rclpy.create_node("driver", namespace=namespace, context=self.context)
-        qos = QoSProfile(depth=50)
-        self.velocity = self.node.create_publisher(Float64MultiArray, "forward_velocity_controller/commands", qos)
-        self.gripper = self.node.create_publisher(Float64, "gripper/command", qos)
-        self.reset_client = self.node.create_client(ResetEpisode, "sim_node/reset")
+        qos = contract.QOS
+        self.velocity = self.node.create_publisher(Float64MultiArray, contract.VELOCITY_COMMAND.name, qos)
+        self.gripper = self.node.create_publisher(Float64, contract.GRIPPER_COMMAND.name, qos)
+        self.reset_client = self.node.create_client(contract.RESET_TYPE, contract.RESET_SERVICE)
         self.joints, self.images, self.infos, self.success, self.errors = [], [], [], [], []
-        self.node.create_subscription(JointState, "joint_states", self.joints.append, qos)
-        self.node.create_subscription(Image, "camera/front/image_raw", self.images.append, qos)
-        self.node.create_subscription(CameraInfo, "camera/front/camera_info", self.infos.append, qos)
-        self.node.create_subscription(Bool, "sim_node/task_success", lambda m: self.success.append(m.data), qos)
+        subscribe = lambda topic, callback: self.node.create_subscription(  # noqa: E731
+            topic.msg_type, topic.name, callback, qos)
+        subscribe(contract.JOINT_STATES, self.joints.append)
+        subscribe(contract.IMAGE, self.images.append)
+        subscribe(contract.CAMERA_INFO, self.infos.append)
+        subscribe(contract.TASK_SUCCESS, lambda m: self.success.append(m.data))
         self.node.create_subscription(String, "sim_node/errors", lambda m: self.errors.append(m.data), qos)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -51,7 +50,7 @@ class Driver:
 
     def reset(self, env_id, seed):
         assert self.reset_client.wait_for_service(timeout_sec=60)
-        future = self.reset_client.call_async(ResetEpisode.Request(env_id=env_id, seed=seed))
+        future = self.reset_client.call_async(contract.RESET_TYPE.Request(env_id=env_id, seed=seed))
         self.wait(future.done, what="reset")
         return future.result()
 
@@ -68,13 +67,12 @@ class Driver:
 
 
 @pytest.fixture
-def driver(fleet):
+def driver(fleet, monkeypatch):
     exe = "flame_sim"
-    from flame_bringup.cli import resolve_executable
-    from flame_bringup.processes import ros_params
+    from flame_bringup.processes import resolve_executable, ros_params
     sim = fleet.start("sim_node", [str(resolve_executable(exe, "sim_node")), "--ros-args", "-r", "__ns:=/robot_1",
                                    *ros_params(task=TASK, env_id=ENV_ID, mode="lockstep")])
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     d = Driver("/robot_1", int(fleet.env["ROS_DOMAIN_ID"]))
     yield d, sim
     d.close()
@@ -132,12 +130,11 @@ def test_bad_commands_get_a_clear_error_and_the_sim_keeps_running(driver):
     assert sim.popen.poll() is None
 
 
-def test_realtime_mode_steps_on_its_own_clock(fleet):
-    from flame_bringup.cli import resolve_executable
-    from flame_bringup.processes import ros_params
+def test_realtime_mode_steps_on_its_own_clock(fleet, monkeypatch):
+    from flame_bringup.processes import resolve_executable, ros_params
     fleet.start("sim_node", [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r", "__ns:=/robot_2",
                              *ros_params(task=TASK, env_id=1, mode="realtime")])
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     d = Driver("/robot_2", int(fleet.env["ROS_DOMAIN_ID"]))
     try:
         d.wait(lambda: len(d.joints) >= 5, timeout=60, what="joint_states without any command")

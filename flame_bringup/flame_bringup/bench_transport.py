@@ -22,16 +22,14 @@ from pathlib import Path
 
 import rclpy
 from flwr.app import ArrayRecord, ConfigRecord, Message, RecordDict
-from flwr.common.constant import SUPERLINK_NODE_ID
 from flwr.serverapp.strategy import FedAvg
-from flwr.supercore.task_identity import TaskIdentity
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 
 from flame_bringup.processes import start_robot_client, stop_all
-from flame_client.policy import BCPolicy, num_parameters
+from flame_learning.policy import BCPolicy, num_parameters
 from flame_server.aggregator import AggregatorNode
-from flame_server.ros_grid import RosGrid
+from flame_transport.flower_compat import SUPERLINK_NODE_ID, observe_aggregation, set_task_identity
 
 ECHO_SERVER = r"""
 import socket, sys
@@ -87,14 +85,12 @@ class BenchAggregator:
     """The real aggregator node and ROS grid, driven directly by the benchmark."""
 
     def __init__(self, run_dir: Path):
-        self.node = AggregatorNode(parameter_overrides=[
-            Parameter("model", value="flame_client.policy:BCPolicy"), Parameter("run_dir", value=str(run_dir))])
+        self.node = AggregatorNode(parameter_overrides=[Parameter("run_dir", value=str(run_dir))])
         self.executor = MultiThreadedExecutor(num_threads=4)
         self.executor.add_node(self.node)
         threading.Thread(target=self.executor.spin, daemon=True).start()
-        TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = self.node.config.run_id, SUPERLINK_NODE_ID, 1
-        self.grid = RosGrid(self.node, self.node.registry, self.node.config.run_id,
-                            self.node.model_publisher, self.node.verdict_publisher, self.node.actions_group)
+        set_task_identity(self.node.run_id, SUPERLINK_NODE_ID)
+        self.grid = self.node.make_grid()
 
     def wait_for_clients(self, count: int, timeout: float = 300.0) -> None:
         deadline = time.monotonic() + timeout
@@ -143,17 +139,8 @@ def bench_round_trip(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, pa
 
 
 def bench_round(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload: bytes, clients: int) -> dict:
-    strategy = FedAvg(fraction_evaluate=0.0, min_available_nodes=clients, min_train_nodes=clients)
-    aggregate = strategy.aggregate_train
-    timing = {}
-
-    def timed(server_round, replies):
-        t0 = time.perf_counter()
-        out = aggregate(server_round, replies)
-        timing["aggregate_s"] = time.perf_counter() - t0
-        return out
-
-    strategy.aggregate_train = timed
+    strategy, aggregation = observe_aggregation(
+        FedAvg(fraction_evaluate=0.0, min_available_nodes=clients, min_train_nodes=clients))
     agg.grid.ledger.drain()
     t0 = time.perf_counter()
     strategy.start(grid=agg.grid, initial_arrays=arrays, num_rounds=1, timeout=300)
@@ -167,12 +154,12 @@ def bench_round(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload
     tcp_s = tcp.round_trip(payload)
     overhead = wall - compute
     return dict(wall_s=wall, accepted=accepted, server_encode_s=server_encode, server_decode_s=server_decode,
-                slowest_client_s=slowest_client, compute_s=compute, aggregate_s=timing.get("aggregate_s", 0.0),
+                slowest_client_s=slowest_client, compute_s=compute, aggregate_s=aggregation.aggregate_s.get(1, 0.0),
                 overhead_s=overhead, tcp_s=tcp_s,
                 referenced=sum(p.referenced_records for p in pushes), published_mb=sum(p.bytes_published for p in pushes) / 1e6)
 
 
-def run_benchmark(args) -> int:
+def run_transport_benchmark(args) -> int:
     env = dict(os.environ)
     env.setdefault("ROS_DOMAIN_ID", "77")
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")

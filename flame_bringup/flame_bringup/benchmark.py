@@ -16,7 +16,8 @@ from pathlib import Path
 from flame_bringup.presets import Preset
 from flame_bringup.processes import start_node, start_robot_client, stop_all
 from flame_bringup.report import ROUND_COLUMNS, round_cells, write_report
-from flame_client.bags import env_dir, list_bags, read_description
+from flame_learning.bags import env_dir, list_bags, read_description
+from flame_server.run_records import FinalEvaluation, Progress, RoundRecord
 
 RECORDERS_AT_ONCE = 2  # robots recording at the same time (one core each)
 EVAL_ROBOT = "/eval_recorder"
@@ -107,18 +108,16 @@ def _row(cells) -> str:
     return "  ".join(str(c).rjust(w) for c, w in zip(cells, WIDTHS))
 
 
-def _robots_line(out: Path, preset: Preset) -> str:
+def _robots_line(out: Path, preset: Preset, server_round: int) -> str:
     """What the robots said last in this round (their Instruction feedback, via the aggregator)."""
-    try:
-        clients = json.loads((out / "progress.json").read_text())["clients"]
-    except (FileNotFoundError, json.JSONDecodeError, KeyError):
-        clients = {}
-    training = [c for c in clients.values() if c["stage"] == "training"]
-    done = sum(c["stage"] == "replying" for c in clients.values())
+    progress = Progress.load(out)
+    clients = progress.clients if progress is not None and progress.round == server_round else {}
+    training = [c for c in clients.values() if c.stage == "training"]
+    done = sum(c.stage == "replying" for c in clients.values())
     line = f"{done}/{preset.clients_per_round} robots trained"
     if training:
-        slowest = min(training, key=lambda c: c["epoch"])
-        line += f", slowest at epoch {slowest['epoch']}/{slowest['total_epochs']} (loss {slowest['loss']:.4f})"
+        slowest = min(training, key=lambda c: c.epoch)
+        line += f", slowest at epoch {slowest.epoch}/{slowest.total_epochs} (loss {slowest.loss:.4f})"
     elif done >= preset.clients_per_round:
         line += ", aggregating and evaluating"
     return line
@@ -141,7 +140,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
         strategy_args=json.dumps({"min_train_nodes": preset.clients_per_round,
                                   "min_evaluate_nodes": preset.clients_per_round, **json.loads(preset.strategy_args)}),
         round_timeout=preset.round_timeout, run_dir=str(out), seed=seed,
-        model="flame_client.policy:make_policy", model_args=json.dumps({"image_size": preset.image_size}),
+        model="flame_learning.policy:make_policy", model_args=json.dumps({"image_size": preset.image_size}),
         train_config=json.dumps(train_config), evaluation=json.dumps(evaluation))
     processes.append(aggregator)
     # Robots share the cores: one torch thread each keeps them from fighting over them.
@@ -158,14 +157,14 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
     started, shown, status = time.monotonic(), 0, StatusLine()
     try:
         while True:
-            path = out / f"round_{shown:03d}.json"
+            path = RoundRecord.path(out, shown)
             if path.exists():
-                status.done(_row(round_cells(json.loads(path.read_text()))))
+                status.done(_row(round_cells(RoundRecord.load(path))))
                 shown += 1
                 continue
             if aggregator.poll() is not None:
                 break
-            stage = ("evaluating the initial model" if shown == 0 else f"round {shown}: {_robots_line(out, preset)}"
+            stage = ("evaluating the initial model" if shown == 0 else f"round {shown}: {_robots_line(out, preset, shown)}"
                      if shown <= preset.rounds else "rolling the best round out on the test environments")
             status.update(f"  {stage}… {time.monotonic() - started:.0f} s")
             time.sleep(0.5)
@@ -176,7 +175,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
     return time.monotonic() - started
 
 
-def run_benchmark(preset: Preset, out: Path, bag_root: Path, seed: int = 0) -> dict:
+def run_flame(preset: Preset, out: Path, bag_root: Path, seed: int = 0) -> FinalEvaluation:
     """Record, federate, evaluate and report one preset; returns the run's evaluation summary."""
     out = out.resolve()
     logs = out / "logs"
@@ -191,4 +190,4 @@ def run_benchmark(preset: Preset, out: Path, bag_root: Path, seed: int = 0) -> d
     timings = {"record_s": record_s, "federate_s": federate_s, "total_s": time.monotonic() - started}
     report = write_report(out, preset, timings)
     print(f"[{_now()}] report: {report}")
-    return json.loads((out / "evaluation.json").read_text())
+    return FinalEvaluation.load(out)

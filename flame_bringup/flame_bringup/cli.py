@@ -11,26 +11,13 @@ from pathlib import Path
 REPO_ROOT = Path(os.environ.get("FLAME_ROOT", Path.cwd()))
 
 
-def resolve_executable(package: str, executable: str) -> Path:
-    """Find `<prefix>/lib/<package>/<executable>` through the ament index, as `ros2 run` does."""
-    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+def cmd_run(args: argparse.Namespace) -> int:
+    from flame_bringup.processes import ExecutableNotFound, resolve_executable
 
     try:
-        prefix = Path(get_package_prefix(package))
-    except PackageNotFoundError:
-        raise SystemExit(f"flame run: package '{package}' not found in the ament index "
-                         f"(AMENT_PREFIX_PATH={os.environ.get('AMENT_PREFIX_PATH', '')})")
-    path = prefix / "lib" / package / executable
-    if not (path.is_file() and os.access(path, os.X_OK)):
-        available = sorted(p.name for p in (prefix / "lib" / package).glob("*")) \
-            if (prefix / "lib" / package).is_dir() else []
-        raise SystemExit(f"flame run: no executable '{executable}' in package '{package}' "
-                         f"(available: {', '.join(available) or 'none'})")
-    return path
-
-
-def cmd_run(args: argparse.Namespace) -> int:
-    path = resolve_executable(args.package, args.executable)
+        path = resolve_executable(args.package, args.executable)
+    except ExecutableNotFound as err:
+        raise SystemExit(f"flame run: {err}")
     os.execv(str(path), [str(path), *args.args])
 
 
@@ -73,16 +60,16 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.suite == "transport":
-        from flame_bringup.bench_transport import run_benchmark
+        from flame_bringup.bench_transport import run_transport_benchmark
 
-        return run_benchmark(args)
+        return run_transport_benchmark(args)
     if args.suite == "train":
-        from flame_client.bench import run_train_benchmark
+        from flame_learning.bench import run_train_benchmark
 
         return run_train_benchmark(args.repeats)
-    from flame_sim.bench import run_sim_benchmark
+    from flame_bringup.bench_sim import run_sim_node_benchmark
 
-    return run_sim_benchmark()
+    return run_sim_node_benchmark()
 
 
 def cmd_pictures(args: argparse.Namespace) -> int:

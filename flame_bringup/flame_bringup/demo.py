@@ -21,15 +21,15 @@ def preset_from_args(args) -> Preset:
 
 
 def run_demo(args) -> int:
-    from flame_bringup.benchmark import run_benchmark
+    from flame_bringup.benchmark import run_flame
 
     preset = preset_from_args(args)
     out = Path(args.out or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
     try:
-        result = run_benchmark(preset, out, Path(args.bags), seed=args.seed)
+        evaluation = run_flame(preset, out, Path(args.bags), seed=args.seed)
     except RuntimeError as err:
         print(f"flame demo: {err}", file=sys.stderr)
         return 1
-    s = result["summary"]
-    print(f"best round {result['best_round']}: test RMSE {s['test_rmse']:.4f}, test success {s['test_success']:.2f}")
+    s = evaluation.summary
+    print(f"best round {evaluation.best_round}: test RMSE {s['test_rmse']:.4f}, test success {s['test_success']:.2f}")
     return 0

@@ -35,7 +35,7 @@ def _fmt(pair) -> str:
 
 
 def run_experiment(args) -> int:
-    from flame_bringup.benchmark import run_benchmark
+    from flame_bringup.benchmark import run_flame
 
     unknown = [t for t in args.tasks if t not in TASKS]
     if unknown:
@@ -58,7 +58,7 @@ def run_experiment(args) -> int:
         name = _cell_name(task, strategy, knobs)
         print(f"\n=== run {i}/{len(grid)}: {name} ===", flush=True)
         try:
-            evaluation = run_benchmark(preset, out / name, Path(args.bags), seed=args.seed)
+            evaluation = run_flame(preset, out / name, Path(args.bags), seed=args.seed)
         except RuntimeError as err:
             print(f"flame experiment: {name} failed: {err}", file=sys.stderr)
             return 1
@@ -95,13 +95,21 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
     return path
 
 
+def _curve_key(result: dict, axis: str) -> tuple:
+    """What one ablation curve holds fixed: task, method and every other knob."""
+    others = tuple((k, v) for k, v in result["knobs"].items() if k != axis)
+    return result["task"], result["strategy"], others
+
+
 def plot_ablation(out: Path, results: list[dict], axis: str) -> Path:
-    """Fig. 5 style: test success and RMSE against one knob, one line per task and method."""
+    """Fig. 5 style: test success and RMSE against one knob, one line per task, method and setting
+    of the other knobs."""
     fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.6), dpi=110)
-    for task, strategy in dict.fromkeys((r["task"], r["strategy"]) for r in results):
-        points = sorted((r["knobs"][axis], r) for r in results if (r["task"], r["strategy"]) == (task, strategy))
+    for key in dict.fromkeys(_curve_key(r, axis) for r in results):
+        task, strategy, others = key
+        points = sorted(((r["knobs"][axis], r) for r in results if _curve_key(r, axis) == key), key=lambda p: p[0])
         xs = [x for x, _ in points]
-        label = f"{task}, {method_name(strategy)}"
+        label = ", ".join([task, method_name(strategy)] + [f"{k} {v}" for k, v in others])
         left.errorbar(xs, [r["success"][0] for _, r in points], yerr=[r["success"][1] for _, r in points],
                       marker="o", capsize=3, label=label)
         right.errorbar(xs, [r["rmse"][0] for _, r in points], yerr=[r["rmse"][1] for _, r in points],

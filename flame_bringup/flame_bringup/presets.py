@@ -1,4 +1,4 @@
-"""Benchmark presets: how big a FLAME run is (DESIGN §8 for the paper's own setup)."""
+"""Benchmark presets: how big a FLAME run is (docs/ARCHITECTURE.md, "Evaluation", for the paper's own setup)."""
 
 from __future__ import annotations
 
@@ -85,7 +85,7 @@ PRESETS = {
                       demos_per_client=10, eval_demos=2, rounds=8, local_epochs=5, batch_size=32,
                       learning_rate=1e-3, weight_decay=1e-5, image_size=64, validation_envs=5, test_envs=10,
                       rollouts_per_env=2),
-    # The paper's setup (DESIGN §8), for a machine with a GPU: days on 2 CPU cores.
+    # The paper's setup, for a machine with a GPU: days on 2 CPU cores.
     "paper": Preset(name="paper", task="close_box", strategy="fedavg", clients=400, clients_per_round=20,
                     demos_per_client=100, eval_demos=10, rounds=30, local_epochs=50, batch_size=32,
                     learning_rate=1e-4, weight_decay=0.0, image_size=128, validation_envs=10, test_envs=10,

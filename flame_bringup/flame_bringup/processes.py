@@ -7,7 +7,27 @@ import signal
 import subprocess
 from pathlib import Path
 
-from flame_bringup.cli import resolve_executable
+
+class ExecutableNotFound(LookupError):
+    """No such package in the ament index, or no such executable in it."""
+
+
+def resolve_executable(package: str, executable: str) -> Path:
+    """Find `<prefix>/lib/<package>/<executable>` through the ament index, as `ros2 run` does."""
+    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+
+    try:
+        prefix = Path(get_package_prefix(package))
+    except PackageNotFoundError:
+        raise ExecutableNotFound(f"package '{package}' not found in the ament index "
+                                 f"(AMENT_PREFIX_PATH={os.environ.get('AMENT_PREFIX_PATH', '')})") from None
+    path = prefix / "lib" / package / executable
+    if not (path.is_file() and os.access(path, os.X_OK)):
+        available = sorted(p.name for p in (prefix / "lib" / package).glob("*")) \
+            if (prefix / "lib" / package).is_dir() else []
+        raise ExecutableNotFound(f"no executable '{executable}' in package '{package}' "
+                                 f"(available: {', '.join(available) or 'none'})")
+    return path
 
 
 def ros_param_value(value) -> str:

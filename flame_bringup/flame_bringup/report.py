@@ -16,46 +16,48 @@ import numpy as np  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from flame_bringup.paper import method_name, paper_cell  # noqa: E402
-from flame_server.evaluation import mean_std, summary  # noqa: E402
+from flame_learning.evaluation import mean_std  # noqa: E402
+from flame_server.run_records import FinalEvaluation, RoundRecord, load_rounds  # noqa: E402
 
 
 ROUND_COLUMNS = ("round", "updates", "train loss", "clients' val RMSE", "val RMSE", "test RMSE", "val success",
                  "wall s")
 
 
-def round_cells(metrics: dict) -> list[str]:
-    """One round_NNN.json as the cells of ROUND_COLUMNS (the live table and report.md)."""
+def round_cells(record: RoundRecord) -> list[str]:
+    """One round's record as the cells of ROUND_COLUMNS (the live table and report.md)."""
     fmt = lambda v: f"{v:.4f}" if isinstance(v, float) else "—"  # noqa: E731
-    central = summary(metrics.get("central", {}))
-    updates = sum(r["accepted"] for r in metrics["replies"] if r["message_type"].startswith("train"))
-    return [str(metrics["round"]), str(updates) if metrics["round"] else "—",
-            fmt(metrics["train_metrics"].get("train_loss")), fmt(metrics["evaluate_metrics"].get("val_rmse")),
+    central = record.central.summary() if record.central is not None else {}
+    return [str(record.round), str(record.updates_aggregated) if record.round else "—",
+            fmt(record.train_metrics.get("train_loss")), fmt(record.evaluate_metrics.get("val_rmse")),
             fmt(central.get("val_rmse")), fmt(central.get("test_rmse")), fmt(central.get("val_success")),
-            f"{metrics['wall_s'] + metrics.get('evaluate_s', 0.0):.1f}"]
+            f"{record.wall_s + record.evaluate_s:.1f}"]
 
 
-def load_rounds(run_dir: Path) -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted(run_dir.glob("round_*.json"))]
-
-
-def test_cells(evaluation: dict) -> dict:
+def test_cells(evaluation: FinalEvaluation) -> dict:
     """RMSE x1e-2 and success at the best validation round, each mean ± std over test environments."""
-    test = evaluation["report"]["test"]
-    rmse = mean_std(100 * v for v in test["rmse"].values())
-    success = mean_std(np.mean(s) for s in test["success"].values())
-    return {"rmse": rmse, "success": success, "best_round": evaluation["best_round"],
-            "episodes": sum(len(s) for s in test["success"].values()), "envs": len(test["success"])}
+    test = evaluation.test
+    rmse = mean_std(100 * v for v in test.rmse.values())
+    success = mean_std(np.mean(s) for s in test.success.values())
+    return {"rmse": rmse, "success": success, "best_round": evaluation.best_round,
+            "episodes": sum(len(s) for s in test.success.values()), "envs": len(test.success)}
 
 
-def _plot(rounds: list[dict], out: Path, series: dict[str, tuple[str, str]], ylabel: str, title: str,
+def _series_value(record: RoundRecord, source: str, key: str) -> float | None:
+    if source == "central":
+        return record.central.summary().get(key) if record.central is not None else None
+    return getattr(record, source).get(key)
+
+
+def _plot(rounds: list[RoundRecord], out: Path, series: dict[str, tuple[str, str]], ylabel: str, title: str,
           best: int | None = None, best_value: float | None = None) -> Path:
     fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
     for label, (source, key) in series.items():
         xs, ys = [], []
         for r in rounds:
-            value = (summary(r.get("central", {})) if source == "central" else r.get(source, {})).get(key)
+            value = _series_value(r, source, key)
             if value is not None:
-                xs.append(r["round"])
+                xs.append(r.round)
                 ys.append(value)
         if xs:
             ax.plot(xs, ys, marker="o", label=label)
@@ -75,7 +77,7 @@ def _plot(rounds: list[dict], out: Path, series: dict[str, tuple[str, str]], yla
 
 def write_report(run_dir: Path, preset, timings: dict) -> Path:
     rounds = load_rounds(run_dir)
-    evaluation = json.loads((run_dir / "evaluation.json").read_text())
+    evaluation = FinalEvaluation.load(run_dir)
     cells = test_cells(evaluation)
     best = cells["best_round"]
     title = f"{preset.task}, {method_name(preset.strategy)}"
@@ -96,7 +98,7 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         f"lr {preset.learning_rate:g}, weight decay {preset.weight_decay:g}. Validation envs "
         f"{preset.validation_env_ids[0]}–{preset.validation_env_ids[-1]}, test envs {preset.test_env_ids[0]}–"
         f"{preset.test_env_ids[-1]}, {preset.rollouts_per_env} rollout(s) per environment "
-        f"({evaluation['mode']}).", "",
+        f"({evaluation.mode}).", "",
         "## Result (Table II layout)", "",
         f"Best round on validation: **{best}**, reported on test ({cells['envs']} environments, "
         f"{cells['episodes']} episodes). ± is the standard deviation over test environments.", "",
@@ -104,23 +106,23 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         "|---|---|---|---|---|",
         f"| {method_name(preset.strategy)} | {cells['rmse'][0]:.2f} ± {cells['rmse'][1]:.2f} | "
         f"{cells['success'][0]:.2f} ± {cells['success'][1]:.2f} | {paper_rmse} | {paper_success} |", "",
-        "The paper's numbers come from 400 clients × 100 demonstrations, 30 rounds × 50 epochs (DESIGN §8); "
+        "The paper's numbers come from 400 clients × 100 demonstrations, 30 rounds × 50 epochs; "
         "RMSE here is over actions scaled to [−1, 1] by the Panda's velocity limits.", "",
         "## Rounds", "",
         "| " + " | ".join(ROUND_COLUMNS) + " |", "|" + "---|" * len(ROUND_COLUMNS),
     ]
     lines += ["| " + " | ".join(round_cells(r)) + " |" for r in rounds]
-    per_env = evaluation["report"]["test"]
+    per_env = evaluation.test
     lines += ["", "## Test environments at the best round", "", "| env | RMSE ×1e−2 | successes |", "|---|---|---|"]
-    for env, rmse in per_env["rmse"].items():
-        outcomes = per_env["success"].get(env, [])
+    for env, rmse in per_env.rmse.items():
+        outcomes = per_env.success.get(env, [])
         lines.append(f"| {env} | {100 * rmse:.2f} | {sum(outcomes)}/{len(outcomes)} |")
     lines += ["", f"![offline]({rmse_png.name})", f"![online]({success_png.name})", "",
-              f"The best round's policy on test environment {evaluation['gif_episode']['env_id']} "
-              f"({'success' if evaluation['gif_episode']['success'] else 'failure'} after "
-              f"{evaluation['gif_episode']['steps']} steps): ![rollout]({evaluation['gif']})", "",
+              f"The best round's policy on test environment {evaluation.gif_episode.env_id} "
+              f"({'success' if evaluation.gif_episode.success else 'failure'} after "
+              f"{evaluation.gif_episode.steps} steps): ![rollout]({evaluation.gif})", "",
               f"Checkpoints: `round_000.pt` … `round_{len(rounds) - 1:03d}.pt` (torch state_dicts of "
-              f"`flame_client.policy.make_policy(image_size={preset.image_size})`); metrics per round in "
+              f"`flame_learning.policy.make_policy(image_size={preset.image_size})`); metrics per round in "
               "`round_*.json`, the evaluation in `evaluation.json`, the preset in `preset.json`.", "",
               "```", json.dumps(asdict(preset)), "```", ""]
     out = run_dir / "report.md"

@@ -1,1 +1,1 @@
-"""FLAME robot-client node hosting a Flower ClientApp; policies and ClientApps."""
+"""FLAME robot-client node hosting a Flower ClientApp, the demo recorder, and the BC and toy ClientApps."""

@@ -4,8 +4,8 @@ topics are recorded, as they travel, into one rosbag2 (MCAP) bag per successful 
     ./flame run flame_client demo_recorder --ros-args -r __ns:=/robot_3 \
         -p task:=close_box -p env_ids:=[3] -p demos:=10 -p bag_root:=bags
 
-It talks to the sim node of its namespace (or, later, to a real robot's driver with the same
-contract). The expert plans in its own copy of the scene (a physics-only FlameSim of the same
+It drives the robot of its namespace through the robot contract (the sim node, or a real
+robot's driver with the same contract). The expert plans in its own copy of the scene (a physics-only FlameSim of the same
 environment and seed): the scene is deterministic, so the copy tracks the robot exactly, and
 the recorder checks that it does at every step — a robot that drifts from the copy (a lost or
 reordered command) ends the episode, which is then not kept. Failed episodes are not kept
@@ -21,23 +21,17 @@ from pathlib import Path
 
 import numpy as np
 from rclpy.node import Node
-from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
-from sensor_msgs.msg import CameraInfo, Image, JointState
-from std_msgs.msg import Bool, Float64, Float64MultiArray
 
-from flame_msgs.srv import ResetEpisode
+from flame_learning import bags
 from flame_sim.envs import EnvSpec, load_index, make_env
 from flame_sim.expert import WaypointExpert
 from flame_sim.sim import FlameSim
 from flame_sim.tasks import TASKS, make_task
+from flame_transport import robot_contract as contract
 from flame_transport.node_runner import StartupError, run_node
 
-from . import bags
-from .lockstep import StepInbox, call
-
 DRIFT_TOLERANCE = 1e-6  # rad between the robot's joints and the expert's copy of the scene
-OBSERVED = {bags.IMAGE: Image, bags.CAMERA_INFO: CameraInfo, bags.JOINT_STATES: JointState, bags.SUCCESS: Bool}
 
 
 class RecordingError(RuntimeError):
@@ -65,7 +59,6 @@ class DemoRecorder(Node):
         self.max_attempts = self.declare_parameter("max_attempts", 3).value  # per demo wanted
         self.step_timeout = self.declare_parameter("step_timeout", 10.0).value
         self.max_steps = self.declare_parameter("max_steps", 0).value  # 0: the task's own step limit
-        sim = self.declare_parameter("sim_node", "sim_node").value
         if self.task not in TASKS:
             raise StartupError(f"unknown task '{self.task}'; known: {', '.join(TASKS)}")
         if self.demos < 1:
@@ -79,20 +72,16 @@ class DemoRecorder(Node):
         except ValueError as err:
             raise StartupError(str(err)) from None
 
-        qos = QoSProfile(depth=50)
-        # Raw: recorded as the bytes that travelled, keyed by their contract topic.
-        self.inbox = StepInbox(self, {topic: (msg_type, topic if topic != bags.SUCCESS else f"{sim}/task_success")
-                                      for topic, msg_type in OBSERVED.items()}, qos, raw=True)
-        self.velocity_pub = self.create_publisher(Float64MultiArray, bags.VELOCITY, qos)
-        self.gripper_pub = self.create_publisher(Float64, bags.GRIPPER, qos)
-        self.reset_client = self.create_client(ResetEpisode, f"{sim}/reset")
+        # Raw: the robot's state is recorded as the bytes that travelled.
+        self.robot = contract.LockstepDriver(self, raw=True, timeout=self.step_timeout)
         self.namespace = self.get_namespace()
 
     # -- the whole job ---------------------------------------------------------------------
     def record_all(self) -> None:
-        if not self.reset_client.wait_for_service(timeout_sec=60.0):
-            raise RecordingError(f"no sim node answers {self.reset_client.srv_name} (is it running in "
-                                 f"namespace {self.namespace}?)")
+        try:
+            self.robot.wait_for_robot()
+        except contract.RobotRefused as err:
+            raise RecordingError(f"{err} (is a sim node running in namespace {self.namespace}?)") from None
         for env_id in self.env_ids:
             self._record_env(self._spec(env_id))
 
@@ -131,13 +120,10 @@ class DemoRecorder(Node):
     def _record_episode(self, spec: EnvSpec, shadow: FlameSim, directory: Path, episode: int, attempt: int,
                         seed: int) -> int | None:
         """Record one episode; its number of steps if it succeeded and was kept, else None."""
-        self.inbox.clear()
         try:
-            response = call(self.reset_client, ResetEpisode.Request(env_id=spec.env_id, seed=seed), self.step_timeout)
-        except TimeoutError as err:
+            first_state = self.robot.reset(spec.env_id, seed)
+        except (TimeoutError, contract.RobotRefused) as err:
             raise RecordingError(str(err)) from None
-        if not response.success:
-            raise RecordingError(f"the sim node refused reset to env {spec.env_id}: {response.message}")
         shadow.reset(seed)
         expert = WaypointExpert(shadow, shadow.task.expert_waypoints(shadow))
         bag = bags.EpisodeBag(directory, episode, {
@@ -145,9 +131,9 @@ class DemoRecorder(Node):
             "episode_seed": seed, "namespace": self.namespace, "expert": "flame_sim.expert.WaypointExpert"},
             namespace=self.namespace)
         try:
-            step, success = 0, False
+            step, success, state = 0, False, first_state
             while True:
-                joints, success, stamp = self._observe(bag, step)
+                joints, success, stamp = self._record_state(bag, state)
                 drift = float(np.max(np.abs(joints[:7] - shadow.arm_positions())))
                 if drift > DRIFT_TOLERANCE:
                     raise DriftError(f"env {spec.env_id} seed {seed} step {step}: the robot drifted "
@@ -158,6 +144,7 @@ class DemoRecorder(Node):
                 self._command(bag, stamp, velocity, gripper)
                 shadow.step(velocity, gripper)
                 step += 1
+                state = self._next_state()
         except DriftError as err:
             bag.discard()
             self.get_logger().error(f"{err}; episode not kept")
@@ -173,26 +160,26 @@ class DemoRecorder(Node):
         bag.commit(success=True, steps=step)
         return step
 
-    def _observe(self, bag: bags.EpisodeBag, step: int) -> tuple[np.ndarray, bool, int]:
-        """Wait for the robot's state after `step` commands; write it to the bag as received."""
+    def _next_state(self) -> dict:
         try:
-            raw = self.inbox.wait(step, self.step_timeout)
+            return self.robot.state()
         except TimeoutError as err:
             raise RecordingError(str(err)) from None
-        joints = deserialize_message(raw[bags.JOINT_STATES], JointState)
+
+    @staticmethod
+    def _record_state(bag: bags.EpisodeBag, state: dict) -> tuple[np.ndarray, bool, int]:
+        """Write one step's state to the bag as received; the joints, success flag and stamp."""
+        joints = deserialize_message(state[contract.JOINT_STATES], contract.JOINT_STATES.msg_type)
         stamp = joints.header.stamp.sec * 1_000_000_000 + joints.header.stamp.nanosec
-        for topic, data in raw.items():
+        for topic, data in state.items():
             bag.write(topic, stamp, data)
-        return np.asarray(joints.position), deserialize_message(raw[bags.SUCCESS], Bool).data, stamp
+        success = deserialize_message(state[contract.TASK_SUCCESS], contract.TASK_SUCCESS.msg_type).data
+        return np.asarray(joints.position), success, stamp
 
     def _command(self, bag: bags.EpisodeBag, stamp: int, velocity: np.ndarray, gripper: float) -> None:
-        gripper_msg = Float64(data=float(gripper))
-        velocity_msg = Float64MultiArray(data=[float(v) for v in velocity])
-        bag.write(bags.GRIPPER, stamp, serialize_message(gripper_msg))
-        bag.write(bags.VELOCITY, stamp, serialize_message(velocity_msg))
-        # The sim applies the latest gripper command when a velocity command steps it.
-        self.gripper_pub.publish(gripper_msg)
-        self.velocity_pub.publish(velocity_msg)
+        velocity_msg, gripper_msg = self.robot.command(velocity, gripper)
+        bag.write(contract.GRIPPER_COMMAND, stamp, serialize_message(gripper_msg))
+        bag.write(contract.VELOCITY_COMMAND, stamp, serialize_message(velocity_msg))
 
 
 def _record(node: DemoRecorder) -> None:

@@ -10,13 +10,10 @@ import sys
 import threading
 import time
 import traceback
-from collections import OrderedDict
+from collections import OrderedDict, deque
 
 from flwr.app import ArrayRecord, Context, Message, RecordDict
 from flwr.clientapp import ClientApp
-from flwr.common.config import parse_config_args
-from flwr.common.constant import SUPERLINK_NODE_ID
-from flwr.supercore.task_identity import TaskIdentity
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
@@ -27,6 +24,7 @@ from flame_msgs.srv import RegisterClient
 from flame_transport import names
 from flame_transport.codec import Route, decode_array_record, decode_message, encode_message, error_reply
 from flame_transport.errors import PayloadError
+from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError, run_node
 
@@ -34,6 +32,7 @@ from .progress import Progress, reporting_to
 
 CLIENT_APP_FAILED = 200
 MODELS_KEPT = 4
+REPLIES_REMEMBERED = 64  # sent replies whose verdict may still come
 
 
 class RobotClientNode(Node):
@@ -51,7 +50,7 @@ class RobotClientNode(Node):
 
         try:
             self.app = load_object(app_spec, "client_app")
-            self.node_config = parse_config_args([node_config]) if node_config else {}
+            self.node_config = parse_config(node_config)
         except ValueError as err:
             raise StartupError(str(err)) from None
         if not isinstance(self.app, ClientApp):
@@ -62,7 +61,7 @@ class RobotClientNode(Node):
         self._contexts: dict[int, Context] = {}
         self._models: OrderedDict[str, ArrayRecord] = OrderedDict()
         self._models_changed = threading.Condition()
-        self._busy_with = ""
+        self._replies_sent: deque[str] = deque(maxlen=REPLIES_REMEMBERED)
 
         instruction_group = MutuallyExclusiveCallbackGroup()  # one instruction at a time
         self._action_server = ActionServer(
@@ -105,17 +104,13 @@ class RobotClientNode(Node):
             self.get_logger().error(f"aggregator refused registration: {response.reason}")
             return
         self.node_id, self.run_id = response.node_id, response.run_id
-        TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = self.run_id, self.node_id, 1
+        set_task_identity(self.run_id, self.node_id)
         self._register_timer.cancel()
         self.get_logger().info(f"'{self.client_id}' registered with {self.aggregator} as node {self.node_id} "
                                f"(run {self.run_id}); serving {self.instruction_action}")
 
     def _beat(self) -> None:
-        msg = Heartbeat(client_id=self.client_id, node_id=self.node_id,
-                        state=Heartbeat.STATE_BUSY if self._busy_with else Heartbeat.STATE_IDLE,
-                        current_message_id=self._busy_with)
-        msg.stamp = self.get_clock().now().to_msg()
-        self._heartbeat.publish(msg)
+        self._heartbeat.publish(Heartbeat(client_id=self.client_id))
 
     # -- weights sent once for all clients --------------------------------------------------
     def _on_model(self, msg: GlobalModel) -> None:
@@ -139,27 +134,27 @@ class RobotClientNode(Node):
             return self._models[sha256]
 
     def _on_verdict(self, msg: UpdateVerdict) -> None:
-        if msg.client_id != self.client_id:
-            return
+        if msg.client_id != self.client_id or msg.reply_message_id not in self._replies_sent:
+            return  # about another robot's reply, or one this process never sent (before a restart)
         if msg.accepted:
-            self.get_logger().info(f"round {msg.header.round}: update accepted by the aggregator")
+            self.get_logger().info(f"round {msg.header.round}: update accepted by the aggregator "
+                                   f"(instruction {msg.instruction_id})")
         else:
-            self.get_logger().error(f"round {msg.header.round}: the aggregator rejected our update: {msg.reason}")
+            self.get_logger().error(f"round {msg.header.round}: the aggregator rejected our update to instruction "
+                                    f"{msg.instruction_id}: {msg.reason}")
 
     # -- serving instructions -------------------------------------------------------------
     def _execute(self, goal_handle) -> Instruction.Result:
         instruction: FlowerMessage = goal_handle.request.message
-        self._busy_with = instruction.header.message_id
-        try:
-            reply, timing = self._serve(instruction, goal_handle)
-        finally:
-            self._busy_with = ""
+        reply, timing = self._serve(instruction, goal_handle)
         if goal_handle.is_cancel_requested:
             goal_handle.canceled()
             self.get_logger().warning(f"instruction {instruction.header.message_id} was cancelled by the aggregator")
             return Instruction.Result()
         goal_handle.succeed()
-        return Instruction.Result(reply=self.finalize_reply(reply), timing=timing)
+        reply = self.finalize_reply(reply)
+        self._replies_sent.append(reply.header.message_id)
+        return Instruction.Result(reply=reply, timing=timing)
 
     def _serve(self, instruction: FlowerMessage, goal_handle) -> tuple[FlowerMessage, Timing]:
         timing = Timing()

@@ -19,5 +19,5 @@ float64 created_at
 float64 ttl
 # sha256 (hex) over the whole content: every record's key and payload. Checked on receipt.
 string checksum
-# Signature over checksum, reserved for authenticated fleets; empty when unsigned.
+# Signature over checksum, reserved for authenticated fleets (not checked yet); empty when unsigned.
 uint8[] signature

@@ -1,1 +1,1 @@
-"""FLAME aggregator node: client registry, Flower strategies over a ROS 2 grid, per-round checkpoints."""
+"""FLAME aggregator node hosting a Flower ServerApp over a ROS 2 grid; the FLAME protocol as its default ServerApp."""

@@ -1,25 +1,27 @@
-"""The aggregator node: registers robot clients and runs a stock Flower strategy over ROS 2.
+"""The aggregator node: registers robot clients and hosts a Flower ServerApp over ROS 2.
 
     ./flame run flame_server aggregator --ros-args -p strategy:=fedavg -p num_rounds:=3 \
         -p min_clients:=3 -p run_dir:=/tmp/run
+
+The node hands the ServerApp (`server_app`, default: the FLAME protocol, flame_server.apps.flame)
+a `RosGrid` and a Flower `Context`, as Flower's own engines hand it theirs, the way the robot
+client hosts a ClientApp. The node's own parameters are NODE_PARAMETERS; every other `-p` is
+the ServerApp's run config, together with the entries of `run_config` (Flower's `key=value`
+syntax) and `run_dir`.
 """
 
 from __future__ import annotations
 
-import functools
-import json
 import random
 import sys
 import time
 import uuid
-from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-from flwr.app import ArrayRecord, ConfigRecord, MetricRecord
-from flwr.common.constant import SUPERLINK_NODE_ID
-from flwr.supercore.task_identity import TaskIdentity
+from flwr.app import Context, RecordDict
+from flwr.serverapp import ServerApp
 from rclpy.action import ActionClient
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
@@ -27,112 +29,82 @@ from rclpy.node import Node
 from flame_msgs.action import Instruction
 from flame_msgs.msg import GlobalModel, Heartbeat, UpdateVerdict
 from flame_msgs.srv import RegisterClient
-from flame_sim.pictures import save_gif
 from flame_transport import names
+from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError, run_node
 
-from .evaluation import CentralEvaluator, EvaluationConfig, best_round, summary
 from .registry import ClientEntry, ClientRegistry, node_id_for
 from .ros_grid import RosGrid
-from .run_store import RunStore
-from .strategies import build_strategy
+from .run_records import ClientProgress, Progress
 
-
-@dataclass(frozen=True)
-class AggregatorConfig:
-    strategy: str
-    strategy_args: dict
-    num_rounds: int
-    min_clients: int
-    fraction_train: float
-    fraction_evaluate: float
-    round_timeout: float
-    heartbeat_timeout: float
-    model: str
-    model_args: dict
-    run_dir: Path
-    run_id: int
-    seed: int
-    train_config: dict
-    evaluate_config: dict
-    evaluation: EvaluationConfig | None
-
-
-def _json_object(name: str, text: str) -> dict:
-    try:
-        value = json.loads(text or "{}")
-    except json.JSONDecodeError as err:
-        raise StartupError(f"parameter '{name}' is not valid JSON: {err}") from None
-    if not isinstance(value, dict):
-        raise StartupError(f"parameter '{name}' must be a JSON object, got {type(value).__name__}")
-    return value
+DEFAULT_SERVER_APP = "flame_server.apps.flame:app"
+# The node's own parameters; all others go to the ServerApp's run config.
+NODE_PARAMETERS = {
+    "server_app": DEFAULT_SERVER_APP,  # 'module:attribute' of a flwr ServerApp
+    "run_config": "",                  # more run config, Flower's syntax: "num-server-rounds=3 lr=0.1"
+    "run_dir": "",                     # the run folder (default runs/<timestamp>); in the run config too
+    "run_id": 0,                       # 0: a fresh random run id
+    "seed": 0,                         # seeds random, numpy and torch before the app starts (Flower's sampling)
+    "heartbeat_timeout": 10.0,         # a client that lags the fleet's heartbeats this long is dropped
+}
+ROS_PARAMETERS = {"use_sim_time", "start_type_description_service"}  # every rclpy node has these
+PROGRESS_PERIOD_S = 2.0
 
 
 class AggregatorNode(Node):
     def __init__(self, **node_options):
-        super().__init__("aggregator", **node_options)
-        self.config = self._read_parameters()
+        # Parameters are the hosted app's to define: take every override, not only those declared here.
+        super().__init__("aggregator", automatically_declare_parameters_from_overrides=True, **node_options)
+        own = {name: self._own_parameter(name, default) for name, default in NODE_PARAMETERS.items()}
+        self.server_app_spec = own["server_app"]
         try:
-            self.strategy = build_strategy(
-                self.config.strategy, min_clients=self.config.min_clients,
-                fraction_train=self.config.fraction_train, fraction_evaluate=self.config.fraction_evaluate,
-                extra=self.config.strategy_args)
-            self.make_model = functools.partial(load_object(self.config.model, "model"), **self.config.model_args)
-            self.model = self.make_model()
-        except (ValueError, TypeError) as err:
-            raise StartupError(str(err)) from None
-        if not isinstance(self.model, torch.nn.Module):
-            raise StartupError(f"model '{self.config.model}' returned {type(self.model).__name__}, "
-                                 "not a torch.nn.Module")
-        self.registry = ClientRegistry(self.config.heartbeat_timeout)
-        self.actions_group = MutuallyExclusiveCallbackGroup()  # see RosGrid: sends must not interleave
-        self.create_service(RegisterClient, names.register_service(self.get_fully_qualified_name()),
-                            self._on_register)
-        self.create_subscription(Heartbeat, names.heartbeat_topic(self.get_fully_qualified_name()),
-                                 self._on_heartbeat, names.HEARTBEAT_QOS)
-        self.model_publisher = self.create_publisher(
-            GlobalModel, names.model_topic(self.get_fully_qualified_name()), names.MODEL_QOS)
-        self.verdict_publisher = self.create_publisher(
-            UpdateVerdict, names.verdict_topic(self.get_fully_qualified_name()), names.VERDICT_QOS)
-
-    # -- parameters ----------------------------------------------------------------------
-    def _read_parameters(self) -> AggregatorConfig:
-        p = {
-            "strategy": "fedavg", "strategy_args": "{}", "num_rounds": 3, "min_clients": 2,
-            "fraction_train": 1.0, "fraction_evaluate": 1.0, "round_timeout": 120.0,
-            "heartbeat_timeout": 10.0, "model": "flame_client.policy:make_policy", "model_args": "{}",
-            "run_dir": "", "run_id": 0, "seed": 0, "train_config": "{}", "evaluate_config": "{}",
-            "evaluation": "",
-        }
-        values = {k: self.declare_parameter(k, v).value for k, v in p.items()}
-        if values["num_rounds"] < 1:
-            raise StartupError(f"num_rounds must be at least 1, got {values['num_rounds']}")
-        if values["min_clients"] < 1:
-            raise StartupError(f"min_clients must be at least 1, got {values['min_clients']}")
-        for name in ("round_timeout", "heartbeat_timeout"):
-            if not values[name] > 0:
-                raise StartupError(f"{name} must be positive (seconds), got {values[name]}")
-        for name in ("fraction_train", "fraction_evaluate"):
-            if not 0.0 <= values[name] <= 1.0:
-                raise StartupError(f"{name} must lie in [0, 1], got {values[name]}")
-        run_dir = Path(values["run_dir"] or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
-        run_id = values["run_id"] or uuid.uuid4().int >> 65
-        try:
-            evaluation = (EvaluationConfig.from_json(_json_object("evaluation", values["evaluation"]))
-                          if values["evaluation"] else None)
+            self.server_app = load_object(self.server_app_spec, "server_app")
         except ValueError as err:
             raise StartupError(str(err)) from None
-        return AggregatorConfig(
-            strategy=values["strategy"], strategy_args=_json_object("strategy_args", values["strategy_args"]),
-            num_rounds=values["num_rounds"], min_clients=values["min_clients"],
-            fraction_train=values["fraction_train"], fraction_evaluate=values["fraction_evaluate"],
-            round_timeout=values["round_timeout"], heartbeat_timeout=values["heartbeat_timeout"],
-            model=values["model"], model_args=_json_object("model_args", values["model_args"]), run_dir=run_dir, run_id=run_id, seed=values["seed"],
-            train_config=_json_object("train_config", values["train_config"]),
-            evaluate_config=_json_object("evaluate_config", values["evaluate_config"]),
-            evaluation=evaluation,
-        )
+        if not isinstance(self.server_app, ServerApp):
+            raise StartupError(f"server_app '{self.server_app_spec}' is a {type(self.server_app).__name__}, "
+                               "not a flwr ServerApp")
+        if not own["heartbeat_timeout"] > 0:
+            raise StartupError(f"heartbeat_timeout must be positive (seconds), got {own['heartbeat_timeout']}")
+        self.run_id = own["run_id"] or uuid.uuid4().int >> 65
+        self.seed = own["seed"]
+        self.run_dir = Path(own["run_dir"] or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
+        self.run_config = self._run_config(own["run_config"])
+
+        self.registry = ClientRegistry(own["heartbeat_timeout"])
+        self.actions_group = MutuallyExclusiveCallbackGroup()  # see RosGrid: sends must not interleave
+        me = self.get_fully_qualified_name()
+        self.create_service(RegisterClient, names.register_service(me), self._on_register)
+        self.create_subscription(Heartbeat, names.heartbeat_topic(me), self._on_heartbeat, names.HEARTBEAT_QOS)
+        self.model_publisher = self.create_publisher(GlobalModel, names.model_topic(me), names.MODEL_QOS)
+        self.verdict_publisher = self.create_publisher(UpdateVerdict, names.verdict_topic(me), names.VERDICT_QOS)
+        self._progress = Progress(time=time.time(), round=0)
+        self._progress_changed = False
+
+    # -- parameters ----------------------------------------------------------------------
+    def _own_parameter(self, name: str, default):
+        if not self.has_parameter(name):
+            return self.declare_parameter(name, default).value
+        value = self.get_parameter(name).value
+        if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            return float(value)
+        if type(value) is not type(default):
+            raise StartupError(f"parameter '{name}' must be {type(default).__name__}, got {value!r}")
+        return value
+
+    def _run_config(self, text: str) -> dict:
+        declared = self.list_parameters([], 0).names
+        config = {name: self.get_parameter(name).value for name in declared
+                  if name not in NODE_PARAMETERS and name not in ROS_PARAMETERS}
+        try:
+            extra = parse_config(text)
+        except ValueError as err:
+            raise StartupError(f"parameter 'run_config': {err}") from None
+        twice = sorted(set(config) & set(extra))
+        if twice:
+            raise StartupError(f"{', '.join(twice)} given both as parameters and in run_config")
+        return {**config, **extra, "run_dir": str(self.run_dir)}
 
     # -- fleet ---------------------------------------------------------------------------
     def _on_register(self, request, response):
@@ -152,157 +124,54 @@ class AggregatorNode(Node):
             f"{'re-' if previous else ''}registered '{request.client_id}' (node {node_id}, "
             f"task '{request.task}', env {request.env_id}, {request.num_samples} samples) "
             f"-> {len(self.registry)} client(s)")
-        response.accepted, response.node_id, response.run_id = True, node_id, self.config.run_id
-        response.model_topic = names.model_topic(self.get_fully_qualified_name())
+        response.accepted, response.node_id, response.run_id = True, node_id, self.run_id
         return response
 
-    def _on_progress(self, client_id: str, feedback) -> None:
-        self._progress[client_id] = {"stage": feedback.stage, "epoch": feedback.epoch,
-                                     "total_epochs": feedback.total_epochs, "loss": feedback.loss,
-                                     "fraction": feedback.progress}
+    def _on_heartbeat(self, msg: Heartbeat) -> None:
+        self.registry.touch(msg.client_id)
+
+    # -- progress, for dashboards such as `flame demo` -------------------------------------
+    def _on_progress(self, client_id: str, server_round: int, feedback) -> None:
+        if server_round != self._progress.round:
+            self._progress.round, self._progress.clients = server_round, {}
+        self._progress.clients[client_id] = ClientProgress(
+            stage=feedback.stage, epoch=feedback.epoch, total_epochs=feedback.total_epochs, loss=feedback.loss,
+            fraction=feedback.progress)
         self._progress_changed = True
-        self._log_progress(client_id, feedback)
-
-    def _clear_progress(self) -> None:
-        self._progress.clear()
-        self._progress_changed = True
-
-    def _write_progress(self, store: RunStore) -> None:
-        """The clients' latest feedback in the running round, for dashboards such as `flame demo`."""
-        if not self._progress_changed:
-            return
-        self._progress_changed = False
-        store.save_json(store.run_dir / "progress.json", {"time": time.time(), "clients": dict(self._progress)})
-
-    def _log_progress(self, client_id: str, feedback) -> None:
         detail = f" epoch {feedback.epoch}/{feedback.total_epochs}" if feedback.total_epochs else ""
         if feedback.loss == feedback.loss:  # not NaN
             detail += f" loss {feedback.loss:.4g}"
         self.get_logger().debug(f"{client_id}: {feedback.stage}{detail} ({feedback.progress:.0%})")
 
-    def _on_heartbeat(self, msg: Heartbeat) -> None:
-        self.registry.touch(msg.client_id)
+    def _write_progress(self) -> None:
+        if self._progress_changed:
+            self._progress_changed = False
+            self._progress.time = time.time()
+            self._progress.save(self.run_dir)
 
-    # -- federation ----------------------------------------------------------------------
-    def run_federation(self) -> Path:
-        cfg = self.config
-        random.seed(cfg.seed)  # Flower samples clients with `random`
-        np.random.seed(cfg.seed)
-        torch.manual_seed(cfg.seed)
-        TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = cfg.run_id, SUPERLINK_NODE_ID, 1
-        strategy, model = self.strategy, self.model
-        store = RunStore(cfg.run_dir)
-        grid = RosGrid(self, self.registry, cfg.run_id, self.model_publisher, self.verdict_publisher,
+    # -- hosting the ServerApp -----------------------------------------------------------
+    def make_grid(self) -> RosGrid:
+        grid = RosGrid(self, self.registry, self.run_id, self.model_publisher, self.verdict_publisher,
                        self.actions_group)
-        self._progress: dict[str, dict] = {}
-        self._progress_changed = False
         grid.on_progress = self._on_progress
-        self.create_timer(2.0, lambda: self._write_progress(store))
-        evaluator = (CentralEvaluator(cfg.evaluation, self.make_model, log=self.get_logger().info)
-                     if cfg.evaluation else None)
-        recorder = RoundRecorder(strategy, grid, store, cfg, self.get_logger(), evaluator)
-        recorder.on_round_end = self._clear_progress
-        self.get_logger().info(f"run {cfg.run_id}: {type(strategy).__name__}, {cfg.num_rounds} round(s), "
-                               f"waiting for {cfg.min_clients} client(s); writing to {cfg.run_dir}")
-        result = strategy.start(
-            grid=grid, initial_arrays=ArrayRecord(model.state_dict()), num_rounds=cfg.num_rounds,
-            timeout=cfg.round_timeout, train_config=ConfigRecord(cfg.train_config),
-            evaluate_config=ConfigRecord(cfg.evaluate_config), evaluate_fn=recorder.end_of_round)
-        recorder.finish(result)
-        return cfg.run_dir
+        return grid
 
-
-class RoundRecorder:
-    """Writes each round's global model and metrics; hooks the strategy without changing it."""
-
-    def __init__(self, strategy, grid: RosGrid, store: RunStore, cfg: AggregatorConfig, logger,
-                 evaluator: CentralEvaluator | None = None):
-        self.store, self.grid, self.cfg, self.logger = store, grid, cfg, logger
-        self.evaluator = evaluator
-        self.central: dict[int, dict] = {}
-        self.on_round_end = lambda: None
-        self.train_metrics: dict[int, dict] = {}
-        self.evaluate_metrics: dict[int, dict] = {}
-        self.aggregate_s: dict[int, float] = {}
-        self._round_started = time.monotonic()
-        aggregate_train, aggregate_evaluate = strategy.aggregate_train, strategy.aggregate_evaluate
-
-        def timed_aggregate_train(server_round, replies):
-            t0 = time.perf_counter()
-            arrays, metrics = aggregate_train(server_round, replies)
-            self.aggregate_s[server_round] = time.perf_counter() - t0
-            self.train_metrics[server_round] = dict(metrics) if metrics else {}
-            return arrays, metrics
-
-        def recorded_aggregate_evaluate(server_round, replies):
-            metrics = aggregate_evaluate(server_round, replies)
-            self.evaluate_metrics[server_round] = dict(metrics) if metrics else {}
-            return metrics
-
-        strategy.aggregate_train = timed_aggregate_train
-        strategy.aggregate_evaluate = recorded_aggregate_evaluate
-
-    def end_of_round(self, server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
-        replies, pushes = self.grid.ledger.drain()
-        wall = time.monotonic() - self._round_started
-        self.store.save_model(server_round, arrays)
-        if self.evaluator is not None:
-            self.central[server_round] = self.evaluator.evaluate_round(arrays, server_round)
-        self.store.save_metrics(server_round, {
-            "round": server_round, "run_id": self.cfg.run_id, "strategy": self.cfg.strategy,
-            "wall_s": wall, "aggregate_s": self.aggregate_s.get(server_round, 0.0),
-            "train_metrics": self.train_metrics.get(server_round, {}),
-            "evaluate_metrics": self.evaluate_metrics.get(server_round, {}),
-            "replies": [asdict(r) for r in replies], "pushes": [asdict(p) for p in pushes],
-            "central": self.central.get(server_round, {}), "evaluate_s": time.monotonic() - self._round_started - wall,
-        })
-        if server_round:
-            accepted = sum(r.accepted for r in replies if r.message_type.startswith("train"))
-            rejected = [f"{r.client_id}: {r.reason}" for r in replies if not r.accepted]
-            self.logger.info(f"round {server_round}/{self.cfg.num_rounds} done in {wall:.2f} s: "
-                             f"{accepted} update(s) aggregated, train {self.train_metrics.get(server_round)}, "
-                             f"evaluate {self.evaluate_metrics.get(server_round)}"
-                             + (f"; failed or rejected: {rejected}" if rejected else ""))
-        self._round_started = time.monotonic()
-        self.on_round_end()
-        return MetricRecord(summary(self.central[server_round])) if server_round in self.central else None
-
-    def finish(self, result) -> None:
-        if self.evaluator is not None:
-            self._evaluate_best_round()
-        self.store.save_json(self.store.run_dir / "summary.json", {
-            "run_id": self.cfg.run_id, "strategy": self.cfg.strategy, "num_rounds": self.cfg.num_rounds,
-            "train_metrics": self.train_metrics, "evaluate_metrics": self.evaluate_metrics,
-            "final_model": self.store.model_path(self.cfg.num_rounds).name,
-        })
-
-    def _evaluate_best_round(self) -> None:
-        """FLAME's protocol: the round best on validation is the one reported on test."""
-        best = best_round(self.central)
-        self.logger.info(f"best round on validation: {best}; rolling it out on the test environments")
-        state_dict = torch.load(self.store.model_path(best), weights_only=True)
-        started = time.perf_counter()
-        success, frames = self.evaluator.evaluate_test(state_dict)
-        report = {"validation": self.central[best]["validation"],
-                  "test": {**self.central[best]["test"], "success": success}}
-        outcome = "success" if frames["success"] else "failure"
-        gif = save_gif(frames.pop("images"), self.store.run_dir / f"best_policy_test_env{frames['env_id']}_{outcome}.gif")
-        self.store.save_json(self.store.run_dir / "evaluation.json", {
-            "best_round": best, "task": self.cfg.evaluation.task, "episodes_per_env": self.cfg.evaluation.episodes,
-            "mode": self.cfg.evaluation.mode, "report": report, "summary": summary(report), "gif": gif.name,
-            "gif_episode": frames,
-            "test_rollout_s": time.perf_counter() - started})
-        self.logger.info(f"test at round {best}: {summary(report)}")
-        self.evaluator.close()
-
-
-def _federate(node: AggregatorNode) -> None:
-    run_dir = node.run_federation()
-    node.get_logger().info(f"federation finished; results in {run_dir}")
+    def run_server_app(self) -> None:
+        random.seed(self.seed)  # Flower samples clients with `random`
+        np.random.seed(self.seed)
+        torch.manual_seed(self.seed)
+        set_task_identity(self.run_id, SUPERLINK_NODE_ID)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.create_timer(PROGRESS_PERIOD_S, self._write_progress)
+        context = Context(run_id=self.run_id, node_id=SUPERLINK_NODE_ID, node_config={}, state=RecordDict(),
+                          run_config=dict(self.run_config))
+        self.get_logger().info(f"run {self.run_id}: hosting {self.server_app_spec}; run folder {self.run_dir}")
+        self.server_app(self.make_grid(), context)
+        self.get_logger().info(f"the ServerApp finished; results in {self.run_dir}")
 
 
 def main() -> int:
-    return run_node("aggregator", AggregatorNode, main_thread=_federate)
+    return run_node("aggregator", AggregatorNode, main_thread=AggregatorNode.run_server_app)
 
 
 if __name__ == "__main__":

@@ -16,9 +16,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 from flwr.app import Error, Message, RecordDict
-from flwr.common.constant import SUPERLINK_NODE_ID
 from flwr.serverapp import Grid
-from flwr.supercore.run import Run
 from rclpy.node import Node
 
 from flame_msgs.action import Instruction
@@ -26,25 +24,12 @@ from flame_msgs.msg import GlobalModel, Header, UpdateVerdict
 from flame_transport.codec import (Route, array_specs, decode_message, encode_array_record,
                                    encode_message, reference_to)
 from flame_transport.errors import NodeUnavailable, PayloadError
+from flame_transport.flower_compat import SUPERLINK_NODE_ID, assign_message_id, empty_run
 from flame_transport.names import AGGREGATOR_SENDER
 from flame_transport.validation import Expectation, check_arrays, check_routing
 
 from .registry import ClientEntry, ClientRegistry
-
-
-@dataclass
-class ReplyRecord:
-    """One line of a round's ledger: what came back from whom, and where the time went."""
-
-    client_id: str
-    message_type: str
-    accepted: bool
-    reason: str = ""
-    round_trip_s: float = 0.0
-    client_decode_s: float = 0.0
-    client_compute_s: float = 0.0
-    client_encode_s: float = 0.0
-    server_decode_s: float = 0.0
+from .run_records import PushStats, ReplyRecord
 
 
 @dataclass
@@ -54,14 +39,6 @@ class _Pending:
     expectation: Expectation
     sent_at: float
     goal_handle: object = None
-
-
-@dataclass
-class PushStats:
-    encode_s: float = 0.0
-    bytes_published: int = 0
-    inline_records: int = 0
-    referenced_records: int = 0
 
 
 @dataclass
@@ -96,7 +73,7 @@ class RosGrid(Grid):
         self._dispatch_queue: queue.SimpleQueue = queue.SimpleQueue()
         self._dispatcher = node.create_guard_condition(self._run_dispatched, callback_group=actions_group)
         self._registry = registry
-        self._run = Run.create_empty(run_id)
+        self._run = empty_run(run_id)
         self._model_publisher = model_publisher
         self._verdict_publisher = verdict_publisher
         self._poll_interval = poll_interval
@@ -105,7 +82,8 @@ class RosGrid(Grid):
         self._cond = threading.Condition()
         self._latched_sha256 = ""  # the record now latched on the model topic
         self.ledger = GridLedger()
-        self.on_progress: Callable[[str, Instruction.Feedback], None] | None = None
+        # (client id, server round, feedback): the robots' progress as they report it.
+        self.on_progress: Callable[[str, int, Instruction.Feedback], None] | None = None
 
     # -- Grid interface --------------------------------------------------------------
     def set_run(self, run: Run) -> None:
@@ -133,7 +111,7 @@ class RosGrid(Grid):
             client = self._registry.by_node_id(message.metadata.dst_node_id)
             if client is None:
                 raise ValueError(f"no registered client has node id {message.metadata.dst_node_id}")
-            message.metadata.__dict__["_message_id"] = str(uuid.uuid4())
+            assign_message_id(message)
             server_round = _round_of(message.content) if message.has_content() else 0
             goal = Instruction.Goal()
             goal.message = encode_message(message, sender=AGGREGATOR_SENDER, server_round=server_round,
@@ -232,15 +210,15 @@ class RosGrid(Grid):
     def _send_goal(self, pending: _Pending, goal) -> None:
         def send():
             future = pending.client.action_client.send_goal_async(
-                goal, feedback_callback=lambda fb, c=pending.client.client_id: self._feedback(c, fb))
+                goal, feedback_callback=lambda fb, p=pending: self._feedback(p, fb))
             future.add_done_callback(lambda f, p=pending: self._on_goal_response(p, f))
 
         self._dispatch(send)
 
-    def _feedback(self, client_id: str, feedback_msg) -> None:
-        self._registry.touch(client_id)  # feedback is a sign of life too
+    def _feedback(self, pending: _Pending, feedback_msg) -> None:
+        self._registry.touch(pending.client.client_id)  # feedback is a sign of life too
         if self.on_progress is not None:
-            self.on_progress(client_id, feedback_msg.feedback)
+            self.on_progress(pending.client.client_id, pending.expectation.server_round, feedback_msg.feedback)
 
     def _on_goal_response(self, pending: _Pending, future) -> None:
         goal_handle = future.result()

@@ -1,4 +1,4 @@
-"""The environment index: env id -> task, variation factors and seed (DESIGN §5).
+"""The environment index: env id -> task, variation factors and seed (docs/ARCHITECTURE.md, "Environments").
 
 Re-instantiating an env id gives the same scene bit for bit; FLAME's split per task is
 0-399 train (one per client), 400-409 validation, 410-419 test.

@@ -1,4 +1,4 @@
-"""Variation factors of an environment (DESIGN §5, FLAME Table I with Colosseum's ranges)."""
+"""Variation factors of an environment (docs/ARCHITECTURE.md, "Environments"; FLAME Table I with Colosseum's ranges)."""
 
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 Actions follow ELSA/FLAME: 7 joint velocities (rad/s) and a gripper command (1 open, 0
 closed), applied for one control step (lockstep). Observations: the front RGB image and the
-8-dim state (7 joint positions + gripper-open flag).
+joint positions and velocities (7 arm + 2 finger joints), as the robot contract publishes them.
 """
 
 from __future__ import annotations
@@ -31,7 +31,6 @@ class CommandError(ValueError):
 @dataclass
 class Observation:
     image: np.ndarray          # (H, W, 3) uint8
-    state: np.ndarray          # (8,) float32: joint positions + gripper open flag
     joint_positions: np.ndarray   # (9,) arm + fingers
     joint_velocities: np.ndarray  # (9,)
 
@@ -136,12 +135,9 @@ class FlameSim:
                 self.data.eq_active[eq] = 0
 
     # -- observations ----------------------------------------------------------------------
-    def state(self) -> np.ndarray:
-        return np.append(self.data.qpos[self._arm_qpos], self.gripper_command).astype(np.float32)
-
     def observation(self) -> Observation:
         return Observation(
-            image=self.render(), state=self.state(),
+            image=self.render(),
             joint_positions=np.concatenate([self.data.qpos[self._arm_qpos], self.data.qpos[self._finger_qpos]]),
             joint_velocities=np.concatenate([self.data.qvel[self._arm_dof], self.data.qvel[self._finger_dof]]),
         )

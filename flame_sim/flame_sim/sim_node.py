@@ -2,12 +2,13 @@
 
     ./flame run flame_sim sim_node --ros-args -r __ns:=/robot_1 -p env_id:=3 -p task:=slide_block_to_target
 
-Topics (relative to the namespace): joint_states, camera/front/image_raw, camera/front/camera_info,
-~/task_success (std_msgs/Bool) and ~/errors (std_msgs/String) out; forward_velocity_controller/commands
-(std_msgs/Float64MultiArray, 7 joint velocities in rad/s) and gripper/command (std_msgs/Float64,
-1 open, 0 closed) in; service ~/reset (flame_msgs/srv/ResetEpisode). In lockstep mode each
-velocity command advances the physics by exactly one control step and the clock is published
-on /clock; in realtime mode a timer steps at the control rate with the latest command.
+It speaks the robot contract (flame_transport/robot_contract.py), relative to its namespace:
+joint_states, camera/front/image_raw, camera/front/camera_info and task_success out;
+forward_velocity_controller/commands (7 joint velocities, rad/s) and gripper/command (1 open,
+0 closed) in; the reset_episode service. Beyond the contract it reports refused commands on
+~/errors (std_msgs/String). In lockstep mode each velocity command advances the physics by
+exactly one control step and the clock is published on /clock; in realtime mode a timer steps
+at the control rate with the latest command.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Bool, Float64, Float64MultiArray, String
 
-from flame_msgs.srv import ResetEpisode
+from flame_transport import robot_contract as contract
 from flame_transport.node_runner import StartupError, run_node
 
 from .envs import EnvSpec, load_index, make_env
@@ -56,17 +57,16 @@ class SimNode(Node):
         except ValueError as err:
             raise StartupError(str(err)) from None
 
-        self.joint_pub = self.create_publisher(JointState, "joint_states", 10)
-        self.image_pub = self.create_publisher(Image, "camera/front/image_raw", 10)
-        self.info_pub = self.create_publisher(CameraInfo, "camera/front/camera_info", 10)
-        self.success_pub = self.create_publisher(Bool, "~/task_success", 10)
+        publisher = lambda topic: self.create_publisher(topic.msg_type, topic.name, contract.QOS)  # noqa: E731
+        self.joint_pub, self.image_pub = publisher(contract.JOINT_STATES), publisher(contract.IMAGE)
+        self.info_pub, self.success_pub = publisher(contract.CAMERA_INFO), publisher(contract.TASK_SUCCESS)
         self.error_pub = self.create_publisher(String, "~/errors", 10)
         self.clock_pub = self.create_publisher(Clock, "/clock", 10) if self.mode == "lockstep" else None
         # Gripper first: when both commands wait, the executor takes them in creation order, and a
         # lockstep velocity command must step with the gripper command sent just before it.
-        self.create_subscription(Float64, "gripper/command", self._on_gripper, 10)
-        self.create_subscription(Float64MultiArray, "forward_velocity_controller/commands", self._on_velocity, 10)
-        self.create_service(ResetEpisode, "~/reset", self._on_reset)
+        self.create_subscription(Float64, contract.GRIPPER_COMMAND.name, self._on_gripper, contract.QOS)
+        self.create_subscription(Float64MultiArray, contract.VELOCITY_COMMAND.name, self._on_velocity, contract.QOS)
+        self.create_service(contract.RESET_TYPE, contract.RESET_SERVICE, self._on_reset)
         self.gripper = 1.0
         self.velocity = np.zeros(7)
         self.velocity_at = 0.0
@@ -81,7 +81,7 @@ class SimNode(Node):
         if self.mode == "realtime":
             self.create_timer(CONTROL_DT, self._tick)
         self.get_logger().info(f"{self.task_name} env {env_id} ({self.mode}); "
-                               f"commands on {self.resolve_topic_name('forward_velocity_controller/commands')}")
+                               f"commands on {self.resolve_topic_name(contract.VELOCITY_COMMAND.name)}")
 
     # -- environments ----------------------------------------------------------------------
     def _spec(self, env_id: int) -> EnvSpec:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import array as array_module
 import hashlib
-import io
 import math
 import struct
 import time
@@ -19,12 +18,12 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from flwr.common.constant import SType
-from flwr.app import Array, ArrayRecord, ConfigRecord, Error, Message, Metadata, MetricRecord, RecordDict
+from flwr.app import ArrayRecord, ConfigRecord, Error, Message, Metadata, MetricRecord, RecordDict
 
 from flame_msgs import msg as ros
 
 from .errors import PayloadError
+from .flower_compat import ndarray_to_array, ndarray_view
 
 SUPPORTED_DTYPES = frozenset(
     ["float16", "float32", "float64", "int8", "int16", "int32", "int64",
@@ -100,27 +99,6 @@ def message_checksum(header: ros.Header, content: ros.RecordDict, error: ros.Err
 
 
 # ----------------------------------------------------------------------------- arrays
-
-def ndarray_view(array: Array) -> np.ndarray:
-    """A read-only view of a Flower Array's elements, without the copy `Array.numpy()` makes."""
-    buffer = io.BytesIO(array.data)
-    read_header = {(1, 0): np.lib.format.read_array_header_1_0,
-                   (2, 0): np.lib.format.read_array_header_2_0}.get(np.lib.format.read_magic(buffer))
-    if read_header is None:
-        return array.numpy()
-    shape, fortran_order, dtype = read_header(buffer)
-    if fortran_order or dtype.hasobject:
-        return array.numpy()
-    return np.frombuffer(array.data, dtype=dtype, offset=buffer.tell(), count=math.prod(shape)).reshape(shape)
-
-
-def ndarray_to_array(nd: np.ndarray) -> Array:
-    """A Flower Array (NumPy .npy bytes) from an array, in one copy instead of np.save's two."""
-    header = io.BytesIO()
-    np.lib.format.write_array_header_1_0(header, np.lib.format.header_data_from_array_1_0(nd))
-    return Array(dtype=str(nd.dtype), shape=tuple(nd.shape), stype=SType.NUMPY,
-                 data=b"".join([header.getvalue(), _raw_bytes(nd)]))
-
 
 def _raw_bytes(nd: np.ndarray) -> np.ndarray:
     """The elements as a flat uint8 array (no copy when already C-contiguous)."""

@@ -1,4 +1,5 @@
-"""Default names and QoS of the federation graph (DESIGN §3.2). All are remappable."""
+"""Default names and QoS of the federation graph (docs/ARCHITECTURE.md, "The federation contract").
+All are remappable."""
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 

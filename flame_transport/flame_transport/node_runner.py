@@ -21,7 +21,8 @@ EXIT_INTERRUPTED = 130
 
 
 class StartupError(ValueError):
-    """A bad node parameter, reported at start-up."""
+    """A bad node parameter, reported at start-up: raised while the node is built, or by its main
+    thread before it does any work (a hosted ServerApp checking its run config)."""
 
 
 def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node], None] | None = None,
@@ -53,6 +54,9 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
             main_thread(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         return EXIT_INTERRUPTED if main_thread else 0
+    except StartupError as err:
+        node.get_logger().fatal(f"bad parameter: {err}")
+        return EXIT_BAD_PARAMETER
     finally:
         executor.shutdown()
         node.destroy_node()

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from flwr.app import Message
 
-from .codec import ndarray_view
+from .flower_compat import ndarray_view
 from .errors import PayloadError
 
 ArraySpecs = dict[str, list[tuple[str, str, tuple[int, ...]]]]
@@ -72,9 +72,13 @@ def _compare(key, sent, got) -> None:
     if sent_names != got_names:
         missing = sorted(set(sent_names) - set(got_names))
         extra = sorted(set(got_names) - set(sent_names))
-        raise PayloadError(PayloadError.ARRAY_MISMATCH,
-                           f"array record '{key}': names differ from the global model "
-                           f"(missing {missing or '—'}, unexpected {extra or '—'})")
+        reason = (f"array record '{key}': names differ from the global model "
+                  f"(missing {missing or '—'}, unexpected {extra or '—'})")
+        if got_names == [str(i) for i in range(len(got_names))] and sent_names != got_names:
+            reason += ("; the reply's arrays are named '0'..'N-1', Flower's list form (an ArrayRecord built from a "
+                       "list of arrays): return them under the names they were sent with, e.g. "
+                       "ArrayRecord(model.state_dict()) or ArrayRecord(dict(zip(msg.content['arrays'].keys(), arrays)))")
+        raise PayloadError(PayloadError.ARRAY_MISMATCH, reason)
     for (name, dtype, shape), (_, got_dtype, got_shape) in zip(sent, got):
         if got_dtype != dtype:
             raise PayloadError(PayloadError.ARRAY_MISMATCH,

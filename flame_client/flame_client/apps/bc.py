@@ -18,10 +18,10 @@ import torch
 from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
-from flame_client.dataset import ClientData, load_client_data
-from flame_client.policy import make_policy
 from flame_client.progress import report
-from flame_client.training import TrainConfig, action_rmse, train
+from flame_learning.dataset import ClientData, load_client_data
+from flame_learning.policy import make_policy
+from flame_learning.training import TrainConfig, action_rmse, train
 
 app = ClientApp()
 

@@ -1,4 +1,4 @@
-"""The four FLAME tasks, by name (DESIGN §4)."""
+"""The four FLAME tasks, by name (docs/ARCHITECTURE.md, "The tasks")."""
 
 from .base import Task, Waypoint
 from .close_box import CloseBox

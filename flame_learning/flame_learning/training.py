@@ -1,4 +1,4 @@
-"""Local behaviour cloning: MSE on normalised actions with Adam (DESIGN §7), and action RMSE."""
+"""Local behaviour cloning (MSE on normalised actions, Adam; as in the paper) and action RMSE."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from .dataset import Samples
+from .normalization import pixels
 
 
 @dataclass(frozen=True)
@@ -37,10 +38,6 @@ class TrainConfig:
                    weight_decay=float(get("weight-decay", cls.weight_decay)), seed=seed)
 
 
-def _as_float(images: torch.Tensor) -> torch.Tensor:
-    return images.float().div_(255.0)
-
-
 def train(model: nn.Module, data: Samples, config: TrainConfig,
           on_epoch: Callable[[int, float], None] | None = None) -> float:
     """Train in place; returns the mean loss of the last epoch."""
@@ -56,7 +53,7 @@ def train(model: nn.Module, data: Samples, config: TrainConfig,
         total, seen = 0.0, 0
         for start in range(0, len(data), config.batch_size):
             batch = order[start:start + config.batch_size]
-            prediction = model(_as_float(data.images[batch]), data.states[batch])
+            prediction = model(pixels(data.images[batch]), data.states[batch])
             loss = loss_fn(prediction, data.actions[batch])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -78,6 +75,6 @@ def action_rmse(model: nn.Module, data: Samples, batch_size: int = 256) -> float
     squared = 0.0
     for start in range(0, len(data), batch_size):
         end = start + batch_size
-        prediction = model(_as_float(data.images[start:end]), data.states[start:end])
+        prediction = model(pixels(data.images[start:end]), data.states[start:end])
         squared += float(((prediction - data.actions[start:end]) ** 2).sum())
     return (squared / data.actions.numel()) ** 0.5

@@ -8,8 +8,8 @@ import time
 import torch
 from flwr.app import ArrayRecord, ConfigRecord, Context, Message, RecordDict
 from flwr.app.message_type import MessageType
-from flwr.common.constant import SUPERLINK_NODE_ID
-from flwr.supercore.task_identity import TaskIdentity
+
+from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
 
 from .dataset import Samples
 from .policy import make_policy
@@ -43,7 +43,7 @@ def bare_loop(model: torch.nn.Module, data: Samples, epochs: int) -> None:
 def round_with_records(data: Samples, image_size: int, epochs: int) -> None:
     """What the ClientApp does around training: weights in from a Flower message, training, weights out."""
     model = make_policy(image_size)
-    TaskIdentity.run_id, TaskIdentity.node_id, TaskIdentity.task_id = 1, SUPERLINK_NODE_ID, 1
+    set_task_identity(run_id=1, node_id=SUPERLINK_NODE_ID)
     msg = Message(content=RecordDict({"arrays": ArrayRecord(model.state_dict()),
                                       "config": ConfigRecord({"local-epochs": epochs})}),
                   dst_node_id=1, message_type=MessageType.TRAIN)

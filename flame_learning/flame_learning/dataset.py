@@ -2,8 +2,7 @@
 
 A sample is (image_t, state_t, action_t): the camera frame and joint state the robot
 published after t commands, and the command the expert then sent. States and actions are
-scaled to [-1, 1] by the robot's fixed limits (not by data statistics), so every client and
-the aggregator agree on them without sharing anything.
+scaled to [-1, 1] by `normalization`, the same functions the controller uses in rollouts.
 """
 
 from __future__ import annotations
@@ -15,44 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from rosbags.rosbag2 import Reader
 
-from flame_sim import panda
+from flame_transport import robot_contract as contract
 
 from . import bags
-
-_JOINT_MID = panda.JOINT_LIMITS.mean(axis=1)
-_JOINT_HALF_RANGE = (panda.JOINT_LIMITS[:, 1] - panda.JOINT_LIMITS[:, 0]) / 2
-
-
-def normalize_state(arm_positions: np.ndarray, gripper: np.ndarray) -> np.ndarray:
-    """(N, 7) joint positions and (N,) gripper flags (1 open) -> (N, 8) in [-1, 1]."""
-    joints = (np.asarray(arm_positions, dtype=np.float64) - _JOINT_MID) / _JOINT_HALF_RANGE
-    return np.concatenate([joints, (2.0 * np.asarray(gripper, dtype=np.float64) - 1.0)[..., None]], axis=-1) \
-        .astype(np.float32)
-
-
-def normalize_action(velocities: np.ndarray, gripper: np.ndarray) -> np.ndarray:
-    """(N, 7) joint velocities (rad/s) and (N,) gripper commands -> (N, 8) in [-1, 1]."""
-    joints = np.asarray(velocities, dtype=np.float64) / panda.VELOCITY_LIMITS
-    return np.concatenate([joints, (2.0 * np.asarray(gripper, dtype=np.float64) - 1.0)[..., None]], axis=-1) \
-        .astype(np.float32)
-
-
-def action_to_command(action: np.ndarray) -> tuple[np.ndarray, float]:
-    """A policy output (8,) in [-1, 1] -> joint velocities (rad/s) and a gripper command (0 or 1)."""
-    action = np.asarray(action, dtype=np.float64)
-    return action[:7] * panda.VELOCITY_LIMITS, 1.0 if action[7] >= 0.0 else 0.0
-
-
-def prepare_images(images: np.ndarray, size: int) -> torch.Tensor:
-    """(N, H, W, 3) uint8 frames -> (N, 3, size, size) uint8, area-resampled when sizes differ.
-    Training and evaluation both go through here, so the policy always sees the same pixels."""
-    tensor = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2)
-    if tensor.shape[-1] != size or tensor.shape[-2] != size:
-        tensor = F.interpolate(tensor.float(), size=(size, size), mode="area").round().clamp(0, 255).to(torch.uint8)
-    return tensor.contiguous()
+from .normalization import normalize_action, normalize_state, prepare_images
 
 
 @dataclass(frozen=True)
@@ -76,8 +43,11 @@ class Episode:
         return normalize_action(self.velocities, self.gripper)
 
 
-def _contract_topic(topic: str) -> str | None:
-    return next((t for t in bags.TOPIC_TYPES if topic == t or topic.endswith("/" + t)), None)
+def _contract_topic(recorded_name: str) -> contract.Topic | None:
+    """The contract topic a bag connection holds: recorded under its full graph name
+    (`/robot_3/joint_states`), whatever the robot's namespace was."""
+    return next((t for t in bags.RECORDED_TOPICS if recorded_name == t.name or recorded_name.endswith("/" + t.name)),
+                None)
 
 
 @functools.lru_cache(maxsize=4096)
@@ -87,16 +57,17 @@ def _decode_cached(bag: str, _mtime_ns: int) -> Episode:
         with Reader(bag) as reader:
             for connection, _stamp, raw in reader.messages():
                 topic = _contract_topic(connection.topic)
-                if topic not in (bags.IMAGE, bags.JOINT_STATES, bags.VELOCITY, bags.GRIPPER):
+                if topic not in (contract.IMAGE, contract.JOINT_STATES, contract.VELOCITY_COMMAND,
+                                 contract.GRIPPER_COMMAND):
                     continue
                 msg = bags.TYPESTORE.deserialize_cdr(raw, connection.msgtype)
-                if topic == bags.IMAGE:
+                if topic == contract.IMAGE:
                     if msg.encoding != "rgb8":
                         raise bags.BagError(f"{bag}: image encoding '{msg.encoding}', expected rgb8")
                     frames.append(np.asarray(msg.data, dtype=np.uint8).reshape(msg.height, msg.width, 3))
-                elif topic == bags.JOINT_STATES:
+                elif topic == contract.JOINT_STATES:
                     positions.append(np.asarray(msg.position[:7], dtype=np.float64))
-                elif topic == bags.VELOCITY:
+                elif topic == contract.VELOCITY_COMMAND:
                     velocities.append(np.asarray(msg.data, dtype=np.float64))
                 else:
                     gripper.append(float(msg.data))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .dataset import action_to_command, normalize_state, prepare_images
+from .normalization import action_to_command, normalize_state, pixels, prepare_images
 
 
 class PolicyController:
@@ -22,8 +22,8 @@ class PolicyController:
 
     @torch.no_grad()
     def act(self, image: np.ndarray, arm_positions: np.ndarray) -> tuple[np.ndarray, float]:
-        pixels = prepare_images(image[None], self.image_size).float().div_(255.0)
+        image_input = pixels(prepare_images(image[None], self.image_size))
         state = torch.from_numpy(normalize_state(np.asarray(arm_positions)[None, :7], np.array([self.gripper_in_force])))
-        velocity, gripper = action_to_command(self.model(pixels, state)[0].numpy())
+        velocity, gripper = action_to_command(self.model(image_input, state)[0].numpy())
         self.gripper_in_force = gripper
         return velocity, gripper

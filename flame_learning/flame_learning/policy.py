@@ -1,4 +1,4 @@
-"""The FLAME paper's behaviour-cloning policy (DESIGN §7)."""
+"""The FLAME paper's behaviour-cloning policy (docs/ARCHITECTURE.md, "The policy")."""
 
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ class BCPolicy(nn.Module):
         self.head = nn.Sequential(nn.Linear(256 + 128, 512), nn.ReLU(), nn.Linear(512, config.action_dim), nn.Tanh())
 
     def forward(self, image: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """image: (B, 3, H, W) in [0, 1]; state: (B, state_dim) normalised."""
+        """image: (B, 3, H, W) in [0, 1] (see normalization.pixels); state: (B, state_dim) normalised."""
         return self.head(torch.cat([self.image_encoder(image), self.state_encoder(state)], dim=1))
 
 

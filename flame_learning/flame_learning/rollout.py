@@ -15,16 +15,13 @@ from dataclasses import dataclass
 import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import QoSProfile
-from sensor_msgs.msg import Image, JointState
-from std_msgs.msg import Bool, Float64, Float64MultiArray
 
-from flame_client.controller import PolicyController
-from flame_client.lockstep import StepInbox, call
-from flame_msgs.srv import ResetEpisode
 from flame_sim.envs import make_env
 from flame_sim.sim import FlameSim
 from flame_sim.tasks import make_task
+from flame_transport import robot_contract as contract
+
+from .controller import PolicyController
 
 CAMERA_SIZE = 128  # the sim node's default camera; the policy resamples to its own input size
 
@@ -71,46 +68,30 @@ class SimRobot:
 
 
 class RosRobot:
-    """A robot behind the ROS 2 robot contract (a lockstep sim node in `namespace`)."""
+    """A robot behind the ROS 2 robot contract in `namespace` (a lockstep sim node, or a driver
+    with the same contract), driven exactly as a real robot would be."""
 
-    def __init__(self, namespace: str, sim_node: str = "sim_node", timeout: float = 10.0):
-        self.timeout = timeout
+    def __init__(self, namespace: str, timeout: float = 10.0):
         self.node = rclpy.create_node("policy_driver", namespace=namespace)
-        qos = QoSProfile(depth=50)
-        self._velocity = self.node.create_publisher(Float64MultiArray, "forward_velocity_controller/commands", qos)
-        self._gripper = self.node.create_publisher(Float64, "gripper/command", qos)
-        self._reset = self.node.create_client(ResetEpisode, f"{sim_node}/reset")
-        self._inbox = StepInbox(self.node, {"joints": (JointState, "joint_states"),
-                                            "image": (Image, "camera/front/image_raw"),
-                                            "success": (Bool, f"{sim_node}/task_success")}, qos)
+        self._driver = contract.LockstepDriver(self.node, timeout=timeout)
         # A single-threaded executor of its own: lockstep traffic is latency-bound.
         self._executor = SingleThreadedExecutor()
         self._executor.add_node(self.node)
         self._spinner = threading.Thread(target=self._executor.spin, daemon=True)
         self._spinner.start()
-        self._step = 0
 
     def reset(self, env_id: int, seed: int) -> Frame:
-        if not self._reset.wait_for_service(timeout_sec=60.0):
-            raise RuntimeError(f"no sim node answers {self._reset.srv_name}")
-        self._inbox.clear()
-        response = call(self._reset, ResetEpisode.Request(env_id=env_id, seed=seed), self.timeout)
-        if not response.success:
-            raise RuntimeError(f"the sim node refused reset to env {env_id}: {response.message}")
-        self._step = 0
-        return self._frame()
+        return self._frame(self._driver.reset(env_id, seed))
 
     def step(self, velocity: np.ndarray, gripper: float) -> Frame:
-        self._gripper.publish(Float64(data=float(gripper)))
-        self._velocity.publish(Float64MultiArray(data=[float(v) for v in velocity]))
-        self._step += 1
-        return self._frame()
+        self._driver.command(velocity, gripper)
+        return self._frame(self._driver.state())
 
-    def _frame(self) -> Frame:
-        state = self._inbox.wait(self._step, self.timeout)
-        joints, image, success = state["joints"], state["image"], state["success"]
+    @staticmethod
+    def _frame(state: dict) -> Frame:
+        joints, image = state[contract.JOINT_STATES], state[contract.IMAGE]
         pixels = np.frombuffer(image.data, dtype=np.uint8).reshape(image.height, image.width, 3)
-        return Frame(pixels, np.asarray(joints.position[:7]), bool(success.data))
+        return Frame(pixels, np.asarray(joints.position[:7]), bool(state[contract.TASK_SUCCESS].data))
 
     def close(self) -> None:
         self._executor.shutdown()

@@ -1,4 +1,4 @@
-"""Central evaluation of the global policy, as FLAME judges it (DESIGN §8).
+"""Central evaluation of the global policy, as FLAME judges it (docs/ARCHITECTURE.md, "Evaluation").
 
 Offline: action RMSE (normalised units) on the demonstration bags of the validation and test
 environments. Online: success over rollouts in those environments, the policy in the loop of
@@ -10,23 +10,20 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from flame_client import bags
-from flame_client.controller import PolicyController
-from flame_client.dataset import Samples, load_episodes, samples_from
-from flame_client.training import action_rmse
 from flame_sim.envs import make_env
 from flame_sim.tasks import TASKS, make_task
 
+from . import bags
+from .controller import PolicyController
+from .dataset import Samples, load_episodes, samples_from
 from .rollout import RosRobot, SimRobot, rollout_seed, run_episode
-
-SPLITS = ("validation", "test")
-
+from .training import action_rmse
 
 @dataclass(frozen=True)
 class EvaluationConfig:
@@ -76,11 +73,60 @@ def mean_std(values) -> tuple[float, float]:
     return (float(values.mean()), float(values.std())) if len(values) else (math.nan, math.nan)
 
 
+@dataclass
+class SplitResult:
+    """One split's figures, per environment: offline RMSE and, where rolled out, each episode's success."""
+
+    rmse: dict[int, float] = field(default_factory=dict)
+    success: dict[int, list[bool]] | None = None
+
+    def mean_rmse(self) -> float:
+        return mean_std(self.rmse.values())[0]
+
+    def mean_success(self) -> float | None:
+        return None if self.success is None else mean_std(np.mean(s) for s in self.success.values())[0]
+
+    def to_json(self) -> dict:
+        out = {"rmse": {str(env): value for env, value in self.rmse.items()}}
+        if self.success is not None:
+            out["success"] = {str(env): list(outcomes) for env, outcomes in self.success.items()}
+        return out
+
+    @classmethod
+    def from_json(cls, data: dict) -> "SplitResult":
+        success = data.get("success")
+        return cls(rmse={int(env): float(v) for env, v in data["rmse"].items()},
+                   success=None if success is None else {int(env): [bool(x) for x in v] for env, v in success.items()})
+
+
+@dataclass
+class EvaluationReport:
+    validation: SplitResult
+    test: SplitResult
+
+    def summary(self) -> dict[str, float]:
+        """Means over environments: val_rmse, test_rmse, and val_success / test_success where rolled out."""
+        out = {}
+        for part, short in ((self.validation, "val"), (self.test, "test")):
+            if part.rmse:
+                out[f"{short}_rmse"] = part.mean_rmse()
+            if part.success is not None:
+                out[f"{short}_success"] = part.mean_success()
+        return out
+
+    def to_json(self) -> dict:
+        return {"validation": self.validation.to_json(), "test": self.test.to_json()}
+
+    @classmethod
+    def from_json(cls, data: dict) -> "EvaluationReport":
+        return cls(SplitResult.from_json(data["validation"]), SplitResult.from_json(data["test"]))
+
+
 class CentralEvaluator:
     def __init__(self, config: EvaluationConfig, make_model, log=print):
         self.config, self.make_model, self.log = config, make_model, log
         self.max_steps = make_task(config.task).max_steps
-        self._samples: dict[tuple[str, int], Samples] = {}
+        self._samples: dict[tuple[int, int], Samples] = {}
         self._robot = None
 
     # -- offline ---------------------------------------------------------------------------
@@ -114,19 +160,19 @@ class CentralEvaluator:
         return run_episode(self.robot, controller, env, rollout_seed(env_seed, episode), self.max_steps, frames)
 
     # -- per round and at the end ----------------------------------------------------------
-    def evaluate_round(self, arrays, server_round: int) -> dict:
+    def evaluate_round(self, arrays, server_round: int) -> EvaluationReport:
         model = self._model(arrays)
         started = time.perf_counter()
-        report = {split: {"rmse": self.offline(model, split)} for split in SPLITS}
+        report = EvaluationReport(SplitResult(self.offline(model, "validation")), SplitResult(self.offline(model, "test")))
         # Round 0 is the untrained model: its rollouts would only run out the clock.
         if self.config.online_validation and server_round > 0:
-            report["validation"]["success"] = self.online(model, "validation")
+            report.validation.success = self.online(model, "validation")
         self.log(f"central evaluation, round {server_round}: " + ", ".join(
-            f"{name} {value:.4f}" for name, value in summary(report).items()) +
+            f"{name} {value:.4f}" for name, value in report.summary().items()) +
             f" ({time.perf_counter() - started:.1f} s)")
         return report
 
-    def evaluate_test(self, arrays) -> tuple[dict[int, list[bool]], dict]:
+    def evaluate_test(self, arrays) -> tuple[dict[int, list[bool]], "RolloutFrames"]:
         """Test rollouts, and the camera frames of one of them to look at: the first success if
         there is one (rollouts are deterministic, so replaying it costs one episode)."""
         model = self._model(arrays)
@@ -135,7 +181,7 @@ class CentralEvaluator:
         env, episode = successes[0] if successes else (self.config.test_envs[0], 0)
         frames: list = []
         success, steps = self._rollout(PolicyController(model), env, episode, frames)
-        return results, {"env_id": env, "episode": episode, "success": success, "steps": steps, "images": frames}
+        return results, RolloutFrames(env_id=env, episode=episode, success=success, steps=steps, images=frames)
 
     def _model(self, arrays) -> torch.nn.Module:
         model = self.make_model()
@@ -148,21 +194,24 @@ class CentralEvaluator:
             self._robot = None
 
 
-def summary(report: dict) -> dict[str, float]:
-    """Means over environments: val_rmse, test_rmse, and val_success / test_success where rolled out."""
-    out = {}
-    for split, short in (("validation", "val"), ("test", "test")):
-        part = report.get(split, {})
-        if "rmse" in part:
-            out[f"{short}_rmse"] = mean_std(part["rmse"].values())[0]
-        if "success" in part:
-            out[f"{short}_success"] = mean_std(np.mean(s) for s in part["success"].values())[0]
-    return out
+@dataclass
+class RolloutFrames:
+    """One rollout kept to look at: which, how it ended, and its camera frames."""
+
+    env_id: int
+    episode: int
+    success: bool
+    steps: int
+    images: list = field(default_factory=list, repr=False)
 
 
-def best_round(rounds: dict[int, dict]) -> int:
+def best_round(rounds: dict[int, EvaluationReport]) -> int:
     """The round with the highest validation success, ties (and rounds without rollouts) broken
     by the lowest validation RMSE. Round 0, the untrained model, only when it is all there is."""
     candidates = {r: s for r, s in rounds.items() if r > 0} or rounds
-    key = lambda r: (-summary(candidates[r]).get("val_success", 0.0), summary(candidates[r])["val_rmse"])  # noqa: E731
+
+    def key(r):
+        validation = candidates[r].validation
+        return -(validation.mean_success() or 0.0), validation.mean_rmse()
+
     return min(candidates, key=key)

@@ -19,18 +19,14 @@ import yaml
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from flame_transport import robot_contract as contract
+
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 PARTIAL_DIR = ".partial"
 METADATA_KEY = "flame"  # custom_data key holding the episode's JSON description
 
-# Robot-contract topics recorded in every bag (relative to the robot's namespace).
-IMAGE, CAMERA_INFO, JOINT_STATES = "camera/front/image_raw", "camera/front/camera_info", "joint_states"
-VELOCITY, GRIPPER, SUCCESS = "forward_velocity_controller/commands", "gripper/command", "sim_node/task_success"
-TOPIC_TYPES = {
-    IMAGE: "sensor_msgs/msg/Image", CAMERA_INFO: "sensor_msgs/msg/CameraInfo",
-    JOINT_STATES: "sensor_msgs/msg/JointState", VELOCITY: "std_msgs/msg/Float64MultiArray",
-    GRIPPER: "std_msgs/msg/Float64", SUCCESS: "std_msgs/msg/Bool",
-}
+# Every bag holds the robot's state and the commands it was sent, under their full graph names.
+RECORDED_TOPICS = contract.STATE_TOPICS + contract.COMMAND_TOPICS
 
 
 class BagError(ValueError):
@@ -89,11 +85,12 @@ class EpisodeBag:
         self._writer.open()
         # Recorded under their full names on the ROS graph, as `ros2 bag record` would.
         prefix = namespace.rstrip("/")
-        self._connections = {topic: self._writer.add_connection(f"{prefix}/{topic}", msgtype, typestore=TYPESTORE)
-                             for topic, msgtype in TOPIC_TYPES.items()}
+        self._connections = {topic: self._writer.add_connection(f"{prefix}/{topic.name}", topic.type_name,
+                                                                typestore=TYPESTORE)
+                             for topic in RECORDED_TOPICS}
         self.messages = 0
 
-    def write(self, topic: str, stamp_ns: int, serialized: bytes) -> None:
+    def write(self, topic: contract.Topic, stamp_ns: int, serialized: bytes) -> None:
         """`serialized`: the CDR bytes of the message, as they travelled over DDS."""
         self._writer.write(self._connections[topic], stamp_ns, serialized)
         self.messages += 1

@@ -1,0 +1,52 @@
+"""What the policy sees and what it outputs, in the robot's units.
+
+States and actions are scaled to [-1, 1] by the robot's fixed limits (not by data statistics),
+so every client and the aggregator agree on them without sharing anything. The dataset (for
+training) and the controller (for rollouts) both go through these functions, so the policy
+always sees the same numbers and pixels in both.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from flame_sim import panda
+
+_JOINT_MID = panda.JOINT_LIMITS.mean(axis=1)
+_JOINT_HALF_RANGE = (panda.JOINT_LIMITS[:, 1] - panda.JOINT_LIMITS[:, 0]) / 2
+
+
+def normalize_state(arm_positions: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+    """(N, 7) joint positions and (N,) gripper flags (1 open) -> (N, 8) in [-1, 1]."""
+    joints = (np.asarray(arm_positions, dtype=np.float64) - _JOINT_MID) / _JOINT_HALF_RANGE
+    return np.concatenate([joints, (2.0 * np.asarray(gripper, dtype=np.float64) - 1.0)[..., None]], axis=-1) \
+        .astype(np.float32)
+
+
+def normalize_action(velocities: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+    """(N, 7) joint velocities (rad/s) and (N,) gripper commands -> (N, 8) in [-1, 1]."""
+    joints = np.asarray(velocities, dtype=np.float64) / panda.VELOCITY_LIMITS
+    return np.concatenate([joints, (2.0 * np.asarray(gripper, dtype=np.float64) - 1.0)[..., None]], axis=-1) \
+        .astype(np.float32)
+
+
+def action_to_command(action: np.ndarray) -> tuple[np.ndarray, float]:
+    """A policy output (8,) in [-1, 1] -> joint velocities (rad/s) and a gripper command (0 or 1)."""
+    action = np.asarray(action, dtype=np.float64)
+    return action[:7] * panda.VELOCITY_LIMITS, 1.0 if action[7] >= 0.0 else 0.0
+
+
+def prepare_images(images: np.ndarray, size: int) -> torch.Tensor:
+    """(N, H, W, 3) uint8 frames -> (N, 3, size, size) uint8, area-resampled when sizes differ.
+    Kept as uint8 (a quarter of the memory) until a batch enters the policy (`pixels`)."""
+    tensor = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2)
+    if tensor.shape[-1] != size or tensor.shape[-2] != size:
+        tensor = F.interpolate(tensor.float(), size=(size, size), mode="area").round().clamp(0, 255).to(torch.uint8)
+    return tensor.contiguous()
+
+
+def pixels(images: torch.Tensor) -> torch.Tensor:
+    """A batch of prepared uint8 images -> the policy's image input, float in [0, 1]."""
+    return images.float().div_(255.0)

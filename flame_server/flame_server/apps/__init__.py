@@ -1,0 +1,1 @@
+"""Flower ServerApps the aggregator node can host (`server_app` parameter)."""

@@ -1,0 +1,98 @@
+"""The FLAME ServerApp's configuration: typed, with its defaults, read from Flower's run config.
+
+Hosted by the aggregator node, the run config holds the node's `-p name:=value` parameters
+(other than the node's own) and the entries of its `run_config` parameter; under Flower's own
+engines it is the app's `--run-config`. Values are checked here, so a bad one stops the run
+before it waits for any robot, with a message naming the parameter.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import MISSING, dataclass, field, fields
+
+from flame_learning.evaluation import EvaluationConfig
+from flame_transport.node_runner import StartupError
+
+JSON_OBJECTS = ("strategy_args", "model_args", "train_config", "evaluate_config", "evaluation")
+
+
+@dataclass(frozen=True)
+class FlameConfig:
+    strategy: str = "fedavg"                    # a name of flame_server.strategies, or 'module:Class'
+    strategy_args: dict = field(default_factory=dict)  # the strategy's own keyword arguments
+    num_rounds: int = 3
+    min_clients: int = 2                        # Flower's min_available_nodes, min_train_nodes, min_evaluate_nodes
+    fraction_train: float = 1.0
+    fraction_evaluate: float = 1.0
+    round_timeout: float = 120.0                # Flower's per-round reply timeout, seconds
+    model: str = "flame_learning.policy:make_policy"  # 'module:factory' of the initial torch model
+    model_args: dict = field(default_factory=dict)
+    train_config: dict = field(default_factory=dict)    # sent to the clients as Flower ConfigRecords
+    evaluate_config: dict = field(default_factory=dict)
+    evaluation: EvaluationConfig | None = None  # central evaluation (JSON object); none if not given
+    run_dir: str = "runs/flame"                 # checkpoints and records (the aggregator sets it)
+
+    def __post_init__(self):
+        if self.num_rounds < 1:
+            raise StartupError(f"num_rounds must be at least 1, got {self.num_rounds}")
+        if self.min_clients < 1:
+            raise StartupError(f"min_clients must be at least 1, got {self.min_clients}")
+        if not self.round_timeout > 0:
+            raise StartupError(f"round_timeout must be positive (seconds), got {self.round_timeout}")
+        for name in ("fraction_train", "fraction_evaluate"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise StartupError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
+
+    @classmethod
+    def from_run_config(cls, run_config: dict) -> "FlameConfig":
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(run_config) - set(known))
+        if unknown:
+            nested = sorted({k.split(".")[0] for k in unknown if "." in k} & set(JSON_OBJECTS))
+            hint = (f" ({', '.join(nested)} must be a JSON string: a YAML mapping in a params file becomes "
+                    "one parameter per key)") if nested else ""
+            raise StartupError(f"unknown parameter(s) {', '.join(unknown)}{hint}; the FLAME ServerApp takes: "
+                               f"{', '.join(known)}")
+        values = {}
+        for name, value in run_config.items():
+            f = known[name]
+            values[name] = _typed(name, value, f.default_factory() if f.default_factory is not MISSING else f.default)
+        if values.get("evaluation") is not None:
+            try:
+                values["evaluation"] = EvaluationConfig.from_json(values["evaluation"])
+            except ValueError as err:
+                raise StartupError(str(err)) from None
+        return cls(**values)
+
+
+def _typed(name: str, value, default):
+    """`value` as the type of the field's default; ints pass for floats (YAML writes 60 for 60.0)."""
+    if name in JSON_OBJECTS:
+        return _json_object(name, value)
+    if isinstance(default, bool) or isinstance(value, bool):
+        ok = isinstance(default, bool) and isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float))
+        value = float(value) if ok else value
+    else:
+        ok = isinstance(value, type(default))
+    if not ok:
+        raise StartupError(f"parameter '{name}' must be {type(default).__name__}, got {value!r}")
+    return value
+
+
+def _json_object(name: str, value) -> dict | None:
+    if isinstance(value, dict):
+        return value
+    if not isinstance(value, str):
+        raise StartupError(f"parameter '{name}' must be a JSON object in a string, got {value!r}")
+    if name == "evaluation" and not value:
+        return None
+    try:
+        parsed = json.loads(value or "{}")
+    except json.JSONDecodeError as err:
+        raise StartupError(f"parameter '{name}' is not valid JSON: {err}") from None
+    if not isinstance(parsed, dict):
+        raise StartupError(f"parameter '{name}' must be a JSON object, got {type(parsed).__name__}")
+    return parsed

@@ -1,0 +1,253 @@
+"""The run folder and the records in it, as typed dataclasses with save and load.
+
+    <run_dir>/round_NNN.pt        the global model after round NNN (torch state_dict; 000: the initial one)
+    <run_dir>/round_NNN.json      RoundRecord: who replied, where the time went, metrics, central evaluation
+    <run_dir>/progress.json       Progress: the robots' latest Instruction feedback in the running round
+    <run_dir>/evaluation.json     FinalEvaluation: the best round on validation, rolled out on test
+    <run_dir>/summary.json        RunSummary: the run's metrics per round and its final model
+
+Every file is written to a temporary file beside it and renamed, so a reader never sees half of one.
+The aggregator writes them; the report, the live table of `flame demo` and the tests read them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import torch
+from flwr.app import ArrayRecord
+
+from flame_learning.evaluation import EvaluationReport, SplitResult
+
+
+def atomic_write(path: Path, write) -> None:
+    """Write to a temporary file beside `path`, then rename: readers never see half a file."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _save_json(path: Path, payload: dict) -> Path:
+    text = json.dumps(payload, indent=2, sort_keys=True).encode()
+    atomic_write(path, lambda f: f.write(text))
+    return path
+
+
+def _load_json(path: Path) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def _plain(cls, data: dict):
+    """A flat dataclass from its JSON object (unknown keys are a newer writer's; ignored)."""
+    return cls(**{f.name: data[f.name] for f in fields(cls) if f.name in data})
+
+
+# ----------------------------------------------------------------------------- rounds
+
+@dataclass
+class ReplyRecord:
+    """One line of a round's ledger: what came back from whom, and where the time went."""
+
+    client_id: str
+    message_type: str
+    accepted: bool
+    reason: str = ""
+    round_trip_s: float = 0.0
+    client_decode_s: float = 0.0
+    client_compute_s: float = 0.0
+    client_encode_s: float = 0.0
+    server_decode_s: float = 0.0
+
+    @property
+    def is_train(self) -> bool:
+        return self.message_type.startswith("train")
+
+
+@dataclass
+class PushStats:
+    """One push of instructions: how the arrays went out."""
+
+    encode_s: float = 0.0
+    bytes_published: int = 0
+    inline_records: int = 0
+    referenced_records: int = 0
+
+
+@dataclass
+class RoundRecord:
+    round: int
+    run_id: int
+    strategy: str
+    wall_s: float                  # the round's federated part: instructions out, replies in, aggregation
+    aggregate_s: float = 0.0       # the strategy's aggregate_train
+    evaluate_s: float = 0.0        # central evaluation after the round
+    train_metrics: dict = field(default_factory=dict)
+    evaluate_metrics: dict = field(default_factory=dict)
+    replies: list[ReplyRecord] = field(default_factory=list)
+    pushes: list[PushStats] = field(default_factory=list)
+    central: EvaluationReport | None = None
+
+    @staticmethod
+    def path(run_dir: Path, server_round: int) -> Path:
+        return Path(run_dir) / f"round_{server_round:03d}.json"
+
+    def train_replies(self) -> dict[str, ReplyRecord]:
+        return {r.client_id: r for r in self.replies if r.is_train}
+
+    @property
+    def updates_aggregated(self) -> int:
+        return sum(r.accepted for r in self.replies if r.is_train)
+
+    def save(self, run_dir: Path) -> Path:
+        payload = asdict(self)
+        payload["central"] = self.central.to_json() if self.central is not None else None
+        return _save_json(self.path(run_dir, self.round), payload)
+
+    @classmethod
+    def load(cls, path: Path) -> "RoundRecord":
+        data = _load_json(path)
+        record = _plain(cls, data)
+        record.replies = [_plain(ReplyRecord, r) for r in data.get("replies", [])]
+        record.pushes = [_plain(PushStats, p) for p in data.get("pushes", [])]
+        record.central = EvaluationReport.from_json(data["central"]) if data.get("central") else None
+        return record
+
+
+def load_rounds(run_dir: Path) -> list[RoundRecord]:
+    return [RoundRecord.load(p) for p in sorted(Path(run_dir).glob("round_[0-9][0-9][0-9].json"))]
+
+
+def model_path(run_dir: Path, server_round: int) -> Path:
+    return Path(run_dir) / f"round_{server_round:03d}.pt"
+
+
+def save_model(run_dir: Path, server_round: int, arrays: ArrayRecord) -> Path:
+    state_dict = arrays.to_torch_state_dict()
+    path = model_path(run_dir, server_round)
+    atomic_write(path, lambda f: torch.save(state_dict, f))
+    return path
+
+
+def load_model(run_dir: Path, server_round: int) -> dict[str, torch.Tensor]:
+    return torch.load(model_path(run_dir, server_round), weights_only=True)
+
+
+# ----------------------------------------------------------------------------- progress
+
+@dataclass
+class ClientProgress:
+    stage: str
+    epoch: int = 0
+    total_epochs: int = 0
+    loss: float = float("nan")
+    fraction: float = 0.0
+
+
+@dataclass
+class Progress:
+    time: float
+    round: int
+    clients: dict[str, ClientProgress] = field(default_factory=dict)
+
+    @staticmethod
+    def path(run_dir: Path) -> Path:
+        return Path(run_dir) / "progress.json"
+
+    def save(self, run_dir: Path) -> Path:
+        return _save_json(self.path(run_dir), asdict(self))
+
+    @classmethod
+    def load(cls, run_dir: Path) -> "Progress | None":
+        """The latest progress, or None where none was written yet."""
+        try:
+            data = _load_json(cls.path(run_dir))
+        except FileNotFoundError:
+            return None
+        return cls(time=data["time"], round=data["round"],
+                   clients={c: _plain(ClientProgress, p) for c, p in data["clients"].items()})
+
+
+# ----------------------------------------------------------------------------- the end of a run
+
+@dataclass
+class RolloutShown:
+    """The test rollout whose camera frames were saved as a GIF."""
+
+    env_id: int
+    episode: int
+    success: bool
+    steps: int
+
+
+@dataclass
+class FinalEvaluation:
+    """FLAME's protocol: the round best on validation, reported on test."""
+
+    best_round: int
+    task: str
+    episodes_per_env: int
+    mode: str
+    report: EvaluationReport       # validation at the best round; test offline and online
+    gif: str
+    gif_episode: RolloutShown
+    test_rollout_s: float
+
+    FILE = "evaluation.json"
+
+    @property
+    def summary(self) -> dict[str, float]:
+        return self.report.summary()
+
+    @property
+    def test(self) -> SplitResult:
+        return self.report.test
+
+    def save(self, run_dir: Path) -> Path:
+        payload = asdict(self)
+        payload["report"] = self.report.to_json()
+        payload["summary"] = self.summary  # for readers without this module
+        return _save_json(Path(run_dir) / self.FILE, payload)
+
+    @classmethod
+    def load(cls, run_dir: Path) -> "FinalEvaluation":
+        data = _load_json(Path(run_dir) / cls.FILE)
+        evaluation = _plain(cls, data)
+        evaluation.report = EvaluationReport.from_json(data["report"])
+        evaluation.gif_episode = _plain(RolloutShown, data["gif_episode"])
+        return evaluation
+
+
+@dataclass
+class RunSummary:
+    run_id: int
+    strategy: str
+    num_rounds: int
+    final_model: str
+    train_metrics: dict[int, dict] = field(default_factory=dict)
+    evaluate_metrics: dict[int, dict] = field(default_factory=dict)
+
+    FILE = "summary.json"
+
+    def save(self, run_dir: Path) -> Path:
+        payload = asdict(self)
+        for key in ("train_metrics", "evaluate_metrics"):
+            payload[key] = {str(r): m for r, m in payload[key].items()}
+        return _save_json(Path(run_dir) / self.FILE, payload)
+
+    @classmethod
+    def load(cls, run_dir: Path) -> "RunSummary":
+        summary = _plain(cls, _load_json(Path(run_dir) / cls.FILE))
+        summary.train_metrics = {int(r): m for r, m in summary.train_metrics.items()}
+        summary.evaluate_metrics = {int(r): m for r, m in summary.evaluate_metrics.items()}
+        return summary

@@ -1,0 +1,79 @@
+"""Writes a FLAME run folder as the rounds end (see run_records for the layout)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from flwr.app import ArrayRecord, MetricRecord
+
+from flame_learning.evaluation import CentralEvaluator, EvaluationReport, SplitResult, best_round
+from flame_sim.pictures import save_gif
+from flame_transport.flower_compat import AggregationLog
+
+from .run_records import FinalEvaluation, RolloutShown, RoundRecord, RunSummary, load_model, save_model
+
+
+class RunWriter:
+    """Every round: the global model, its RoundRecord and (with an evaluator) its central evaluation.
+    At the end: the round best on validation rolled out on test, and the run's summary."""
+
+    def __init__(self, run_dir: Path, run_id: int, strategy: str, num_rounds: int, grid,
+                 aggregation: AggregationLog, evaluator: CentralEvaluator | None, logger):
+        self.run_dir, self.run_id, self.strategy, self.num_rounds = Path(run_dir), run_id, strategy, num_rounds
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        # A RosGrid keeps a ledger of replies and pushes; Flower's own grids do not.
+        self.ledger = getattr(grid, "ledger", None)
+        self.aggregation, self.evaluator, self.logger = aggregation, evaluator, logger
+        self.central: dict[int, EvaluationReport] = {}
+        self._round_started = time.monotonic()
+
+    def end_of_round(self, server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
+        """Flower's `evaluate_fn`: called with the initial model (round 0) and after every round."""
+        replies, pushes = self.ledger.drain() if self.ledger is not None else ([], [])
+        wall = time.monotonic() - self._round_started
+        save_model(self.run_dir, server_round, arrays)
+        if self.evaluator is not None:
+            self.central[server_round] = self.evaluator.evaluate_round(arrays, server_round)
+        record = RoundRecord(
+            round=server_round, run_id=self.run_id, strategy=self.strategy, wall_s=wall,
+            aggregate_s=self.aggregation.aggregate_s.get(server_round, 0.0),
+            evaluate_s=time.monotonic() - self._round_started - wall,
+            train_metrics=self.aggregation.train_metrics.get(server_round, {}),
+            evaluate_metrics=self.aggregation.evaluate_metrics.get(server_round, {}),
+            replies=replies, pushes=pushes, central=self.central.get(server_round))
+        record.save(self.run_dir)
+        if server_round:
+            rejected = [f"{r.client_id}: {r.reason}" for r in replies if not r.accepted]
+            self.logger.info(f"round {server_round}/{self.num_rounds} done in {wall:.2f} s: "
+                             f"{record.updates_aggregated} update(s) aggregated, train {record.train_metrics}, "
+                             f"evaluate {record.evaluate_metrics}"
+                             + (f"; failed or rejected: {rejected}" if rejected else ""))
+        self._round_started = time.monotonic()
+        return MetricRecord(record.central.summary()) if record.central is not None else None
+
+    def finish(self) -> None:
+        if self.evaluator is not None:
+            self._evaluate_best_round()
+        RunSummary(run_id=self.run_id, strategy=self.strategy, num_rounds=self.num_rounds,
+                   final_model=f"round_{self.num_rounds:03d}.pt", train_metrics=self.aggregation.train_metrics,
+                   evaluate_metrics=self.aggregation.evaluate_metrics).save(self.run_dir)
+
+    def _evaluate_best_round(self) -> None:
+        """FLAME's protocol: the round best on validation is the one reported on test."""
+        best = best_round(self.central)
+        self.logger.info(f"best round on validation: {best}; rolling it out on the test environments")
+        started = time.perf_counter()
+        success, shown = self.evaluator.evaluate_test(load_model(self.run_dir, best))
+        at_best = self.central[best]
+        report = EvaluationReport(validation=at_best.validation, test=SplitResult(at_best.test.rmse, success))
+        outcome = "success" if shown.success else "failure"
+        gif = save_gif(shown.images, self.run_dir / f"best_policy_test_env{shown.env_id}_{outcome}.gif")
+        config = self.evaluator.config
+        evaluation = FinalEvaluation(
+            best_round=best, task=config.task, episodes_per_env=config.episodes, mode=config.mode, report=report,
+            gif=gif.name, gif_episode=RolloutShown(shown.env_id, shown.episode, shown.success, shown.steps),
+            test_rollout_s=time.perf_counter() - started)
+        evaluation.save(self.run_dir)
+        self.logger.info(f"test at round {best}: {evaluation.summary}")
+        self.evaluator.close()
