@@ -116,6 +116,28 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     assert json.loads(preset["strategy_args"]) == {"server_momentum": 0.9}
 
 
+def test_the_readme_states_each_presets_cost_as_the_command_line_does():
+    from flame_bringup.presets import PRESETS, WALL_TIMES
+
+    rows = {line.split("|")[1].strip(" `()CI"): line for line in (ROOT / "README.md").read_text().splitlines()
+            if line.startswith("| `")}
+    for name in PRESETS:
+        assert name in rows and rows[name].rstrip(" |").endswith(WALL_TIMES[name]), (name, rows.get(name))
+
+
+def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_axis(tmp_path):
+    from flame_bringup.experiment import write_table
+
+    results = [{"task": "close_box", "strategy": "fedavg", "knobs": {"clients": c, "rounds": r}, "run": f"c{c}-r{r}",
+                "rmse": (5.0 + c, 0.5), "success": (0.1 * r, 0.3), "best_round": r, "episodes": 2, "envs": 1}
+               for c in (2, 4) for r in (1, 2)]
+    table = write_table(tmp_path, results, "smoke", {"clients": [2, 4], "rounds": [1, 2]}).read_text()
+    rows = [line for line in table.splitlines() if line.startswith("| FedAvg |")]
+    assert len(rows) == 4 and "| FedAvg | 4 | 2 | 9.00 ± 0.50 | 0.20 ± 0.30 |" in rows
+    for axis in ("clients", "rounds"):
+        assert Image.open(tmp_path / f"ablation_{axis}.png").format == "PNG" and f"(ablation_{axis}.png)" in table
+
+
 @pytest.mark.parametrize("args, message", [
     (["demo", "--preset", "smoke", "--clients", "0"], "bad value for clients"),
     (["demo", "--preset", "smoke", "--demos", "1"], "bad value for demos_per_client"),

@@ -111,8 +111,10 @@ def cmd_experts(args: argparse.Namespace) -> int:
 
 
 def add_run_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", choices=["smoke", "default", "paper"], default="default",
-                        help="smoke: CI, under 5 minutes; default: under 20 minutes on 2 cores; paper: the paper's setup")
+    from flame_bringup.presets import PRESETS, WALL_TIMES
+
+    parser.add_argument("--preset", choices=list(PRESETS), default="default",
+                        help="; ".join(f"{name}: {WALL_TIMES[name]}" for name in PRESETS))
     parser.add_argument("--bags", default="bags", help="demonstration folder, reused across runs (default bags/)")
     parser.add_argument("--eval-over-ros", action="store_true",
                         help="online evaluation through a sim node over ROS 2 instead of in the aggregator's process")

@@ -80,14 +80,22 @@ PRESETS = {
     "smoke": Preset(name="smoke", task="close_box", strategy="fedavg", clients=2, clients_per_round=2,
                     demos_per_client=2, eval_demos=1, rounds=2, local_epochs=1, batch_size=32, learning_rate=1e-3,
                     weight_decay=1e-5, image_size=64, validation_envs=1, test_envs=1, rollouts_per_env=1),
-    # `./flame demo`: at most 20 minutes on 2 CPU cores, long enough to show learning.
+    # `./flame demo`: long enough to show learning on 2 CPU cores.
     "default": Preset(name="default", task="close_box", strategy="fedavg", clients=8, clients_per_round=8,
                       demos_per_client=10, eval_demos=2, rounds=8, local_epochs=5, batch_size=32,
                       learning_rate=1e-3, weight_decay=1e-5, image_size=64, validation_envs=5, test_envs=10,
                       rollouts_per_env=2),
-    # The paper's setup, for a machine with a GPU: days on 2 CPU cores.
+    # The paper's setup, for a machine with a GPU.
     "paper": Preset(name="paper", task="close_box", strategy="fedavg", clients=400, clients_per_round=20,
                     demos_per_client=100, eval_demos=10, rounds=30, local_epochs=50, batch_size=32,
                     learning_rate=1e-4, weight_decay=0.0, image_size=128, validation_envs=10, test_envs=10,
                     rollouts_per_env=5, round_timeout=86400.0),
+}
+
+# What a run of each preset costs, recording included (measured on the project's 2-core machines);
+# the help of `flame demo` and the README's preset table say the same.
+WALL_TIMES = {
+    "smoke": "about a minute (CI)",
+    "default": "about 12 minutes on 2 cores",
+    "paper": "days on 2 CPU cores: for a machine with a GPU",
 }

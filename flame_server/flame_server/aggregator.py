@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import random
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -81,6 +82,7 @@ class AggregatorNode(Node):
         self.verdict_publisher = self.create_publisher(UpdateVerdict, names.verdict_topic(me), names.VERDICT_QOS)
         self._progress = Progress(time=time.time(), round=0)
         self._progress_changed = False
+        self._progress_lock = threading.Lock()  # feedback arrives on executor threads, the timer reads
 
     # -- parameters ----------------------------------------------------------------------
     def _own_parameter(self, name: str, default):
@@ -132,22 +134,26 @@ class AggregatorNode(Node):
 
     # -- progress, for dashboards such as `flame demo` -------------------------------------
     def _on_progress(self, client_id: str, server_round: int, feedback) -> None:
-        if server_round != self._progress.round:
-            self._progress.round, self._progress.clients = server_round, {}
-        self._progress.clients[client_id] = ClientProgress(
-            stage=feedback.stage, epoch=feedback.epoch, total_epochs=feedback.total_epochs, loss=feedback.loss,
-            fraction=feedback.progress)
-        self._progress_changed = True
+        with self._progress_lock:
+            if server_round != self._progress.round:
+                self._progress.round, self._progress.clients = server_round, {}
+            self._progress.clients[client_id] = ClientProgress(
+                stage=feedback.stage, epoch=feedback.epoch, total_epochs=feedback.total_epochs, loss=feedback.loss,
+                fraction=feedback.progress)
+            self._progress_changed = True
         detail = f" epoch {feedback.epoch}/{feedback.total_epochs}" if feedback.total_epochs else ""
         if feedback.loss == feedback.loss:  # not NaN
             detail += f" loss {feedback.loss:.4g}"
         self.get_logger().debug(f"{client_id}: {feedback.stage}{detail} ({feedback.progress:.0%})")
 
     def _write_progress(self) -> None:
-        if self._progress_changed:
+        with self._progress_lock:
+            if not self._progress_changed:
+                return
             self._progress_changed = False
             self._progress.time = time.time()
-            self._progress.save(self.run_dir)
+            snapshot = Progress(self._progress.time, self._progress.round, dict(self._progress.clients))
+        snapshot.save(self.run_dir)
 
     # -- hosting the ServerApp -----------------------------------------------------------
     def make_grid(self) -> RosGrid:

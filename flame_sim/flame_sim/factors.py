@@ -1,4 +1,4 @@
-"""Variation factors of an environment (docs/ARCHITECTURE.md, "Environments"; FLAME Table I with Colosseum's ranges)."""
+"""Variation factors of an environment (FLAME Table I with Colosseum's ranges; docs/ARCHITECTURE.md, "Environments")."""
 
 from __future__ import annotations
 
