@@ -7,7 +7,7 @@ from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord, Re
 from flame_transport.codec import (Route, array_specs, decode_message, encode_array_record, encode_message,
                                    error_reply, seal)
 from flame_transport.errors import PayloadError
-from flame_transport.flower_compat import set_task_identity
+from flame_transport.flower_compat import assign_message_id, set_task_identity
 from flame_transport.validation import Expectation, check_arrays, check_routing
 
 ROUTE = Route(src_node_id=1, dst_node_id=42)
@@ -39,7 +39,8 @@ def sample_message() -> Message:
 
 def encoded(message=None):
     message = message or sample_message()
-    message.metadata.__dict__["_message_id"] = "m-1"
+    assigned = assign_message_id(message)
+    assert message.metadata.message_id == assigned
     return encode_message(message, sender="aggregator", server_round=3)
 
 
@@ -47,7 +48,7 @@ def test_round_trip_keeps_every_record_value_and_dtype():
     original = sample_message()
     decoded = decode_message(encoded(original), ROUTE)
     assert decoded.metadata.message_type == "train" and decoded.metadata.run_id == 7
-    assert decoded.metadata.message_id == "m-1" and decoded.metadata.group_id == "g"
+    assert decoded.metadata.message_id == original.metadata.message_id and decoded.metadata.group_id == "g"
     for name, array in original.content["arrays"].items():
         got = decoded.content["arrays"][name].numpy()
         assert got.dtype == array.numpy().dtype and got.shape == array.numpy().shape
@@ -76,10 +77,10 @@ def test_a_flipped_weight_byte_is_a_checksum_mismatch():
 def test_header_changes_without_resealing_are_detected():
     msg = encoded()
     msg.header.round = 2
-    with pytest.raises(PayloadError, match="checksum mismatch in message m-1"):
+    with pytest.raises(PayloadError, match=f"checksum mismatch in message {msg.header.message_id}"):
         decode_message(msg, ROUTE)
     seal(msg)
-    assert decode_message(msg, ROUTE).metadata.message_id == "m-1"
+    assert decode_message(msg, ROUTE).metadata.message_id == msg.header.message_id
 
 
 def test_metric_tampering_is_detected():
@@ -124,7 +125,7 @@ def test_error_replies_round_trip():
     reply = error_reply(instruction.header, sender="robot_1", code=200, reason="ClientApp failed")
     decoded = decode_message(reply, ROUTE)
     assert decoded.has_error() and decoded.error.code == 200 and decoded.error.reason == "ClientApp failed"
-    assert decoded.metadata.reply_to_message_id == "m-1"
+    assert decoded.metadata.reply_to_message_id == instruction.header.message_id
 
 
 # -- checks on updates --------------------------------------------------------------------

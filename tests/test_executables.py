@@ -82,6 +82,11 @@ def flame_run(tmp_path, *args, timeout=60):
      "evaluation: mode must be 'inprocess' or 'ros', got 'gpu'"),
     (["""evaluation:='{"task": "close_box", "validation_envs": [400], "test_envs": [410], "episode": 3}'"""],
      "evaluation: unknown key(s) episode"),
+    (["num_round:=3"], "unknown parameter(s) num_round; the FLAME ServerApp takes: strategy"),
+    (["server_app:=json:loads"], "server_app 'json:loads' is a function, not a flwr ServerApp"),
+    (["server_app:=no_such_app:app"], "cannot import module 'no_such_app'"),
+    (["num_rounds:=2", "run_config:='num_rounds=3'"], "num_rounds given both as parameters and in run_config"),
+    (["heartbeat_timeout:=-1.0"], "heartbeat_timeout must be positive"),
 ])
 def test_bad_aggregator_parameters_fail_at_start_up(tmp_path, params, message):
     args = [a for p in params for a in ("-p", p)]
