@@ -153,7 +153,10 @@ class AggregatorNode(Node):
             self._progress_changed = False
             self._progress.time = time.time()
             snapshot = Progress(self._progress.time, self._progress.round, dict(self._progress.clients))
-        snapshot.save(self.run_dir)
+        try:
+            snapshot.save(self.run_dir)
+        except OSError as err:  # a dashboard file: worth a warning, never the node
+            self.get_logger().warning(f"cannot write {Progress.path(self.run_dir)}: {err}")
 
     # -- hosting the ServerApp -----------------------------------------------------------
     def make_grid(self) -> RosGrid:
