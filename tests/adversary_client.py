@@ -1,5 +1,5 @@
 """A robot client that tampers with its replies after sealing them, as an attacker or a
-broken link would. Parameter `tamper`: checksum | stale_round | sender."""
+broken link would. Parameter `tamper`: checksum | stale_round | sender | long_sender."""
 
 import sys
 
@@ -25,6 +25,9 @@ class TamperingClient(RobotClientNode):
             seal(reply)
         elif self.tamper == "sender":
             reply.header.sender = "intruder"
+            seal(reply)
+        elif self.tamper == "long_sender":
+            reply.header.sender = "x" * 100_000
             seal(reply)
         return reply
 

@@ -1,13 +1,14 @@
 """ClientApps that send back updates the aggregator must reject."""
 
 import numpy as np
-from flwr.app import Array, ArrayRecord, Context, Message, RecordDict
+from flwr.app import Array, ArrayRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
 from flame_client.apps import toy
 
 
-def _faulty(corrupt) -> ClientApp:
+def _faulty(corrupt, lie=lambda metrics: metrics) -> ClientApp:
+    """The toy ClientApp, its arrays passed through `corrupt` and its train metrics through `lie`."""
     app = ClientApp()
 
     @app.train()
@@ -16,11 +17,15 @@ def _faulty(corrupt) -> ClientApp:
         arrays = reply.content["arrays"]
         names = list(arrays.keys())
         corrupted = {n: Array(corrupt(i, arrays[n].numpy())) for i, n in enumerate(names)}
-        return Message(content=RecordDict({"arrays": ArrayRecord(corrupted),
-                                           "metrics": reply.content["metrics"]}), reply_to=msg)
+        metrics = MetricRecord(lie(dict(reply.content["metrics"])))
+        return Message(content=RecordDict({"arrays": ArrayRecord(corrupted), "metrics": metrics}), reply_to=msg)
 
     app.evaluate()(toy.evaluate)
     return app
+
+
+def _honest(_i, a):
+    return a
 
 
 def _nan(i, a):
@@ -34,3 +39,9 @@ nan_app = _faulty(_nan)
 inf_app = _faulty(lambda i, a: np.full_like(a, np.inf) if i == 1 else a)
 wrong_shape_app = _faulty(lambda i, a: a.reshape(-1)[:-1] if i == 0 else a)
 wrong_dtype_app = _faulty(lambda i, a: a.astype(np.float64) if i == 0 else a)
+
+# Lies in the metrics: the weight FedAvg trusts, a poisoned loss, a key nobody else sends.
+huge_weight_app = _faulty(_honest, lambda m: {**m, "num-examples": 10**9})
+negative_weight_app = _faulty(_honest, lambda m: {**m, "num-examples": -30})
+nan_loss_app = _faulty(_honest, lambda m: {**m, "train_loss": float("nan")})
+extra_metric_app = _faulty(_honest, lambda m: {**m, "bonus": 1.0})

@@ -87,6 +87,9 @@ def flame_run(tmp_path, *args, timeout=60):
     (["server_app:=no_such_app:app"], "cannot import module 'no_such_app'"),
     (["num_rounds:=2", "run_config:='num_rounds=3'"], "num_rounds given both as parameters and in run_config"),
     (["heartbeat_timeout:=-1.0"], "heartbeat_timeout must be positive"),
+    (["strategy:=bulyan", "min_clients:=4", """strategy_args:='{"num_malicious_nodes": 1}'"""],
+     "needs at least 7 (4f + 3) replies per round, but rounds may sample only 4"),
+    (["max_num_examples:=0"], "max_num_examples must be at least 1, got 0"),
 ])
 def test_bad_aggregator_parameters_fail_at_start_up(tmp_path, params, message):
     args = [a for p in params for a in ("-p", p)]

@@ -137,12 +137,19 @@ BAD_CLIENTS = {
     "robot_corrupt": (dict(script=TESTS_DIR / "adversary_client.py", tamper="checksum"), "checksum mismatch in array record 'arrays'"),
     "robot_stale": (dict(script=TESTS_DIR / "adversary_client.py", tamper="stale_round"), "stale round: reply is for round"),
     "robot_spoof": (dict(script=TESTS_DIR / "adversary_client.py", tamper="sender"), "reply from 'intruder', which is not a registered client"),
+    "robot_longname": (dict(script=TESTS_DIR / "adversary_client.py", tamper="long_sender"),
+                       "reply header 'sender' holds 100000 characters (at most 256)"),
+    "robot_greedy": (dict(client_app="faulty_apps:huge_weight_app"), "'num-examples' is 1000000000; it must be an integer in 1..1000"),
+    "robot_negative": (dict(client_app="faulty_apps:negative_weight_app"), "'num-examples' is -30; it must be an integer"),
+    "robot_nanloss": (dict(client_app="faulty_apps:nan_loss_app"), "metric 'train_loss' in record 'metrics' is NaN or infinite"),
+    "robot_extrakey": (dict(client_app="faulty_apps:extra_metric_app"), "differ from the round's"),
 }
 
 
 def test_bad_updates_are_rejected_logged_on_both_sides_and_never_aggregated(fleet, tmp_path, honest):
     honest_dir, _, _ = honest
-    aggregator = start_federation(fleet, tmp_path / "run", rounds=2, min_clients=3 + len(BAD_CLIENTS))
+    aggregator = start_federation(fleet, tmp_path / "run", rounds=2, min_clients=3 + len(BAD_CLIENTS),
+                                  max_num_examples=1000)
     for i in range(3):
         fleet.client(f"robot_{i}", partition=i)
     bad = {cid: fleet.client(cid, partition=4 + k, **how) for k, (cid, (how, _)) in enumerate(BAD_CLIENTS.items())}
@@ -154,6 +161,7 @@ def test_bad_updates_are_rejected_logged_on_both_sides_and_never_aggregated(flee
             assert reason in replies[cid].reason, (cid, replies[cid].reason)
     for cid, (_, reason) in BAD_CLIENTS.items():
         assert f"rejected update from '{cid}'" in aggregator.log and reason in aggregator.log
+    assert "x" * 400 not in aggregator.log, "a liar's long string was written out at length"
         bad[cid].wait_for_log("the aggregator rejected our update", timeout=10)
         assert reason in bad[cid].log
     expected, got = final_weights(honest_dir, 2), final_weights(tmp_path / "run", 2)

@@ -1,5 +1,7 @@
 """Strategies by name: every Flower strategy the issue names builds, bad names fail clearly."""
 
+import re
+
 import pytest
 from flwr.serverapp.strategy import FedAvg, Krum, Strategy
 from flwr.serverapp.strategy.fedopt import FedOpt
@@ -11,7 +13,7 @@ def build(name, **extra):
     return build_strategy(name, min_clients=4, fraction_train=0.5, fraction_evaluate=0.25, extra=extra)
 
 
-REQUIRED_ARGUMENTS = {"qfedavg": {"client_learning_rate": 0.1}}
+REQUIRED_ARGUMENTS = {"qfedavg": {"client_learning_rate": 0.1}, "fedtrimmedavg": {"beta": 0.25}}
 
 
 @pytest.mark.parametrize("name", sorted(STRATEGIES))
@@ -52,3 +54,26 @@ def test_module_class_paths_are_accepted():
 def test_bad_strategy_names_fail_with_a_reason(name, reason):
     with pytest.raises(ValueError, match=reason):
         build(name)
+
+
+@pytest.mark.parametrize("name, extra, reason", [
+    ("bulyan", {"num_malicious_nodes": 1}, "needs at least 7 (4f + 3) replies per round, but rounds may sample only 4"),
+    ("fedtrimmedavg", {}, "trims int(beta x 4) = 0 replies from each tail of 4: it would be a plain mean"),
+])
+def test_settings_that_can_never_work_are_refused_with_the_reason(name, extra, reason):
+    with pytest.raises(ValueError, match=re.escape(reason)):
+        build(name, **extra)
+    assert build(name, **extra, min_train_nodes=8)  # enough robots sampled every round
+
+
+def test_a_strategy_that_overrides_start_cannot_be_watched():
+    from flame_transport.flower_compat import observe_aggregation
+
+    class OwnLoop(FedAvg):
+        def start(self, *args, **kwargs):
+            return super().start(*args, **kwargs)
+
+    with pytest.raises(TypeError, match="OwnLoop overrides Strategy.start"):
+        observe_aggregation(OwnLoop())
+    watched, log = observe_aggregation(FedAvg(fraction_train=0.5))
+    assert type(watched).__name__ == "FedAvg" and watched.fraction_train == 0.5 and log.aggregate_s == {}

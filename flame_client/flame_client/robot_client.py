@@ -17,13 +17,14 @@ from flwr.clientapp import ClientApp
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
+from std_msgs.msg import String
 
 from flame_msgs.action import Instruction
 from flame_msgs.msg import FlowerMessage, GlobalModel, Heartbeat, Timing, UpdateVerdict
 from flame_msgs.srv import RegisterClient
 from flame_transport import names
 from flame_transport.codec import Route, decode_array_record, decode_message, encode_message, error_reply
-from flame_transport.errors import PayloadError
+from flame_transport.errors import PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError, run_node
@@ -33,6 +34,7 @@ from .progress import Progress, reporting_to
 CLIENT_APP_FAILED = 200
 MODELS_KEPT = 4
 REPLIES_REMEMBERED = 64  # sent replies whose verdict may still come
+REGISTRATION_TIMEOUT_S = 5.0  # unanswered this long, a registration is sent again
 
 
 class RobotClientNode(Node):
@@ -58,8 +60,11 @@ class RobotClientNode(Node):
 
         self.node_id = 0
         self.run_id = 0
+        self.epoch = ""  # the aggregator process this robot is registered with
+        self._newest_round = 0  # of the global models received in this run
         self._contexts: dict[int, Context] = {}
         self._models: OrderedDict[str, ArrayRecord] = OrderedDict()
+        self._other_runs_model: OrderedDict[str, ArrayRecord] = OrderedDict()
         self._models_changed = threading.Condition()
         self._replies_sent: deque[str] = deque(maxlen=REPLIES_REMEMBERED)
 
@@ -76,7 +81,9 @@ class RobotClientNode(Node):
                                  names.MODEL_QOS, callback_group=MutuallyExclusiveCallbackGroup())
         self.create_subscription(UpdateVerdict, names.verdict_topic(self.aggregator), self._on_verdict,
                                  names.VERDICT_QOS)
+        self.create_subscription(String, names.epoch_topic(self.aggregator), self._on_epoch, names.EPOCH_QOS)
         self._registration = None
+        self._registration_sent = 0.0
         self._register_timer = self.create_timer(1.0, self._try_register)
         self.create_timer(heartbeat_period, self._beat)
         self.get_logger().info(f"'{self.client_id}' hosting {app_spec}; joining {self.aggregator}")
@@ -90,48 +97,86 @@ class RobotClientNode(Node):
 
     # -- joining -------------------------------------------------------------------------
     def _try_register(self) -> None:
-        if self.node_id or self._registration is not None or not self._register_client.service_is_ready():
+        if self.node_id or not self._register_client.service_is_ready():
             return
+        if self._registration is not None:
+            if time.monotonic() - self._registration_sent < REGISTRATION_TIMEOUT_S:
+                return
+            self._register_client.remove_pending_request(self._registration)
+            self.get_logger().warning(f"no answer to our registration within {REGISTRATION_TIMEOUT_S:g} s; "
+                                      "asking again")
         request = RegisterClient.Request(client_id=self.client_id, task=self.task, env_id=self.env_id,
                                          num_samples=self.num_samples, instruction_action=self.instruction_action)
-        self._registration = self._register_client.call_async(request)
+        self._registration, self._registration_sent = self._register_client.call_async(request), time.monotonic()
         self._registration.add_done_callback(self._on_registered)
 
     def _on_registered(self, future) -> None:
+        if future is not self._registration:
+            return  # an answer to a request already given up on
         self._registration = None
-        response = future.result()
-        if not response.accepted:
-            self.get_logger().error(f"aggregator refused registration: {response.reason}")
+        try:
+            response = future.result()
+        except Exception as err:  # noqa: BLE001 - the timer asks again
+            self.get_logger().error(f"registration failed: {type(err).__name__}: {err}")
             return
-        self.node_id, self.run_id = response.node_id, response.run_id
+        if not response.accepted:
+            self.get_logger().error(f"aggregator refused registration: {short(response.reason)}")
+            return
+        self.node_id, self.run_id, self.epoch = response.node_id, response.run_id, response.epoch
+        self._newest_round = 0
         set_task_identity(self.run_id, self.node_id)
         self._register_timer.cancel()
         self.get_logger().info(f"'{self.client_id}' registered with {self.aggregator} as node {self.node_id} "
                                f"(run {self.run_id}); serving {self.instruction_action}")
+
+    def _on_epoch(self, msg: String) -> None:
+        if self.node_id and msg.data != self.epoch:
+            self.get_logger().warning(f"{self.aggregator} restarted (epoch {short(msg.data, 40)}); registering again")
+            self.node_id = 0
+            self._register_timer.reset()
+            self._try_register()
 
     def _beat(self) -> None:
         self._heartbeat.publish(Heartbeat(client_id=self.client_id))
 
     # -- weights sent once for all clients --------------------------------------------------
     def _on_model(self, msg: GlobalModel) -> None:
+        """Keep the latest global models of our run, and the latest of any other run (an aggregator
+        that restarted may latch its model before we registered with it again); junk is refused, the
+        robot goes on, and junk of other runs cannot push our run's models out."""
+        header = msg.header
+        ours = not self.run_id or header.run_id == self.run_id
+        if ours and header.round < self._newest_round:
+            self.get_logger().warning(f"refused a global model of round {header.round}, older than round "
+                                      f"{self._newest_round}")
+            return
         try:
             record = decode_array_record(msg.arrays)
-        except PayloadError as err:
-            self.get_logger().error(f"dropped a global model from the model topic: {err.reason}")
+        except Exception as err:  # noqa: BLE001 - whatever arrives on the topic, the robot keeps serving
+            reason = err.reason if isinstance(err, PayloadError) else f"{type(err).__name__}: {short(err)}"
+            self.get_logger().error(f"refused a global model from the model topic: {reason}")
             return
         with self._models_changed:
-            self._models[msg.arrays.sha256] = record
-            while len(self._models) > MODELS_KEPT:
-                self._models.popitem(last=False)
+            if ours:
+                self._newest_round = max(self._newest_round, header.round)
+                cache, kept = self._models, MODELS_KEPT
+            else:
+                cache, kept = self._other_runs_model, 1
+            cache[msg.arrays.sha256] = record
+            while len(cache) > kept:
+                cache.popitem(last=False)
             self._models_changed.notify_all()
 
     def _resolve_reference(self, sha256: str) -> ArrayRecord:
+        def lookup():
+            return self._models.get(sha256) or self._other_runs_model.get(sha256)
+
         with self._models_changed:
-            if not self._models_changed.wait_for(lambda: sha256 in self._models, timeout=self.reference_timeout):
+            if not self._models_changed.wait_for(lambda: lookup() is not None, timeout=self.reference_timeout):
                 raise PayloadError(PayloadError.UNKNOWN_REFERENCE,
-                                   f"referenced model {sha256[:12]}… did not arrive on "
+                                   f"referenced model {short(sha256, 12)}… did not arrive on "
                                    f"{names.model_topic(self.aggregator)} within {self.reference_timeout:g} s")
-            return self._models[sha256]
+            return lookup()
 
     def _on_verdict(self, msg: UpdateVerdict) -> None:
         if msg.client_id != self.client_id or msg.reply_message_id not in self._replies_sent:
@@ -141,7 +186,7 @@ class RobotClientNode(Node):
                                    f"(instruction {msg.instruction_id})")
         else:
             self.get_logger().error(f"round {msg.header.round}: the aggregator rejected our update to instruction "
-                                    f"{msg.instruction_id}: {msg.reason}")
+                                    f"{short(msg.instruction_id, 64)}: {short(msg.reason)}")
 
     # -- serving instructions -------------------------------------------------------------
     def _execute(self, goal_handle) -> Instruction.Result:
@@ -166,8 +211,10 @@ class RobotClientNode(Node):
         try:
             message = decode_message(instruction, Route(src_node_id=SUPERLINK_NODE_ID, dst_node_id=self.node_id),
                                      resolve_reference=self._resolve_reference)
-        except PayloadError as err:
-            self.get_logger().error(f"refusing instruction {header.message_id}: {err.reason}")
+        except Exception as err:  # noqa: BLE001 - a bad instruction is answered, never fatal
+            if not isinstance(err, PayloadError):
+                err = PayloadError(PayloadError.MALFORMED, f"undecodable instruction: {type(err).__name__}: {err}")
+            self.get_logger().error(f"refusing instruction {short(header.message_id, 64)}: {err.reason}")
             return error_reply(header, sender=self.client_id, code=err.code, reason=err.reason), timing
         timing.decode_s = time.perf_counter() - t0
 
@@ -179,8 +226,8 @@ class RobotClientNode(Node):
             if not isinstance(reply, Message):
                 raise TypeError(f"the ClientApp returned {type(reply).__name__}, not a flwr Message")
         except Exception as err:  # noqa: BLE001 - a failing ClientApp is reported, not fatal
-            reason = f"ClientApp failed on '{header.message_type}': {type(err).__name__}: {err}"
-            self.get_logger().error(reason + "\n" + traceback.format_exc())
+            reason = short(f"ClientApp failed on '{header.message_type}': {type(err).__name__}: {err}")
+            self.get_logger().error(reason + "\n" + traceback.format_exc(limit=8)[-4000:])
             return error_reply(header, sender=self.client_id, code=CLIENT_APP_FAILED, reason=reason), timing
         timing.compute_s = time.perf_counter() - t0
 

@@ -26,14 +26,17 @@ from flwr.serverapp import ServerApp
 from rclpy.action import ActionClient
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
+from std_msgs.msg import String
 
 from flame_msgs.action import Instruction
 from flame_msgs.msg import GlobalModel, Heartbeat, UpdateVerdict
 from flame_msgs.srv import RegisterClient
 from flame_transport import names
+from flame_transport.errors import short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError, run_node
+from flame_transport.validation import ReplyLimits
 
 from .registry import ClientEntry, ClientRegistry, node_id_for
 from .ros_grid import RosGrid
@@ -48,6 +51,10 @@ NODE_PARAMETERS = {
     "run_id": 0,                       # 0: a fresh random run id
     "seed": 0,                         # seeds random, numpy and torch before the app starts (Flower's sampling)
     "heartbeat_timeout": 10.0,         # a client that lags the fleet's heartbeats this long is dropped
+    # Bounds on what a robot may send (flame_transport.validation.ReplyLimits).
+    "max_num_examples": ReplyLimits.max_num_examples,  # the cap on a reply's num-examples, and on num_samples
+    "max_reply_string": ReplyLimits.max_string_chars,  # characters in any header string, and in a client id
+    "max_reply_entries": ReplyLimits.max_entries,      # metric and config entries in a reply
 }
 ROS_PARAMETERS = {"use_sim_time", "start_type_description_service"}  # every rclpy node has these
 PROGRESS_PERIOD_S = 2.0
@@ -68,6 +75,11 @@ class AggregatorNode(Node):
                                "not a flwr ServerApp")
         if not own["heartbeat_timeout"] > 0:
             raise StartupError(f"heartbeat_timeout must be positive (seconds), got {own['heartbeat_timeout']}")
+        for name in ("max_num_examples", "max_reply_string", "max_reply_entries"):
+            if own[name] < 1:
+                raise StartupError(f"{name} must be at least 1, got {own[name]}")
+        self.limits = ReplyLimits(max_string_chars=own["max_reply_string"], max_entries=own["max_reply_entries"],
+                                  max_num_examples=own["max_num_examples"])
         self.run_id = own["run_id"] or uuid.uuid4().int >> 65
         self.seed = own["seed"]
         self.run_dir = Path(own["run_dir"] or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
@@ -80,9 +92,14 @@ class AggregatorNode(Node):
         self.create_subscription(Heartbeat, names.heartbeat_topic(me), self._on_heartbeat, names.HEARTBEAT_QOS)
         self.model_publisher = self.create_publisher(GlobalModel, names.model_topic(me), names.MODEL_QOS)
         self.verdict_publisher = self.create_publisher(UpdateVerdict, names.verdict_topic(me), names.VERDICT_QOS)
+        # A new id each start: robots registered with an earlier process of ours register again.
+        self.epoch = uuid.uuid4().hex
+        self.epoch_publisher = self.create_publisher(String, names.epoch_topic(me), names.EPOCH_QOS)
+        self.epoch_publisher.publish(String(data=self.epoch))
         self._progress = Progress(time=time.time(), round=0)
         self._progress_changed = False
         self._progress_lock = threading.Lock()  # feedback arrives on executor threads, the timer reads
+        self._grid: RosGrid | None = None
 
     # -- parameters ----------------------------------------------------------------------
     def _own_parameter(self, name: str, default):
@@ -110,24 +127,58 @@ class AggregatorNode(Node):
 
     # -- fleet ---------------------------------------------------------------------------
     def _on_register(self, request, response):
-        if not request.client_id:
-            response.accepted, response.reason = False, "client_id is empty"
+        refusal = self._registration_refusal(request)
+        if refusal:
+            response.accepted, response.reason = False, refusal
+            self.get_logger().warning(f"refused a registration: {refusal}")
             return response
+        previous = self.registry.get(request.client_id)
+        if previous is not None:
+            # A restart: the same action server name, so the same action client serves it. Never
+            # destroyed while the run lives, an action client cannot be pulled from under the
+            # executor or a pending goal.
+            action_client = previous.action_client
+        else:
+            try:
+                action_client = ActionClient(self, Instruction, request.instruction_action,
+                                             callback_group=self.actions_group)
+            except Exception as err:  # noqa: BLE001 - rclpy raises several types for a bad name
+                response.accepted = False
+                response.reason = short(f"instruction action '{request.instruction_action}' is not a valid ROS "
+                                        f"action name: {type(err).__name__}: {err}")
+                self.get_logger().warning(f"refused '{request.client_id}': {response.reason}")
+                return response
         node_id = node_id_for(request.client_id)
-        entry = ClientEntry(
+        self.registry.add(ClientEntry(
             client_id=request.client_id, node_id=node_id, task=request.task, env_id=request.env_id,
             num_samples=request.num_samples, instruction_action=request.instruction_action,
-            action_client=ActionClient(self, Instruction, request.instruction_action,
-                                       callback_group=self.actions_group))
-        previous = self.registry.add(entry)
-        if previous is not None:
-            previous.action_client.destroy()
+            action_client=action_client))
+        if previous is not None and self._grid is not None:
+            self._grid.client_restarted(request.client_id)
         self.get_logger().info(
             f"{'re-' if previous else ''}registered '{request.client_id}' (node {node_id}, "
-            f"task '{request.task}', env {request.env_id}, {request.num_samples} samples) "
+            f"task '{short(request.task, 40)}', env {request.env_id}, {request.num_samples} samples) "
             f"-> {len(self.registry)} client(s)")
-        response.accepted, response.node_id, response.run_id = True, node_id, self.run_id
+        response.accepted, response.node_id, response.run_id, response.epoch = True, node_id, self.run_id, self.epoch
         return response
+
+    def _registration_refusal(self, request) -> str:
+        """Why a registration is refused, or "" when it is fine."""
+        limit = self.limits.max_string_chars
+        if not request.client_id:
+            return "client_id is empty"
+        for name in ("client_id", "task", "instruction_action"):
+            if len(getattr(request, name)) > limit:
+                return f"{name} holds {len(getattr(request, name))} characters (at most {limit})"
+        if not 0 <= request.num_samples <= self.limits.max_num_examples:
+            return (f"'{request.client_id}' declares {request.num_samples} samples; at most "
+                    f"{self.limits.max_num_examples} (max_num_examples) are believed")
+        previous = self.registry.get(request.client_id)
+        if previous is not None and previous.instruction_action != request.instruction_action:
+            return (f"'{request.client_id}' is registered with instruction action {previous.instruction_action}, "
+                    f"not {short(request.instruction_action, 80)}; restart it in its namespace, or restart the "
+                    "aggregator")
+        return ""
 
     def _on_heartbeat(self, msg: Heartbeat) -> None:
         self.registry.touch(msg.client_id)
@@ -138,13 +189,13 @@ class AggregatorNode(Node):
             if server_round != self._progress.round:
                 self._progress.round, self._progress.clients = server_round, {}
             self._progress.clients[client_id] = ClientProgress(
-                stage=feedback.stage, epoch=feedback.epoch, total_epochs=feedback.total_epochs, loss=feedback.loss,
-                fraction=feedback.progress)
+                stage=short(feedback.stage, 40), epoch=feedback.epoch, total_epochs=feedback.total_epochs,
+                loss=feedback.loss, fraction=feedback.progress)
             self._progress_changed = True
         detail = f" epoch {feedback.epoch}/{feedback.total_epochs}" if feedback.total_epochs else ""
         if feedback.loss == feedback.loss:  # not NaN
             detail += f" loss {feedback.loss:.4g}"
-        self.get_logger().debug(f"{client_id}: {feedback.stage}{detail} ({feedback.progress:.0%})")
+        self.get_logger().debug(f"{client_id}: {short(feedback.stage, 40)}{detail} ({feedback.progress:.0%})")
 
     def _write_progress(self) -> None:
         with self._progress_lock:
@@ -161,8 +212,9 @@ class AggregatorNode(Node):
     # -- hosting the ServerApp -----------------------------------------------------------
     def make_grid(self) -> RosGrid:
         grid = RosGrid(self, self.registry, self.run_id, self.model_publisher, self.verdict_publisher,
-                       self.actions_group)
+                       self.actions_group, limits=self.limits)
         grid.on_progress = self._on_progress
+        self._grid = grid
         return grid
 
     def run_server_app(self) -> None:

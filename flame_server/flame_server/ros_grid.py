@@ -2,8 +2,10 @@
 
 A stock `flwr.serverapp.strategy.Strategy.start(grid=RosGrid(...))` then does sampling,
 timeouts, failure handling and aggregation exactly as under Flower's own engines. Replies
-that fail a check (checksum, sender, round, shapes, NaN/Inf) reach the strategy as Flower
-error replies: Flower logs the reason and leaves them out of the aggregate.
+that fail a check (sizes, checksum, sender, round, shapes, NaN/Inf, metrics and the sample
+count, records that disagree with the rest of the round's) reach the strategy as Flower error
+replies: Flower logs the reason and leaves them out of the aggregate. Each robot hears the
+verdict on its reply once the exchange is over.
 """
 
 from __future__ import annotations
@@ -23,10 +25,11 @@ from flame_msgs.action import Instruction
 from flame_msgs.msg import GlobalModel, Header, UpdateVerdict
 from flame_transport.codec import (Route, array_specs, decode_message, encode_array_record,
                                    encode_message, reference_to)
-from flame_transport.errors import NodeUnavailable, PayloadError
+from flame_transport.errors import NodeUnavailable, PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, assign_message_id, empty_run
 from flame_transport.names import AGGREGATOR_SENDER
-from flame_transport.validation import Expectation, check_arrays, check_routing
+from flame_transport.validation import (Expectation, ReplyLimits, check_arrays, check_metrics, check_routing,
+                                        check_sizes, record_signature)
 
 from .registry import ClientEntry, ClientRegistry
 from .run_records import PushStats, ReplyRecord
@@ -39,6 +42,8 @@ class _Pending:
     expectation: Expectation
     sent_at: float
     goal_handle: object = None
+    record: ReplyRecord | None = None   # the ledger line of its reply, once one came
+    reply_id: str = ""                  # the reply's own message id, for its verdict
 
 
 @dataclass
@@ -64,8 +69,10 @@ def _round_of(content: RecordDict) -> int:
 
 class RosGrid(Grid):
     def __init__(self, node: Node, registry: ClientRegistry, run_id: int,
-                 model_publisher, verdict_publisher, actions_group, poll_interval: float = 0.05):
+                 model_publisher, verdict_publisher, actions_group, poll_interval: float = 0.05,
+                 limits: ReplyLimits = ReplyLimits()):
         self._node = node
+        self._limits = limits
         # rclpy's ActionClient sends a request, then files its future: if the executor takes
         # the response in between, the response is dropped ("Ignoring unexpected goal
         # response") and the goal hangs. So every send runs on the executor, in the mutually
@@ -79,6 +86,7 @@ class RosGrid(Grid):
         self._poll_interval = poll_interval
         self._pending: dict[str, _Pending] = {}
         self._replies: dict[str, Message] = {}
+        self._answered: dict[str, _Pending] = {}  # replies delivered whose verdict is still to come
         self._cond = threading.Condition()
         self._latched_sha256 = ""  # the record now latched on the model topic
         self.ledger = GridLedger()
@@ -121,7 +129,8 @@ class RosGrid(Grid):
                 expectation=Expectation(
                     instruction_id=message.metadata.message_id, client_id=client.client_id,
                     server_round=server_round, arrays=array_specs(message.content),
-                    expects_arrays=message.metadata.message_type.startswith("train")),
+                    expects_arrays=message.metadata.message_type.startswith("train"),
+                    max_num_examples=client.num_samples or self._limits.max_num_examples),
             )
             with self._cond:
                 self._pending[message.metadata.message_id] = pending
@@ -155,7 +164,39 @@ class RosGrid(Grid):
         # In the order the instructions were sent, not the order the replies arrived: float sums
         # depend on the order, and the same seeds should give the same global model.
         order = {message_id: i for i, message_id in enumerate(sent)}
-        return sorted(replies, key=lambda m: order[m.metadata.reply_to_message_id])
+        replies = sorted(replies, key=lambda m: order[m.metadata.reply_to_message_id])
+        return self._settle(replies)
+
+    def client_restarted(self, client_id: str) -> None:
+        """A robot registered again: whatever it was serving died with its old process."""
+        with self._cond:
+            lost = [p for p in self._pending.values() if p.client.client_id == client_id]
+        for p in lost:
+            self._fail(p, NodeUnavailable.CODE, f"'{client_id}' restarted (registered again) while serving the "
+                                                "instruction")
+
+    def _settle(self, replies: list[Message]) -> list[Message]:
+        """Verdicts for the exchange: replies whose records disagree with the round's majority (one
+        extra metric key would make Flower refuse the whole aggregation) become error replies."""
+        with self._cond:
+            answered = {m.metadata.reply_to_message_id: self._answered.pop(m.metadata.reply_to_message_id, None)
+                        for m in replies}
+        signatures = [record_signature(m) for m in replies if not m.has_error()]
+        majority = max(dict.fromkeys(signatures), key=signatures.count) if signatures else None
+        settled = []
+        for reply in replies:
+            pending = answered[reply.metadata.reply_to_message_id]
+            if pending is not None and not reply.has_error() and record_signature(reply) != majority:
+                reason = (f"its records {short(record_signature(reply), 120)} differ from the round's "
+                          f"{short(majority, 120)}")
+                self._reject(pending, PayloadError(PayloadError.BAD_METRICS, reason))
+                reply = Message(Error(code=PayloadError.BAD_METRICS, reason=pending.record.reason),
+                                reply_to=pending.instruction)
+            elif pending is not None:
+                self._publish_verdict(pending, pending.reply_id, accepted=pending.record.accepted,
+                                      reason=pending.record.reason)
+            settled.append(reply)
+        return settled
 
     # -- internals -------------------------------------------------------------------
     def _array_encoders(self, messages: list[Message], stats: PushStats):
@@ -205,12 +246,19 @@ class RosGrid(Grid):
                 call = self._dispatch_queue.get_nowait()
             except queue.Empty:
                 return
-            call()
+            try:
+                call()
+            except Exception as err:  # noqa: BLE001 - one failed send must not strand the others queued
+                self._node.get_logger().error(f"dispatched call failed: {type(err).__name__}: {short(err)}")
 
     def _send_goal(self, pending: _Pending, goal) -> None:
         def send():
-            future = pending.client.action_client.send_goal_async(
-                goal, feedback_callback=lambda fb, p=pending: self._feedback(p, fb))
+            try:
+                future = pending.client.action_client.send_goal_async(
+                    goal, feedback_callback=lambda fb, p=pending: self._feedback(p, fb))
+            except Exception as err:  # noqa: BLE001
+                self._fail(pending, NodeUnavailable.CODE, f"cannot send the instruction: {type(err).__name__}: {err}")
+                return
             future.add_done_callback(lambda f, p=pending: self._on_goal_response(p, f))
 
         self._dispatch(send)
@@ -221,7 +269,11 @@ class RosGrid(Grid):
             self.on_progress(pending.client.client_id, pending.expectation.server_round, feedback_msg.feedback)
 
     def _on_goal_response(self, pending: _Pending, future) -> None:
-        goal_handle = future.result()
+        try:
+            goal_handle = future.result()
+        except Exception as err:  # noqa: BLE001 - a goal that went wrong is a failed instruction
+            self._fail(pending, NodeUnavailable.CODE, f"sending the instruction failed: {type(err).__name__}: {err}")
+            return
         if not goal_handle.accepted:
             self._fail(pending, NodeUnavailable.CODE,
                        f"'{pending.client.client_id}' refused the instruction (busy or shutting down)")
@@ -232,7 +284,11 @@ class RosGrid(Grid):
 
     def _on_result(self, pending: _Pending, future) -> None:
         round_trip = time.monotonic() - pending.sent_at
-        response = future.result()
+        try:
+            response = future.result()
+        except Exception as err:  # noqa: BLE001
+            self._fail(pending, NodeUnavailable.CODE, f"no result: {type(err).__name__}: {err}")
+            return
         result = response.result
         with self._cond:
             given_up = pending.expectation.instruction_id not in self._pending
@@ -241,45 +297,52 @@ class RosGrid(Grid):
             self._node.get_logger().warning(f"ignored a late reply from '{pending.client.client_id}': {reason}")
             self._publish_verdict(pending, result.reply.header.message_id, accepted=False, reason=reason)
             return
-        record = ReplyRecord(client_id=pending.client.client_id,
-                             message_type=pending.instruction.metadata.message_type,
-                             accepted=False, round_trip_s=round_trip,
-                             client_decode_s=result.timing.decode_s,
-                             client_compute_s=result.timing.compute_s,
-                             client_encode_s=result.timing.encode_s)
+        pending.record = ReplyRecord(client_id=pending.client.client_id,
+                                     message_type=pending.instruction.metadata.message_type,
+                                     accepted=False, round_trip_s=round_trip,
+                                     client_decode_s=result.timing.decode_s,
+                                     client_compute_s=result.timing.compute_s,
+                                     client_encode_s=result.timing.encode_s)
+        pending.reply_id = short(result.reply.header.message_id, 64)
+        self.ledger.replies.append(pending.record)
         t0 = time.perf_counter()
         header = result.reply.header
         try:
             if response.status != 4:  # GoalStatus.STATUS_SUCCEEDED
                 raise PayloadError(PayloadError.MALFORMED,
                                    f"instruction ended with action status {response.status}")
+            check_sizes(pending.expectation, result.reply, self._limits)
             check_routing(pending.expectation, sender=header.sender, reply_to=header.reply_to,
                           server_round=header.round,
                           registered=self._registry.get(header.sender) is not None)
             reply = decode_message(result.reply, Route(src_node_id=pending.client.node_id,
                                                        dst_node_id=SUPERLINK_NODE_ID))
             check_arrays(pending.expectation, reply)
+            check_metrics(pending.expectation, reply)
         except Exception as err:  # noqa: BLE001 - any undecodable reply is a rejected reply
             if not isinstance(err, PayloadError):
                 err = PayloadError(PayloadError.MALFORMED, f"undecodable reply: {type(err).__name__}: {err}")
-            record.reason = err.reason
-            record.server_decode_s = time.perf_counter() - t0
-            self._node.get_logger().error(
-                f"rejected update from '{pending.client.client_id}' (round {pending.expectation.server_round}): "
-                f"{err.reason}")
-            self._publish_verdict(pending, header.message_id, accepted=False, reason=err.reason)
-            self.ledger.replies.append(record)
+            pending.record.server_decode_s = time.perf_counter() - t0
+            self._reject(pending, err)
             self._deliver(pending, Message(Error(code=err.code, reason=err.reason), reply_to=pending.instruction))
             return
-        record.server_decode_s = time.perf_counter() - t0
-        record.accepted = not reply.has_error()
+        pending.record.server_decode_s = time.perf_counter() - t0
+        pending.record.accepted = not reply.has_error()
         if reply.has_error():
-            record.reason = reply.error.reason
+            pending.record.reason = short(reply.error.reason)
             self._node.get_logger().warning(
-                f"'{pending.client.client_id}' replied with an error: {reply.error.reason}")
-        self._publish_verdict(pending, header.message_id, accepted=record.accepted, reason=record.reason)
-        self.ledger.replies.append(record)
+                f"'{pending.client.client_id}' replied with an error: {pending.record.reason}")
+            reply = Message(Error(code=reply.error.code, reason=pending.record.reason), reply_to=pending.instruction)
+        with self._cond:
+            self._answered[pending.expectation.instruction_id] = pending
         self._deliver(pending, reply)
+
+    def _reject(self, pending: _Pending, err: PayloadError) -> None:
+        pending.record.accepted, pending.record.reason = False, err.reason
+        self._node.get_logger().error(
+            f"rejected update from '{pending.client.client_id}' (round {pending.expectation.server_round}): "
+            f"{err.reason}")
+        self._publish_verdict(pending, pending.reply_id, accepted=False, reason=err.reason)
 
     def _publish_verdict(self, pending: _Pending, reply_id: str, *, accepted: bool, reason: str) -> None:
         self._verdict_publisher.publish(UpdateVerdict(
@@ -296,6 +359,7 @@ class RosGrid(Grid):
             self._cond.notify_all()
 
     def _fail(self, pending: _Pending, code: int, reason: str) -> None:
+        reason = short(reason)
         self._node.get_logger().error(f"instruction to '{pending.client.client_id}' failed: {reason}")
         self.ledger.replies.append(ReplyRecord(client_id=pending.client.client_id,
                                                message_type=pending.instruction.metadata.message_type,
@@ -319,5 +383,14 @@ class RosGrid(Grid):
             self._cancel(p)
 
     def _cancel(self, pending: _Pending) -> None:
-        if pending.goal_handle is not None:
-            self._dispatch(pending.goal_handle.cancel_goal_async)
+        if pending.goal_handle is None:
+            return
+
+        def cancel():
+            try:
+                pending.goal_handle.cancel_goal_async()
+            except Exception as err:  # noqa: BLE001 - the robot may be gone, with its goal
+                self._node.get_logger().warning(f"could not cancel the instruction to '{pending.client.client_id}': "
+                                                f"{type(err).__name__}: {err}")
+
+        self._dispatch(cancel)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import inspect
 
-from flwr.serverapp.strategy import Strategy
+from flwr.serverapp.strategy import Bulyan, FedTrimmedAvg, Strategy
 
 from flame_transport.loading import load_object
 
@@ -61,6 +61,30 @@ def build_strategy(name: str, *, min_clients: int, fraction_train: float, fracti
     kwargs = {k: v for k, v in common.items() if k in accepted}
     kwargs.update(extra)
     try:
-        return cls(**kwargs)
+        strategy = cls(**kwargs)
     except (TypeError, ValueError) as err:
         raise ValueError(f"strategy '{name}' rejected its arguments {kwargs}: {err}") from err
+    problem = infeasibility(strategy)
+    if problem:
+        raise ValueError(f"strategy '{name}' cannot work as configured: {problem}")
+    return strategy
+
+
+def infeasibility(strategy: Strategy) -> str:
+    """Why a robust strategy could never aggregate with as few robots as it may sample ("" if it can).
+
+    A round samples at least `min_train_nodes` robots; settings that need more would skip every
+    aggregation (Bulyan) or silently not be robust at all (a trimmed mean that trims nothing)."""
+    sampled = getattr(strategy, "min_train_nodes", None)
+    if sampled is None:
+        return ""
+    raise_it = " (raise min_clients, or min_train_nodes in strategy_args)"
+    if isinstance(strategy, Bulyan):
+        need = 4 * strategy.num_malicious_nodes + 3
+        if sampled < need:
+            return (f"Bulyan with num_malicious_nodes={strategy.num_malicious_nodes} needs at least {need} "
+                    f"(4f + 3) replies per round, but rounds may sample only {sampled}{raise_it}")
+    elif isinstance(strategy, FedTrimmedAvg) and int(strategy.beta * sampled) == 0:
+        return (f"FedTrimmedAvg with beta={strategy.beta} trims int(beta x {sampled}) = 0 replies from each tail "
+                f"of {sampled}: it would be a plain mean; raise beta to at least {1 / sampled:.3g} or sample more")
+    return ""

@@ -26,6 +26,7 @@ from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Bool, Float64, Float64MultiArray, String
 
 from flame_transport import robot_contract as contract
+from flame_transport.errors import short
 from flame_transport.node_runner import StartupError, run_node
 
 from .envs import EnvSpec, load_index, make_env
@@ -121,7 +122,8 @@ class SimNode(Node):
     def _on_velocity(self, msg: Float64MultiArray) -> None:
         velocity = np.asarray(msg.data, dtype=float)
         if velocity.shape != (7,) or not np.all(np.isfinite(velocity)):
-            self._error(f"ignored velocity command {list(msg.data)}: expected 7 finite joint velocities (rad/s)")
+            self._error(f"ignored velocity command of {len(msg.data)} value(s) {short(list(msg.data[:8]), 120)}: "
+                        "expected 7 finite joint velocities (rad/s)")
             return
         self.velocity, self.velocity_at = velocity, time.monotonic()
         if self.mode == "lockstep":
@@ -147,6 +149,7 @@ class SimNode(Node):
         self._publish()
 
     def _error(self, text: str) -> None:
+        text = short(text)  # bad input is named, never echoed at length
         self.get_logger().error(text)
         self.error_pub.publish(String(data=text))
 

@@ -22,9 +22,10 @@ from flwr.app import ArrayRecord, ConfigRecord, Error, Message, Metadata, Metric
 
 from flame_msgs import msg as ros
 
-from .errors import PayloadError
+from .errors import PayloadError, short
 from .flower_compat import ndarray_to_array, ndarray_view
 
+MAX_DIMS, MAX_DIM_SIZE = 32, 2**40  # NumPy allows 64 dimensions; no honest model comes near either
 SUPPORTED_DTYPES = frozenset(
     ["float16", "float32", "float64", "int8", "int16", "int32", "int64",
      "uint8", "uint16", "uint32", "uint64", "bool"]
@@ -130,9 +131,13 @@ def reference_to(record: ros.ArrayRecord) -> ros.ArrayRecord:
 
 def tensor_to_ndarray(t: ros.Tensor) -> np.ndarray:
     if t.dtype not in SUPPORTED_DTYPES:
-        raise PayloadError(PayloadError.MALFORMED, f"array '{t.name}' has unsupported dtype '{t.dtype}'")
+        raise PayloadError(PayloadError.MALFORMED, f"array '{short(t.name, 80)}' has unsupported dtype "
+                                                   f"'{short(t.dtype, 40)}'")
     dtype = np.dtype(t.dtype).newbyteorder("<")
     shape = tuple(int(d) for d in t.shape)
+    if len(shape) > MAX_DIMS or any(d >= MAX_DIM_SIZE for d in shape):
+        raise PayloadError(PayloadError.MALFORMED, f"array '{short(t.name, 80)}' has shape {short(shape, 80)}: "
+                                                   f"at most {MAX_DIMS} dimensions below {MAX_DIM_SIZE} each")
     expected = math.prod(shape) * dtype.itemsize
     buffer = memoryview(t.data).cast("B")
     if len(buffer) != expected:

@@ -16,11 +16,23 @@ class PayloadError(ValueError):
     ARRAY_MISMATCH = 104
     NON_FINITE = 105
     UNKNOWN_REFERENCE = 106
+    OVERSIZED = 107
+    BAD_METRICS = 108
 
     def __init__(self, code: int, reason: str):
+        reason = short(reason)
         super().__init__(reason)
         self.code = code
         self.reason = reason
+
+
+REASON_CHARS = 300  # a peer's text is never written at length: logs, records and verdicts quote this much
+
+
+def short(text: str, limit: int = REASON_CHARS) -> str:
+    """`text` cut to `limit` characters, saying how much was left out."""
+    text = str(text)
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text) - limit} more characters)"
 
 
 class NodeUnavailable(RuntimeError):

@@ -23,6 +23,11 @@ def verdict_topic(aggregator: str) -> str:
     return f"{aggregator}/verdicts"
 
 
+def epoch_topic(aggregator: str) -> str:
+    """Latched: the id of the aggregator process now serving; robots register again when it changes."""
+    return f"{aggregator}/epoch"
+
+
 # Late-joining clients must still get the round's weights: latch the last few models.
 MODEL_QOS = QoSProfile(
     depth=4,
@@ -32,3 +37,5 @@ MODEL_QOS = QoSProfile(
 )
 HEARTBEAT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
 VERDICT_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+EPOCH_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -1,23 +1,33 @@
-"""How FLAME's nodes start and stop: one place for `main()`'s plumbing.
+"""How FLAME's nodes start, serve and stop: one place for `main()`'s plumbing.
 
-Bad parameters and unparsable `--ros-args` end the process at start-up with exit code 2
-and a message naming the problem, before the node talks to anyone.
+- Bad parameters and unparsable `--ros-args` end the process at start-up with exit code 2 and
+  a message naming the problem.
+- An exception that escapes a callback is logged with its traceback and the node goes on
+  serving: one bad message or peer must not stop a node while its process lives.
+- SIGINT and SIGTERM stop the node in any state, a main thread that is waiting included: a
+  serving node exits 0; one whose main thread had not finished its job (the aggregator's run,
+  a recording) exits 130 (SIGINT) or 143 (SIGTERM). An exception in the main thread ends the
+  process with exit 1.
 """
 
 from __future__ import annotations
 
+import signal
 import sys
 import threading
+import time
+import traceback
 from collections.abc import Callable
 
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.exceptions import InvalidParameterTypeException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 
 EXIT_BAD_PARAMETER = 2
-EXIT_INTERRUPTED = 130
+EXIT_SIGNALS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+ERROR_LOG_PERIOD_S = 1.0  # the same failing callback is logged at most this often
 
 
 class StartupError(ValueError):
@@ -25,12 +35,41 @@ class StartupError(ValueError):
     thread before it does any work (a hosted ServerApp checking its run config)."""
 
 
+class _Stopped(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived; raised in the main thread wherever it waits."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_stopped(signum, _frame):
+    raise _Stopped(signum)
+
+
+def spin_serving(executor: Executor, node: Node, stopping: threading.Event) -> None:
+    """Spin until shutdown; an exception escaping a callback is logged and serving goes on."""
+    last_logged: dict[str, float] = {}
+    while executor.context.ok() and not stopping.is_set():
+        try:
+            executor.spin_once(timeout_sec=0.2)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            raise
+        except Exception as err:  # noqa: BLE001 - nothing a peer sends may stop the node
+            key = f"{type(err).__name__}: {err}"[:200]
+            now = time.monotonic()
+            if now - last_logged.get(key, -ERROR_LOG_PERIOD_S) >= ERROR_LOG_PERIOD_S:
+                last_logged[key] = now
+                node.get_logger().error("a callback failed; the node goes on serving:\n"
+                                        + traceback.format_exc(limit=8)[-4000:])
+
+
 def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node], None] | None = None,
              threads: int = 4) -> int:
     """Build the node and spin it on a multi-threaded executor until shutdown.
 
     With `main_thread`, the executor spins in the background while `main_thread(node)` runs
-    (the aggregator's federation); the process ends when it returns. `threads=1` runs every
+    (the aggregator's ServerApp); the process ends when it returns. `threads=1` runs every
     callback on the thread that built the node (needed where a GL context is bound to it).
     """
     try:
@@ -38,26 +77,37 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     except RCLError as err:
         print(f"{name}: bad --ros-args: {err}", file=sys.stderr)
         return EXIT_BAD_PARAMETER
+    # rclpy's own handlers shut the context down but leave a waiting main thread waiting.
+    for signum in EXIT_SIGNALS:
+        signal.signal(signum, _raise_stopped)
     try:
         node = factory()
     except (StartupError, InvalidParameterTypeException) as err:
         rclpy.logging.get_logger(name).fatal(f"bad parameter: {err}")
         rclpy.try_shutdown()
         return EXIT_BAD_PARAMETER
+    except _Stopped:
+        rclpy.try_shutdown()
+        return 0
     executor = SingleThreadedExecutor() if threads == 1 else MultiThreadedExecutor(num_threads=threads)
     executor.add_node(node)
+    stopping = threading.Event()
     try:
         if main_thread is None:
-            executor.spin()
+            spin_serving(executor, node, stopping)
         else:
-            threading.Thread(target=executor.spin, daemon=True).start()
+            threading.Thread(target=spin_serving, args=(executor, node, stopping), daemon=True).start()
             main_thread(node)
+    except _Stopped as stopped:
+        node.get_logger().info(f"{stopped}: stopping")
+        return EXIT_SIGNALS[stopped.signum] if main_thread else 0
     except (KeyboardInterrupt, ExternalShutdownException):
-        return EXIT_INTERRUPTED if main_thread else 0
+        return EXIT_SIGNALS[signal.SIGINT] if main_thread else 0
     except StartupError as err:
         node.get_logger().fatal(f"bad parameter: {err}")
         return EXIT_BAD_PARAMETER
     finally:
+        stopping.set()
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()

@@ -2,15 +2,28 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from flwr.app import Message
 
+from flame_msgs import msg as ros
+
+from .errors import PayloadError, short
 from .flower_compat import ndarray_view
-from .errors import PayloadError
 
 ArraySpecs = dict[str, list[tuple[str, str, tuple[int, ...]]]]
+WEIGHT_KEY = "num-examples"  # Flower's strategies weigh replies by this metric (their `weighted_by_key`)
+
+
+@dataclass(frozen=True)
+class ReplyLimits:
+    """Bounds a reply must keep before it is decoded. Its arrays may not exceed what was sent."""
+
+    max_string_chars: int = 256      # every header string
+    max_entries: int = 1024          # metric and config entries, all records together
+    max_num_examples: int = 10_000_000  # where the robot declared no sample count at registration
 
 
 @dataclass(frozen=True)
@@ -23,6 +36,35 @@ class Expectation:
     # Name, dtype, shape of the arrays sent; a train reply must return exactly these.
     arrays: ArraySpecs
     expects_arrays: bool
+    max_num_examples: int = ReplyLimits.max_num_examples  # what the robot declared, or the fleet's cap
+
+    @property
+    def array_bytes(self) -> int:
+        return sum(math.prod(shape) * np.dtype(dtype).itemsize
+                   for specs in self.arrays.values() for _name, dtype, shape in specs)
+
+
+def check_sizes(expect: Expectation, reply: ros.FlowerMessage, limits: ReplyLimits) -> None:
+    """Before decoding: strings, entries and array bytes within bounds (a liar's 50 MiB string
+    must cost nothing beyond its own arrival)."""
+    header = reply.header
+    for name in ("sender", "message_id", "reply_to", "message_type", "group_id", "checksum"):
+        if len(getattr(header, name)) > limits.max_string_chars:
+            raise PayloadError(PayloadError.OVERSIZED, f"reply header '{name}' holds {len(getattr(header, name))} "
+                               f"characters (at most {limits.max_string_chars})")
+    content = reply.content
+    entries = sum(len(r.entries) for r in list(content.metric_records) + list(content.config_records))
+    if entries > limits.max_entries:
+        raise PayloadError(PayloadError.OVERSIZED, f"reply holds {entries} metric/config entries "
+                           f"(at most {limits.max_entries})")
+    tensors = [t for record in content.array_records for t in record.tensors]
+    if len(tensors) > sum(len(specs) for specs in expect.arrays.values()):
+        raise PayloadError(PayloadError.OVERSIZED, f"reply holds {len(tensors)} arrays, more than the "
+                           f"{sum(len(s) for s in expect.arrays.values())} sent")
+    sent = expect.array_bytes
+    got = sum(len(t.data) for t in tensors)
+    if got > sent:
+        raise PayloadError(PayloadError.OVERSIZED, f"reply holds {got} bytes of arrays, more than the {sent} sent")
 
 
 def check_routing(expect: Expectation, *, sender: str, reply_to: str, server_round: int,
@@ -66,19 +108,46 @@ def check_arrays(expect: Expectation, reply: Message) -> None:
                                        f"array '{name}' holds {bad} NaN/Inf value(s)")
 
 
+def check_metrics(expect: Expectation, reply: Message) -> None:
+    """Metric values finite numbers, and the weight Flower aggregates by an honest sample count."""
+    if reply.has_error():
+        return
+    for key, record in reply.content.metric_records.items():
+        for name, value in record.items():
+            values = value if isinstance(value, list) else [value]
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+                raise PayloadError(PayloadError.BAD_METRICS, f"metric '{name}' in record '{key}' is not a number")
+            if not all(math.isfinite(v) for v in values):
+                raise PayloadError(PayloadError.BAD_METRICS, f"metric '{name}' in record '{key}' is NaN or infinite")
+        if WEIGHT_KEY in record:
+            weight = record[WEIGHT_KEY]
+            if not isinstance(weight, int) or not 0 < weight <= expect.max_num_examples:
+                raise PayloadError(PayloadError.BAD_METRICS,
+                                   f"'{WEIGHT_KEY}' is {short(repr(weight), 40)}; it must be an integer in "
+                                   f"1..{expect.max_num_examples} (the robot's declared samples)")
+
+
+def record_signature(reply: Message) -> tuple:
+    """Which records and metric keys a reply holds: Flower aggregates only replies that agree."""
+    content = reply.content
+    return (tuple(sorted(content.array_records)),
+            tuple(sorted((key, tuple(sorted(record))) for key, record in content.metric_records.items())))
+
+
 def _compare(key, sent, got) -> None:
     sent_names = [s[0] for s in sent]
     got_names = [g[0] for g in got]
     if sent_names != got_names:
+        if got_names == [str(i) for i in range(len(got_names))]:
+            raise PayloadError(PayloadError.ARRAY_MISMATCH, (
+                f"array record '{key}': names differ from the global model: the reply names its arrays "
+                "'0'..'N-1', Flower's list form (an ArrayRecord built from a list of arrays); return them under "
+                "the names they were sent with, e.g. ArrayRecord(model.state_dict())"))
         missing = sorted(set(sent_names) - set(got_names))
         extra = sorted(set(got_names) - set(sent_names))
-        reason = (f"array record '{key}': names differ from the global model "
-                  f"(missing {missing or '—'}, unexpected {extra or '—'})")
-        if got_names == [str(i) for i in range(len(got_names))] and sent_names != got_names:
-            reason += ("; the reply's arrays are named '0'..'N-1', Flower's list form (an ArrayRecord built from a "
-                       "list of arrays): return them under the names they were sent with, e.g. "
-                       "ArrayRecord(model.state_dict()) or ArrayRecord(dict(zip(msg.content['arrays'].keys(), arrays)))")
-        raise PayloadError(PayloadError.ARRAY_MISMATCH, reason)
+        raise PayloadError(PayloadError.ARRAY_MISMATCH,
+                           f"array record '{key}': names differ from the global model "
+                           f"(missing {_some(missing)}, unexpected {_some(extra)})")
     for (name, dtype, shape), (_, got_dtype, got_shape) in zip(sent, got):
         if got_dtype != dtype:
             raise PayloadError(PayloadError.ARRAY_MISMATCH,
@@ -86,3 +155,10 @@ def _compare(key, sent, got) -> None:
         if got_shape != shape:
             raise PayloadError(PayloadError.ARRAY_MISMATCH,
                                f"array '{name}': shape {got_shape}, global model has {shape}")
+
+
+def _some(names: list[str], shown: int = 4) -> str:
+    if not names:
+        return "—"
+    more = f" and {len(names) - shown} more" if len(names) > shown else ""
+    return f"{[short(n, 40) for n in names[:shown]]}{more}"

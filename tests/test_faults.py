@@ -1,0 +1,133 @@
+"""Faults and lying peers, with real processes: the fleet shrugs them off and the run completes.
+
+Each test names the fault; docs/ARCHITECTURE.md ("Faults") says what happens for each."""
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from flame_server.run_records import RoundRecord, load_model
+from fleet import TESTS_DIR
+
+TOY_MODEL = "flame_client.apps.toy:make_model"
+
+
+def toy_aggregator(fleet, run_dir, **params):
+    params = {"strategy": "fedavg", "num_rounds": 2, "min_clients": 2, "model": TOY_MODEL,
+              "run_dir": str(run_dir), **params}
+    return fleet.aggregator(**params)
+
+
+def train_replies(run_dir, server_round):
+    return RoundRecord.load(RoundRecord.path(run_dir, server_round)).train_replies()
+
+
+def rogue(fleet, mode: str):
+    return fleet.start(f"rogue_{mode}", [sys.executable, str(TESTS_DIR / "rogue_peer.py"), mode])
+
+
+def test_a_robot_restarting_mid_instruction_is_replaced_and_the_run_goes_on(fleet, tmp_path):
+    # A long heartbeat timeout: the restart, not silence, must be what frees the round.
+    rounds = 5
+    aggregator = toy_aggregator(fleet, tmp_path / "run", num_rounds=rounds, min_clients=3, round_timeout=120.0,
+                                heartbeat_timeout=60.0)
+    fleet.client("robot_0", partition=0, node_config="train-delay=0.5")
+    fleet.client("robot_1", partition=1, node_config="train-delay=0.5")
+    victim = fleet.client("robot_2", partition=2, node_config="train-delay=3.0")
+    aggregator.wait_for_log("configure_train: Sampled 3 nodes", timeout=60)
+    time.sleep(1.0)  # robot_2 is inside its 3-second training
+    victim.kill()
+    victim.popen.wait()
+    restarted = time.monotonic()
+    fleet.client("robot_2", partition=2, node_config="train-delay=0.5")
+    assert aggregator.wait(timeout=90) == 0, aggregator.log[-3000:]
+    assert time.monotonic() - restarted < 60, "the round waited for the lost instruction"
+    ledgers = [train_replies(tmp_path / "run", r) for r in range(1, rounds + 1)]
+    lost = [r for r, replies in enumerate(ledgers, 1) if not replies["robot_2"].accepted]
+    assert lost and "restarted (registered again) while serving the instruction" in ledgers[lost[0] - 1]["robot_2"].reason
+    assert all(replies["robot_0"].accepted and replies["robot_1"].accepted for replies in ledgers)
+    assert ledgers[-1]["robot_2"].accepted, "the restarted robot never took part again"
+    assert "a callback failed" not in aggregator.log
+
+
+def test_malformed_and_repeated_registrations_are_refused_and_the_aggregator_serves_on(fleet, tmp_path):
+    aggregator = toy_aggregator(fleet, tmp_path / "run", max_num_examples=1000)
+    peer = rogue(fleet, "registrations")
+    assert peer.wait(timeout=120) == 0, peer.log[-3000:]
+    answers = dict(line.split(": ", 1) for line in peer.log.splitlines() if ": accepted=" in line)
+    assert answers["bad action name"].startswith("accepted=False") and "not a valid ROS action name" in \
+        answers["bad action name"]
+    assert "client_id holds 100000 characters (at most 256)" in answers["huge client id"]
+    assert "declares 1000000000000000 samples; at most 1000" in answers["absurd samples"]
+    assert answers["empty id"].startswith("accepted=False")
+    assert all(answers[f"repeat {i}"].startswith("accepted=True") for i in range(30))
+    assert "is registered with instruction action /rogue_e/instruction" in answers["moved"]
+    assert "x" * 400 not in aggregator.log  # the 100 kB id is never echoed
+    # Meanwhile the aggregator still serves: an honest fleet joins and the run completes.
+    fleet.client("robot_0", partition=0)
+    fleet.client("robot_1", partition=1)
+    assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
+    assert all(r.accepted for r in train_replies(tmp_path / "run", 2).values() if r.client_id.startswith("robot"))
+    assert "a callback failed" not in aggregator.log
+
+
+def test_poisoned_global_models_are_refused_and_the_robots_keep_serving(fleet, tmp_path):
+    aggregator = toy_aggregator(fleet, tmp_path / "run", num_rounds=3)
+    robots = [fleet.client(f"robot_{i}", partition=i, node_config="train-delay=0.5") for i in range(2)]
+    peer = rogue(fleet, "models")
+    assert peer.wait(timeout=120) == 0, peer.log[-3000:]
+    assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
+    for robot in robots:
+        assert robot.popen.poll() is None, f"{robot.name} died:\n{robot.log[-3000:]}"
+        assert "refused a global model from the model topic" in robot.log
+        assert "at most 32 dimensions" in robot.log and "unsupported dtype" in robot.log
+    for r in (1, 2, 3):
+        assert sorted(c for c, reply in train_replies(tmp_path / "run", r).items() if reply.accepted) == \
+            ["robot_0", "robot_1"]
+
+
+def test_robots_register_again_with_a_restarted_aggregator(fleet, tmp_path):
+    first = toy_aggregator(fleet, tmp_path / "first", num_rounds=1)
+    robots = [fleet.client(f"robot_{i}", partition=i) for i in range(2)]
+    assert first.wait(timeout=120) == 0, first.log[-3000:]
+    fleet.processes.remove(first)
+    first.stop()
+    second = toy_aggregator(fleet, tmp_path / "second", num_rounds=1)
+    assert second.wait(timeout=120) == 0, second.log[-3000:]
+    for robot in robots:
+        assert "restarted (epoch" in robot.log and robot.log.count("registered with /aggregator") == 2
+    np.testing.assert_allclose(load_model(tmp_path / "second", 1)["0.weight"].numpy(),
+                               load_model(tmp_path / "first", 1)["0.weight"].numpy(), rtol=1e-6)
+
+
+def test_sigterm_stops_an_aggregator_waiting_for_robots_and_a_robot(fleet, tmp_path):
+    aggregator = toy_aggregator(fleet, tmp_path / "run", min_clients=3)
+    robot = fleet.client("robot_0", partition=0)
+    aggregator.wait_for_log("waiting for 3 client(s)", timeout=60)
+    robot.wait_for_log("registered with /aggregator", timeout=60)
+    for process, code in ((aggregator, 143), (robot, 0)):
+        started = time.monotonic()
+        process.popen.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=10) == code, process.log[-2000:]
+        assert time.monotonic() - started < 5
+
+
+def test_a_sim_node_names_bad_input_without_echoing_it(fleet, tmp_path):
+    from flame_bringup.processes import resolve_executable, ros_params
+
+    sim = fleet.start("sim", [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r", "__ns:=/r",
+                              *ros_params(task="slide_block_to_target", env_id=0)])
+    sim.wait_for_log("commands on /r/forward_velocity_controller/commands", timeout=60)
+    script = ("import rclpy, time; from std_msgs.msg import Float64MultiArray; rclpy.init(); "
+              "n = rclpy.create_node('flood', namespace='/r'); "
+              "p = n.create_publisher(Float64MultiArray, 'forward_velocity_controller/commands', 10); "
+              "t = time.monotonic() + 30\n"
+              "while p.get_subscription_count() < 1 and time.monotonic() < t: time.sleep(0.1)\n"
+              "p.publish(Float64MultiArray(data=[0.5] * 2_000_000)); time.sleep(2)")
+    done = subprocess.run([sys.executable, "-c", script], env=fleet.env, capture_output=True, timeout=90)
+    assert done.returncode == 0, done.stderr[-2000:]
+    sim.wait_for_log("ignored velocity command of 2000000 value(s)", timeout=30)
+    assert len(sim.log) < 20_000 and sim.popen.poll() is None
