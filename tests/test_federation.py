@@ -161,9 +161,9 @@ def test_bad_updates_are_rejected_logged_on_both_sides_and_never_aggregated(flee
             assert reason in replies[cid].reason, (cid, replies[cid].reason)
     for cid, (_, reason) in BAD_CLIENTS.items():
         assert f"rejected update from '{cid}'" in aggregator.log and reason in aggregator.log
-    assert "x" * 400 not in aggregator.log, "a liar's long string was written out at length"
         bad[cid].wait_for_log("the aggregator rejected our update", timeout=10)
         assert reason in bad[cid].log
+    assert "x" * 400 not in aggregator.log, "a liar's long string was written out at length"
     expected, got = final_weights(honest_dir, 2), final_weights(tmp_path / "run", 2)
     for name in expected:
         np.testing.assert_allclose(got[name], expected[name], rtol=1e-6)
