@@ -79,9 +79,9 @@ class Fleet:
         self.processes.append(process)
         return process
 
-    def aggregator(self, **params) -> Process:
+    def aggregator(self, name: str = "aggregator", **params) -> Process:
         exe = str(resolve_executable("flame_server", "aggregator"))
-        return self.start("aggregator", [exe, "--ros-args", *ros_params(**params)])
+        return self.start(name, [exe, "--ros-args", *ros_params(**params)])
 
     def client(self, client_id: str, client_app: str = "flame_client.apps.toy:app", partition: int = 0,
                node_config: str = "", script: Path | None = None, **params) -> Process:

@@ -9,16 +9,16 @@ import time
 
 import numpy as np
 
-from flame_server.run_records import RoundRecord, load_model
+from flame_server.run_records import RoundRecord, RunSummary, load_model, load_rounds
 from fleet import TESTS_DIR
 
 TOY_MODEL = "flame_client.apps.toy:make_model"
 
 
-def toy_aggregator(fleet, run_dir, **params):
+def toy_aggregator(fleet, run_dir, name="aggregator", **params):
     params = {"strategy": "fedavg", "num_rounds": 2, "min_clients": 2, "model": TOY_MODEL,
               "run_dir": str(run_dir), **params}
-    return fleet.aggregator(**params)
+    return fleet.aggregator(name, **params)
 
 
 def train_replies(run_dir, server_round):
@@ -131,3 +131,41 @@ def test_a_sim_node_names_bad_input_without_echoing_it(fleet, tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     sim.wait_for_log("ignored velocity command of 2000000 value(s)", timeout=30)
     assert len(sim.log) < 20_000 and sim.popen.poll() is None
+
+
+def test_an_aggregator_killed_between_and_within_rounds_resumes_to_the_same_weights(fleet, tmp_path):
+    """FedAdam carries server-optimiser moments from round to round: a resume must restore them."""
+    params = dict(strategy="fedadam", num_rounds=5, min_clients=3, round_timeout=60.0)
+    for i in range(3):
+        fleet.client(f"robot_{i}", partition=i, node_config="train-delay=0.3")
+    reference = toy_aggregator(fleet, tmp_path / "reference", name="reference", **params)
+    assert reference.wait(timeout=120) == 0, reference.log[-3000:]
+
+    run = tmp_path / "killed"
+    first = toy_aggregator(fleet, run, name="first", **params)
+    deadline = time.monotonic() + 90
+    while not RoundRecord.path(run, 2).exists():
+        assert time.monotonic() < deadline and first.popen.poll() is None, first.log[-3000:]
+        time.sleep(0.05)
+    first.kill()  # between rounds
+    first.popen.wait()
+    second = toy_aggregator(fleet, run, name="second", **params)
+    second.wait_for_log("resuming the run", timeout=60)
+    second.wait_for_log("configure_train: Sampled 3 nodes", timeout=60)
+    time.sleep(0.2)
+    second.kill()  # within a round
+    second.popen.wait()
+    third = toy_aggregator(fleet, run, name="third", **params)
+    assert third.wait(timeout=120) == 0, third.log[-3000:]
+    assert "resuming the run" in third.log
+
+    assert [r.round for r in load_rounds(run)] == list(range(6)) and RunSummary.load(run).num_rounds == 5
+    expected, got = load_model(tmp_path / "reference", 5), load_model(run, 5)
+    assert not np.allclose(got["0.weight"].numpy(), load_model(run, 0)["0.weight"].numpy())
+    for name in expected:
+        np.testing.assert_allclose(got[name].numpy(), expected[name].numpy(), rtol=1e-6, atol=1e-8)
+
+    finished = toy_aggregator(fleet, run, name="finished", **params)
+    assert finished.wait(timeout=60) == 2 and "holds a finished run; it is not overwritten" in finished.log
+    other = toy_aggregator(fleet, tmp_path / "reference", name="other", **{**params, "num_rounds": 6})
+    assert other.wait(timeout=60) == 2 and "holds another run (num_rounds: 5 there, 6 now)" in other.log

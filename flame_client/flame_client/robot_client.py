@@ -64,7 +64,7 @@ class RobotClientNode(Node):
         self._newest_round = 0  # of the global models received in this run
         self._contexts: dict[int, Context] = {}
         self._models: OrderedDict[str, ArrayRecord] = OrderedDict()
-        self._other_runs_model: OrderedDict[str, ArrayRecord] = OrderedDict()
+        self._other_runs_models: OrderedDict[str, ArrayRecord] = OrderedDict()
         self._models_changed = threading.Condition()
         self._replies_sent: deque[str] = deque(maxlen=REPLIES_REMEMBERED)
 
@@ -78,7 +78,7 @@ class RobotClientNode(Node):
         self._register_client = self.create_client(RegisterClient, names.register_service(self.aggregator))
         self._heartbeat = self.create_publisher(Heartbeat, names.heartbeat_topic(self.aggregator), names.HEARTBEAT_QOS)
         self.create_subscription(GlobalModel, names.model_topic(self.aggregator), self._on_model,
-                                 names.MODEL_QOS, callback_group=MutuallyExclusiveCallbackGroup())
+                                 names.MODEL_READER_QOS, callback_group=MutuallyExclusiveCallbackGroup())
         self.create_subscription(UpdateVerdict, names.verdict_topic(self.aggregator), self._on_verdict,
                                  names.VERDICT_QOS)
         self.create_subscription(String, names.epoch_topic(self.aggregator), self._on_epoch, names.EPOCH_QOS)
@@ -141,11 +141,11 @@ class RobotClientNode(Node):
 
     # -- weights sent once for all clients --------------------------------------------------
     def _on_model(self, msg: GlobalModel) -> None:
-        """Keep the latest global models of our run, and the latest of any other run (an aggregator
-        that restarted may latch its model before we registered with it again); junk is refused, the
-        robot goes on, and junk of other runs cannot push our run's models out."""
+        """Keep the latest global models of our run, and apart from them the latest of other runs
+        (or of any run, before we registered: a latched model may come first); junk is refused, the
+        robot goes on, and nothing but our run's models can push our run's models out."""
         header = msg.header
-        ours = not self.run_id or header.run_id == self.run_id
+        ours = bool(self.run_id) and header.run_id == self.run_id
         if ours and header.round < self._newest_round:
             self.get_logger().warning(f"refused a global model of round {header.round}, older than round "
                                       f"{self._newest_round}")
@@ -161,7 +161,7 @@ class RobotClientNode(Node):
                 self._newest_round = max(self._newest_round, header.round)
                 cache, kept = self._models, MODELS_KEPT
             else:
-                cache, kept = self._other_runs_model, 1
+                cache, kept = self._other_runs_models, MODELS_KEPT
             cache[msg.arrays.sha256] = record
             while len(cache) > kept:
                 cache.popitem(last=False)
@@ -169,7 +169,7 @@ class RobotClientNode(Node):
 
     def _resolve_reference(self, sha256: str) -> ArrayRecord:
         def lookup():
-            return self._models.get(sha256) or self._other_runs_model.get(sha256)
+            return self._models.get(sha256) or self._other_runs_models.get(sha256)
 
         with self._models_changed:
             if not self._models_changed.wait_for(lambda: lookup() is not None, timeout=self.reference_timeout):

@@ -5,6 +5,8 @@
     <run_dir>/progress.json       Progress: the robots' latest Instruction feedback in the running round
     <run_dir>/evaluation.json     FinalEvaluation: the best round on validation, rolled out on test
     <run_dir>/summary.json        RunSummary: the run's metrics per round and its final model
+    <run_dir>/run.json            RunIdentity: the ServerApp and configuration the folder belongs to
+    <run_dir>/resume.pkl          ResumeState: what a restarted aggregator needs to go on after a round
 
 Every file is written to a temporary file beside it and renamed, so a reader never sees half of one.
 The aggregator writes them; the report, the live table of `flame demo` and the tests read them.
@@ -14,14 +16,18 @@ from __future__ import annotations
 
 import json
 import os
+import pickle
+import random
 import tempfile
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+import numpy as np
 import torch
 from flwr.app import ArrayRecord
 
 from flame_learning.evaluation import EvaluationReport, SplitResult
+from flame_transport.errors import short
 
 
 def atomic_write(path: Path, write) -> None:
@@ -251,3 +257,73 @@ class RunSummary:
         summary.train_metrics = {int(r): m for r, m in summary.train_metrics.items()}
         summary.evaluate_metrics = {int(r): m for r, m in summary.evaluate_metrics.items()}
         return summary
+
+
+# ----------------------------------------------------------------------------- resuming
+
+@dataclass
+class RunIdentity:
+    """Which run a folder holds: a restarted aggregator resumes it only under the same configuration."""
+
+    server_app: str
+    config: dict
+
+    FILE = "run.json"
+
+    def save(self, run_dir: Path) -> Path:
+        return _save_json(Path(run_dir) / self.FILE, asdict(self))
+
+    @classmethod
+    def load(cls, run_dir: Path) -> "RunIdentity | None":
+        path = Path(run_dir) / cls.FILE
+        return _plain(cls, _load_json(path)) if path.is_file() else None
+
+    def differences(self, other: "RunIdentity") -> list[str]:
+        keys = sorted(set(self.config) | set(other.config))
+        found = [f"{k}: {short(repr(self.config.get(k)), 60)} there, {short(repr(other.config.get(k)), 60)} now"
+                 for k in keys if self.config.get(k) != other.config.get(k)]
+        if self.server_app != other.server_app:
+            found.insert(0, f"server_app: {self.server_app} there, {other.server_app} now")
+        return found
+
+
+@dataclass
+class ResumeState:
+    """What a restarted aggregator needs to go on after round `round`: the strategy as it stood
+    (its server-optimiser moments, momentum, ...) and the random generators (Flower samples robots
+    with `random`). Written after every round's record; the global model is round_NNN.pt.
+    A pickle: it is only ever read back by the aggregator that wrote it, from its own run folder."""
+
+    round: int
+    strategy: bytes
+    python_random: tuple
+    numpy_random: tuple
+    torch_random: bytes
+
+    FILE = "resume.pkl"
+
+    @classmethod
+    def capture(cls, server_round: int, strategy: bytes) -> "ResumeState":
+        return cls(round=server_round, strategy=strategy, python_random=random.getstate(),
+                   numpy_random=np.random.get_state(), torch_random=torch.get_rng_state().numpy().tobytes())
+
+    def restore_random(self) -> None:
+        random.setstate(self.python_random)
+        np.random.set_state(self.numpy_random)
+        torch.set_rng_state(torch.frombuffer(bytearray(self.torch_random), dtype=torch.uint8))
+
+    def save(self, run_dir: Path) -> Path:
+        path = Path(run_dir) / self.FILE
+        atomic_write(path, lambda f: pickle.dump(self, f))
+        return path
+
+    @classmethod
+    def load(cls, run_dir: Path) -> "ResumeState | None":
+        path = Path(run_dir) / cls.FILE
+        if not path.is_file():
+            return None
+        with open(path, "rb") as f:
+            state = pickle.load(f)
+        if not isinstance(state, cls):
+            raise ValueError(f"{path} holds a {type(state).__name__}, not a resume state")
+        return state

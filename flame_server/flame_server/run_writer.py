@@ -11,7 +11,7 @@ from flame_learning.evaluation import CentralEvaluator, EvaluationReport, SplitR
 from flame_sim.pictures import save_gif
 from flame_transport.flower_compat import AggregationLog
 
-from .run_records import FinalEvaluation, RolloutShown, RoundRecord, RunSummary, load_model, save_model
+from .run_records import FinalEvaluation, RolloutShown, RoundRecord, RunSummary, load_model, load_rounds, save_model
 
 
 class RunWriter:
@@ -26,7 +26,19 @@ class RunWriter:
         self.ledger = getattr(grid, "ledger", None)
         self.aggregation, self.evaluator, self.logger = aggregation, evaluator, logger
         self.central: dict[int, EvaluationReport] = {}
+        self.on_round_recorded = lambda server_round: None  # after each round's files are written
         self._round_started = time.monotonic()
+
+    def restore(self, last_round: int) -> None:
+        """Take a run up again after `last_round`: its evaluation history and metrics, from its records."""
+        for record in load_rounds(self.run_dir):
+            if record.round > last_round:
+                continue  # written by a process that died before it could checkpoint the round
+            if record.central is not None:
+                self.central[record.round] = record.central
+            self.aggregation.aggregate_s[record.round] = record.aggregate_s
+            self.aggregation.train_metrics[record.round] = record.train_metrics
+            self.aggregation.evaluate_metrics[record.round] = record.evaluate_metrics
 
     def end_of_round(self, server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
         """Flower's `evaluate_fn`: called with the initial model (round 0) and after every round."""
@@ -43,6 +55,7 @@ class RunWriter:
             evaluate_metrics=self.aggregation.evaluate_metrics.get(server_round, {}),
             replies=replies, pushes=pushes, central=self.central.get(server_round))
         record.save(self.run_dir)
+        self.on_round_recorded(server_round)
         if server_round:
             rejected = [f"{r.client_id}: {r.reason}" for r in replies if not r.accepted]
             self.logger.info(f"round {server_round}/{self.num_rounds} done in {wall:.2f} s: "

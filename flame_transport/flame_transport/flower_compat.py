@@ -8,13 +8,15 @@ On a Flower upgrade this is the file to check: everything else uses `flwr.app`, 
 - Flower's empty `Run`, which a Grid carries;
 - the `key=value` config syntax of `--run-config` / `--node-config`;
 - the bytes inside a Flower `Array` (NumPy .npy), read without copying;
-- watching a strategy's aggregation (timing and per-round metrics): `Strategy.start` has no hook.
+- watching a strategy's aggregation (timing and per-round metrics): `Strategy.start` has no hook;
+- resuming a run: Flower's round loop from a given round, and a strategy's state between rounds.
 """
 
 from __future__ import annotations
 
 import io
 import math
+import pickle
 import time
 import uuid
 
@@ -27,7 +29,8 @@ from flwr.supercore.run import Run
 from flwr.supercore.task_identity import TaskIdentity
 
 __all__ = ["SUPERLINK_NODE_ID", "set_task_identity", "assign_message_id", "empty_run", "parse_config",
-           "ndarray_view", "ndarray_to_array", "AggregationLog", "observe_aggregation"]
+           "ndarray_view", "ndarray_to_array", "AggregationLog", "observe_aggregation", "continue_rounds",
+           "strategy_state", "restore_strategy"]
 
 
 def set_task_identity(run_id: int, node_id: int) -> None:
@@ -127,3 +130,35 @@ def observe_aggregation(strategy: Strategy) -> tuple[Strategy, AggregationLog]:
     log = AggregationLog()
     observed_class = type(type(strategy).__name__, (_Observed,), {"__doc__": _Observed.__doc__})
     return observed_class(strategy, log), log
+
+
+def continue_rounds(strategy: Strategy, grid, arrays: ArrayRecord, *, first_round: int, num_rounds: int,
+                    timeout: float, train_config, evaluate_config, evaluate_fn=None) -> ArrayRecord:
+    """Rounds `first_round`..`num_rounds` of a strategy, as `Strategy.start` runs each round (train,
+    aggregate, evaluate, aggregate, central evaluation), for a run that resumes: `start` always begins
+    at round 1 and evaluates the initial model first. Returns the global arrays after the last round."""
+    for server_round in range(first_round, num_rounds + 1):
+        replies = grid.send_and_receive(strategy.configure_train(server_round, arrays, train_config, grid),
+                                        timeout=timeout)
+        aggregated, _metrics = strategy.aggregate_train(server_round, replies)
+        if aggregated is not None:
+            arrays = aggregated
+        replies = grid.send_and_receive(strategy.configure_evaluate(server_round, arrays, evaluate_config, grid),
+                                        timeout=timeout)
+        strategy.aggregate_evaluate(server_round, replies)
+        if evaluate_fn is not None:
+            evaluate_fn(server_round, arrays)
+    return arrays
+
+
+def strategy_state(strategy: Strategy) -> bytes:
+    """Everything a strategy carries between rounds (server optimiser moments, momentum): Flower keeps
+    it in the strategy object's attributes and offers no state API, so the object is pickled whole."""
+    return pickle.dumps(strategy._inner if isinstance(strategy, _Observed) else strategy)
+
+
+def restore_strategy(state: bytes) -> Strategy:
+    strategy = pickle.loads(state)
+    if not isinstance(strategy, Strategy):
+        raise TypeError(f"the saved strategy state holds a {type(strategy).__name__}, not a Flower Strategy")
+    return strategy

@@ -35,6 +35,13 @@ MODEL_QOS = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
+# A robot reads every model that arrives: with a reader history of the last few, a flood of junk
+# from another writer could push the aggregator's model out before the robot took it.
+MODEL_READER_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_ALL,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 HEARTBEAT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
 VERDICT_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 EPOCH_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,

@@ -14,6 +14,7 @@ from .errors import PayloadError, short
 from .flower_compat import ndarray_view
 
 ArraySpecs = dict[str, list[tuple[str, str, tuple[int, ...]]]]
+MAX_ITEMSIZE = 8  # bytes per value of the widest supported dtype
 WEIGHT_KEY = "num-examples"  # Flower's strategies weigh replies by this metric (their `weighted_by_key`)
 
 
@@ -39,9 +40,8 @@ class Expectation:
     max_num_examples: int = ReplyLimits.max_num_examples  # what the robot declared, or the fleet's cap
 
     @property
-    def array_bytes(self) -> int:
-        return sum(math.prod(shape) * np.dtype(dtype).itemsize
-                   for specs in self.arrays.values() for _name, dtype, shape in specs)
+    def array_elements(self) -> int:
+        return sum(math.prod(shape) for specs in self.arrays.values() for _name, _dtype, shape in specs)
 
 
 def check_sizes(expect: Expectation, reply: ros.FlowerMessage, limits: ReplyLimits) -> None:
@@ -61,10 +61,11 @@ def check_sizes(expect: Expectation, reply: ros.FlowerMessage, limits: ReplyLimi
     if len(tensors) > sum(len(specs) for specs in expect.arrays.values()):
         raise PayloadError(PayloadError.OVERSIZED, f"reply holds {len(tensors)} arrays, more than the "
                            f"{sum(len(s) for s in expect.arrays.values())} sent")
-    sent = expect.array_bytes
+    bound = expect.array_elements * MAX_ITEMSIZE  # a wrong dtype is named later, by check_arrays
     got = sum(len(t.data) for t in tensors)
-    if got > sent:
-        raise PayloadError(PayloadError.OVERSIZED, f"reply holds {got} bytes of arrays, more than the {sent} sent")
+    if got > bound:
+        raise PayloadError(PayloadError.OVERSIZED, f"reply holds {got} bytes of arrays; the {expect.array_elements} "
+                           f"values sent fit in {bound} in any dtype")
 
 
 def check_routing(expect: Expectation, *, sender: str, reply_to: str, server_round: int,

@@ -4,11 +4,18 @@ A strategy by name runs its rounds; after each one the global model is checkpoin
 `evaluation`, judged centrally (offline RMSE on held-out bags, online rollouts in validation
 environments); at the end the best round on validation is rolled out on test. The run config
 keys are FlameConfig's fields (see flame_server/flame_config.py).
+
+A run folder remembers its run: started again on it (after a crash), the app resumes after the
+last round it recorded, with the strategy's state and the random generators as they were; a
+folder of another configuration, or of a finished run, is refused.
 """
 
 from __future__ import annotations
 
 import functools
+import json
+from dataclasses import asdict
+from pathlib import Path
 
 import torch
 from flwr.app import ArrayRecord, ConfigRecord, Context
@@ -17,14 +24,16 @@ from rclpy.logging import get_logger
 
 from flame_learning.evaluation import CentralEvaluator
 from flame_server.flame_config import FlameConfig
+from flame_server.run_records import ResumeState, RunIdentity, RunSummary, load_model
 from flame_server.run_writer import RunWriter
 from flame_server.strategies import build_strategy
-from flame_transport.flower_compat import observe_aggregation
+from flame_transport.flower_compat import continue_rounds, observe_aggregation, restore_strategy, strategy_state
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError
 
 app = ServerApp()
 logger = get_logger("flame_server_app")
+APP = "flame_server.apps.flame:app"
 
 
 def _initial_model(config: FlameConfig):
@@ -39,6 +48,25 @@ def _initial_model(config: FlameConfig):
     return make_model, model
 
 
+def _run_to_resume(config: FlameConfig) -> ResumeState | None:
+    """What the run folder holds: nothing to resume, a run to go on with, or one to leave alone."""
+    run_dir = Path(config.run_dir)
+    settings = json.loads(json.dumps({k: v for k, v in asdict(config).items() if k != "run_dir"}))
+    identity = RunIdentity(APP, settings)
+    found = RunIdentity.load(run_dir)
+    if found is None:
+        identity.save(run_dir)
+        return None
+    differences = found.differences(identity)
+    if differences:
+        raise StartupError(f"run_dir {run_dir} holds another run ({'; '.join(differences)}); "
+                           "give this run a folder of its own")
+    if (run_dir / RunSummary.FILE).is_file():
+        raise StartupError(f"run_dir {run_dir} holds a finished run; it is not overwritten (give this run a "
+                           "folder of its own)")
+    return ResumeState.load(run_dir)
+
+
 @app.main()
 def main(grid: Grid, context: Context) -> None:
     config = FlameConfig.from_run_config(context.run_config)
@@ -46,16 +74,34 @@ def main(grid: Grid, context: Context) -> None:
         strategy = build_strategy(config.strategy, min_clients=config.min_clients,
                                   fraction_train=config.fraction_train, fraction_evaluate=config.fraction_evaluate,
                                   extra=config.strategy_args)
-        watched, aggregation = observe_aggregation(strategy)
-    except (ValueError, TypeError) as err:
+    except ValueError as err:
         raise StartupError(str(err)) from None
     make_model, model = _initial_model(config)
+    Path(config.run_dir).mkdir(parents=True, exist_ok=True)
+    resume = _run_to_resume(config)
+    if resume is not None:
+        strategy = restore_strategy(resume.strategy)
+    try:
+        watched, aggregation = observe_aggregation(strategy)
+    except TypeError as err:
+        raise StartupError(str(err)) from None
     evaluator = CentralEvaluator(config.evaluation, make_model, log=logger.info) if config.evaluation else None
     writer = RunWriter(config.run_dir, context.run_id, config.strategy, config.num_rounds, grid, aggregation,
                        evaluator, logger)
-    logger.info(f"run {context.run_id}: {type(strategy).__name__}, {config.num_rounds} round(s), "
-                f"waiting for {config.min_clients} client(s); writing to {config.run_dir}")
-    watched.start(grid=grid, initial_arrays=ArrayRecord(model.state_dict()), num_rounds=config.num_rounds,
-                  timeout=config.round_timeout, train_config=ConfigRecord(config.train_config),
-                  evaluate_config=ConfigRecord(config.evaluate_config), evaluate_fn=writer.end_of_round)
+    writer.on_round_recorded = lambda r: ResumeState.capture(r, strategy_state(watched)).save(config.run_dir)
+    train_config, evaluate_config = ConfigRecord(config.train_config), ConfigRecord(config.evaluate_config)
+    if resume is None:
+        logger.info(f"run {context.run_id}: {type(strategy).__name__}, {config.num_rounds} round(s), "
+                    f"waiting for {config.min_clients} client(s); writing to {config.run_dir}")
+        watched.start(grid=grid, initial_arrays=ArrayRecord(model.state_dict()), num_rounds=config.num_rounds,
+                      timeout=config.round_timeout, train_config=train_config, evaluate_config=evaluate_config,
+                      evaluate_fn=writer.end_of_round)
+    else:
+        logger.info(f"resuming the run in {config.run_dir} after round {resume.round} of {config.num_rounds}: "
+                    f"{type(strategy).__name__}, waiting for {config.min_clients} client(s)")
+        writer.restore(resume.round)
+        resume.restore_random()
+        continue_rounds(watched, grid, ArrayRecord(load_model(config.run_dir, resume.round)),
+                        first_round=resume.round + 1, num_rounds=config.num_rounds, timeout=config.round_timeout,
+                        train_config=train_config, evaluate_config=evaluate_config, evaluate_fn=writer.end_of_round)
     writer.finish()
