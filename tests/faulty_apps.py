@@ -1,4 +1,6 @@
-"""ClientApps that send back updates the aggregator must reject."""
+"""ClientApps that send back updates the aggregator must reject, or never answer."""
+
+import time
 
 import numpy as np
 from flwr.app import Array, ArrayRecord, Context, Message, MetricRecord, RecordDict
@@ -45,3 +47,17 @@ huge_weight_app = _faulty(_honest, lambda m: {**m, "num-examples": 10**9})
 negative_weight_app = _faulty(_honest, lambda m: {**m, "num-examples": -30})
 nan_loss_app = _faulty(_honest, lambda m: {**m, "train_loss": float("nan")})
 extra_metric_app = _faulty(_honest, lambda m: {**m, "bonus": 1.0})
+
+
+# A ClientApp that hangs in round 1 (it would never answer), and trains like the toy app after.
+hang_once_app = ClientApp()
+
+
+@hang_once_app.train()
+def _hang_in_round_one(msg: Message, context: Context) -> Message:
+    if msg.content["config"]["server-round"] == 1:
+        time.sleep(3600)
+    return toy.train(msg, context)
+
+
+hang_once_app.evaluate()(toy.evaluate)

@@ -169,3 +169,18 @@ def test_an_aggregator_killed_between_and_within_rounds_resumes_to_the_same_weig
     assert finished.wait(timeout=60) == 2 and "holds a finished run; it is not overwritten" in finished.log
     other = toy_aggregator(fleet, tmp_path / "reference", name="other", **{**params, "num_rounds": 6})
     assert other.wait(timeout=60) == 2 and "holds another run (num_rounds: 5 there, 6 now)" in other.log
+
+
+def test_a_hung_client_app_is_left_behind_and_its_robot_serves_the_next_round(fleet, tmp_path):
+    aggregator = toy_aggregator(fleet, tmp_path / "run", num_rounds=3, min_clients=2, round_timeout=8.0,
+                                heartbeat_timeout=60.0)
+    fleet.client("robot_0", partition=0)
+    hung = fleet.client("robot_1", client_app="faulty_apps:hang_once_app", partition=1)
+    assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
+    ledgers = [train_replies(tmp_path / "run", r) for r in (1, 2, 3)]
+    assert not ledgers[0]["robot_1"].accepted and "no reply within the round timeout" in ledgers[0]["robot_1"].reason
+    assert ledgers[0]["robot_1"].timeouts_in_a_row == 1
+    # Still hanging in its worker, the ClientApp no longer ties up the robot.
+    assert ledgers[1]["robot_1"].accepted and ledgers[2]["robot_1"].accepted
+    assert ledgers[1]["robot_1"].round_trip_s < 8.0
+    assert "left behind" in hung.log and hung.popen.poll() is None

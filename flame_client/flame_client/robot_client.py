@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextvars
 import sys
 import threading
 import time
@@ -35,6 +37,11 @@ CLIENT_APP_FAILED = 200
 MODELS_KEPT = 4
 REPLIES_REMEMBERED = 64  # sent replies whose verdict may still come
 REGISTRATION_TIMEOUT_S = 5.0  # unanswered this long, a registration is sent again
+CANCEL_POLL_S = 0.1  # how often a running ClientApp's instruction is checked for cancellation
+
+
+class InstructionCancelled(Exception):
+    """The aggregator cancelled the instruction (its round gave up on it) while the ClientApp ran."""
 
 
 class RobotClientNode(Node):
@@ -220,11 +227,13 @@ class RobotClientNode(Node):
 
         t0 = time.perf_counter()
         try:
-            with reporting_to(feedback):
-                feedback(Progress(stage="running"))
-                reply = self.app(message, self._flower_context(header.run_id))
+            feedback(Progress(stage="running"))
+            reply = self._run_app(message, header, goal_handle, feedback)
             if not isinstance(reply, Message):
                 raise TypeError(f"the ClientApp returned {type(reply).__name__}, not a flwr Message")
+        except InstructionCancelled as cancelled:
+            self.get_logger().warning(str(cancelled))
+            return error_reply(header, sender=self.client_id, code=CLIENT_APP_FAILED, reason=str(cancelled)), timing
         except Exception as err:  # noqa: BLE001 - a failing ClientApp is reported, not fatal
             reason = short(f"ClientApp failed on '{header.message_type}': {type(err).__name__}: {err}")
             self.get_logger().error(reason + "\n" + traceback.format_exc(limit=8)[-4000:])
@@ -242,6 +251,33 @@ class RobotClientNode(Node):
         self.get_logger().info(f"round {header.round}: served '{header.message_type}' in "
                                f"{timing.decode_s + timing.compute_s + timing.encode_s:.2f} s")
         return encoded, timing
+
+    def _run_app(self, message: Message, header, goal_handle, feedback) -> Message:
+        """The ClientApp, in a worker thread of its own: when the aggregator cancels the instruction
+        the robot answers at once and is free for the next one. A ClientApp that hangs is left behind
+        (Python cannot stop a thread) and whatever it returns later is dropped."""
+        outcome: concurrent.futures.Future = concurrent.futures.Future()
+        with reporting_to(feedback):
+            in_context = contextvars.copy_context().run  # the worker reports progress like the caller
+
+        def work():
+            try:
+                outcome.set_result(in_context(self.app, message, self._flower_context(header.run_id)))
+            except BaseException as err:  # noqa: BLE001 - handed to the waiting instruction
+                outcome.set_exception(err)
+
+        threading.Thread(target=work, daemon=True, name=f"clientapp-{header.message_type}").start()
+        while True:
+            try:
+                return outcome.result(timeout=CANCEL_POLL_S)
+            except concurrent.futures.TimeoutError:
+                if goal_handle.is_cancel_requested:
+                    raise InstructionCancelled(
+                        f"instruction {short(header.message_id, 64)} was cancelled while the ClientApp ran "
+                        f"'{short(header.message_type, 40)}'; it is left behind and its result will be dropped")
+                if not goal_handle.is_active:
+                    raise InstructionCancelled(f"instruction {short(header.message_id, 64)} ended while the "
+                                               "ClientApp ran; it is left behind") from None
 
     def finalize_reply(self, reply: FlowerMessage) -> FlowerMessage:
         """Last look at a reply before it leaves; fault-injection tests override this."""

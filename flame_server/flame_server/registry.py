@@ -29,6 +29,7 @@ class ClientEntry:
     instruction_action: str
     action_client: ActionClient
     last_seen: float = field(default_factory=time.monotonic)
+    timeouts_in_a_row: int = 0  # instructions it let run out since its last reply
 
 
 class ClientRegistry:

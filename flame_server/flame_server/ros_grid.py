@@ -304,6 +304,7 @@ class RosGrid(Grid):
                                      client_compute_s=result.timing.compute_s,
                                      client_encode_s=result.timing.encode_s)
         pending.reply_id = short(result.reply.header.message_id, 64)
+        pending.client.timeouts_in_a_row = 0
         self.ledger.replies.append(pending.record)
         t0 = time.perf_counter()
         header = result.reply.header
@@ -358,13 +359,18 @@ class RosGrid(Grid):
             self._replies[pending.expectation.instruction_id] = reply
             self._cond.notify_all()
 
-    def _fail(self, pending: _Pending, code: int, reason: str) -> None:
+    def _fail(self, pending: _Pending, code: int, reason: str, timed_out: bool = False) -> None:
         reason = short(reason)
+        if timed_out:
+            pending.client.timeouts_in_a_row += 1
+            if pending.client.timeouts_in_a_row > 1:
+                reason += f" ({pending.client.timeouts_in_a_row} instructions in a row)"
         self._node.get_logger().error(f"instruction to '{pending.client.client_id}' failed: {reason}")
         self.ledger.replies.append(ReplyRecord(client_id=pending.client.client_id,
                                                message_type=pending.instruction.metadata.message_type,
                                                accepted=False, reason=reason,
-                                               round_trip_s=time.monotonic() - pending.sent_at))
+                                               round_trip_s=time.monotonic() - pending.sent_at,
+                                               timeouts_in_a_row=pending.client.timeouts_in_a_row))
         self._deliver(pending, Message(Error(code=code, reason=reason), reply_to=pending.instruction))
 
     def _fail_silent_clients(self, waiting: set[str]) -> None:
@@ -379,7 +385,7 @@ class RosGrid(Grid):
         with self._cond:
             late = [p for i, p in self._pending.items() if i in waiting]
         for p in late:
-            self._fail(p, NodeUnavailable.CODE, f"'{p.client.client_id}': {reason}")
+            self._fail(p, NodeUnavailable.CODE, f"'{p.client.client_id}': {reason}", timed_out=True)
             self._cancel(p)
 
     def _cancel(self, pending: _Pending) -> None:

@@ -74,6 +74,7 @@ class ReplyRecord:
     client_compute_s: float = 0.0
     client_encode_s: float = 0.0
     server_decode_s: float = 0.0
+    timeouts_in_a_row: int = 0     # rounds this robot let run out, this one included
 
     @property
     def is_train(self) -> bool:

@@ -25,6 +25,7 @@ from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 
+EXIT_FAILED = 1
 EXIT_BAD_PARAMETER = 2
 EXIT_SIGNALS = {signal.SIGINT: 130, signal.SIGTERM: 143}
 ERROR_LOG_PERIOD_S = 1.0  # the same failing callback is logged at most this often
@@ -106,6 +107,9 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     except StartupError as err:
         node.get_logger().fatal(f"bad parameter: {err}")
         return EXIT_BAD_PARAMETER
+    except Exception as err:  # noqa: BLE001 - the main thread's job failed: say so, exit non-zero
+        node.get_logger().fatal(f"{name} failed: {type(err).__name__}: {err}\n{traceback.format_exc(limit=12)}")
+        return EXIT_FAILED
     finally:
         stopping.set()
         executor.shutdown()
