@@ -184,3 +184,16 @@ def test_a_hung_client_app_is_left_behind_and_its_robot_serves_the_next_round(fl
     assert ledgers[1]["robot_1"].accepted and ledgers[2]["robot_1"].accepted
     assert ledgers[1]["robot_1"].round_trip_s < 8.0
     assert "left behind" in hung.log and hung.popen.poll() is None
+
+
+def test_a_run_in_which_no_round_aggregates_fails_loudly(fleet, tmp_path):
+    """Bulyan needs 3 valid replies; with one robot's updates rejected every round aggregates nothing."""
+    aggregator = toy_aggregator(fleet, tmp_path / "run", strategy="bulyan", num_rounds=2, min_clients=3)
+    fleet.client("robot_0", partition=0)
+    fleet.client("robot_1", partition=1)
+    fleet.client("robot_nan", client_app="faulty_apps:nan_app", partition=2)
+    assert aggregator.wait(timeout=120) == 1, aggregator.log[-3000:]
+    assert "no round of 2 aggregated any update" in aggregator.log
+    assert "round 1: bulyan aggregated nothing (2 valid update(s)); the global model is unchanged" in aggregator.log
+    record = RoundRecord.load(RoundRecord.path(tmp_path / "run", 1))
+    assert not record.model_updated and record.updates_aggregated == 2

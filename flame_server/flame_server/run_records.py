@@ -104,6 +104,7 @@ class RoundRecord:
     replies: list[ReplyRecord] = field(default_factory=list)
     pushes: list[PushStats] = field(default_factory=list)
     central: EvaluationReport | None = None
+    model_updated: bool = True     # False: the strategy aggregated nothing (too few valid replies)
 
     @staticmethod
     def path(run_dir: Path, server_round: int) -> Path:

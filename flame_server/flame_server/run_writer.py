@@ -39,6 +39,8 @@ class RunWriter:
             self.aggregation.aggregate_s[record.round] = record.aggregate_s
             self.aggregation.train_metrics[record.round] = record.train_metrics
             self.aggregation.evaluate_metrics[record.round] = record.evaluate_metrics
+            if not record.model_updated:
+                self.aggregation.unchanged.add(record.round)
 
     def end_of_round(self, server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
         """Flower's `evaluate_fn`: called with the initial model (round 0) and after every round."""
@@ -53,9 +55,13 @@ class RunWriter:
             evaluate_s=time.monotonic() - self._round_started - wall,
             train_metrics=self.aggregation.train_metrics.get(server_round, {}),
             evaluate_metrics=self.aggregation.evaluate_metrics.get(server_round, {}),
-            replies=replies, pushes=pushes, central=self.central.get(server_round))
+            replies=replies, pushes=pushes, central=self.central.get(server_round),
+            model_updated=server_round not in self.aggregation.unchanged)
         record.save(self.run_dir)
         self.on_round_recorded(server_round)
+        if not record.model_updated:
+            self.logger.error(f"round {server_round}: {self.strategy} aggregated nothing ({record.updates_aggregated} "
+                              "valid update(s)); the global model is unchanged")
         if server_round:
             rejected = [f"{r.client_id}: {r.reason}" for r in replies if not r.accepted]
             self.logger.info(f"round {server_round}/{self.num_rounds} done in {wall:.2f} s: "
@@ -66,11 +72,15 @@ class RunWriter:
         return MetricRecord(record.central.summary()) if record.central is not None else None
 
     def finish(self) -> None:
+        """The test evaluation and the summary; a run in which no round changed the model failed."""
         if self.evaluator is not None:
             self._evaluate_best_round()
         RunSummary(run_id=self.run_id, strategy=self.strategy, num_rounds=self.num_rounds,
                    final_model=f"round_{self.num_rounds:03d}.pt", train_metrics=self.aggregation.train_metrics,
                    evaluate_metrics=self.aggregation.evaluate_metrics).save(self.run_dir)
+        if self.aggregation.unchanged >= set(range(1, self.num_rounds + 1)):
+            raise RuntimeError(f"no round of {self.num_rounds} aggregated any update: the final model is the "
+                               f"initial one (see the rejections in {self.run_dir}/round_*.json)")
 
     def _evaluate_best_round(self) -> None:
         """FLAME's protocol: the round best on validation is the one reported on test."""

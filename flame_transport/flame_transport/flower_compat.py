@@ -86,6 +86,7 @@ class AggregationLog:
         self.aggregate_s: dict[int, float] = {}
         self.train_metrics: dict[int, dict] = {}
         self.evaluate_metrics: dict[int, dict] = {}
+        self.unchanged: set[int] = set()  # rounds whose aggregation produced no new global model
 
 
 class _Observed(Strategy):
@@ -105,6 +106,8 @@ class _Observed(Strategy):
         arrays, metrics = self._inner.aggregate_train(server_round, replies)
         self._log.aggregate_s[server_round] = time.perf_counter() - started
         self._log.train_metrics[server_round] = dict(metrics) if metrics else {}
+        if arrays is None:  # Flower then keeps the old model and says so only in its log
+            self._log.unchanged.add(server_round)
         return arrays, metrics
 
     def configure_evaluate(self, server_round, arrays, config, grid):
