@@ -2,6 +2,7 @@
 
     python rogue_peer.py registrations   # malformed, oversized and repeated RegisterClient requests
     python rogue_peer.py models          # global models that must not decode, and junk of another run
+    python rogue_peer.py burst           # 500 registrations at once
 
 It prints what the aggregator answered, one line per request, and exits 0 when done.
 """
@@ -40,6 +41,23 @@ def registrations(node) -> None:
         print(f"{what}: accepted={response.accepted} reason={response.reason[:200]}", flush=True)
 
 
+def burst(node, count: int = 500) -> None:
+    # Its own reader keeps every answer: the burst is of requests, and this one client stands for many.
+    client = node.create_client(RegisterClient, names.register_service(names.AGGREGATOR_NODE),
+                                qos_profile=names.REGISTRATION_QOS)
+    assert client.wait_for_service(timeout_sec=60), "no aggregator"
+    started = time.monotonic()
+    futures = [client.call_async(RegisterClient.Request(client_id=f"burst_{i}",
+                                                        instruction_action=f"/burst_{i}/instruction"))
+               for i in range(count)]
+    deadline = started + 120
+    while not all(f.done() for f in futures) and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.1)
+    answered = [f for f in futures if f.done()]
+    print(f"burst: {len(answered)} of {count} answered, {sum(f.result().accepted for f in answered)} accepted, "
+          f"in {time.monotonic() - started:.1f} s", flush=True)
+
+
 def _model(run_id: int, tensors: list[Tensor]) -> GlobalModel:
     record = RosArrayRecord(key="arrays", tensors=tensors)
     record.sha256 = tensors_digest(tensors)  # a valid checksum: only the content is poison
@@ -72,7 +90,7 @@ def main() -> int:
     rclpy.init()
     node = rclpy.create_node("rogue_peer")
     try:
-        {"registrations": registrations, "models": models}[sys.argv[1]](node)
+        {"registrations": registrations, "models": models, "burst": burst}[sys.argv[1]](node)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

@@ -74,6 +74,18 @@ def test_malformed_and_repeated_registrations_are_refused_and_the_aggregator_ser
     assert "a callback failed" not in aggregator.log
 
 
+def test_a_burst_of_registrations_is_answered_in_full_and_the_run_goes_on(fleet, tmp_path):
+    """500 at once: each answered, none sampled (they run no instruction server), the honest run completes."""
+    aggregator = toy_aggregator(fleet, tmp_path / "run")
+    peer = rogue(fleet, "burst")
+    assert peer.wait(timeout=180) == 0, peer.log[-3000:]
+    assert "burst: 500 of 500 answered, 500 accepted" in peer.log, peer.log[-2000:]
+    fleet.client("robot_0", partition=0)
+    fleet.client("robot_1", partition=1)
+    assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
+    assert sorted(train_replies(tmp_path / "run", 2)) == ["robot_0", "robot_1"]
+
+
 def test_poisoned_global_models_are_refused_and_the_robots_keep_serving(fleet, tmp_path):
     aggregator = toy_aggregator(fleet, tmp_path / "run", num_rounds=3)
     robots = [fleet.client(f"robot_{i}", partition=i, node_config="train-delay=0.5") for i in range(2)]

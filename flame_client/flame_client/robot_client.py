@@ -82,7 +82,8 @@ class RobotClientNode(Node):
             cancel_callback=lambda _handle: CancelResponse.ACCEPT,
             callback_group=instruction_group)
         self.instruction_action = self.resolve_topic_name("instruction")
-        self._register_client = self.create_client(RegisterClient, names.register_service(self.aggregator))
+        self._register_client = self.create_client(RegisterClient, names.register_service(self.aggregator),
+                                                   qos_profile=names.REGISTRATION_QOS)
         self._heartbeat = self.create_publisher(Heartbeat, names.heartbeat_topic(self.aggregator), names.HEARTBEAT_QOS)
         self.create_subscription(GlobalModel, names.model_topic(self.aggregator), self._on_model,
                                  names.MODEL_READER_QOS, callback_group=MutuallyExclusiveCallbackGroup())

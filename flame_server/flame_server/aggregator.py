@@ -23,12 +23,11 @@ import numpy as np
 import torch
 from flwr.app import Context, RecordDict
 from flwr.serverapp import ServerApp
-from rclpy.action import ActionClient
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
+from rclpy.validate_full_topic_name import validate_full_topic_name
 from std_msgs.msg import String
 
-from flame_msgs.action import Instruction
 from flame_msgs.msg import GlobalModel, Heartbeat, UpdateVerdict
 from flame_msgs.srv import RegisterClient
 from flame_transport import names
@@ -88,7 +87,8 @@ class AggregatorNode(Node):
         self.registry = ClientRegistry(own["heartbeat_timeout"])
         self.actions_group = MutuallyExclusiveCallbackGroup()  # see RosGrid: sends must not interleave
         me = self.get_fully_qualified_name()
-        self.create_service(RegisterClient, names.register_service(me), self._on_register)
+        self.create_service(RegisterClient, names.register_service(me), self._on_register,
+                            qos_profile=names.REGISTRATION_QOS)
         self.create_subscription(Heartbeat, names.heartbeat_topic(me), self._on_heartbeat, names.HEARTBEAT_QOS)
         self.model_publisher = self.create_publisher(GlobalModel, names.model_topic(me), names.MODEL_QOS)
         self.verdict_publisher = self.create_publisher(UpdateVerdict, names.verdict_topic(me), names.VERDICT_QOS)
@@ -133,26 +133,10 @@ class AggregatorNode(Node):
             self.get_logger().warning(f"refused a registration: {refusal}")
             return response
         previous = self.registry.get(request.client_id)
-        if previous is not None:
-            # A restart: the same action server name, so the same action client serves it. Never
-            # destroyed while the run lives, an action client cannot be pulled from under the
-            # executor or a pending goal.
-            action_client = previous.action_client
-        else:
-            try:
-                action_client = ActionClient(self, Instruction, request.instruction_action,
-                                             callback_group=self.actions_group)
-            except Exception as err:  # noqa: BLE001 - rclpy raises several types for a bad name
-                response.accepted = False
-                response.reason = short(f"instruction action '{request.instruction_action}' is not a valid ROS "
-                                        f"action name: {type(err).__name__}: {err}")
-                self.get_logger().warning(f"refused '{request.client_id}': {response.reason}")
-                return response
         node_id = node_id_for(request.client_id)
         self.registry.add(ClientEntry(
             client_id=request.client_id, node_id=node_id, task=request.task, env_id=request.env_id,
-            num_samples=request.num_samples, instruction_action=request.instruction_action,
-            action_client=action_client))
+            num_samples=request.num_samples, instruction_action=request.instruction_action))
         if previous is not None and self._grid is not None:
             self._grid.client_restarted(request.client_id)
         self.get_logger().info(
@@ -170,6 +154,11 @@ class AggregatorNode(Node):
         for name in ("client_id", "task", "instruction_action"):
             if len(getattr(request, name)) > limit:
                 return f"{name} holds {len(getattr(request, name))} characters (at most {limit})"
+        try:
+            validate_full_topic_name(request.instruction_action)
+        except Exception as err:  # noqa: BLE001 - rclpy raises its own types for a bad name
+            return short(f"instruction action '{request.instruction_action}' is not a valid ROS action name: "
+                         f"{type(err).__name__}: {err}")
         if not 0 <= request.num_samples <= self.limits.max_num_examples:
             return (f"'{request.client_id}' declares {request.num_samples} samples; at most "
                     f"{self.limits.max_num_examples} (max_num_examples) are believed")

@@ -7,7 +7,6 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from rclpy.action import ActionClient
 
 
 # A client quiet this many heartbeat timeouts is dead even if the whole fleet is quiet.
@@ -27,7 +26,6 @@ class ClientEntry:
     env_id: int
     num_samples: int
     instruction_action: str
-    action_client: ActionClient
     last_seen: float = field(default_factory=time.monotonic)
     timeouts_in_a_row: int = 0  # instructions it let run out since its last reply
 
@@ -69,23 +67,26 @@ class ClientRegistry:
         Judged against the fleet rather than the clock alone: when the aggregator itself is
         starved of CPU (a big round on a small machine) every heartbeat is late, and no
         client should be declared dead for that."""
-        return (self.lag(entry) < self.heartbeat_timeout
-                and self.quiet_for(entry) < STARVATION_ALLOWANCE * self.heartbeat_timeout)
+        with self._lock:
+            freshest = max((e.last_seen for e in self._by_id.values()), default=entry.last_seen)
+        return self._alive(entry, freshest, time.monotonic())
+
+    def _alive(self, entry: ClientEntry, freshest: float, now: float) -> bool:
+        return (max(freshest - entry.last_seen, 0.0) < self.heartbeat_timeout
+                and now - entry.last_seen < STARVATION_ALLOWANCE * self.heartbeat_timeout)
 
     def quiet_for(self, entry: ClientEntry) -> float:
         return time.monotonic() - entry.last_seen
 
-    def lag(self, entry: ClientEntry) -> float:
-        with self._lock:
-            freshest = max((e.last_seen for e in self._by_id.values()), default=entry.last_seen)
-        return max(freshest - entry.last_seen, 0.0)
-
     def alive(self) -> list[ClientEntry]:
-        """Live clients whose instruction server is up, ordered by client id so that
-        Flower's seeded sampling picks the same clients whatever the join order."""
+        """Live clients, ordered by client id so that Flower's seeded sampling picks the same
+        clients whatever the join order. One pass over the fleet (Flower asks often)."""
         with self._lock:
             entries = sorted(self._by_id.values(), key=lambda e: e.client_id)
-        return [e for e in entries if self.is_alive(e) and e.action_client.server_is_ready()]
+        if not entries:
+            return []
+        freshest, now = max(e.last_seen for e in entries), time.monotonic()
+        return [e for e in entries if self._alive(e, freshest, now)]
 
     def __len__(self) -> int:
         with self._lock:

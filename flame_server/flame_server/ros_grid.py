@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 from flwr.app import Error, Message, RecordDict
 from flwr.serverapp import Grid
+from rclpy.action import ActionClient
 from rclpy.node import Node
 
 from flame_msgs.action import Instruction
@@ -32,6 +33,9 @@ from flame_transport.validation import (Expectation, ReplyLimits, check_arrays, 
                                         check_sizes, record_signature)
 
 from .registry import ClientEntry, ClientRegistry
+
+SERVER_POLL_S = 0.05   # how often sends waiting for a robot's instruction server are retried
+SERVER_WAIT_S = 30.0   # how long a robot's instruction server may take to be discovered
 from .run_records import PushStats, ReplyRecord
 
 
@@ -79,6 +83,13 @@ class RosGrid(Grid):
         # exclusive callback group of the action clients, where no response can interleave.
         self._dispatch_queue: queue.SimpleQueue = queue.SimpleQueue()
         self._dispatcher = node.create_guard_condition(self._run_dispatched, callback_group=actions_group)
+        # One action client per instruction action name, made when a robot is first instructed, so a
+        # registration costs the same however large the fleet, and never destroyed while the run lives
+        # (pulling one from under the executor or a pending goal crashes rclpy).
+        self._actions_group = actions_group
+        self._action_clients: dict[str, ActionClient] = {}
+        self._awaiting_server: list[Callable[[], None]] = []  # sends waiting for a new client's discovery
+        node.create_timer(SERVER_POLL_S, self._retry_sends, callback_group=actions_group)
         self._registry = registry
         self._run = empty_run(run_id)
         self._model_publisher = model_publisher
@@ -106,8 +117,12 @@ class RosGrid(Grid):
         return Message(content, dst_node_id, message_type, ttl=ttl, group_id=group_id)
 
     def get_node_ids(self) -> Iterable[int]:
-        # Sorted: Flower samples from this list, and registration order is a race.
-        return sorted(e.node_id for e in self._registry.alive())
+        """Live robots whose instruction server is on the graph (one graph look-up for the whole fleet;
+        no entity is created for a robot until it is instructed). Sorted: Flower samples from this
+        list, and registration order is a race."""
+        topics = {name for name, _types in self._node.get_topic_names_and_types()}
+        return sorted(e.node_id for e in self._registry.alive()
+                      if f"{e.instruction_action}/_action/status" in topics)
 
     def push_messages(self, messages: Iterable[Message]) -> Iterable[str]:
         messages = list(messages)
@@ -251,10 +266,32 @@ class RosGrid(Grid):
             except Exception as err:  # noqa: BLE001 - one failed send must not strand the others queued
                 self._node.get_logger().error(f"dispatched call failed: {type(err).__name__}: {short(err)}")
 
+    def _retry_sends(self) -> None:
+        waiting, self._awaiting_server = self._awaiting_server, []
+        for send in waiting:
+            send()
+
+    def _action_client(self, action: str) -> ActionClient:
+        if action not in self._action_clients:
+            self._action_clients[action] = ActionClient(self._node, Instruction, action,
+                                                        callback_group=self._actions_group)
+        return self._action_clients[action]
+
     def _send_goal(self, pending: _Pending, goal) -> None:
         def send():
+            with self._cond:
+                if pending.expectation.instruction_id not in self._pending:
+                    return  # given up on while its robot's instruction server was being discovered
             try:
-                future = pending.client.action_client.send_goal_async(
+                client = self._action_client(pending.client.instruction_action)
+                if not client.server_is_ready():
+                    if time.monotonic() - pending.sent_at > SERVER_WAIT_S:
+                        self._fail(pending, NodeUnavailable.CODE, f"no instruction server answers "
+                                   f"{pending.client.instruction_action} within {SERVER_WAIT_S:g} s")
+                    else:
+                        self._awaiting_server.append(send)
+                    return
+                future = client.send_goal_async(
                     goal, feedback_callback=lambda fb, p=pending: self._feedback(p, fb))
             except Exception as err:  # noqa: BLE001
                 self._fail(pending, NodeUnavailable.CODE, f"cannot send the instruction: {type(err).__name__}: {err}")
