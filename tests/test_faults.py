@@ -206,6 +206,8 @@ def test_a_run_in_which_no_round_aggregates_fails_loudly(fleet, tmp_path):
     fleet.client("robot_nan", client_app="faulty_apps:nan_app", partition=2)
     assert aggregator.wait(timeout=120) == 1, aggregator.log[-3000:]
     assert "no round of 2 aggregated any update" in aggregator.log
-    assert "round 1: bulyan aggregated nothing (2 valid update(s)); the global model is unchanged" in aggregator.log
+    assert ("round 1: bulyan aggregated nothing (2 valid update(s)); the global model is unchanged: Bulyan with "
+            "num_malicious_nodes=0 needs at least 3 (4f + 3) replies per round, but this round had only 2") \
+        in aggregator.log
     record = RoundRecord.load(RoundRecord.path(tmp_path / "run", 1))
     assert not record.model_updated and record.updates_aggregated == 2

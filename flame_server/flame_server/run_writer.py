@@ -27,6 +27,7 @@ class RunWriter:
         self.aggregation, self.evaluator, self.logger = aggregation, evaluator, logger
         self.central: dict[int, EvaluationReport] = {}
         self.on_round_recorded = lambda server_round: None  # after each round's files are written
+        self.explain_unchanged = lambda updates: ""  # why a strategy could not aggregate that many updates
         self._round_started = time.monotonic()
 
     def restore(self, last_round: int) -> None:
@@ -60,8 +61,9 @@ class RunWriter:
         record.save(self.run_dir)
         self.on_round_recorded(server_round)
         if not record.model_updated:
+            why = self.explain_unchanged(record.updates_aggregated)
             self.logger.error(f"round {server_round}: {self.strategy} aggregated nothing ({record.updates_aggregated} "
-                              "valid update(s)); the global model is unchanged")
+                              "valid update(s)); the global model is unchanged" + (f": {why}" if why else ""))
         if server_round:
             rejected = [f"{r.client_id}: {r.reason}" for r in replies if not r.accepted]
             self.logger.info(f"round {server_round}/{self.num_rounds} done in {wall:.2f} s: "

@@ -70,12 +70,12 @@ def build_strategy(name: str, *, min_clients: int, fraction_train: float, fracti
     return strategy
 
 
-def infeasibility(strategy: Strategy) -> str:
-    """Why a robust strategy could never aggregate with as few robots as it may sample ("" if it can).
-
-    A round samples at least `min_train_nodes` robots; settings that need more would skip every
-    aggregation (Bulyan) or silently not be robust at all (a trimmed mean that trims nothing)."""
-    sampled = getattr(strategy, "min_train_nodes", None)
+def infeasibility(strategy: Strategy, sampled: int | None = None) -> str:
+    """Why a robust strategy cannot aggregate `sampled` replies ("" if it can); by default, as few as a
+    round may sample (`min_train_nodes`). Settings that need more would skip every aggregation
+    (Bulyan) or silently not be robust at all (a trimmed mean that trims nothing)."""
+    only = "rounds may sample only" if sampled is None else "this round had only"
+    sampled = getattr(strategy, "min_train_nodes", None) if sampled is None else sampled
     if sampled is None:
         return ""
     raise_it = " (raise min_clients, or min_train_nodes in strategy_args)"
@@ -83,7 +83,7 @@ def infeasibility(strategy: Strategy) -> str:
         need = 4 * strategy.num_malicious_nodes + 3
         if sampled < need:
             return (f"Bulyan with num_malicious_nodes={strategy.num_malicious_nodes} needs at least {need} "
-                    f"(4f + 3) replies per round, but rounds may sample only {sampled}{raise_it}")
+                    f"(4f + 3) replies per round, but {only} {sampled}{raise_it}")
     elif isinstance(strategy, FedTrimmedAvg) and int(strategy.beta * sampled) == 0:
         return (f"FedTrimmedAvg with beta={strategy.beta} trims int(beta x {sampled}) = 0 replies from each tail "
                 f"of {sampled}: it would be a plain mean; raise beta to at least {1 / sampled:.3g} or sample more")

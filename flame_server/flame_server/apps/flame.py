@@ -26,7 +26,7 @@ from flame_learning.evaluation import CentralEvaluator
 from flame_server.flame_config import FlameConfig
 from flame_server.run_records import ResumeState, RunIdentity, RunSummary, load_model
 from flame_server.run_writer import RunWriter
-from flame_server.strategies import build_strategy
+from flame_server.strategies import build_strategy, infeasibility
 from flame_transport.flower_compat import continue_rounds, observe_aggregation, restore_strategy, strategy_state
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError
@@ -89,6 +89,7 @@ def main(grid: Grid, context: Context) -> None:
     writer = RunWriter(config.run_dir, context.run_id, config.strategy, config.num_rounds, grid, aggregation,
                        evaluator, logger)
     writer.on_round_recorded = lambda r: ResumeState.capture(r, strategy_state(watched)).save(config.run_dir)
+    writer.explain_unchanged = functools.partial(infeasibility, strategy)
     train_config, evaluate_config = ConfigRecord(config.train_config), ConfigRecord(config.evaluate_config)
     if resume is None:
         logger.info(f"run {context.run_id}: {type(strategy).__name__}, {config.num_rounds} round(s), "
