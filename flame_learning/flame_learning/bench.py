@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 
 import torch
-from flwr.app import ArrayRecord, ConfigRecord, Context, Message, RecordDict
+from flwr.app import ArrayRecord, ConfigRecord, Message, RecordDict
 from flwr.app.message_type import MessageType
 
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity

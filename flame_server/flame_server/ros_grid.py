@@ -27,7 +27,7 @@ from flame_msgs.msg import GlobalModel, Header, UpdateVerdict
 from flame_transport.codec import (Route, array_specs, decode_message, encode_array_record,
                                    encode_message, reference_to)
 from flame_transport.errors import NodeUnavailable, PayloadError, short
-from flame_transport.flower_compat import SUPERLINK_NODE_ID, assign_message_id, empty_run
+from flame_transport.flower_compat import SUPERLINK_NODE_ID, Run, assign_message_id, empty_run
 from flame_transport.names import AGGREGATOR_SENDER
 from flame_transport.validation import (Expectation, ReplyLimits, check_arrays, check_metrics, check_routing,
                                         check_sizes, record_signature)

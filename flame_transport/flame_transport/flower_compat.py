@@ -28,7 +28,7 @@ from flwr.serverapp.strategy import Strategy
 from flwr.supercore.run import Run
 from flwr.supercore.task_identity import TaskIdentity
 
-__all__ = ["SUPERLINK_NODE_ID", "set_task_identity", "assign_message_id", "empty_run", "parse_config",
+__all__ = ["SUPERLINK_NODE_ID", "Run", "set_task_identity", "assign_message_id", "empty_run", "parse_config",
            "ndarray_view", "ndarray_to_array", "AggregationLog", "observe_aggregation", "continue_rounds",
            "strategy_state", "restore_strategy"]
 
