@@ -14,6 +14,7 @@ from pathlib import Path
 from flame_bringup.processes import resolve_executable, ros_params
 
 TESTS_DIR = Path(__file__).resolve().parent
+TOY_MODEL = "flame_client.apps.toy:make_model"
 _domains = itertools.count(random.Random(os.getpid()).randrange(1, 90))
 
 
@@ -83,6 +84,12 @@ class Fleet:
         exe = str(resolve_executable("flame_server", "aggregator"))
         return self.start(name, [exe, "--ros-args", *ros_params(**params)])
 
+    def toy_aggregator(self, run_dir: Path, name: str = "aggregator", **params) -> Process:
+        """An aggregator running the FLAME ServerApp on the toy model (two FedAvg rounds, two robots)."""
+        params = {"strategy": "fedavg", "num_rounds": 2, "min_clients": 2, "model": TOY_MODEL,
+                  "run_dir": str(run_dir), **params}
+        return self.aggregator(name, **params)
+
     def client(self, client_id: str, client_app: str = "flame_client.apps.toy:app", partition: int = 0,
                node_config: str = "", script: Path | None = None, **params) -> Process:
         config = " ".join(filter(None, [f"partition-id={partition}", node_config]))
@@ -95,3 +102,10 @@ class Fleet:
     def close(self) -> None:
         for process in self.processes:
             process.stop()
+
+
+def train_replies(run_dir: Path, server_round: int):
+    """Who answered a round's train instructions, and how: client id -> ReplyRecord."""
+    from flame_server.run_records import RoundRecord
+
+    return RoundRecord.load(RoundRecord.path(run_dir, server_round)).train_replies()

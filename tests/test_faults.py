@@ -10,20 +10,7 @@ import time
 import numpy as np
 
 from flame_server.run_records import RoundRecord, RunSummary, load_model, load_rounds
-from fleet import TESTS_DIR
-
-TOY_MODEL = "flame_client.apps.toy:make_model"
-
-
-def toy_aggregator(fleet, run_dir, name="aggregator", **params):
-    params = {"strategy": "fedavg", "num_rounds": 2, "min_clients": 2, "model": TOY_MODEL,
-              "run_dir": str(run_dir), **params}
-    return fleet.aggregator(name, **params)
-
-
-def train_replies(run_dir, server_round):
-    return RoundRecord.load(RoundRecord.path(run_dir, server_round)).train_replies()
-
+from fleet import TESTS_DIR, train_replies
 
 def rogue(fleet, mode: str):
     return fleet.start(f"rogue_{mode}", [sys.executable, str(TESTS_DIR / "rogue_peer.py"), mode])
@@ -32,7 +19,7 @@ def rogue(fleet, mode: str):
 def test_a_robot_restarting_mid_instruction_is_replaced_and_the_run_goes_on(fleet, tmp_path):
     # A long heartbeat timeout: the restart, not silence, must be what frees the round.
     rounds = 5
-    aggregator = toy_aggregator(fleet, tmp_path / "run", num_rounds=rounds, min_clients=3, round_timeout=120.0,
+    aggregator = fleet.toy_aggregator(tmp_path / "run", num_rounds=rounds, min_clients=3, round_timeout=120.0,
                                 heartbeat_timeout=60.0)
     fleet.client("robot_0", partition=0, node_config="train-delay=0.5")
     fleet.client("robot_1", partition=1, node_config="train-delay=0.5")
@@ -54,7 +41,7 @@ def test_a_robot_restarting_mid_instruction_is_replaced_and_the_run_goes_on(flee
 
 
 def test_malformed_and_repeated_registrations_are_refused_and_the_aggregator_serves_on(fleet, tmp_path):
-    aggregator = toy_aggregator(fleet, tmp_path / "run", max_num_examples=1000)
+    aggregator = fleet.toy_aggregator(tmp_path / "run", max_num_examples=1000)
     peer = rogue(fleet, "registrations")
     assert peer.wait(timeout=120) == 0, peer.log[-3000:]
     answers = dict(line.split(": ", 1) for line in peer.log.splitlines() if ": accepted=" in line)
@@ -76,7 +63,7 @@ def test_malformed_and_repeated_registrations_are_refused_and_the_aggregator_ser
 
 def test_a_burst_of_registrations_is_answered_in_full_and_the_run_goes_on(fleet, tmp_path):
     """500 at once: each answered, none sampled (they run no instruction server), the honest run completes."""
-    aggregator = toy_aggregator(fleet, tmp_path / "run")
+    aggregator = fleet.toy_aggregator(tmp_path / "run")
     peer = rogue(fleet, "burst")
     assert peer.wait(timeout=180) == 0, peer.log[-3000:]
     assert "burst: 500 of 500 answered, 500 accepted" in peer.log, peer.log[-2000:]
@@ -87,7 +74,7 @@ def test_a_burst_of_registrations_is_answered_in_full_and_the_run_goes_on(fleet,
 
 
 def test_poisoned_global_models_are_refused_and_the_robots_keep_serving(fleet, tmp_path):
-    aggregator = toy_aggregator(fleet, tmp_path / "run", num_rounds=3)
+    aggregator = fleet.toy_aggregator(tmp_path / "run", num_rounds=3)
     robots = [fleet.client(f"robot_{i}", partition=i, node_config="train-delay=0.5") for i in range(2)]
     peer = rogue(fleet, "models")
     assert peer.wait(timeout=120) == 0, peer.log[-3000:]
@@ -102,12 +89,12 @@ def test_poisoned_global_models_are_refused_and_the_robots_keep_serving(fleet, t
 
 
 def test_robots_register_again_with_a_restarted_aggregator(fleet, tmp_path):
-    first = toy_aggregator(fleet, tmp_path / "first", num_rounds=1)
+    first = fleet.toy_aggregator(tmp_path / "first", num_rounds=1)
     robots = [fleet.client(f"robot_{i}", partition=i) for i in range(2)]
     assert first.wait(timeout=120) == 0, first.log[-3000:]
     fleet.processes.remove(first)
     first.stop()
-    second = toy_aggregator(fleet, tmp_path / "second", num_rounds=1)
+    second = fleet.toy_aggregator(tmp_path / "second", num_rounds=1)
     assert second.wait(timeout=120) == 0, second.log[-3000:]
     for robot in robots:
         assert "restarted (epoch" in robot.log and robot.log.count("registered with /aggregator") == 2
@@ -116,7 +103,7 @@ def test_robots_register_again_with_a_restarted_aggregator(fleet, tmp_path):
 
 
 def test_sigterm_stops_an_aggregator_waiting_for_robots_and_a_robot(fleet, tmp_path):
-    aggregator = toy_aggregator(fleet, tmp_path / "run", min_clients=3)
+    aggregator = fleet.toy_aggregator(tmp_path / "run", min_clients=3)
     robot = fleet.client("robot_0", partition=0)
     aggregator.wait_for_log("waiting for 3 client(s)", timeout=60)
     robot.wait_for_log("registered with /aggregator", timeout=60)
@@ -150,24 +137,24 @@ def test_an_aggregator_killed_between_and_within_rounds_resumes_to_the_same_weig
     params = dict(strategy="fedadam", num_rounds=5, min_clients=3, round_timeout=60.0)
     for i in range(3):
         fleet.client(f"robot_{i}", partition=i, node_config="train-delay=0.3")
-    reference = toy_aggregator(fleet, tmp_path / "reference", name="reference", **params)
+    reference = fleet.toy_aggregator(tmp_path / "reference", name="reference", **params)
     assert reference.wait(timeout=120) == 0, reference.log[-3000:]
 
     run = tmp_path / "killed"
-    first = toy_aggregator(fleet, run, name="first", **params)
+    first = fleet.toy_aggregator(run, name="first", **params)
     deadline = time.monotonic() + 90
     while not RoundRecord.path(run, 2).exists():
         assert time.monotonic() < deadline and first.popen.poll() is None, first.log[-3000:]
         time.sleep(0.05)
     first.kill()  # between rounds
     first.popen.wait()
-    second = toy_aggregator(fleet, run, name="second", **params)
+    second = fleet.toy_aggregator(run, name="second", **params)
     second.wait_for_log("resuming the run", timeout=60)
     second.wait_for_log("configure_train: Sampled 3 nodes", timeout=60)
     time.sleep(0.2)
     second.kill()  # within a round
     second.popen.wait()
-    third = toy_aggregator(fleet, run, name="third", **params)
+    third = fleet.toy_aggregator(run, name="third", **params)
     assert third.wait(timeout=120) == 0, third.log[-3000:]
     assert "resuming the run" in third.log
 
@@ -177,14 +164,14 @@ def test_an_aggregator_killed_between_and_within_rounds_resumes_to_the_same_weig
     for name in expected:
         np.testing.assert_allclose(got[name].numpy(), expected[name].numpy(), rtol=1e-6, atol=1e-8)
 
-    finished = toy_aggregator(fleet, run, name="finished", **params)
+    finished = fleet.toy_aggregator(run, name="finished", **params)
     assert finished.wait(timeout=60) == 2 and "holds a finished run; it is not overwritten" in finished.log
-    other = toy_aggregator(fleet, tmp_path / "reference", name="other", **{**params, "num_rounds": 6})
+    other = fleet.toy_aggregator(tmp_path / "reference", name="other", **{**params, "num_rounds": 6})
     assert other.wait(timeout=60) == 2 and "holds another run (num_rounds: 5 there, 6 now)" in other.log
 
 
 def test_a_hung_client_app_is_left_behind_and_its_robot_serves_the_next_round(fleet, tmp_path):
-    aggregator = toy_aggregator(fleet, tmp_path / "run", num_rounds=3, min_clients=2, round_timeout=8.0,
+    aggregator = fleet.toy_aggregator(tmp_path / "run", num_rounds=3, min_clients=2, round_timeout=8.0,
                                 heartbeat_timeout=60.0)
     fleet.client("robot_0", partition=0)
     hung = fleet.client("robot_1", client_app="faulty_apps:hang_once_app", partition=1)
@@ -200,7 +187,7 @@ def test_a_hung_client_app_is_left_behind_and_its_robot_serves_the_next_round(fl
 
 def test_a_run_in_which_no_round_aggregates_fails_loudly(fleet, tmp_path):
     """Bulyan needs 3 valid replies; with one robot's updates rejected every round aggregates nothing."""
-    aggregator = toy_aggregator(fleet, tmp_path / "run", strategy="bulyan", num_rounds=2, min_clients=3)
+    aggregator = fleet.toy_aggregator(tmp_path / "run", strategy="bulyan", num_rounds=2, min_clients=3)
     fleet.client("robot_0", partition=0)
     fleet.client("robot_1", partition=1)
     fleet.client("robot_nan", client_app="faulty_apps:nan_app", partition=2)

@@ -10,16 +10,12 @@ import numpy as np
 import pytest
 import torch
 
-from flame_server.run_records import ReplyRecord, RoundRecord, RunSummary, load_model
-from fleet import TESTS_DIR, Fleet
+from flame_server.run_records import RoundRecord, RunSummary, load_model
+from fleet import TESTS_DIR, Fleet, train_replies
 from quickstart_app import make_net
 
-TOY_MODEL = "flame_client.apps.toy:make_model"
-
-
-def start_federation(fleet: Fleet, run_dir, *, rounds=2, min_clients=3, strategy="fedavg", **params):
-    return fleet.aggregator(strategy=strategy, num_rounds=rounds, min_clients=min_clients,
-                            run_dir=str(run_dir), model=TOY_MODEL, **params)
+def start_federation(fleet: Fleet, run_dir, *, rounds=2, min_clients=3, **params):
+    return fleet.toy_aggregator(run_dir, num_rounds=rounds, min_clients=min_clients, **params)
 
 
 def final_weights(run_dir, rounds) -> dict[str, np.ndarray]:
@@ -29,9 +25,6 @@ def final_weights(run_dir, rounds) -> dict[str, np.ndarray]:
 def round_record(run_dir, server_round) -> RoundRecord:
     return RoundRecord.load(RoundRecord.path(run_dir, server_round))
 
-
-def train_replies(run_dir, server_round) -> dict[str, ReplyRecord]:
-    return round_record(run_dir, server_round).train_replies()
 
 
 def honest_run(tmp_path_factory, rounds=2):
