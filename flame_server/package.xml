@@ -13,6 +13,7 @@
   <exec_depend>flame_sim</exec_depend>
   <exec_depend>flame_learning</exec_depend>
   <exec_depend>std_msgs</exec_depend>
+  <exec_depend>unique_identifier_msgs</exec_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -72,6 +72,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return run_sim_node_benchmark()
 
 
+def cmd_keys(args: argparse.Namespace) -> int:
+    from flame_transport.trust import TrustError, generate_keys
+
+    robots = args.robots or [f"robot_{i}" for i in range(args.count)]
+    try:
+        written = generate_keys(args.out, robots)
+    except TrustError as err:
+        raise SystemExit(f"flame keys: {err}")
+    print(f"wrote {len(written)} files to {args.out}: keys of the aggregator and {len(robots)} robot(s), and the "
+          f"allow-list {args.out / 'authorized_keys.yaml'}")
+    return 0
+
+
 def cmd_pictures(args: argparse.Namespace) -> int:
     from flame_sim.pictures import render_episode, render_grid
     from flame_sim.tasks import TASKS
@@ -180,6 +193,15 @@ def build_parser() -> argparse.ArgumentParser:
     pictures.add_argument("--seed", type=int, default=0)
     pictures.add_argument("--out", type=Path, default=None, help="PNG file (grid) or folder (episode)")
     pictures.set_defaults(func=cmd_pictures)
+
+    keys = sub.add_parser("keys", help="Ed25519 keys for an authenticated fleet")
+    keys_sub = keys.add_subparsers(dest="keys_command", required=True)
+    generate = keys_sub.add_parser("generate", help="a key pair per robot and for the aggregator, and the allow-list")
+    generate.add_argument("--out", type=Path, required=True, help="folder for the key files (created)")
+    who = generate.add_mutually_exclusive_group(required=True)
+    who.add_argument("--robots", nargs="+", help="robot client ids")
+    who.add_argument("--count", type=int, help="N robots named robot_0 … robot_{N-1}")
+    generate.set_defaults(func=cmd_keys)
 
     bench = sub.add_parser("bench", help="speed benchmarks")
     bench.add_argument("suite", choices=["transport", "sim", "train"])

@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 import traceback
+import uuid
 from collections import OrderedDict, deque
 
 from flwr.app import ArrayRecord, Context, Message, RecordDict
@@ -30,6 +31,9 @@ from flame_transport.errors import PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError, run_node
+from flame_transport.trust import (RobotKeys, SeenIds, TrustError, instruction_refusal, model_refusal,
+                                   registration_answer_refusal, sign_heartbeat, sign_registration, sign_reply,
+                                   verdict_refusal)
 
 from .progress import Progress, reporting_to
 
@@ -37,6 +41,7 @@ CLIENT_APP_FAILED = 200
 MODELS_KEPT = 4
 REPLIES_REMEMBERED = 64  # sent replies whose verdict may still come
 REGISTRATION_TIMEOUT_S = 5.0  # unanswered this long, a registration is sent again
+INSTRUCTIONS_REMEMBERED = 1024  # instruction ids served, to refuse a replayed instruction
 CANCEL_POLL_S = 0.1  # how often a running ClientApp's instruction is checked for cancellation
 
 
@@ -56,11 +61,15 @@ class RobotClientNode(Node):
         node_config = self.declare_parameter("node_config", "").value
         heartbeat_period = self.declare_parameter("heartbeat_period", 0.5).value
         self.reference_timeout = self.declare_parameter("reference_timeout", 30.0).value
+        # Authenticated fleet (flame_transport.trust): this robot's key and the aggregator's public key.
+        private_key = self.declare_parameter("private_key", "").value
+        aggregator_key = self.declare_parameter("aggregator_key", "").value
 
         try:
             self.app = load_object(app_spec, "client_app")
             self.node_config = parse_config(node_config)
-        except ValueError as err:
+            self.keys = RobotKeys.load(private_key, aggregator_key)
+        except (ValueError, TrustError) as err:
             raise StartupError(str(err)) from None
         if not isinstance(self.app, ClientApp):
             raise StartupError(f"client_app '{app_spec}' is a {type(self.app).__name__}, not a flwr ClientApp")
@@ -68,6 +77,12 @@ class RobotClientNode(Node):
         self.node_id = 0
         self.run_id = 0
         self.epoch = ""  # the aggregator process this robot is registered with
+        self.registered = False
+        self.registered_once = False
+        self.incarnation = uuid.uuid4().hex  # tells the aggregator a restart from a repeated registration
+        self._session = ""  # authenticated fleets: the challenge of our registration, which heartbeats carry
+        self._heartbeats_sent = 0
+        self._instructions_taken = SeenIds(INSTRUCTIONS_REMEMBERED)
         self._newest_round = 0  # of the global models received in this run
         self._contexts: dict[int, Context] = {}
         self._models: OrderedDict[str, ArrayRecord] = OrderedDict()
@@ -78,7 +93,7 @@ class RobotClientNode(Node):
         instruction_group = MutuallyExclusiveCallbackGroup()  # one instruction at a time
         self._action_server = ActionServer(
             self, Instruction, "instruction", execute_callback=self._execute,
-            goal_callback=lambda _goal: GoalResponse.ACCEPT,
+            goal_callback=self._on_goal,
             cancel_callback=lambda _handle: CancelResponse.ACCEPT,
             callback_group=instruction_group)
         self.instruction_action = self.resolve_topic_name("instruction")
@@ -104,21 +119,24 @@ class RobotClientNode(Node):
         return value
 
     # -- joining -------------------------------------------------------------------------
-    def _try_register(self) -> None:
-        if self.node_id or not self._register_client.service_is_ready():
+    def _try_register(self, challenge: str = "") -> None:
+        if self.registered or not self._register_client.service_is_ready():
             return
-        if self._registration is not None:
+        if self._registration is not None and not challenge:
             if time.monotonic() - self._registration_sent < REGISTRATION_TIMEOUT_S:
                 return
             self._register_client.remove_pending_request(self._registration)
             self.get_logger().warning(f"no answer to our registration within {REGISTRATION_TIMEOUT_S:g} s; "
                                       "asking again")
         request = RegisterClient.Request(client_id=self.client_id, task=self.task, env_id=self.env_id,
-                                         num_samples=self.num_samples, instruction_action=self.instruction_action)
+                                         num_samples=self.num_samples, instruction_action=self.instruction_action,
+                                         incarnation=self.incarnation, challenge=challenge)
+        if self.keys is not None and challenge:
+            sign_registration(self.keys.signer, request)
         self._registration, self._registration_sent = self._register_client.call_async(request), time.monotonic()
-        self._registration.add_done_callback(self._on_registered)
+        self._registration.add_done_callback(lambda f, r=request: self._on_registered(f, r))
 
-    def _on_registered(self, future) -> None:
+    def _on_registered(self, future, request) -> None:
         if future is not self._registration:
             return  # an answer to a request already given up on
         self._registration = None
@@ -127,25 +145,47 @@ class RobotClientNode(Node):
         except Exception as err:  # noqa: BLE001 - the timer asks again
             self.get_logger().error(f"registration failed: {type(err).__name__}: {err}")
             return
+        if not response.accepted and response.challenge and not request.challenge:
+            if self.keys is None:
+                self.get_logger().error(f"{self.aggregator} admits only authenticated robots: start this one with "
+                                        "-p private_key:=FILE -p aggregator_key:=FILE", throttle_duration_sec=30.0)
+                return
+            self._try_register(challenge=response.challenge)  # the second call: prove who we are
+            return
+        refusal = "" if self.keys is None else registration_answer_refusal(self.keys.aggregator, request, response)
+        if refusal:
+            self.get_logger().error(f"ignored a registration answer: {refusal} (another node may be answering for "
+                                    f"{self.aggregator}); asking again")
+            return
         if not response.accepted:
             self.get_logger().error(f"aggregator refused registration: {short(response.reason)}")
             return
+        again = self.registered_once and response.epoch == self.epoch
         self.node_id, self.run_id, self.epoch = response.node_id, response.run_id, response.epoch
-        self._newest_round = 0
+        self._session, self._heartbeats_sent = request.challenge, 0
+        if not again:
+            self._newest_round = 0
+        self.registered = self.registered_once = True
         set_task_identity(self.run_id, self.node_id)
         self._register_timer.cancel()
         self.get_logger().info(f"'{self.client_id}' registered with {self.aggregator} as node {self.node_id} "
                                f"(run {self.run_id}); serving {self.instruction_action}")
 
     def _on_epoch(self, msg: String) -> None:
-        if self.node_id and msg.data != self.epoch:
+        """A new aggregator process (or anyone publishing on its epoch topic: registering again with the
+        aggregator that answers costs one call, and changes nothing when the epoch was a lie)."""
+        if self.registered and msg.data != self.epoch:
             self.get_logger().warning(f"{self.aggregator} restarted (epoch {short(msg.data, 40)}); registering again")
-            self.node_id = 0
+            self.registered = False
             self._register_timer.reset()
             self._try_register()
 
     def _beat(self) -> None:
-        self._heartbeat.publish(Heartbeat(client_id=self.client_id))
+        self._heartbeats_sent += 1
+        beat = Heartbeat(client_id=self.client_id, sequence=self._heartbeats_sent, session=self._session)
+        if self.keys is not None:
+            sign_heartbeat(self.keys.signer, beat)
+        self._heartbeat.publish(beat)
 
     # -- weights sent once for all clients --------------------------------------------------
     def _on_model(self, msg: GlobalModel) -> None:
@@ -153,6 +193,11 @@ class RobotClientNode(Node):
         (or of any run, before we registered: a latched model may come first); junk is refused, the
         robot goes on, and nothing but our run's models can push our run's models out."""
         header = msg.header
+        refusal = "" if self.keys is None else model_refusal(self.keys.aggregator, msg)
+        if refusal:
+            self.get_logger().warning(f"refused a global model from the model topic: {refusal}",
+                                      throttle_duration_sec=5.0)
+            return
         ours = bool(self.run_id) and header.run_id == self.run_id
         if ours and header.round < self._newest_round:
             self.get_logger().warning(f"refused a global model of round {header.round}, older than round "
@@ -189,6 +234,10 @@ class RobotClientNode(Node):
     def _on_verdict(self, msg: UpdateVerdict) -> None:
         if msg.client_id != self.client_id or msg.reply_message_id not in self._replies_sent:
             return  # about another robot's reply, or one this process never sent (before a restart)
+        refusal = "" if self.keys is None else verdict_refusal(self.keys.aggregator, msg)
+        if refusal:
+            self.get_logger().warning(f"ignored a verdict: {refusal}", throttle_duration_sec=5.0)
+            return
         if msg.accepted:
             self.get_logger().info(f"round {msg.header.round}: update accepted by the aggregator "
                                    f"(instruction {msg.instruction_id})")
@@ -197,6 +246,22 @@ class RobotClientNode(Node):
                                     f"{short(msg.instruction_id, 64)}: {short(msg.reason)}")
 
     # -- serving instructions -------------------------------------------------------------
+    def _on_goal(self, goal) -> GoalResponse:
+        """In an authenticated fleet only the aggregator's signed instructions to this robot, of its run,
+        each once; whoever else sends a goal gets a refusal and nothing else."""
+        if self.keys is None:
+            return GoalResponse.ACCEPT
+        header = goal.message.header
+        refusal = instruction_refusal(self.keys.aggregator, goal.message, receiver=self.client_id)
+        if not refusal and header.run_id != self.run_id:
+            refusal = f"instruction of run {header.run_id}; this robot is registered in run {self.run_id}"
+        if not refusal and not self._instructions_taken.add(header.message_id):
+            refusal = f"instruction {short(header.message_id, 64)} was served before (a replay)"
+        if refusal:
+            self.get_logger().error(f"refused an instruction: {refusal}", throttle_duration_sec=2.0)
+            return GoalResponse.REJECT
+        return GoalResponse.ACCEPT
+
     def _execute(self, goal_handle) -> Instruction.Result:
         instruction: FlowerMessage = goal_handle.request.message
         reply, timing = self._serve(instruction, goal_handle)
@@ -206,6 +271,8 @@ class RobotClientNode(Node):
             return Instruction.Result()
         goal_handle.succeed()
         reply = self.finalize_reply(reply)
+        if self.keys is not None:
+            sign_reply(self.keys.signer, reply)
         self._replies_sent.append(reply.header.message_id)
         return Instruction.Result(reply=reply, timing=timing)
 

@@ -19,5 +19,6 @@ float64 created_at
 float64 ttl
 # sha256 (hex) over the whole content: every record's key and payload. Checked on receipt.
 string checksum
-# Signature over checksum, reserved for authenticated fleets (not checked yet); empty when unsigned.
+# Ed25519 signature of the sender in authenticated fleets (flame_transport.trust says what each
+# kind of message signs: always the checksum, run id, round, sender and message id); empty in open fleets.
 uint8[] signature

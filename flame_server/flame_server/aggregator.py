@@ -35,6 +35,8 @@ from flame_transport.errors import short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError, run_node
+from flame_transport.trust import (AggregatorKeys, Challenges, TrustError, heartbeat_refusal,
+                                   registration_refusal, sign_registration_answer)
 from flame_transport.validation import ReplyLimits
 
 from .registry import ClientEntry, ClientRegistry, node_id_for
@@ -50,6 +52,9 @@ NODE_PARAMETERS = {
     "run_id": 0,                       # 0: a fresh random run id
     "seed": 0,                         # seeds random, numpy and torch before the app starts (Flower's sampling)
     "heartbeat_timeout": 10.0,         # a client that lags the fleet's heartbeats this long is dropped
+    # Authenticated fleet (flame_transport.trust; `./flame keys generate`): both, or neither for an open fleet.
+    "private_key": "",                 # the aggregator's Ed25519 private key (PEM, mode 600)
+    "authorized_keys": "",             # the allow-list: robot id -> public key
     # Bounds on what a robot may send (flame_transport.validation.ReplyLimits).
     "max_num_examples": ReplyLimits.max_num_examples,  # the cap on a reply's num-examples, and on num_samples
     "max_reply_string": ReplyLimits.max_string_chars,  # characters in any header string, and in a client id
@@ -83,6 +88,18 @@ class AggregatorNode(Node):
         self.seed = own["seed"]
         self.run_dir = Path(own["run_dir"] or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
         self.run_config = self._run_config(own["run_config"])
+        try:
+            self.keys = AggregatorKeys.load(own["private_key"], own["authorized_keys"])
+        except TrustError as err:
+            raise StartupError(str(err)) from None
+        self.challenges = Challenges()
+        if self.keys is None:
+            self.get_logger().warning(
+                "open fleet: any node on this ROS domain can join, send updates and speak for any robot; "
+                "give -p private_key:=FILE -p authorized_keys:=FILE to admit only known robots")
+        else:
+            self.get_logger().info(f"authenticated fleet: {len(self.keys.robots)} robot(s) on the allow-list "
+                                   f"{self.keys.allow_list}")
 
         self.registry = ClientRegistry(own["heartbeat_timeout"])
         self.actions_group = MutuallyExclusiveCallbackGroup()  # see RosGrid: sends must not interleave
@@ -127,24 +144,46 @@ class AggregatorNode(Node):
 
     # -- fleet ---------------------------------------------------------------------------
     def _on_register(self, request, response):
-        refusal = self._registration_refusal(request)
+        if (self.keys is not None and not request.challenge and request.client_id in self.keys.robots
+                and not self._registration_refusal(request)):
+            # The first of an authenticated registration's two calls: hand out the challenge to sign.
+            response.accepted, response.challenge = False, self.challenges.issue(request.client_id)
+            response.reason = "authentication required: sign the challenge"
+            return self._signed(request, response)
+        refusal = self._registration_refusal(request) or self._authentication_refusal(request)
         if refusal:
             response.accepted, response.reason = False, refusal
             self.get_logger().warning(f"refused a registration: {refusal}")
-            return response
+            return self._signed(request, response)
         previous = self.registry.get(request.client_id)
         node_id = node_id_for(request.client_id)
         self.registry.add(ClientEntry(
             client_id=request.client_id, node_id=node_id, task=request.task, env_id=request.env_id,
-            num_samples=request.num_samples, instruction_action=request.instruction_action))
-        if previous is not None and self._grid is not None:
+            num_samples=request.num_samples, instruction_action=request.instruction_action,
+            incarnation=request.incarnation, session=request.challenge))
+        restarted = previous is not None and previous.incarnation != request.incarnation
+        if restarted and self._grid is not None:
             self._grid.client_restarted(request.client_id)
         self.get_logger().info(
-            f"{'re-' if previous else ''}registered '{request.client_id}' (node {node_id}, "
-            f"task '{short(request.task, 40)}', env {request.env_id}, {request.num_samples} samples) "
-            f"-> {len(self.registry)} client(s)")
+            f"{'re-' if previous else ''}registered '{request.client_id}'{' (restarted)' if restarted else ''} "
+            f"(node {node_id}, task '{short(request.task, 40)}', env {request.env_id}, {request.num_samples} "
+            f"samples) -> {len(self.registry)} client(s)")
         response.accepted, response.node_id, response.run_id, response.epoch = True, node_id, self.run_id, self.epoch
+        return self._signed(request, response)
+
+    def _signed(self, request, response):
+        if self.keys is not None:
+            sign_registration_answer(self.keys.signer, request, response)
         return response
+
+    def _authentication_refusal(self, request) -> str:
+        """Why an authenticated fleet refuses this registration's proof of identity, or ""."""
+        if self.keys is None:
+            return ""
+        key = self.keys.robots.get(request.client_id)
+        if key is None:
+            return f"'{request.client_id}' is not on the allow-list {self.keys.allow_list}"
+        return registration_refusal(key, request) or self.challenges.redeem(request.client_id, request.challenge)
 
     def _registration_refusal(self, request) -> str:
         """Why a registration is refused, or "" when it is fine."""
@@ -162,15 +201,30 @@ class AggregatorNode(Node):
         if not 0 <= request.num_samples <= self.limits.max_num_examples:
             return (f"'{request.client_id}' declares {request.num_samples} samples; at most "
                     f"{self.limits.max_num_examples} (max_num_examples) are believed")
+        if len(request.incarnation) > limit or len(request.challenge) > limit:
+            return f"incarnation or challenge longer than {limit} characters"
         previous = self.registry.get(request.client_id)
-        if previous is not None and previous.instruction_action != request.instruction_action:
+        # In an open fleet a robot's place is its action name; a robot that proves its key may move.
+        if self.keys is None and previous is not None and previous.instruction_action != request.instruction_action:
             return (f"'{request.client_id}' is registered with instruction action {previous.instruction_action}, "
                     f"not {short(request.instruction_action, 80)}; restart it in its namespace, or restart the "
                     "aggregator")
         return ""
 
     def _on_heartbeat(self, msg: Heartbeat) -> None:
-        self.registry.touch(msg.client_id)
+        if self.keys is None:
+            self.registry.touch(msg.client_id)
+            return
+        entry, key = self.registry.get(msg.client_id), self.keys.robots.get(msg.client_id)
+        if entry is None or key is None:
+            return  # not (yet) registered: nothing to keep alive
+        refusal = heartbeat_refusal(key, msg)
+        if not refusal and msg.session != entry.session:
+            refusal = f"heartbeat of '{entry.client_id}' belongs to another registration"
+        if not refusal and not self.registry.touch(msg.client_id, msg.sequence):
+            refusal = f"heartbeat {msg.sequence} of '{entry.client_id}' is not newer than the last (a replay)"
+        if refusal:
+            self.get_logger().warning(f"dropped a heartbeat: {short(refusal)}", throttle_duration_sec=5.0)
 
     # -- progress, for dashboards such as `flame demo` -------------------------------------
     def _on_progress(self, client_id: str, server_round: int, feedback) -> None:
@@ -201,7 +255,7 @@ class AggregatorNode(Node):
     # -- hosting the ServerApp -----------------------------------------------------------
     def make_grid(self) -> RosGrid:
         grid = RosGrid(self, self.registry, self.run_id, self.model_publisher, self.verdict_publisher,
-                       self.actions_group, limits=self.limits)
+                       self.actions_group, limits=self.limits, keys=self.keys)
         grid.on_progress = self._on_progress
         self._grid = grid
         return grid

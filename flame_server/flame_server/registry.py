@@ -7,8 +7,6 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-
-
 # A client quiet this many heartbeat timeouts is dead even if the whole fleet is quiet.
 STARVATION_ALLOWANCE = 5
 
@@ -26,6 +24,9 @@ class ClientEntry:
     env_id: int
     num_samples: int
     instruction_action: str
+    incarnation: str = ""  # the robot process's own id: a new one means the robot restarted
+    session: str = ""      # authenticated fleets: the challenge of this registration, which heartbeats carry
+    last_sequence: int = 0  # of the newest heartbeat taken
     last_seen: float = field(default_factory=time.monotonic)
     timeouts_in_a_row: int = 0  # instructions it let run out since its last reply
 
@@ -45,11 +46,17 @@ class ClientRegistry:
             self._by_id[entry.client_id] = entry
             return previous
 
-    def touch(self, client_id: str) -> bool:
+    def touch(self, client_id: str, sequence: int | None = None) -> bool:
+        """A sign of life; with a heartbeat's sequence number, only when newer than the last one taken
+        (an older one is a replay). False when not taken."""
         with self._lock:
             entry = self._by_id.get(client_id)
             if entry is None:
                 return False
+            if sequence is not None:
+                if sequence <= entry.last_sequence:
+                    return False
+                entry.last_sequence = sequence
             entry.last_seen = time.monotonic()
             return True
 

@@ -6,6 +6,11 @@ that fail a check (sizes, checksum, sender, round, shapes, NaN/Inf, metrics and 
 count, records that disagree with the rest of the round's) reach the strategy as Flower error
 replies: Flower logs the reason and leaves them out of the aggregate. Each robot hears the
 verdict on its reply once the exchange is over.
+
+In an authenticated fleet (`keys`) every instruction, model and verdict is signed, and a reply
+counts only when signed by its robot's key, for the instruction it answers, in this run, once;
+anything else on the robot's action name is dropped before rclpy takes it for the answer
+(`VerifyingActionClient`), so the robot's own answer still gets through.
 """
 
 from __future__ import annotations
@@ -19,8 +24,8 @@ from dataclasses import dataclass, field
 
 from flwr.app import Error, Message, RecordDict
 from flwr.serverapp import Grid
-from rclpy.action import ActionClient
 from rclpy.node import Node
+from unique_identifier_msgs.msg import UUID
 
 from flame_msgs.action import Instruction
 from flame_msgs.msg import GlobalModel, Header, UpdateVerdict
@@ -29,14 +34,18 @@ from flame_transport.codec import (Route, array_specs, decode_message, encode_ar
 from flame_transport.errors import NodeUnavailable, PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, Run, assign_message_id, empty_run
 from flame_transport.names import AGGREGATOR_SENDER
+from flame_transport.trust import AggregatorKeys, SeenIds, reply_refusal, sign_instruction, sign_model, sign_verdict
 from flame_transport.validation import (Expectation, ReplyLimits, check_arrays, check_metrics, check_routing,
                                         check_sizes, record_signature)
 
 from .registry import ClientEntry, ClientRegistry
+from .run_records import PushStats, ReplyRecord
+from .verifying_action_client import VerifyingActionClient
 
 SERVER_POLL_S = 0.05   # how often sends waiting for a robot's instruction server are retried
 SERVER_WAIT_S = 30.0   # how long a robot's instruction server may take to be discovered
-from .run_records import PushStats, ReplyRecord
+REPLIES_REMEMBERED = 4096  # reply ids taken, to refuse a replayed reply
+GOAL_SUCCEEDED = 4     # action_msgs/GoalStatus.STATUS_SUCCEEDED
 
 
 @dataclass
@@ -46,6 +55,7 @@ class _Pending:
     expectation: Expectation
     sent_at: float
     goal_handle: object = None
+    goal_uuid: bytes = b""
     record: ReplyRecord | None = None   # the ledger line of its reply, once one came
     reply_id: str = ""                  # the reply's own message id, for its verdict
 
@@ -74,9 +84,12 @@ def _round_of(content: RecordDict) -> int:
 class RosGrid(Grid):
     def __init__(self, node: Node, registry: ClientRegistry, run_id: int,
                  model_publisher, verdict_publisher, actions_group, poll_interval: float = 0.05,
-                 limits: ReplyLimits = ReplyLimits()):
+                 limits: ReplyLimits = ReplyLimits(), keys: AggregatorKeys | None = None):
         self._node = node
         self._limits = limits
+        self._keys = keys
+        self._by_goal: dict[bytes, _Pending] = {}  # goal uuid -> its pending instruction, while pending
+        self._replies_taken = SeenIds(REPLIES_REMEMBERED)
         # rclpy's ActionClient sends a request, then files its future: if the executor takes
         # the response in between, the response is dropped ("Ignoring unexpected goal
         # response") and the goal hangs. So every send runs on the executor, in the mutually
@@ -87,7 +100,7 @@ class RosGrid(Grid):
         # registration costs the same however large the fleet, and never destroyed while the run lives
         # (pulling one from under the executor or a pending goal crashes rclpy).
         self._actions_group = actions_group
-        self._action_clients: dict[str, ActionClient] = {}
+        self._action_clients: dict[str, VerifyingActionClient] = {}
         self._awaiting_server: list[Callable[[], None]] = []  # sends waiting for a new client's discovery
         node.create_timer(SERVER_POLL_S, self._retry_sends, callback_group=actions_group)
         self._registry = registry
@@ -139,6 +152,8 @@ class RosGrid(Grid):
             goal = Instruction.Goal()
             goal.message = encode_message(message, sender=AGGREGATOR_SENDER, server_round=server_round,
                                           encode_arrays=encoders)
+            if self._keys is not None:
+                sign_instruction(self._keys.signer, goal.message, receiver=client.client_id)
             pending = _Pending(
                 instruction=message, client=client, sent_at=time.monotonic(),
                 expectation=Expectation(
@@ -247,6 +262,8 @@ class RosGrid(Grid):
                                         message_id=str(uuid.uuid4()), created_at=time.time(),
                                         checksum=record.sha256),
                           arrays=record)
+        if self._keys is not None:
+            sign_model(self._keys.signer, msg)
         self._model_publisher.publish(msg)
         self._latched_sha256 = record.sha256
         return sum(len(t.data) for t in record.tensors)
@@ -271,11 +288,43 @@ class RosGrid(Grid):
         for send in waiting:
             send()
 
-    def _action_client(self, action: str) -> ActionClient:
+    def _action_client(self, action: str) -> VerifyingActionClient:
         if action not in self._action_clients:
-            self._action_clients[action] = ActionClient(self._node, Instruction, action,
-                                                        callback_group=self._actions_group)
+            self._action_clients[action] = VerifyingActionClient(
+                self._node, Instruction, action, judge_goal=self._judge_goal, judge_result=self._judge_result,
+                callback_group=self._actions_group)
         return self._action_clients[action]
+
+    def _judge_goal(self, response) -> str:
+        if self._keys is not None and not response.accepted:
+            return "a refusal cannot be authenticated (another action server may be answering for the robot)"
+        return ""
+
+    def _judge_result(self, goal_uuid: bytes, response) -> str:
+        if self._keys is None:
+            return ""
+        with self._cond:
+            pending = self._by_goal.get(goal_uuid)
+        if pending is None:
+            return ""  # given up on already: _on_result sets whatever comes aside
+        reply, client_id = response.result.reply, pending.client.client_id
+        header = reply.header
+        key = self._keys.robots.get(client_id)
+        if response.status != GOAL_SUCCEEDED:
+            return f"a result with action status {response.status} cannot be authenticated"
+        if key is None:
+            return f"'{client_id}' is not on the allow-list"
+        refusal = reply_refusal(key, reply, client_id)
+        if refusal:
+            return refusal
+        if header.run_id != self._run.run_id:
+            return f"the reply belongs to run {header.run_id}, not to the current run {self._run.run_id} (a replay)"
+        if header.reply_to != pending.expectation.instruction_id:
+            return (f"the reply answers instruction {short(header.reply_to, 64)}, not "
+                    f"{pending.expectation.instruction_id} (a replay)")
+        if not self._replies_taken.add(header.message_id):
+            return f"reply {short(header.message_id, 64)} was taken before (a replay)"
+        return ""
 
     def _send_goal(self, pending: _Pending, goal) -> None:
         def send():
@@ -291,8 +340,12 @@ class RosGrid(Grid):
                     else:
                         self._awaiting_server.append(send)
                     return
+                goal_uuid = UUID(uuid=list(uuid.uuid4().bytes))
+                with self._cond:
+                    pending.goal_uuid = bytes(goal_uuid.uuid)
+                    self._by_goal[pending.goal_uuid] = pending
                 future = client.send_goal_async(
-                    goal, feedback_callback=lambda fb, p=pending: self._feedback(p, fb))
+                    goal, feedback_callback=lambda fb, p=pending: self._feedback(p, fb), goal_uuid=goal_uuid)
             except Exception as err:  # noqa: BLE001
                 self._fail(pending, NodeUnavailable.CODE, f"cannot send the instruction: {type(err).__name__}: {err}")
                 return
@@ -301,7 +354,8 @@ class RosGrid(Grid):
         self._dispatch(send)
 
     def _feedback(self, pending: _Pending, feedback_msg) -> None:
-        self._registry.touch(pending.client.client_id)  # feedback is a sign of life too
+        if self._keys is None:  # feedback is a sign of life too, where it cannot be forged for free
+            self._registry.touch(pending.client.client_id)
         if self.on_progress is not None:
             self.on_progress(pending.client.client_id, pending.expectation.server_round, feedback_msg.feedback)
 
@@ -383,14 +437,18 @@ class RosGrid(Grid):
         self._publish_verdict(pending, pending.reply_id, accepted=False, reason=err.reason)
 
     def _publish_verdict(self, pending: _Pending, reply_id: str, *, accepted: bool, reason: str) -> None:
-        self._verdict_publisher.publish(UpdateVerdict(
+        verdict = UpdateVerdict(
             header=Header(run_id=self._run.run_id, round=pending.expectation.server_round,
                           sender=AGGREGATOR_SENDER, message_id=str(uuid.uuid4()), created_at=time.time()),
             client_id=pending.client.client_id, reply_message_id=reply_id,
-            instruction_id=pending.expectation.instruction_id, accepted=accepted, reason=reason))
+            instruction_id=pending.expectation.instruction_id, accepted=accepted, reason=reason)
+        if self._keys is not None:
+            sign_verdict(self._keys.signer, verdict)
+        self._verdict_publisher.publish(verdict)
 
     def _deliver(self, pending: _Pending, reply: Message) -> None:
         with self._cond:
+            self._by_goal.pop(pending.goal_uuid, None)
             if self._pending.pop(pending.expectation.instruction_id, None) is None:
                 return  # already given up on (timeout / silent client)
             self._replies[pending.expectation.instruction_id] = reply

@@ -1,0 +1,50 @@
+"""An rclpy ActionClient that files only the answers its caller vouches for.
+
+On plain DDS anyone can start a second action server under a robot's action name. Both servers
+get every request and both answer; rclpy takes the first answer to a request and drops the rest
+("Ignoring unexpected ... response"), so the fastest liar would win every time. Judging each
+answer before rclpy files it turns that round: a forged answer is dropped, and the robot's own
+signed answer, arriving after it, is the one taken.
+
+This leans on how rclpy hands a ready action client its data (`execute(taken_data)`, a dict with
+'goal' and 'result' entries of (sequence number, response)); this module is the one place that does.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from rclpy.action import ActionClient
+
+# (goal uuid bytes, result response) -> why it is refused, or ""
+ResultJudge = Callable[[bytes, object], str]
+# goal response -> why it is refused, or ""
+GoalJudge = Callable[[object], str]
+
+
+class VerifyingActionClient(ActionClient):
+    def __init__(self, node, action_type, action_name: str, *, judge_goal: GoalJudge, judge_result: ResultJudge,
+                 **kwargs):
+        super().__init__(node, action_type, action_name, **kwargs)
+        self._judge_goal = judge_goal
+        self._judge_result = judge_result
+        self._log = node.get_logger()
+        self._name = action_name
+
+    async def execute(self, taken_data):
+        if "goal" in taken_data:
+            refusal = self._judge_goal(taken_data["goal"][1])
+            if refusal:
+                self._drop("goal", taken_data, refusal)
+        if "result" in taken_data:
+            sequence_number, response = taken_data["result"]
+            goal_id = self._result_sequence_number_to_goal_id.get(sequence_number)
+            refusal = self._judge_result(bytes(goal_id.uuid), response) if goal_id is not None else ""
+            if refusal:
+                self._drop("result", taken_data, refusal)
+        await super().execute(taken_data)
+
+    def _drop(self, what: str, taken_data: dict, refusal: str) -> None:
+        del taken_data[what]
+        self._log.warning(f"dropped a {what} answer on {self._name}: {refusal}; waiting for the robot's own",
+                          throttle_duration_sec=2.0)
