@@ -74,6 +74,26 @@ class Fleet:
                         PYTHONPATH=os.pathsep.join([str(TESTS_DIR), self.env.get("PYTHONPATH", "")]),
                         PYTHONUNBUFFERED="1")
         self.processes: list[Process] = []
+        self.keys: Path | None = None  # once set (authenticate), every node starts with its keys
+
+    def authenticate(self, robots: list[str], keys: Path | None = None) -> Path:
+        """Keys for the aggregator and `robots` (`./flame keys generate`); later nodes use them."""
+        from flame_transport.trust import generate_keys
+
+        self.keys = keys or self.log_dir / "keys"
+        generate_keys(self.keys, robots)
+        return self.keys
+
+    def _aggregator_keys(self) -> dict:
+        if self.keys is None:
+            return {}
+        return {"private_key": str(self.keys / "aggregator.key"),
+                "authorized_keys": str(self.keys / "authorized_keys.yaml")}
+
+    def _robot_keys(self, client_id: str) -> dict:
+        if self.keys is None:
+            return {}
+        return {"private_key": str(self.keys / f"{client_id}.key"), "aggregator_key": str(self.keys / "aggregator.pub")}
 
     def start(self, name: str, argv: list[str]) -> Process:
         process = Process(name, argv, self.env, self.log_dir)
@@ -82,7 +102,7 @@ class Fleet:
 
     def aggregator(self, name: str = "aggregator", **params) -> Process:
         exe = str(resolve_executable("flame_server", "aggregator"))
-        return self.start(name, [exe, "--ros-args", *ros_params(**params)])
+        return self.start(name, [exe, "--ros-args", *ros_params(**{**self._aggregator_keys(), **params})])
 
     def toy_aggregator(self, run_dir: Path, name: str = "aggregator", **params) -> Process:
         """An aggregator running the FLAME ServerApp on the toy model (two FedAvg rounds, two robots)."""
@@ -91,13 +111,15 @@ class Fleet:
         return self.aggregator(name, **params)
 
     def client(self, client_id: str, client_app: str = "flame_client.apps.toy:app", partition: int = 0,
-               node_config: str = "", script: Path | None = None, **params) -> Process:
+               node_config: str = "", script: Path | None = None, name: str | None = None,
+               namespace: str | None = None, **params) -> Process:
         config = " ".join(filter(None, [f"partition-id={partition}", node_config]))
         argv = ([sys.executable, str(script)] if script else
                 [str(resolve_executable("flame_client", "robot_client"))])
-        return self.start(client_id, [*argv, "--ros-args", "-r", f"__ns:=/{client_id}",
-                                      *ros_params(client_id=client_id, client_app=client_app,
-                                                  node_config=config, **params)])
+        params = {**self._robot_keys(client_id), **params}
+        return self.start(name or client_id, [*argv, "--ros-args", "-r", f"__ns:={namespace or '/' + client_id}",
+                                              *ros_params(client_id=client_id, client_app=client_app,
+                                                          node_config=config, **params)])
 
     def close(self) -> None:
         for process in self.processes:

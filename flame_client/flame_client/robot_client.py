@@ -31,6 +31,7 @@ from flame_transport.errors import PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError, run_node
+from flame_transport.throttled_log import ThrottledLog
 from flame_transport.trust import (RobotKeys, SeenIds, TrustError, instruction_refusal, model_refusal,
                                    registration_answer_refusal, sign_heartbeat, sign_registration, sign_reply,
                                    verdict_refusal)
@@ -42,6 +43,7 @@ MODELS_KEPT = 4
 REPLIES_REMEMBERED = 64  # sent replies whose verdict may still come
 REGISTRATION_TIMEOUT_S = 5.0  # unanswered this long, a registration is sent again
 INSTRUCTIONS_REMEMBERED = 1024  # instruction ids served, to refuse a replayed instruction
+REGISTRATION_WAIT_S = 5.0  # an instruction may overtake the answer to our registration; wait this long for it
 CANCEL_POLL_S = 0.1  # how often a running ClientApp's instruction is checked for cancellation
 
 
@@ -79,10 +81,12 @@ class RobotClientNode(Node):
         self.epoch = ""  # the aggregator process this robot is registered with
         self.registered = False
         self.registered_once = False
+        self._registration_changed = threading.Condition()
         self.incarnation = uuid.uuid4().hex  # tells the aggregator a restart from a repeated registration
         self._session = ""  # authenticated fleets: the challenge of our registration, which heartbeats carry
         self._heartbeats_sent = 0
         self._instructions_taken = SeenIds(INSTRUCTIONS_REMEMBERED)
+        self._refusals = ThrottledLog(self.get_logger())  # forged traffic must not flood the log
         self._newest_round = 0  # of the global models received in this run
         self._contexts: dict[int, Context] = {}
         self._models: OrderedDict[str, ArrayRecord] = OrderedDict()
@@ -165,7 +169,9 @@ class RobotClientNode(Node):
         self._session, self._heartbeats_sent = request.challenge, 0
         if not again:
             self._newest_round = 0
-        self.registered = self.registered_once = True
+        with self._registration_changed:
+            self.registered = self.registered_once = True
+            self._registration_changed.notify_all()
         set_task_identity(self.run_id, self.node_id)
         self._register_timer.cancel()
         self.get_logger().info(f"'{self.client_id}' registered with {self.aggregator} as node {self.node_id} "
@@ -195,8 +201,7 @@ class RobotClientNode(Node):
         header = msg.header
         refusal = "" if self.keys is None else model_refusal(self.keys.aggregator, msg)
         if refusal:
-            self.get_logger().warning(f"refused a global model from the model topic: {refusal}",
-                                      throttle_duration_sec=5.0)
+            self._refusals.warning(f"refused a global model from the model topic: {refusal}")
             return
         ours = bool(self.run_id) and header.run_id == self.run_id
         if ours and header.round < self._newest_round:
@@ -236,7 +241,7 @@ class RobotClientNode(Node):
             return  # about another robot's reply, or one this process never sent (before a restart)
         refusal = "" if self.keys is None else verdict_refusal(self.keys.aggregator, msg)
         if refusal:
-            self.get_logger().warning(f"ignored a verdict: {refusal}", throttle_duration_sec=5.0)
+            self._refusals.warning(f"ignored a verdict: {refusal}")
             return
         if msg.accepted:
             self.get_logger().info(f"round {msg.header.round}: update accepted by the aggregator "
@@ -254,11 +259,14 @@ class RobotClientNode(Node):
         header = goal.message.header
         refusal = instruction_refusal(self.keys.aggregator, goal.message, receiver=self.client_id)
         if not refusal and header.run_id != self.run_id:
-            refusal = f"instruction of run {header.run_id}; this robot is registered in run {self.run_id}"
+            with self._registration_changed:  # the aggregator may instruct us before its answer reached us
+                self._registration_changed.wait_for(lambda: self.registered, timeout=REGISTRATION_WAIT_S)
+            if header.run_id != self.run_id:
+                refusal = f"instruction of run {header.run_id}; this robot is registered in run {self.run_id}"
         if not refusal and not self._instructions_taken.add(header.message_id):
             refusal = f"instruction {short(header.message_id, 64)} was served before (a replay)"
         if refusal:
-            self.get_logger().error(f"refused an instruction: {refusal}", throttle_duration_sec=2.0)
+            self._refusals.error(f"refused an instruction: {refusal}")
             return GoalResponse.REJECT
         return GoalResponse.ACCEPT
 

@@ -35,6 +35,7 @@ from flame_transport.errors import short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError, run_node
+from flame_transport.throttled_log import ThrottledLog
 from flame_transport.trust import (AggregatorKeys, Challenges, TrustError, heartbeat_refusal,
                                    registration_refusal, sign_registration_answer)
 from flame_transport.validation import ReplyLimits
@@ -93,6 +94,7 @@ class AggregatorNode(Node):
         except TrustError as err:
             raise StartupError(str(err)) from None
         self.challenges = Challenges()
+        self._refusals = ThrottledLog(self.get_logger())  # forged traffic must not flood the log
         if self.keys is None:
             self.get_logger().warning(
                 "open fleet: any node on this ROS domain can join, send updates and speak for any robot; "
@@ -224,7 +226,7 @@ class AggregatorNode(Node):
         if not refusal and not self.registry.touch(msg.client_id, msg.sequence):
             refusal = f"heartbeat {msg.sequence} of '{entry.client_id}' is not newer than the last (a replay)"
         if refusal:
-            self.get_logger().warning(f"dropped a heartbeat: {short(refusal)}", throttle_duration_sec=5.0)
+            self._refusals.warning(f"dropped a heartbeat: {short(refusal)}")
 
     # -- progress, for dashboards such as `flame demo` -------------------------------------
     def _on_progress(self, client_id: str, server_round: int, feedback) -> None:

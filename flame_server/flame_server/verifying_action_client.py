@@ -16,6 +16,8 @@ from collections.abc import Callable
 
 from rclpy.action import ActionClient
 
+from flame_transport.throttled_log import ThrottledLog
+
 # (goal uuid bytes, result response) -> why it is refused, or ""
 ResultJudge = Callable[[bytes, object], str]
 # goal response -> why it is refused, or ""
@@ -28,7 +30,7 @@ class VerifyingActionClient(ActionClient):
         super().__init__(node, action_type, action_name, **kwargs)
         self._judge_goal = judge_goal
         self._judge_result = judge_result
-        self._log = node.get_logger()
+        self._refusals = ThrottledLog(node.get_logger())
         self._name = action_name
 
     async def execute(self, taken_data):
@@ -46,5 +48,4 @@ class VerifyingActionClient(ActionClient):
 
     def _drop(self, what: str, taken_data: dict, refusal: str) -> None:
         del taken_data[what]
-        self._log.warning(f"dropped a {what} answer on {self._name}: {refusal}; waiting for the robot's own",
-                          throttle_duration_sec=2.0)
+        self._refusals.warning(f"dropped a {what} answer on {self._name}: {refusal}; waiting for the robot's own")
