@@ -85,15 +85,14 @@ class Fleet:
         return self.keys
 
     def _aggregator_keys(self) -> dict:
-        if self.keys is None:
-            return {}
-        return {"private_key": str(self.keys / "aggregator.key"),
-                "authorized_keys": str(self.keys / "authorized_keys.yaml")}
+        from flame_transport.trust import aggregator_parameters
+
+        return {} if self.keys is None else aggregator_parameters(self.keys)
 
     def _robot_keys(self, client_id: str) -> dict:
-        if self.keys is None:
-            return {}
-        return {"private_key": str(self.keys / f"{client_id}.key"), "aggregator_key": str(self.keys / "aggregator.pub")}
+        from flame_transport.trust import robot_parameters
+
+        return {} if self.keys is None else robot_parameters(self.keys, client_id)
 
     def start(self, name: str, argv: list[str]) -> Process:
         process = Process(name, argv, self.env, self.log_dir)

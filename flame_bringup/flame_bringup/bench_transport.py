@@ -6,6 +6,8 @@
    the goal and the result), against a raw loopback TCP echo of the same bytes, same run.
 2. One FedAvg round with N clients whose training is trivial, split into serialization,
    transport and aggregation, against raw TCP moving the same bytes to and from N peers.
+3. What authentication adds per message (Ed25519 signing and checking, flame_transport.trust),
+   against the checksum every message is verified with anyway and against the round trip.
 """
 
 from __future__ import annotations
@@ -27,6 +29,10 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 
 from flame_bringup.processes import start_robot_client, stop_all
+from flame_msgs.msg import Heartbeat
+from flame_transport.codec import encode_message, message_checksum
+from flame_transport.trust import (Signer, generate_keys, heartbeat_refusal, instruction_refusal, load_private_key,
+                                   reply_refusal, sign_heartbeat, sign_instruction, sign_reply)
 from flame_learning.policy import BCPolicy, num_parameters
 from flame_server.aggregator import AggregatorNode
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, observe_aggregation, set_task_identity
@@ -159,6 +165,36 @@ def bench_round(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload
                 referenced=sum(p.referenced_records for p in pushes), published_mb=sum(p.bytes_published for p in pushes) / 1e6)
 
 
+def _best_of(repeats: int, work) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        work()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def bench_signing(arrays: ArrayRecord, work: Path, repeats: int) -> dict:
+    """Seconds per message to sign and to check an instruction or reply carrying the whole model,
+    and a heartbeat; the message checksum (verified on every message, signed or not) as baseline."""
+    generate_keys(work / "keys", ["bench_0"])
+    signer = Signer(load_private_key(work / "keys" / "bench_0.key"))
+    message = encode_message(Message(RecordDict({"arrays": arrays, "config": ConfigRecord({"server-round": 1})}),
+                                     0, "train"), sender="aggregator", server_round=1)
+    beat = Heartbeat(client_id="bench_0", sequence=1, session="s")
+    sign_instruction(signer, message, "bench_0")
+    sign_heartbeat(signer, beat)
+    assert not instruction_refusal(signer.public_key, message, "bench_0")
+    n = 200
+    return dict(
+        checksum_s=_best_of(repeats, lambda: message_checksum(message.header, message.content, None)),
+        sign_s=_best_of(repeats, lambda: [sign_reply(signer, message) for _ in range(n)]) / n,
+        verify_s=_best_of(repeats, lambda: [reply_refusal(signer.public_key, message, "bench_0")
+                                            for _ in range(n)]) / n,
+        heartbeat_s=_best_of(repeats, lambda: [(sign_heartbeat(signer, beat), heartbeat_refusal(signer.public_key, beat))
+                                               for _ in range(n)]) / n)
+
+
 def run_transport_benchmark(args) -> int:
     env = dict(os.environ)
     env.setdefault("ROS_DOMAIN_ID", "77")
@@ -173,7 +209,7 @@ def run_transport_benchmark(args) -> int:
     procs: list[subprocess.Popen] = []
     agg = BenchAggregator(work / "run")
     try:
-        print("[1/2] round trip aggregator -> client -> aggregator (1 client) ...", flush=True)
+        print("[1/3] round trip aggregator -> client -> aggregator (1 client) ...", flush=True)
         procs.append(start_robot_client("bench_0", "flame_client.apps.toy:app", work / "logs", env=env))
         agg.wait_for_clients(1)
         tcp = TcpEcho(len(payload), 1)
@@ -190,7 +226,7 @@ def run_transport_benchmark(args) -> int:
             ("ratio transport / TCP speed", f"{rt['tcp_s'] / rt['transport_s']:8.2f} x"),
             ("ratio end to end / TCP speed", f"{rt['tcp_s'] / rt['ros_s']:8.2f} x"),
         ]))
-        print(f"[2/2] one FedAvg round with {args.clients} clients (trivial training); starting clients ...", flush=True)
+        print(f"[2/3] one FedAvg round with {args.clients} clients (trivial training); starting clients ...", flush=True)
         for i in range(1, args.clients):
             procs.append(start_robot_client(f"bench_{i}", "flame_client.apps.toy:app", work / "logs", env=env,
                                             node_config=f"partition-id={i}"))
@@ -207,6 +243,17 @@ def run_transport_benchmark(args) -> int:
             ("  overhead beyond training", f"{rd['overhead_s']:7.2f} s"),
             ("raw loopback TCP, same bytes to and from every client", f"{rd['tcp_s']:7.2f} s"),
             ("ratio round overhead / TCP", f"{rd['overhead_s'] / rd['tcp_s']:7.2f} x"),
+        ]))
+        print("[3/3] authentication (Ed25519) per message ...", flush=True)
+        sg = bench_signing(arrays, work, args.repeats)
+        per_exchange = 2 * (sg["sign_s"] + sg["verify_s"])  # instruction and reply, each signed and checked
+        print(_table([
+            ("sign a model-carrying instruction or reply", f"{sg['sign_s'] * 1e6:8.1f} us"),
+            ("check its signature", f"{sg['verify_s'] * 1e6:8.1f} us"),
+            ("sign and check a heartbeat", f"{sg['heartbeat_s'] * 1e6:8.1f} us"),
+            ("checksum of that message (done signed or not)", f"{sg['checksum_s'] * 1e6:8.1f} us"),
+            ("ratio signing + checking / checksum", f"{(sg['sign_s'] + sg['verify_s']) / sg['checksum_s']:8.4f} x"),
+            ("share of the 1-client round trip, per exchange", f"{100 * per_exchange / rt['ros_s']:8.3f} %"),
         ]))
     finally:
         stop_all(procs)

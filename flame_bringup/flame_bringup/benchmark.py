@@ -18,6 +18,7 @@ from flame_bringup.processes import start_node, start_robot_client, stop_all
 from flame_bringup.report import ROUND_COLUMNS, round_cells, write_report
 from flame_learning.bags import env_dir, list_bags, read_description
 from flame_server.run_records import FinalEvaluation, Progress, RoundRecord
+from flame_transport.trust import aggregator_parameters, ensure_keys, robot_parameters
 
 RECORDERS_AT_ONCE = 2  # robots recording at the same time (one core each)
 EVAL_ROBOT = "/eval_recorder"
@@ -130,6 +131,9 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
     train_config = {"local-epochs": preset.local_epochs, "batch-size": preset.batch_size,
                     "learning-rate": preset.learning_rate, "weight-decay": preset.weight_decay}
     fraction = preset.clients_per_round / preset.clients
+    # An authenticated fleet, the default path: keys for this run in its folder.
+    keys = out / "keys"
+    ensure_keys(keys, [f"robot_{e}" for e in preset.train_envs])
     processes = []
     if preset.eval_mode == "ros":
         processes.append(start_node("flame_sim", "sim_node", logs / "evaluator_sim.log", env=env,
@@ -141,7 +145,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
                                   "min_evaluate_nodes": preset.clients_per_round, **json.loads(preset.strategy_args)}),
         round_timeout=preset.round_timeout, run_dir=str(out), seed=seed,
         model="flame_learning.policy:make_policy", model_args=json.dumps({"image_size": preset.image_size}),
-        train_config=json.dumps(train_config), evaluation=json.dumps(evaluation))
+        train_config=json.dumps(train_config), evaluation=json.dumps(evaluation), **aggregator_parameters(keys))
     processes.append(aggregator)
     # Robots share the cores: one torch thread each keeps them from fighting over them.
     for e in preset.train_envs:
@@ -150,7 +154,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
             f"robot_{e}", "flame_client.apps.bc:app", logs, env=env, task=preset.task, env_id=e,
             num_samples=_num_samples(bag_dir, preset.demos_per_client),
             node_config=f"bag-dir='{bag_dir}' demos={preset.demos_per_client} image-size={preset.image_size} "
-                        f"seed={seed + e} torch-threads=1"))
+                        f"seed={seed + e} torch-threads=1", **robot_parameters(keys, f"robot_{e}")))
     print(f"[{_now()}] federation: {preset.strategy}, {preset.rounds} rounds, {preset.clients_per_round} of "
           f"{preset.clients} robots per round, {preset.local_epochs} local epochs; logs in {logs}")
     print(_row(ROUND_COLUMNS), flush=True)

@@ -387,3 +387,28 @@ class RobotKeys:
             raise TrustError("an authenticated robot needs both private_key (its own key) and aggregator_key (the "
                              "aggregator's public key, e.g. KEYS/aggregator.pub)")
         return cls(Signer(load_private_key(private_key)), load_public_key(aggregator_key))
+
+
+# ----------------------------------------------------------------------------- a fleet's key folder
+
+def aggregator_parameters(directory: Path) -> dict[str, str]:
+    """The aggregator's node parameters for the keys in `directory` (as `generate_keys` writes them)."""
+    return {"private_key": str(private_key_path(directory, AGGREGATOR_KEY_NAME)),
+            "authorized_keys": str(Path(directory) / AUTHORIZED_KEYS_FILE)}
+
+
+def robot_parameters(directory: Path, client_id: str) -> dict[str, str]:
+    """A robot client's node parameters for its keys in `directory`."""
+    return {"private_key": str(private_key_path(directory, client_id)),
+            "aggregator_key": str(public_key_path(directory, AGGREGATOR_KEY_NAME))}
+
+
+def ensure_keys(directory: Path, robot_ids: list[str]) -> None:
+    """Keys for this fleet in `directory`: generated when absent, reused when they cover every robot."""
+    allow_list = Path(directory) / AUTHORIZED_KEYS_FILE
+    if not allow_list.exists():
+        generate_keys(directory, robot_ids)
+        return
+    missing = sorted(set(robot_ids) - set(load_authorized_keys(allow_list)))
+    if missing:
+        raise TrustError(f"{allow_list} lists no key for {', '.join(missing[:5])}; use a fresh run folder")
