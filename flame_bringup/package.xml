@@ -9,6 +9,7 @@
 
   <exec_depend>rclpy</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>flame_msgs</exec_depend>
   <exec_depend>flame_transport</exec_depend>
   <exec_depend>flame_sim</exec_depend>
   <exec_depend>flame_learning</exec_depend>

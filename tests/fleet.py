@@ -120,6 +120,10 @@ class Fleet:
                                               *ros_params(client_id=client_id, client_app=client_app,
                                                           node_config=config, **params)])
 
+    def rogue(self, mode: str, *args: str) -> Process:
+        """A lying peer on this fleet's domain (tests/rogue_peer.py says what each mode does)."""
+        return self.start(f"rogue_{mode}", [sys.executable, str(TESTS_DIR / "rogue_peer.py"), mode, *args])
+
     def close(self) -> None:
         for process in self.processes:
             process.stop()

@@ -8,17 +8,17 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from flame_server.run_records import RoundRecord, RunSummary, load_model, load_rounds
 from fleet import TESTS_DIR, train_replies
 
-def rogue(fleet, mode: str):
-    return fleet.start(f"rogue_{mode}", [sys.executable, str(TESTS_DIR / "rogue_peer.py"), mode])
-
-
-def test_a_robot_restarting_mid_instruction_is_replaced_and_the_run_goes_on(fleet, tmp_path):
+@pytest.mark.parametrize("authenticated", [False, True], ids=["open", "authenticated"])
+def test_a_robot_restarting_mid_instruction_is_replaced_and_the_run_goes_on(fleet, tmp_path, authenticated):
     # A long heartbeat timeout: the restart, not silence, must be what frees the round.
     rounds = 5
+    if authenticated:  # the restarted process proves it holds robot_2's key
+        fleet.authenticate(["robot_0", "robot_1", "robot_2"])
     aggregator = fleet.toy_aggregator(tmp_path / "run", num_rounds=rounds, min_clients=3, round_timeout=120.0,
                                 heartbeat_timeout=60.0)
     fleet.client("robot_0", partition=0, node_config="train-delay=0.5")
@@ -37,12 +37,13 @@ def test_a_robot_restarting_mid_instruction_is_replaced_and_the_run_goes_on(flee
     assert lost and "restarted (registered again) while serving the instruction" in ledgers[lost[0] - 1]["robot_2"].reason
     assert all(replies["robot_0"].accepted and replies["robot_1"].accepted for replies in ledgers)
     assert ledgers[-1]["robot_2"].accepted, "the restarted robot never took part again"
+    assert "re-registered 'robot_2' (restarted)" in aggregator.log
     assert "a callback failed" not in aggregator.log
 
 
 def test_malformed_and_repeated_registrations_are_refused_and_the_aggregator_serves_on(fleet, tmp_path):
     aggregator = fleet.toy_aggregator(tmp_path / "run", max_num_examples=1000)
-    peer = rogue(fleet, "registrations")
+    peer = fleet.rogue("registrations")
     assert peer.wait(timeout=120) == 0, peer.log[-3000:]
     answers = dict(line.split(": ", 1) for line in peer.log.splitlines() if ": accepted=" in line)
     assert answers["bad action name"].startswith("accepted=False") and "not a valid ROS action name" in \
@@ -64,7 +65,7 @@ def test_malformed_and_repeated_registrations_are_refused_and_the_aggregator_ser
 def test_a_burst_of_registrations_is_answered_in_full_and_the_run_goes_on(fleet, tmp_path):
     """500 at once: each answered, none sampled (they run no instruction server), the honest run completes."""
     aggregator = fleet.toy_aggregator(tmp_path / "run")
-    peer = rogue(fleet, "burst")
+    peer = fleet.rogue("burst")
     assert peer.wait(timeout=180) == 0, peer.log[-3000:]
     assert "burst: 500 of 500 answered, 500 accepted" in peer.log, peer.log[-2000:]
     fleet.client("robot_0", partition=0)
@@ -76,7 +77,7 @@ def test_a_burst_of_registrations_is_answered_in_full_and_the_run_goes_on(fleet,
 def test_poisoned_global_models_are_refused_and_the_robots_keep_serving(fleet, tmp_path):
     aggregator = fleet.toy_aggregator(tmp_path / "run", num_rounds=3)
     robots = [fleet.client(f"robot_{i}", partition=i, node_config="train-delay=0.5") for i in range(2)]
-    peer = rogue(fleet, "models")
+    peer = fleet.rogue("models")
     assert peer.wait(timeout=120) == 0, peer.log[-3000:]
     assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
     for robot in robots:

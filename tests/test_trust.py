@@ -18,14 +18,10 @@ from flame_server.run_records import load_model
 from flame_transport.trust import (AggregatorKeys, Challenges, Signer, TrustError, generate_keys,
                                    load_authorized_keys, load_private_key, sign_heartbeat, verify)
 from flame_msgs.msg import Heartbeat
-from fleet import TESTS_DIR, Fleet, train_replies
+from fleet import Fleet, train_replies
 
 ROBOTS = ["robot_0", "robot_1", "robot_2"]
 ROUNDS = 2
-
-
-def attacker(fleet: Fleet, mode: str, *args: str):
-    return fleet.start(f"attacker_{mode}", [sys.executable, str(TESTS_DIR / "trust_attacker.py"), mode, *args])
 
 
 def authenticated_aggregator(fleet: Fleet, run_dir, **params):
@@ -180,7 +176,7 @@ def test_sybils_without_keys_do_not_make_up_the_fleet(secure_fleet, tmp_path, cl
     aggregator = authenticated_aggregator(fleet, tmp_path / "run")
     fleet.client("robot_0", partition=0)
     fleet.client("robot_1", partition=1)
-    sybils = attacker(fleet, "sybils", "20")
+    sybils = fleet.rogue("sybils", "20")
     assert sybils.wait(timeout=120) == 0, sybils.log
     answers = [line for line in sybils.log.splitlines() if line.startswith("sybil_")]
     assert len(answers) == 40
@@ -194,11 +190,11 @@ def test_sybils_without_keys_do_not_make_up_the_fleet(secure_fleet, tmp_path, cl
 
 def test_a_rogue_action_server_for_a_robot_gets_no_update_in(secure_fleet, tmp_path, clean):
     fleet = secure_fleet
-    rogue = attacker(fleet, "action_server", "robot_1")
+    rogue = fleet.rogue("action_server", "robot_1")
     rogue.wait_for_log("serving /robot_1/instruction", timeout=60)
     aggregator = authenticated_aggregator(fleet, tmp_path / "run")
-    for i, robot in enumerate(ROBOTS):
-        fleet.client(robot, partition=i)
+    for i, robot in enumerate(ROBOTS):  # robots that take a moment: the rogue answers first
+        fleet.client(robot, partition=i, node_config="train-delay=0.5")
     assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
     assert "answered instruction" in rogue.log and "refused" in rogue.log, "the rogue server was never asked"
     assert "dropped a result answer on /robot_1/instruction" in aggregator.log
@@ -210,11 +206,11 @@ def test_a_rogue_action_server_for_a_robot_gets_no_update_in(secure_fleet, tmp_p
 def test_a_replayed_reply_signed_by_the_robot_is_dropped(secure_fleet, tmp_path, clean):
     # The attacker holds a reply robot_1 really signed, and offers it for another instruction and run.
     fleet = secure_fleet
-    rogue = attacker(fleet, "action_server", "robot_1", "--key", str(fleet.keys / "robot_1.key"))
+    rogue = fleet.rogue("action_server", "robot_1", str(fleet.keys / "robot_1.key"))
     rogue.wait_for_log("serving /robot_1/instruction", timeout=60)
     aggregator = authenticated_aggregator(fleet, tmp_path / "run")
-    for i, robot in enumerate(ROBOTS):
-        fleet.client(robot, partition=i)
+    for i, robot in enumerate(ROBOTS):  # robots that take a moment: the rogue answers first
+        fleet.client(robot, partition=i, node_config="train-delay=0.5")
     assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
     assert "answered instruction" in rogue.log
     assert re.search(r"dropped a result answer on /robot_1/instruction: the reply belongs to run \d+, not to the "
@@ -231,7 +227,7 @@ def test_forged_and_replayed_heartbeats_do_not_keep_a_dead_robot_alive(secure_fl
     fleet.client("robot_0", partition=0, node_config="train-delay=1.0")
     fleet.client("robot_1", partition=1, node_config="train-delay=1.0")
     victim = fleet.client("robot_2", partition=2, node_config="train-delay=2.0")
-    forger = attacker(fleet, "heartbeats", "robot_2")
+    forger = fleet.rogue("heartbeats", "robot_2")
     aggregator.wait_for_log("configure_train: Sampled 3 nodes", timeout=60)
     forger.wait_for_log("replayed 1 heartbeats of robot_2", timeout=30)
     time.sleep(0.5)
@@ -252,7 +248,7 @@ def test_forged_and_replayed_instructions_to_a_robot_are_refused(secure_fleet, t
     robot = fleet.client("robot_1", partition=1)
     robot.wait_for_log("registered with /aggregator", timeout=60)
     run_id = re.search(r"\(run (\d+)\)", robot.log).group(1)
-    forger = attacker(fleet, "goals", "robot_1", run_id, str(fleet.keys / "aggregator.key"))
+    forger = fleet.rogue("goals", "robot_1", run_id, str(fleet.keys / "aggregator.key"))
     assert forger.wait(timeout=120) == 0, forger.log
     outcomes = dict(line.split(": accepted=") for line in forger.log.splitlines() if ": accepted=" in line)
     assert outcomes == {"unsigned": "False", "wrong key": "False", "for another robot": "False",
@@ -268,7 +264,7 @@ def test_forged_and_replayed_instructions_to_a_robot_are_refused(secure_fleet, t
 
 def test_forged_verdicts_are_not_believed(secure_fleet, tmp_path, clean):
     fleet = secure_fleet
-    echo = attacker(fleet, "verdicts")
+    echo = fleet.rogue("verdicts")
     aggregator = authenticated_aggregator(fleet, tmp_path / "run")
     robots = [fleet.client(robot, partition=i) for i, robot in enumerate(ROBOTS)]
     assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
@@ -279,22 +275,3 @@ def test_forged_verdicts_are_not_believed(secure_fleet, tmp_path, clean):
         assert "forged" not in robot.log, robot.log[-2000:]
     assert any("ignored a verdict: verdict on reply" in robot.log for robot in robots)
     assert_same_weights(tmp_path / "run", clean)
-
-
-def test_a_robot_restarting_with_its_key_replaces_its_registration(secure_fleet, tmp_path):
-    fleet = secure_fleet
-    rounds = 4
-    aggregator = fleet.toy_aggregator(tmp_path / "run", num_rounds=rounds, min_clients=3, round_timeout=120.0,
-                                      heartbeat_timeout=60.0)
-    fleet.client("robot_0", partition=0, node_config="train-delay=0.5")
-    fleet.client("robot_1", partition=1, node_config="train-delay=0.5")
-    victim = fleet.client("robot_2", partition=2, node_config="train-delay=3.0")
-    aggregator.wait_for_log("configure_train: Sampled 3 nodes", timeout=60)
-    time.sleep(1.0)
-    victim.kill()
-    victim.popen.wait()
-    fleet.client("robot_2", partition=2, name="robot_2_again", node_config="train-delay=0.5")
-    assert aggregator.wait(timeout=90) == 0, aggregator.log[-3000:]
-    assert "re-registered 'robot_2' (restarted)" in aggregator.log
-    ledgers = [train_replies(tmp_path / "run", r) for r in range(1, rounds + 1)]
-    assert ledgers[-1]["robot_2"].accepted
