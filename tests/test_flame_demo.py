@@ -99,6 +99,7 @@ def test_a_second_run_reuses_the_demonstrations_and_can_evaluate_over_ros(smoke_
     assert all(torch.equal(first_run[k], second_run[k]) for k in first_run)
 
 
+@pytest.mark.timeout(900)  # four whole smoke runs: the flame call's own timeout governs
 def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     tmp, first = smoke_run
     assert first.returncode == 0

@@ -30,7 +30,7 @@ from rclpy.parameter import Parameter
 
 from flame_bringup.processes import start_robot_client, stop_all
 from flame_msgs.msg import Heartbeat
-from flame_transport.codec import encode_message, message_checksum
+from flame_transport.codec import encode_message, message_checksum, tensors_digest
 from flame_transport.trust import (Signer, generate_keys, heartbeat_refusal, instruction_refusal, load_private_key,
                                    reply_refusal, sign_heartbeat, sign_instruction, sign_reply)
 from flame_learning.policy import BCPolicy, num_parameters
@@ -176,7 +176,8 @@ def _best_of(repeats: int, work) -> float:
 
 def bench_signing(arrays: ArrayRecord, work: Path, repeats: int) -> dict:
     """Seconds per message to sign and to check an instruction or reply carrying the whole model,
-    and a heartbeat; the message checksum (verified on every message, signed or not) as baseline."""
+    and a heartbeat; the checksums every receiver verifies anyway, signed or not (the message's and its
+    array record's over the whole model), as baseline."""
     generate_keys(work / "keys", ["bench_0"])
     signer = Signer(load_private_key(work / "keys" / "bench_0.key"))
     message = encode_message(Message(RecordDict({"arrays": arrays, "config": ConfigRecord({"server-round": 1})}),
@@ -187,7 +188,8 @@ def bench_signing(arrays: ArrayRecord, work: Path, repeats: int) -> dict:
     assert not instruction_refusal(signer.public_key, message, "bench_0")
     n = 200
     return dict(
-        checksum_s=_best_of(repeats, lambda: message_checksum(message.header, message.content, None)),
+        checksum_s=_best_of(repeats, lambda: (message_checksum(message.header, message.content, None),
+                                              [tensors_digest(r.tensors) for r in message.content.array_records])),
         sign_s=_best_of(repeats, lambda: [sign_reply(signer, message) for _ in range(n)]) / n,
         verify_s=_best_of(repeats, lambda: [reply_refusal(signer.public_key, message, "bench_0")
                                             for _ in range(n)]) / n,
@@ -251,7 +253,7 @@ def run_transport_benchmark(args) -> int:
             ("sign a model-carrying instruction or reply", f"{sg['sign_s'] * 1e6:8.1f} us"),
             ("check its signature", f"{sg['verify_s'] * 1e6:8.1f} us"),
             ("sign and check a heartbeat", f"{sg['heartbeat_s'] * 1e6:8.1f} us"),
-            ("checksum of that message (done signed or not)", f"{sg['checksum_s'] * 1e6:8.1f} us"),
+            ("checksums of that message (verified signed or not)", f"{sg['checksum_s'] * 1e6:8.1f} us"),
             ("ratio signing + checking / checksum", f"{(sg['sign_s'] + sg['verify_s']) / sg['checksum_s']:8.4f} x"),
             ("share of the 1-client round trip, per exchange", f"{100 * per_exchange / rt['ros_s']:8.3f} %"),
         ]))
