@@ -275,3 +275,23 @@ def test_forged_verdicts_are_not_believed(secure_fleet, tmp_path, clean):
         assert "forged" not in robot.log, robot.log[-2000:]
     assert any("ignored a verdict: verdict on reply" in robot.log for robot in robots)
     assert_same_weights(tmp_path / "run", clean)
+
+
+def test_a_rogue_aggregator_gets_nothing_from_the_robots(secure_fleet, tmp_path, clean):
+    # It lists the robots' public keys (they are public) but signs with a key of its own.
+    fleet = secure_fleet
+    generate_keys(tmp_path / "rogue_keys", [])
+    (tmp_path / "rogue_keys" / "stolen.yaml").write_text((fleet.keys / "authorized_keys.yaml").read_text())
+    rogue = fleet.toy_aggregator(tmp_path / "rogue_run", name="rogue_aggregator", num_rounds=ROUNDS, min_clients=1,
+                                 private_key=str(tmp_path / "rogue_keys" / "aggregator.key"),
+                                 authorized_keys=str(tmp_path / "rogue_keys" / "stolen.yaml"))
+    rogue.wait_for_log("authenticated fleet", timeout=60)
+    aggregator = authenticated_aggregator(fleet, tmp_path / "run")
+    robots = [fleet.client(robot, partition=i) for i, robot in enumerate(ROBOTS)]
+    assert aggregator.wait(timeout=180) == 0, aggregator.log[-3000:]
+    assert_every_reply_accepted(tmp_path / "run")
+    assert_same_weights(tmp_path / "run", clean)
+    assert any("registration answer carries a signature that does not verify" in r.log for r in robots)
+    rounds_of_the_rogue = sorted((tmp_path / "rogue_run").glob("round_00[1-9].json"))
+    for path in rounds_of_the_rogue:
+        assert not any(reply.accepted for reply in train_replies(tmp_path / "rogue_run", int(path.stem[-3:])).values())

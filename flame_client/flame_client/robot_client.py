@@ -83,7 +83,6 @@ class RobotClientNode(Node):
         self.registered_once = False
         self._registration_changed = threading.Condition()
         self.incarnation = uuid.uuid4().hex  # tells the aggregator a restart from a repeated registration
-        self._session = ""  # authenticated fleets: the challenge of our registration, which heartbeats carry
         self._heartbeats_sent = 0
         self._instructions_taken = SeenIds(INSTRUCTIONS_REMEMBERED)
         self._refusals = ThrottledLog(self.get_logger())  # forged traffic must not flood the log
@@ -166,7 +165,6 @@ class RobotClientNode(Node):
             return
         again = self.registered_once and response.epoch == self.epoch
         self.node_id, self.run_id, self.epoch = response.node_id, response.run_id, response.epoch
-        self._session, self._heartbeats_sent = request.challenge, 0
         if not again:
             self._newest_round = 0
         with self._registration_changed:
@@ -188,7 +186,7 @@ class RobotClientNode(Node):
 
     def _beat(self) -> None:
         self._heartbeats_sent += 1
-        beat = Heartbeat(client_id=self.client_id, sequence=self._heartbeats_sent, session=self._session)
+        beat = Heartbeat(client_id=self.client_id, sequence=self._heartbeats_sent, session=self.incarnation)
         if self.keys is not None:
             sign_heartbeat(self.keys.signer, beat)
         self._heartbeat.publish(beat)

@@ -162,7 +162,7 @@ class AggregatorNode(Node):
         self.registry.add(ClientEntry(
             client_id=request.client_id, node_id=node_id, task=request.task, env_id=request.env_id,
             num_samples=request.num_samples, instruction_action=request.instruction_action,
-            incarnation=request.incarnation, session=request.challenge))
+            incarnation=request.incarnation))
         restarted = previous is not None and previous.incarnation != request.incarnation
         if restarted and self._grid is not None:
             self._grid.client_restarted(request.client_id)
@@ -221,8 +221,8 @@ class AggregatorNode(Node):
         if entry is None or key is None:
             return  # not (yet) registered: nothing to keep alive
         refusal = heartbeat_refusal(key, msg)
-        if not refusal and msg.session != entry.session:
-            refusal = f"heartbeat of '{entry.client_id}' belongs to another registration"
+        if not refusal and msg.session != entry.incarnation:
+            refusal = f"heartbeat of '{entry.client_id}' comes from another process than the one registered"
         if not refusal and not self.registry.touch(msg.client_id, msg.sequence):
             refusal = f"heartbeat {msg.sequence} of '{entry.client_id}' is not newer than the last (a replay)"
         if refusal:

@@ -25,7 +25,6 @@ class ClientEntry:
     num_samples: int
     instruction_action: str
     incarnation: str = ""  # the robot process's own id: a new one means the robot restarted
-    session: str = ""      # authenticated fleets: the challenge of this registration, which heartbeats carry
     last_sequence: int = 0  # of the newest heartbeat taken
     last_seen: float = field(default_factory=time.monotonic)
     timeouts_in_a_row: int = 0  # instructions it let run out since its last reply
@@ -43,6 +42,8 @@ class ClientRegistry:
         """Register (or re-register) a client; returns the entry it replaces."""
         with self._lock:
             previous = self._by_id.get(entry.client_id)
+            if previous is not None and previous.incarnation == entry.incarnation:
+                entry.last_sequence = previous.last_sequence  # the same process: its old heartbeats stay old
             self._by_id[entry.client_id] = entry
             return previous
 

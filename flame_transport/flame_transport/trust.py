@@ -4,7 +4,7 @@ The wheels' Fast DDS has no DDS security, so trust lives in the application, as 
 authentication does: the aggregator holds an allow-list of robot public keys, every robot holds
 the aggregator's public key, and every federation message carries its sender's signature over
 the fields that make it unique (its checksum, run id, round, sender and message id, plus the
-receiver or session where a replay could move it elsewhere). `sign_*` and `*_refusal` below are
+receiver or the sender's process where a replay could move it elsewhere). `sign_*` and `*_refusal` below are
 the one place that says which fields each kind signs; a refusal is "" or the reason, to log.
 
 Key files (`./flame keys generate`): `<name>.key` is a PKCS#8 PEM private key, written 0600 and
