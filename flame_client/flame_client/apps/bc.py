@@ -8,19 +8,23 @@ Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
   seed            split and shuffling seed (0)
   torch-threads   threads torch may use in this process (0: torch's default)
 Train config from the strategy: local-epochs, batch-size, learning-rate, weight-decay.
+
+`flame_client.apps.byzantine` wraps `train_reply` and `robot_setup` for its attacks; the training
+itself lives only here.
 """
 
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import torch
 from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
 from flame_client.progress import report
-from flame_learning.dataset import ClientData, load_client_data
-from flame_learning.policy import make_policy
+from flame_learning.dataset import ClientData, Samples, load_client_data
+from flame_learning.policy import BCPolicy, make_policy
 from flame_learning.training import TrainConfig, action_rmse, train
 
 app = ClientApp()
@@ -31,7 +35,8 @@ def _client_data(bag_dir: str, image_size: int, train_fraction: float, seed: int
     return load_client_data(bag_dir, image_size, train_fraction, seed, demos)
 
 
-def _setup(msg: Message, context: Context):
+def robot_setup(msg: Message, context: Context) -> tuple[BCPolicy, ClientData, int]:
+    """The global model of `msg` as a policy, the robot's demonstrations and its seed."""
     config = context.node_config
     if "bag-dir" not in config:
         raise ValueError("node_config has no 'bag-dir' (the robot's demonstration folder)")
@@ -47,23 +52,31 @@ def _setup(msg: Message, context: Context):
     return model, data, seed
 
 
-@app.train()
-def train_policy(msg: Message, context: Context) -> Message:
-    model, data, seed = _setup(msg, context)
+def train_reply(msg: Message, context: Context,
+                poison: Callable[[Samples, int], Samples] | None = None) -> Message:
+    """Train the global model on the robot's demonstrations and reply with the result; `poison`
+    (a data-poisoning attack) may first replace the training samples, given them and a seed."""
+    model, data, seed = robot_setup(msg, context)
     flower_config = msg.content["config"] if "config" in msg.content else {}
     server_round = int(flower_config.get("server-round", 0))
     config = TrainConfig.from_flower(flower_config, seed=seed * 100_003 + server_round)
-    loss = train(model, data.train, config, on_epoch=lambda epoch, loss: report(
+    samples = data.train if poison is None else poison(data.train, config.seed)
+    loss = train(model, samples, config, on_epoch=lambda epoch, loss: report(
         stage="training", epoch=epoch, total_epochs=config.local_epochs, loss=loss,
         fraction=epoch / config.local_epochs))
-    metrics = {"num-examples": len(data.train), "train_loss": loss}
+    metrics = {"num-examples": len(samples), "train_loss": loss}
     return Message(content=RecordDict({"arrays": ArrayRecord(model.state_dict()),
                                        "metrics": MetricRecord(metrics)}), reply_to=msg)
 
 
+@app.train()
+def train_policy(msg: Message, context: Context) -> Message:
+    return train_reply(msg, context)
+
+
 @app.evaluate()
 def evaluate_policy(msg: Message, context: Context) -> Message:
-    model, data, _seed = _setup(msg, context)
+    model, data, _seed = robot_setup(msg, context)
     if not len(data.validation):
         raise ValueError(f"{context.node_config['bag-dir']} has too few demonstrations for a validation split "
                          "(at least 2 are needed)")
