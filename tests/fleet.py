@@ -70,7 +70,10 @@ class Fleet:
         self.log_dir = log_dir
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.env = dict(os.environ)
-        self.env.update(ROS_DOMAIN_ID=str(next(_domains) % 100 + 1), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+        # FLAME_TEST_DOMAIN puts every fleet of this session on that one domain, e.g. one above 100, away
+        # from a whole suite running beside it on this machine (a session's fleets run one at a time).
+        domain = os.environ.get("FLAME_TEST_DOMAIN") or str(next(_domains) % 100 + 1)
+        self.env.update(ROS_DOMAIN_ID=domain, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                         PYTHONPATH=os.pathsep.join([str(TESTS_DIR), self.env.get("PYTHONPATH", "")]),
                         PYTHONUNBUFFERED="1")
         self.processes: list[Process] = []

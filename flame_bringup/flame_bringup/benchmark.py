@@ -15,7 +15,8 @@ from pathlib import Path
 
 from flame_bringup.presets import Preset
 from flame_bringup.processes import start_node, start_robot_client, stop_all
-from flame_bringup.report import ROUND_COLUMNS, round_cells, write_report
+from flame_bringup.report import (BYZANTINE_FILE, ROUND_COLUMNS, byzantine_line, byzantine_record, round_cells,
+                                  write_report)
 from flame_learning.bags import env_dir, list_bags, read_description
 from flame_server.run_records import FinalEvaluation, Progress, RoundRecord
 
@@ -123,6 +124,18 @@ def _robots_line(out: Path, preset: Preset, server_round: int) -> str:
     return line
 
 
+HONEST_APP = "flame_client.apps.bc:app"
+BYZANTINE_APP = "flame_client.apps.byzantine:app"
+
+
+def _robot_app(preset: Preset, env_id: int) -> tuple[str, str]:
+    """The ClientApp a robot hosts and the node config it adds to the BC app's: the one place that
+    decides which robots are Byzantine (`Preset.attacker_envs`)."""
+    if env_id not in preset.attacker_envs:
+        return HONEST_APP, ""
+    return BYZANTINE_APP, preset.attack_spec.node_config()
+
+
 def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, seed: int = 0) -> float:
     evaluation = {"task": preset.task, "validation_envs": preset.validation_env_ids,
                   "test_envs": preset.test_env_ids, "bag_root": str(bag_root), "episodes": preset.rollouts_per_env,
@@ -146,13 +159,16 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
     # Robots share the cores: one torch thread each keeps them from fighting over them.
     for e in preset.train_envs:
         bag_dir = env_dir(bag_root, preset.task, e)
+        client_app, attack_config = _robot_app(preset, e)
         processes.append(start_robot_client(
-            f"robot_{e}", "flame_client.apps.bc:app", logs, env=env, task=preset.task, env_id=e,
+            f"robot_{e}", client_app, logs, env=env, task=preset.task, env_id=e,
             num_samples=_num_samples(bag_dir, preset.demos_per_client),
             node_config=f"bag-dir='{bag_dir}' demos={preset.demos_per_client} image-size={preset.image_size} "
-                        f"seed={seed + e} torch-threads=1"))
+                        f"seed={seed + e} torch-threads=1 {attack_config}".rstrip()))
     print(f"[{_now()}] federation: {preset.strategy}, {preset.rounds} rounds, {preset.clients_per_round} of "
           f"{preset.clients} robots per round, {preset.local_epochs} local epochs; logs in {logs}")
+    if preset.attackers:
+        print(f"[{_now()}] Byzantine robots: {byzantine_line(preset)}")
     print(_row(ROUND_COLUMNS), flush=True)
     started, shown, status = time.monotonic(), 0, StatusLine()
     try:
@@ -183,6 +199,7 @@ def run_flame(preset: Preset, out: Path, bag_root: Path, seed: int = 0) -> Final
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     (out / "preset.json").write_text(json.dumps(asdict(preset), indent=1) + "\n")
+    (out / BYZANTINE_FILE).write_text(json.dumps(byzantine_record(preset), indent=1) + "\n")
     print(f"[{_now()}] FLAME {preset.name}: {preset.task}, {preset.strategy}; run folder {out}")
     started = time.monotonic()
     record_s = record_demos(preset, bag_root.resolve(), logs, env)

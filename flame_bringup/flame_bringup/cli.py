@@ -121,6 +121,11 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
 
 
+ATTACK_HELP = ("none; sign_flip (trains, sends global - scale x update); noise (trains, sends global + "
+               "Gaussian noise scale x the update's std); free_rider (sends the global model back untrained); "
+               "label_shuffle (trains on its demonstrations with the actions permuted)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="flame", description="FLAME-ROS: federated imitation learning on a ROS 2 fleet.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -145,6 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--demos", type=int, default=None, help="demonstrations per robot")
     demo.add_argument("--epochs", type=int, default=None, help="local epochs per round")
     demo.add_argument("--rounds", type=int, default=None, help="aggregation rounds")
+    demo.add_argument("--attack", default=None, help=f"what the attacking robots do: {ATTACK_HELP}")
+    demo.add_argument("--attackers", type=int, default=None, help="how many robots attack (the last ones)")
+    demo.add_argument("--attack-scale", type=float, default=None,
+                      help="the attack's scale, for sign_flip (default 4) and noise (default 10)")
     demo.set_defaults(func=cmd_demo)
 
     experiment = sub.add_parser("experiment", help="the grid methods x tasks (Table II) and ablation curves (Fig. 5)")
@@ -158,6 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
                        ("epochs", "local epochs"), ("rounds", "aggregation rounds")):
         experiment.add_argument(f"--{flag}", nargs="+", type=int, default=None,
                                 help=f"{what}; several values make an ablation curve")
+    experiment.add_argument("--attacks", nargs="+", default=None,
+                            help=f"an axis of attacks, e.g. none sign_flip noise: {ATTACK_HELP}")
+    experiment.add_argument("--attackers", type=int, default=None,
+                            help="how many robots attack (the last ones) in the cells with an attack")
+    experiment.add_argument("--attack-scale", type=float, default=None,
+                            help="the scale of the attacks that take one (sign_flip, noise)")
     experiment.set_defaults(func=cmd_experiment)
 
     envs = sub.add_parser("envs", help="write the environment index (JSON) of a task")

@@ -3,6 +3,9 @@
 Every cell is one full run (`flame_bringup.benchmark`), in its own folder under the
 experiment's; demonstrations are recorded once and shared by all cells. Ablation flags that
 list several values (`--clients 2 4 8`) add that axis to the grid and draw its curve.
+`--attacks none sign_flip … --attackers K` adds an axis of Byzantine attacks (`flame_client.attacks`):
+the table then puts each attacked cell beside the same method's clean one, with the relative change
+in test RMSE, and a bar chart shows them.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ import itertools
 import json
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import matplotlib
@@ -20,14 +24,26 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from flame_bringup.paper import TASK_ORDER, method_name, paper_cell  # noqa: E402
 from flame_bringup.presets import PRESETS  # noqa: E402
-from flame_bringup.report import test_cells  # noqa: E402
+from flame_bringup.report import byzantine_record, test_cells  # noqa: E402
+from flame_client.attacks import NO_ATTACK, SCALED_ATTACKS  # noqa: E402
+from flame_server.run_records import FinalEvaluation  # noqa: E402
 from flame_sim.tasks import TASKS  # noqa: E402
 
 ABLATIONS = {"clients": "clients", "demos": "demos_per_client", "epochs": "local_epochs", "rounds": "rounds"}
+ATTACK_AXIS = "attack"
 
 
 def _cell_name(task: str, strategy: str, knobs: dict) -> str:
-    return "-".join([task, strategy] + [f"{k}{v}" for k, v in knobs.items()])
+    return "-".join([task, strategy] + [str(v) if k == ATTACK_AXIS else f"{k}{v}" for k, v in knobs.items()])
+
+
+def _attack_overrides(args, attack: str) -> dict:
+    """A cell's Byzantine robots: none in a clean cell; otherwise --attackers of them, with
+    --attack-scale where the attack takes a scale."""
+    if attack == NO_ATTACK:
+        return {"attack": NO_ATTACK, "attackers": 0}
+    return {"attack": attack, "attackers": args.attackers or 0,
+            "attack_scale": args.attack_scale if attack in SCALED_ATTACKS else None}
 
 
 def _fmt(pair) -> str:
@@ -41,34 +57,60 @@ def run_experiment(args) -> int:
     if unknown:
         raise SystemExit(f"flame experiment: unknown task(s) {', '.join(unknown)}; known: {', '.join(TASKS)}")
     base = PRESETS[args.preset]
-    axes = {name: values for name in ABLATIONS if (values := getattr(args, name))}
+    if not args.attacks and (args.attackers is not None or args.attack_scale is not None):
+        raise SystemExit("flame experiment: --attackers and --attack-scale need --attacks "
+                         "(e.g. --attacks none sign_flip)")
+    axes = {ATTACK_AXIS: args.attacks} if args.attacks else {}
+    axes.update({name: values for name in ABLATIONS if (values := getattr(args, name))})
     grid = list(itertools.product(args.tasks, args.strategies, *axes.values()))
+    out = Path(args.out or f"runs/experiment-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    # Every cell's preset first: a bad combination stops the experiment before its first run, not hours in.
+    cells = []
+    for task, strategy, *values in grid:
+        knobs = dict(zip(axes, values))
+        attack = _attack_overrides(args, knobs[ATTACK_AXIS]) if ATTACK_AXIS in knobs else {}
+        try:
+            preset = base.with_overrides(task=task, strategy=strategy, eval_mode="ros" if args.eval_over_ros else None,
+                                         strategy_args=json.dumps(args.strategy_args.get(strategy, {})),
+                                         **{ABLATIONS[k]: v for k, v in knobs.items() if k in ABLATIONS}, **attack)
+        except ValueError as err:
+            raise SystemExit(f"flame experiment: {_cell_name(task, strategy, knobs)}: {err}")
+        cells.append((task, strategy, knobs, preset))
     out = Path(args.out or f"runs/experiment-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     out.mkdir(parents=True, exist_ok=True)
     print(f"FLAME experiment ({args.preset} preset): {len(grid)} run(s) -> {out}")
     results = []
-    for i, (task, strategy, *values) in enumerate(grid, 1):
-        knobs = dict(zip(axes, values))
-        try:
-            preset = base.with_overrides(task=task, strategy=strategy, eval_mode="ros" if args.eval_over_ros else None,
-                                         strategy_args=json.dumps(args.strategy_args.get(strategy, {})),
-                                         **{ABLATIONS[k]: v for k, v in knobs.items()})
-        except ValueError as err:
-            raise SystemExit(f"flame experiment: {err}")
+    for i, (task, strategy, knobs, preset) in enumerate(cells, 1):
         name = _cell_name(task, strategy, knobs)
-        print(f"\n=== run {i}/{len(grid)}: {name} ===", flush=True)
-        try:
-            evaluation = run_flame(preset, out / name, Path(args.bags), seed=args.seed)
-        except RuntimeError as err:
-            print(f"flame experiment: {name} failed: {err}", file=sys.stderr)
-            return 1
+        evaluation = _finished_run(out / name, preset)
+        if evaluation is not None:
+            print(f"\n=== run {i}/{len(grid)}: {name}: finished before in {out / name}, reused ===", flush=True)
+        else:
+            print(f"\n=== run {i}/{len(grid)}: {name} ===", flush=True)
+            try:
+                evaluation = run_flame(preset, out / name, Path(args.bags), seed=args.seed)
+            except RuntimeError as err:
+                print(f"flame experiment: {name} failed: {err}", file=sys.stderr)
+                return 1
         results.append({"task": task, "strategy": strategy, "knobs": knobs, "run": name,
-                        **test_cells(evaluation)})
-    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-    table = write_table(out, results, args.preset, axes)
+                        "clients": preset.clients, "byzantine": byzantine_record(preset), **test_cells(evaluation)})
+        # Written after every cell, so an experiment cut short still has the table of what it ran.
+        (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+        table = write_table(out, results, args.preset, axes)
     print(f"\ntable: {table}")
     print(table.read_text())
     return 0
+
+
+def _finished_run(run_dir: Path, preset) -> FinalEvaluation | None:
+    """The evaluation of a run of this very preset that finished in `run_dir` before (an experiment
+    started again on its folder goes on where it stopped), or None."""
+    try:
+        same = json.loads((run_dir / "preset.json").read_text()) == json.loads(json.dumps(asdict(preset)))
+        return FinalEvaluation.load(run_dir) if same and (run_dir / "report.md").exists() else None
+    except (OSError, ValueError):
+        return None
 
 
 def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path:
@@ -76,22 +118,98 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
     lines = [f"# FLAME experiment — {preset} preset", "",
              "Test environments at the best validation round; ± is the standard deviation over test environments.",
              "Paper: FLAME Table II (400 clients × 100 demonstrations, 30 rounds × 50 epochs).", ""]
-    header = ["method", *axes] + [f"RMSE ×1e−2 {t}" for t in tasks] + [f"success {t}" for t in tasks]
+    attacked = ATTACK_AXIS in axes
+    if attacked:
+        lines += ["Attack: what the attacking robots send (flame_client.attacks); attackers: how many of the robots, "
+                  "the last ones. RMSE vs clean: the change in test RMSE against the same method and settings "
+                  "without an attack.", ""]
+    axis_columns = [c for axis in axes for c in (("attack", "attackers") if axis == ATTACK_AXIS else (axis,))]
+    header = (["method", *axis_columns] + [f"RMSE ×1e−2 {t}" for t in tasks] + [f"success {t}" for t in tasks]
+              + ([f"RMSE vs clean {t}" for t in tasks] if attacked else []))
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for strategy in dict.fromkeys(r["strategy"] for r in results):
         for knobs in [dict(k) for k in dict.fromkeys(tuple(r["knobs"].items()) for r in results)]:
             cells = {r["task"]: r for r in results if r["strategy"] == strategy and r["knobs"] == knobs}
-            lines.append("| " + " | ".join([method_name(strategy), *map(str, knobs.values())]
-                                           + [_fmt(cells[t]["rmse"]) if t in cells else "—" for t in tasks]
-                                           + [_fmt(cells[t]["success"]) if t in cells else "—" for t in tasks]) + " |")
+            if not cells:
+                continue
+            row = ([method_name(strategy), *_knob_cells(knobs, next(iter(cells.values())))]
+                   + [_fmt(cells[t]["rmse"]) if t in cells else "—" for t in tasks]
+                   + [_fmt(cells[t]["success"]) if t in cells else "—" for t in tasks])
+            if attacked:
+                row += [_vs_clean(results, cells[t]) if t in cells else "—" for t in tasks]
+            lines.append("| " + " | ".join(row) + " |")
         paper = [paper_cell(strategy, t) for t in tasks]
-        lines.append("| " + " | ".join([f"*paper {method_name(strategy)}*", *([""] * len(axes))]
-                                       + [p[0] for p in paper] + [p[1] for p in paper]) + " |")
+        if any(p[0] != "—" for p in paper):
+            lines.append("| " + " | ".join([f"*paper {method_name(strategy)}*", *([""] * len(axis_columns))]
+                                           + [p[0] for p in paper] + [p[1] for p in paper]
+                                           + ([""] * len(tasks) if attacked else [])) + " |")
     for axis, values in axes.items():
         if len(values) > 1:
-            lines += ["", f"![{axis}]({plot_ablation(out, results, axis).name})"]
+            plot = plot_attacks(out, results) if axis == ATTACK_AXIS else plot_ablation(out, results, axis)
+            lines += ["", f"![{axis}]({plot.name})"]
     path = out / "table.md"
     path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _knob_cells(knobs: dict, result: dict) -> list[str]:
+    cells = []
+    for axis, value in knobs.items():
+        if axis == ATTACK_AXIS:
+            byzantine = result["byzantine"]
+            scale = "" if byzantine["scale"] is None else f" ×{byzantine['scale']:g}"
+            cells += [f"{value}{scale}", f"{byzantine['attackers']} of {result.get('clients', '?')}"
+                      if byzantine["attackers"] else "0"]
+        else:
+            cells.append(str(value))
+    return cells
+
+
+def _clean_twin(results: list[dict], result: dict) -> dict | None:
+    """The run with the same task, method and other knobs as `result`, without an attack."""
+    clean = {**result["knobs"], ATTACK_AXIS: NO_ATTACK}
+    return next((r for r in results if r["task"] == result["task"] and r["strategy"] == result["strategy"]
+                 and r["knobs"] == clean), None)
+
+
+def _vs_clean(results: list[dict], result: dict) -> str:
+    clean = _clean_twin(results, result)
+    if clean is None or result["knobs"][ATTACK_AXIS] == NO_ATTACK:
+        return "—" if clean is None else "(clean)"
+    return f"{100 * (result['rmse'][0] / clean['rmse'][0] - 1):+.0f} %"
+
+
+def plot_attacks(out: Path, results: list[dict]) -> Path:
+    """Test RMSE and success per method, one bar per attack (the attack axis's values, clean first)."""
+    attacks = list(dict.fromkeys(r["knobs"][ATTACK_AXIS] for r in results))
+    groups = list(dict.fromkeys((r["task"], r["strategy"], tuple((k, v) for k, v in r["knobs"].items()
+                                                                 if k != ATTACK_AXIS)) for r in results))
+    fig, (left, right) = plt.subplots(1, 2, figsize=(max(9, 1.6 * len(groups)), 3.8), dpi=110)
+    width = 0.8 / len(attacks)
+    for i, attack in enumerate(attacks):
+        rmse, success, xs = [], [], []
+        for x, (task, strategy, others) in enumerate(groups):
+            match = next((r for r in results if (r["task"], r["strategy"]) == (task, strategy)
+                          and r["knobs"] == {**dict(others), ATTACK_AXIS: attack}), None)
+            if match is not None:
+                xs.append(x + (i - (len(attacks) - 1) / 2) * width)
+                rmse.append(match["rmse"])
+                success.append(match["success"])
+        right.bar(xs, [m for m, _ in rmse], width, yerr=[s for _, s in rmse], capsize=2, label=attack)
+        left.bar(xs, [m for m, _ in success], width, yerr=[s for _, s in success], capsize=2, label=attack)
+    labels = [", ".join([method_name(strategy)] + ([task] if len({g[0] for g in groups}) > 1 else [])
+                        + [f"{k} {v}" for k, v in others]) for task, strategy, others in groups]
+    for ax, ylabel in ((left, "test success"), (right, "test RMSE ×1e−2")):
+        ax.set_xticks(range(len(groups)), labels, rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3, axis="y")
+    right.legend(fontsize=7, title="attack", title_fontsize=7)
+    attackers = max(r["byzantine"]["attackers"] for r in results)
+    fig.suptitle(f"Byzantine robots: {attackers} of {results[0].get('clients', '?')} attacking")
+    fig.tight_layout()
+    path = out / "attacks.png"
+    fig.savefig(path)
+    plt.close(fig)
     return path
 
 

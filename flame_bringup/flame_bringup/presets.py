@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass, replace
 
+from flame_client.attacks import ATTACKS, NO_ATTACK, Attack
 from flame_sim.envs import FLAME_ENVS_PER_TASK, HELD_OUT
 
 VALIDATION_START = FLAME_ENVS_PER_TASK - 2 * HELD_OUT  # env 400: FLAME's first validation environment
@@ -32,6 +33,10 @@ class Preset:
     eval_mode: str = "inprocess"
     round_timeout: float = 3600.0
     strategy_args: str = "{}"  # JSON: the strategy's own arguments (e.g. FedAvgM's server_momentum)
+    # Byzantine robots (flame_client.attacks): `attackers` of the robots, the last ones, carry out `attack`.
+    attack: str = NO_ATTACK
+    attackers: int = 0
+    attack_scale: float | None = None  # where the attack takes a scale; None: the attack's default
 
     def __post_init__(self):
         checks = {
@@ -43,8 +48,18 @@ class Preset:
             "rollouts_per_env": self.rollouts_per_env >= 1, "image_size": self.image_size % 8 == 0,
             "eval_mode": self.eval_mode in ("inprocess", "ros"),
             "strategy_args (a JSON object)": _is_json_object(self.strategy_args),
+            f"attack (one of {NO_ATTACK}, {', '.join(ATTACKS)})": self.attack in (NO_ATTACK, *ATTACKS),
+            "attackers (0 without an attack, 1..clients with one)":
+                self.attackers == 0 if self.attack == NO_ATTACK else 1 <= self.attackers <= self.clients,
         }
         bad = [name for name, ok in checks.items() if not ok]
+        if self.attack in ATTACKS:
+            try:
+                Attack(self.attack, self.attack_scale)
+            except ValueError as err:
+                bad.append(f"attack_scale ({err})")
+        elif self.attack_scale is not None:
+            bad.append("attack_scale (given without an attack)")
         if bad:
             raise ValueError(f"preset '{self.name}': bad value for {', '.join(bad)}: {asdict(self)}")
 
@@ -59,6 +74,16 @@ class Preset:
     @property
     def test_env_ids(self) -> list[int]:
         return list(range(TEST_START, TEST_START + self.test_envs))
+
+    @property
+    def attack_spec(self) -> Attack | None:
+        return None if self.attack == NO_ATTACK else Attack(self.attack, self.attack_scale)
+
+    @property
+    def attacker_envs(self) -> list[int]:
+        """The robots (by env id) that attack: the last `attackers` ones, so a run's honest robots are
+        the same whatever the attack."""
+        return self.train_envs[len(self.train_envs) - self.attackers:]
 
     def with_overrides(self, **overrides) -> "Preset":
         given = {k: v for k, v in overrides.items() if v is not None}
@@ -85,6 +110,12 @@ PRESETS = {
                       demos_per_client=10, eval_demos=2, rounds=8, local_epochs=5, batch_size=32,
                       learning_rate=1e-3, weight_decay=1e-5, image_size=64, validation_envs=5, test_envs=10,
                       rollouts_per_env=2),
+    # Byzantine robots measured (docs/results/byzantine.md): 8 robots, all sampled every round, so a
+    # robust strategy sees every attacker; run with --attack/--attacks and --attackers.
+    "byzantine": Preset(name="byzantine", task="close_box", strategy="fedavg", clients=8, clients_per_round=8,
+                        demos_per_client=5, eval_demos=2, rounds=5, local_epochs=2, batch_size=32,
+                        learning_rate=1e-3, weight_decay=1e-5, image_size=64, validation_envs=3, test_envs=10,
+                        rollouts_per_env=1),
     # The paper's setup, for a machine with a GPU.
     "paper": Preset(name="paper", task="close_box", strategy="fedavg", clients=400, clients_per_round=20,
                     demos_per_client=100, eval_demos=10, rounds=30, local_epochs=50, batch_size=32,
@@ -97,5 +128,6 @@ PRESETS = {
 WALL_TIMES = {
     "smoke": "about a minute (CI)",
     "default": "about 12 minutes on 2 cores",
+    "byzantine": "about 3 minutes on 2 cores",
     "paper": "days on 2 CPU cores: for a machine with a GPU",
 }

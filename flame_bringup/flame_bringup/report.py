@@ -20,6 +20,25 @@ from flame_learning.evaluation import mean_std  # noqa: E402
 from flame_server.run_records import FinalEvaluation, RoundRecord, load_rounds  # noqa: E402
 
 
+BYZANTINE_FILE = "byzantine.json"  # who attacked in a run, and how
+
+
+def byzantine_record(preset) -> dict:
+    """Which robots of a run carried out which attack (flame_client.attacks); none for a clean run."""
+    spec = preset.attack_spec
+    return {"attack": preset.attack, "scale": None if spec is None else spec.scale, "attackers": preset.attackers,
+            "robots": [f"robot_{e}" for e in preset.attacker_envs]}
+
+
+def byzantine_line(preset) -> str:
+    spec = preset.attack_spec
+    if spec is None:
+        return "none: every robot trains honestly."
+    robots = ", ".join(f"robot_{e}" for e in preset.attacker_envs)
+    return (f"{preset.attackers} of {preset.clients} ({robots}) carry out {spec.describe()} "
+            "(flame_client.attacks); the others train honestly.")
+
+
 ROUND_COLUMNS = ("round", "updates", "train loss", "clients' val RMSE", "val RMSE", "test RMSE", "val success",
                  "wall s")
 
@@ -99,6 +118,7 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         f"{preset.validation_env_ids[0]}–{preset.validation_env_ids[-1]}, test envs {preset.test_env_ids[0]}–"
         f"{preset.test_env_ids[-1]}, {preset.rollouts_per_env} rollout(s) per environment "
         f"({evaluation.mode}).", "",
+        f"Byzantine robots: {byzantine_line(preset)}", "",
         "## Result (Table II layout)", "",
         f"Best round on validation: **{best}**, reported on test ({cells['envs']} environments, "
         f"{cells['episodes']} episodes). ± is the standard deviation over test environments.", "",
