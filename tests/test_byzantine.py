@@ -215,3 +215,19 @@ def test_the_experiment_table_puts_each_attack_beside_the_clean_run(tmp_path):
     assert "(attacks.png)" in table and (tmp_path / "attacks.png").stat().st_size > 0
     assert json.loads(json.dumps(results[1]["byzantine"])) == {"attack": "sign_flip", "scale": 4.0, "attackers": 2,
                                                              "robots": ["robot_6", "robot_7"]}
+
+
+@pytest.mark.parametrize("args, message", [
+    (["demo", "--preset", "byzantine", "--attack", "sybil", "--attackers", "2"], "bad value for attack (one of none"),
+    (["demo", "--preset", "byzantine", "--attack", "noise"], "bad value for attackers (0 without an attack"),
+    (["experiment", "--preset", "byzantine", "--tasks", "close_box", "--attackers", "2"],
+     "--attackers and --attack-scale need --attacks"),
+    (["experiment", "--preset", "byzantine", "--tasks", "close_box", "--attacks", "none", "sybil", "--attackers", "2"],
+     "close_box-fedavg-sybil: preset 'byzantine': bad value for attack (one of none"),
+])
+def test_the_command_line_names_bad_attack_settings_before_any_robot_starts(tmp_path, args, message):
+    from test_flame_demo import flame  # stops the fleet should a case start one after all
+
+    done = flame(tmp_path, *args, "--out", str(tmp_path / "run"), timeout=120)
+    assert done.returncode != 0 and message in done.stderr, done.stderr[-2000:]
+    assert not (tmp_path / "run").exists()

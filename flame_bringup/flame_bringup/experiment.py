@@ -63,8 +63,6 @@ def run_experiment(args) -> int:
     axes = {ATTACK_AXIS: args.attacks} if args.attacks else {}
     axes.update({name: values for name in ABLATIONS if (values := getattr(args, name))})
     grid = list(itertools.product(args.tasks, args.strategies, *axes.values()))
-    out = Path(args.out or f"runs/experiment-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
-    out.mkdir(parents=True, exist_ok=True)
     # Every cell's preset first: a bad combination stops the experiment before its first run, not hours in.
     cells = []
     for task, strategy, *values in grid:
