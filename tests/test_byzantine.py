@@ -231,3 +231,23 @@ def test_the_command_line_names_bad_attack_settings_before_any_robot_starts(tmp_
     done = flame(tmp_path, *args, "--out", str(tmp_path / "run"), timeout=120)
     assert done.returncode != 0 and message in done.stderr, done.stderr[-2000:]
     assert not (tmp_path / "run").exists()
+
+
+def test_an_experiment_folder_accumulates_the_cells_run_in_it(tmp_path):
+    """A grid run in parts (all methods clean and under sign_flip, then two under more attacks) gives one table."""
+    from flame_bringup.experiment import _earlier_results, _merged
+
+    def cell(run, knobs, rmse):
+        (tmp_path / run).mkdir(exist_ok=True)
+        return {"run": run, "knobs": knobs, "rmse": (rmse, 0.0)}
+
+    earlier = [cell("fedavg-none", {"attack": "none"}, 10.0), cell("krum-none", {"attack": "none"}, 12.0),
+               cell("fedavg-rounds2", {"rounds": 2}, 9.0), cell("krum-sign_flip", {"attack": "sign_flip"}, 13.0)]
+    for run in ("fedavg-none", "krum-none", "fedavg-rounds2"):
+        (tmp_path / run / "report.md").write_text("done")  # krum-sign_flip never finished
+    (tmp_path / "results.json").write_text(json.dumps(earlier))
+    kept = _earlier_results(tmp_path, {"attack": ["none", "noise"]})
+    assert [r["run"] for r in kept] == ["fedavg-none", "krum-none"]  # finished, and with the same axes
+    merged = _merged(kept, [cell("fedavg-none", {"attack": "none"}, 10.5), cell("fedavg-noise", {"attack": "noise"}, 20)])
+    assert [(r["run"], r["rmse"][0]) for r in merged] == [("fedavg-none", 10.5), ("krum-none", 12.0),
+                                                          ("fedavg-noise", 20)]

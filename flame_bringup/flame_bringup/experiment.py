@@ -2,7 +2,9 @@
 
 Every cell is one full run (`flame_bringup.benchmark`), in its own folder under the
 experiment's; demonstrations are recorded once and shared by all cells. Ablation flags that
-list several values (`--clients 2 4 8`) add that axis to the grid and draw its curve.
+list several values (`--clients 2 4 8`) add that axis to the grid and draw its curve. A cell
+already finished in the experiment's folder is reused, and the folder's table covers every cell
+run there with the same axes, so a grid can be run in parts.
 `--attacks none sign_flip … --attackers K` adds an axis of Byzantine attacks (`flame_client.attacks`):
 the table then puts each attacked cell beside the same method's clean one, with the relative change
 in test RMSE, and a bar chart shows them.
@@ -78,6 +80,11 @@ def run_experiment(args) -> int:
     out = Path(args.out or f"runs/experiment-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     out.mkdir(parents=True, exist_ok=True)
     print(f"FLAME experiment ({args.preset} preset): {len(grid)} run(s) -> {out}")
+    names = {_cell_name(task, strategy, knobs) for task, strategy, knobs, _preset in cells}
+    earlier = _earlier_results(out, axes)
+    others = [r["run"] for r in earlier if r["run"] not in names]
+    if others:
+        print(f"the table also covers {len(others)} cell(s) run in {out} before: {', '.join(others)}")
     results = []
     for i, (task, strategy, knobs, preset) in enumerate(cells, 1):
         name = _cell_name(task, strategy, knobs)
@@ -94,11 +101,29 @@ def run_experiment(args) -> int:
         results.append({"task": task, "strategy": strategy, "knobs": knobs, "run": name,
                         "clients": preset.clients, "byzantine": byzantine_record(preset), **test_cells(evaluation)})
         # Written after every cell, so an experiment cut short still has the table of what it ran.
-        (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-        table = write_table(out, results, args.preset, axes)
+        every_cell = _merged(earlier, results)
+        (out / "results.json").write_text(json.dumps(every_cell, indent=1) + "\n")
+        table = write_table(out, every_cell, args.preset, axes)
     print(f"\ntable: {table}")
     print(table.read_text())
     return 0
+
+
+def _earlier_results(out: Path, axes: dict) -> list[dict]:
+    """The cells an experiment with the same axes wrote to this folder before: an experiment folder
+    accumulates, so a grid can be run in parts (e.g. a few methods under more attacks) into one table."""
+    try:
+        earlier = json.loads((out / "results.json").read_text())
+    except (OSError, ValueError):
+        return []
+    return [r for r in earlier if isinstance(r, dict) and set(r.get("knobs", {})) == set(axes)
+            and (out / r.get("run", "") / "report.md").exists()]
+
+
+def _merged(earlier: list[dict], results: list[dict]) -> list[dict]:
+    """The folder's cells in the order they were first run, each with its latest result."""
+    latest = {r["run"]: r for r in results}
+    return [latest.pop(r["run"], r) for r in earlier] + list(latest.values())
 
 
 def _finished_run(run_dir: Path, preset) -> FinalEvaluation | None:
