@@ -1,7 +1,8 @@
 """The FLAME paper's Table II (mean ± std), printed beside our figures for comparison."""
 
 TASK_ORDER = ("slide_block_to_target", "close_box", "insert_onto_square_peg", "scoop_with_spatula")
-METHOD_NAMES = {"fedavg": "FedAvg", "fedavgm": "FedAvgM", "fedopt": "FedOpt", "krum": "Krum"}
+METHOD_NAMES = {"fedavg": "FedAvg", "fedavgm": "FedAvgM", "fedopt": "FedOpt", "krum": "Krum", "multikrum": "MultiKrum",
+                "fedmedian": "FedMedian", "fedtrimmedavg": "FedTrimmedAvg", "bulyan": "Bulyan"}
 
 # method -> task -> (RMSE x1e-2 mean, std, success mean, std)
 TABLE_II = {
