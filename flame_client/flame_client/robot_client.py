@@ -80,7 +80,6 @@ class RobotClientNode(Node):
         self.run_id = 0
         self.epoch = ""  # the aggregator process this robot is registered with
         self.registered = False
-        self.registered_once = False
         self._registration_changed = threading.Condition()
         self.incarnation = uuid.uuid4().hex  # tells the aggregator a restart from a repeated registration
         self._heartbeats_sent = 0
@@ -163,12 +162,11 @@ class RobotClientNode(Node):
         if not response.accepted:
             self.get_logger().error(f"aggregator refused registration: {short(response.reason)}")
             return
-        again = self.registered_once and response.epoch == self.epoch
-        self.node_id, self.run_id, self.epoch = response.node_id, response.run_id, response.epoch
-        if not again:
+        if response.epoch != self.epoch:  # another aggregator process: its rounds count afresh
             self._newest_round = 0
+        self.node_id, self.run_id, self.epoch = response.node_id, response.run_id, response.epoch
         with self._registration_changed:
-            self.registered = self.registered_once = True
+            self.registered = True
             self._registration_changed.notify_all()
         set_task_identity(self.run_id, self.node_id)
         self._register_timer.cancel()
