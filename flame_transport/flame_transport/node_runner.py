@@ -28,6 +28,7 @@ from rclpy.node import Node
 EXIT_FAILED = 1
 EXIT_BAD_PARAMETER = 2
 EXIT_SIGNALS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+SPINNER_STOP_S = 5.0  # how long a stopping node waits for its spinning thread
 ERROR_LOG_PERIOD_S = 1.0  # the same failing callback is logged at most this often
 
 
@@ -93,11 +94,13 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     executor = SingleThreadedExecutor() if threads == 1 else MultiThreadedExecutor(num_threads=threads)
     executor.add_node(node)
     stopping = threading.Event()
+    spinner = None
     try:
         if main_thread is None:
             spin_serving(executor, node, stopping)
         else:
-            threading.Thread(target=spin_serving, args=(executor, node, stopping), daemon=True).start()
+            spinner = threading.Thread(target=spin_serving, args=(executor, node, stopping), daemon=True)
+            spinner.start()
             main_thread(node)
     except _Stopped as stopped:
         node.get_logger().info(f"{stopped}: stopping")
@@ -112,6 +115,8 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         return EXIT_FAILED
     finally:
         stopping.set()
+        if spinner is not None:  # out of its wait first: a node destroyed under a waiting executor can abort
+            spinner.join(timeout=SPINNER_STOP_S)
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
