@@ -199,7 +199,7 @@ def _vs_clean(results: list[dict], result: dict) -> str:
     clean = _clean_twin(results, result)
     if clean is None or result["knobs"][ATTACK_AXIS] == NO_ATTACK:
         return "—" if clean is None else "(clean)"
-    return f"{100 * (result['rmse'][0] / clean['rmse'][0] - 1):+.0f} %"
+    return f"{round(100 * (result['rmse'][0] / clean['rmse'][0] - 1)):+d} %"  # an int: never "-0 %"
 
 
 def plot_attacks(out: Path, results: list[dict]) -> Path:
