@@ -35,16 +35,24 @@ class VerifyingActionClient(ActionClient):
 
     async def execute(self, taken_data):
         if "goal" in taken_data:
-            refusal = self._judge_goal(taken_data["goal"][1])
+            refusal = self._judged(self._judge_goal, taken_data["goal"][1])
             if refusal:
                 self._drop("goal", taken_data, refusal)
         if "result" in taken_data:
             sequence_number, response = taken_data["result"]
             goal_id = self._result_sequence_number_to_goal_id.get(sequence_number)
-            refusal = self._judge_result(bytes(goal_id.uuid), response) if goal_id is not None else ""
+            refusal = self._judged(self._judge_result, bytes(goal_id.uuid), response) if goal_id is not None else ""
             if refusal:
                 self._drop("result", taken_data, refusal)
         await super().execute(taken_data)
+
+    @staticmethod
+    def _judged(judge, *answer) -> str:
+        """A judge that fails refuses the answer (and says why) rather than losing the rest of taken_data."""
+        try:
+            return judge(*answer)
+        except Exception as err:  # noqa: BLE001 - whatever a peer sent, the client keeps serving
+            return f"the answer could not be judged: {type(err).__name__}: {err}"
 
     def _drop(self, what: str, taken_data: dict, refusal: str) -> None:
         del taken_data[what]

@@ -14,7 +14,6 @@ maps each robot id to its public key (raw, hex).
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import os
 import secrets
@@ -51,11 +50,6 @@ def public_key_path(directory: Path, name: str) -> Path:
 
 def _public_bytes(key: Ed25519PublicKey) -> bytes:
     return key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
-
-
-def fingerprint(key: Ed25519PublicKey) -> str:
-    """A short name for a public key in logs."""
-    return hashlib.sha256(_public_bytes(key)).hexdigest()[:12]
 
 
 def generate_keys(directory: Path, robot_ids: list[str]) -> list[Path]:
