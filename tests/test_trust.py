@@ -28,6 +28,13 @@ def authenticated_aggregator(fleet: Fleet, run_dir, **params):
     return fleet.toy_aggregator(run_dir, num_rounds=ROUNDS, min_clients=len(ROBOTS), **params)
 
 
+def slow_robots(fleet: Fleet) -> None:
+    """Robots that take a moment on every answer, so a rogue server's answer arrives first (the case
+    the verifying client exists for); the rogue accepts only every other goal, evaluations among them."""
+    for i, robot in enumerate(ROBOTS):
+        fleet.client(robot, partition=i, node_config="train-delay=1.0 evaluate-delay=1.0")
+
+
 def final_weights(run_dir) -> dict[str, np.ndarray]:
     return {k: v.numpy() for k, v in load_model(run_dir, ROUNDS).items()}
 
@@ -193,8 +200,7 @@ def test_a_rogue_action_server_for_a_robot_gets_no_update_in(secure_fleet, tmp_p
     rogue = fleet.rogue("action_server", "robot_1")
     rogue.wait_for_log("serving /robot_1/instruction", timeout=60)
     aggregator = authenticated_aggregator(fleet, tmp_path / "run")
-    for i, robot in enumerate(ROBOTS):  # robots that take a moment: the rogue answers first
-        fleet.client(robot, partition=i, node_config="train-delay=0.5")
+    slow_robots(fleet)
     assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
     assert "answered instruction" in rogue.log and "refused" in rogue.log, "the rogue server was never asked"
     assert "dropped a result answer on /robot_1/instruction" in aggregator.log
@@ -209,8 +215,7 @@ def test_a_replayed_reply_signed_by_the_robot_is_dropped(secure_fleet, tmp_path,
     rogue = fleet.rogue("action_server", "robot_1", str(fleet.keys / "robot_1.key"))
     rogue.wait_for_log("serving /robot_1/instruction", timeout=60)
     aggregator = authenticated_aggregator(fleet, tmp_path / "run")
-    for i, robot in enumerate(ROBOTS):  # robots that take a moment: the rogue answers first
-        fleet.client(robot, partition=i, node_config="train-delay=0.5")
+    slow_robots(fleet)
     assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
     assert "answered instruction" in rogue.log
     assert re.search(r"dropped a result answer on /robot_1/instruction: the reply belongs to run \d+, not to the "

@@ -66,6 +66,7 @@ def train(msg: Message, context: Context) -> Message:
 def evaluate(msg: Message, context: Context) -> Message:
     partition = _partition(context)
     target = _target(partition)
+    time.sleep(float(context.node_config.get("evaluate-delay", 0.0)))
     arrays = msg.content["arrays"].to_numpy_ndarrays()
     loss = float(np.mean([np.mean((target - a) ** 2) for a in arrays])) if arrays else 0.0
     metrics = MetricRecord({"num-examples": _num_examples(partition), "eval_loss": loss})
