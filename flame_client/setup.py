@@ -18,6 +18,7 @@ setup(
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "robot_client = flame_client.robot_client:main",
+        "fleet = flame_client.fleet:main",
         "demo_recorder = flame_client.recorder:main",
     ]},
 )

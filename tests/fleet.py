@@ -123,6 +123,14 @@ class Fleet:
                                               *ros_params(client_id=client_id, client_app=client_app,
                                                           node_config=config, **params)])
 
+    def fleet_host(self, name: str, count: int, first: int = 0, client_app: str = "flame_client.apps.toy:app",
+                   node_config: str = "partition-id={i}", **params) -> Process:
+        """A fleet host of `count` robots robot_{first}…, one process (flame_client.fleet)."""
+        exe = str(resolve_executable("flame_client", "fleet"))
+        params = {**self._robot_keys("{client_id}"), "client_id": "robot_{i}", "first": first, "count": count,
+                  "client_app": client_app, "node_config": node_config, **params}
+        return self.start(name, [exe, "--ros-args", "-r", f"__node:={name}", *ros_params(**params)])
+
     def rogue(self, mode: str, *args: str) -> Process:
         """A lying peer on this fleet's domain (tests/rogue_peer.py says what each mode does)."""
         return self.start(f"rogue_{mode}", [sys.executable, str(TESTS_DIR / "rogue_peer.py"), mode, *args])

@@ -67,12 +67,13 @@ def spin_serving(executor: Executor, node: Node, stopping: threading.Event) -> N
 
 
 def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node], None] | None = None,
-             threads: int = 4) -> int:
+             threads: int | Callable[[Node], int] = 4) -> int:
     """Build the node and spin it on a multi-threaded executor until shutdown.
 
     With `main_thread`, the executor spins in the background while `main_thread(node)` runs
     (the aggregator's ServerApp); the process ends when it returns. `threads=1` runs every
-    callback on the thread that built the node (needed where a GL context is bound to it).
+    callback on the thread that built the node (needed where a GL context is bound to it);
+    `threads` may be a function of the built node (a fleet host wants one per robot).
     """
     try:
         rclpy.init(args=sys.argv)
@@ -91,6 +92,8 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     except _Stopped:
         rclpy.try_shutdown()
         return 0
+    if callable(threads):
+        threads = threads(node)
     executor = SingleThreadedExecutor() if threads == 1 else MultiThreadedExecutor(num_threads=threads)
     executor.add_node(node)
     stopping = threading.Event()

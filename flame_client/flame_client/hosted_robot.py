@@ -1,0 +1,307 @@
+"""One robot of the federation: its identity, registration, heartbeats and instruction server.
+
+A `HostedRobot` lives in a `RobotHost` (flame_client.robot_host), which owns what the robots of
+one process share: the node, the global-model cache, the registration client, the heartbeat
+publisher and the slots for running ClientApps. The robot-client node hosts one robot, the fleet
+host many; to the aggregator each is the same: its own id, registration, signed heartbeats and
+its own Instruction action server under its namespace.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import contextvars
+import threading
+import time
+import traceback
+import uuid
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+from flwr.app import Context, Message, RecordDict
+from flwr.clientapp import ClientApp
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+
+from flame_msgs.action import Instruction
+from flame_msgs.msg import FlowerMessage, Heartbeat, Timing, UpdateVerdict
+from flame_msgs.srv import RegisterClient
+from flame_transport.codec import Route, decode_message, encode_message, error_reply
+from flame_transport.errors import PayloadError, short
+from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
+from flame_transport.throttled_log import ThrottledLog
+from flame_transport.trust import (RobotKeys, SeenIds, instruction_refusal, registration_answer_refusal,
+                                   sign_heartbeat, sign_registration, sign_reply, verdict_refusal)
+
+from .progress import Progress, reporting_to
+
+if TYPE_CHECKING:
+    from .robot_host import RobotHost
+
+CLIENT_APP_FAILED = 200
+REPLIES_REMEMBERED = 64  # sent replies whose verdict may still come
+REGISTRATION_TIMEOUT_S = 5.0  # unanswered this long, a registration is sent again
+INSTRUCTIONS_REMEMBERED = 1024  # instruction ids served, to refuse a replayed instruction
+REGISTRATION_WAIT_S = 5.0  # an instruction may overtake the answer to our registration; wait this long for it
+CANCEL_POLL_S = 0.1  # how often a running ClientApp's instruction is checked for cancellation
+
+ReplyHook = Callable[[FlowerMessage], FlowerMessage]
+
+
+class InstructionCancelled(Exception):
+    """The aggregator cancelled the instruction (its round gave up on it) while the ClientApp ran."""
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """Who a robot is and what it serves: one robot-client node's parameters, one entry of a fleet."""
+
+    client_id: str
+    namespace: str            # the robot's ROS namespace: its action is <namespace>/instruction
+    client_app: ClientApp
+    client_app_spec: str      # 'module:attribute', for the log
+    task: str = ""
+    env_id: int = -1
+    num_samples: int = 0
+    node_config: dict = field(default_factory=dict)
+    keys: RobotKeys | None = None  # authenticated fleet: this robot's key and the aggregator's public key
+
+    @property
+    def instruction_action(self) -> str:
+        return f"{self.namespace.rstrip('/')}/instruction"
+
+
+class HostedRobot:
+    def __init__(self, host: "RobotHost", spec: RobotSpec, logger, finalize_reply: ReplyHook = lambda r: r):
+        self.host = host
+        self.spec = spec
+        self.client_id = spec.client_id
+        self.keys = spec.keys
+        self.log = logger
+        self._finalize_reply = finalize_reply
+        self.node_id = 0
+        self.run_id = 0
+        self.epoch = ""  # the aggregator process this robot is registered with
+        self.registered = False
+        self._registration_changed = threading.Condition()
+        self.incarnation = uuid.uuid4().hex  # tells the aggregator a restart from a repeated registration
+        self._heartbeats_sent = 0
+        self._instructions_taken = SeenIds(INSTRUCTIONS_REMEMBERED)
+        self._refusals = ThrottledLog(logger)  # forged traffic must not flood the log
+        self._contexts: dict[int, Context] = {}
+        self._replies_sent: deque[str] = deque(maxlen=REPLIES_REMEMBERED)
+        self._registration = None
+        self._registration_sent = 0.0
+        # One instruction at a time per robot; the robots of a host serve theirs side by side.
+        self._action_server = ActionServer(
+            host.node, Instruction, spec.instruction_action, execute_callback=self._execute,
+            goal_callback=self._on_goal, cancel_callback=lambda _handle: CancelResponse.ACCEPT,
+            callback_group=MutuallyExclusiveCallbackGroup())
+
+    # -- joining -------------------------------------------------------------------------
+    def try_register(self, challenge: str = "") -> None:
+        client = self.host.register_client
+        if self.registered or not client.service_is_ready():
+            return
+        if self._registration is not None and not challenge:
+            if time.monotonic() - self._registration_sent < REGISTRATION_TIMEOUT_S:
+                return
+            client.remove_pending_request(self._registration)
+            self.log.warning(f"no answer to our registration within {REGISTRATION_TIMEOUT_S:g} s; asking again")
+        spec = self.spec
+        request = RegisterClient.Request(client_id=spec.client_id, task=spec.task, env_id=spec.env_id,
+                                         num_samples=spec.num_samples, instruction_action=spec.instruction_action,
+                                         incarnation=self.incarnation, challenge=challenge)
+        if self.keys is not None and challenge:
+            sign_registration(self.keys.signer, request)
+        self._registration, self._registration_sent = client.call_async(request), time.monotonic()
+        self._registration.add_done_callback(lambda f, r=request: self._on_registered(f, r))
+
+    def _on_registered(self, future, request) -> None:
+        if future is not self._registration:
+            return  # an answer to a request already given up on
+        self._registration = None
+        try:
+            response = future.result()
+        except Exception as err:  # noqa: BLE001 - the host's timer asks again
+            self.log.error(f"registration failed: {type(err).__name__}: {err}")
+            return
+        aggregator = self.host.aggregator
+        if not response.accepted and response.challenge and not request.challenge:
+            if self.keys is None:
+                self.log.error(f"{aggregator} admits only authenticated robots: start this one with "
+                               "-p private_key:=FILE -p aggregator_key:=FILE", throttle_duration_sec=30.0)
+                return
+            self.try_register(challenge=response.challenge)  # the second call: prove who we are
+            return
+        refusal = "" if self.keys is None else registration_answer_refusal(self.keys.aggregator, request, response)
+        if refusal:
+            self.log.error(f"ignored a registration answer: {refusal} (another node may be answering for "
+                           f"{aggregator}); asking again")
+            return
+        if not response.accepted:
+            self.log.error(f"aggregator refused registration: {short(response.reason)}")
+            return
+        if response.epoch != self.epoch:  # another aggregator process: its rounds count afresh
+            self.host.models.forget_rounds(response.run_id)
+        self.node_id, self.run_id, self.epoch = response.node_id, response.run_id, response.epoch
+        with self._registration_changed:
+            self.registered = True
+            self._registration_changed.notify_all()
+        self.log.info(f"'{self.client_id}' registered with {aggregator} as node {self.node_id} "
+                      f"(run {self.run_id}); serving {self.spec.instruction_action}")
+
+    def on_epoch(self, epoch: str) -> None:
+        """A new aggregator process (or anyone publishing on its epoch topic: registering again with the
+        aggregator that answers costs one call, and changes nothing when the epoch was a lie)."""
+        if self.registered and epoch != self.epoch:
+            self.log.warning(f"{self.host.aggregator} restarted (epoch {short(epoch, 40)}); registering again")
+            self.registered = False
+            self.try_register()
+
+    def heartbeat(self) -> Heartbeat:
+        self._heartbeats_sent += 1
+        beat = Heartbeat(client_id=self.client_id, sequence=self._heartbeats_sent, session=self.incarnation)
+        if self.keys is not None:
+            sign_heartbeat(self.keys.signer, beat)
+        return beat
+
+    def on_verdict(self, msg: UpdateVerdict) -> None:
+        if msg.reply_message_id not in self._replies_sent:
+            return  # one this process never sent (before a restart)
+        refusal = "" if self.keys is None else verdict_refusal(self.keys.aggregator, msg)
+        if refusal:
+            self._refusals.warning(f"ignored a verdict: {refusal}")
+            return
+        if msg.accepted:
+            self.log.info(f"round {msg.header.round}: update accepted by the aggregator "
+                          f"(instruction {msg.instruction_id})")
+        else:
+            self.log.error(f"round {msg.header.round}: the aggregator rejected our update to instruction "
+                           f"{short(msg.instruction_id, 64)}: {short(msg.reason)}")
+
+    # -- serving instructions -------------------------------------------------------------
+    def _on_goal(self, goal) -> GoalResponse:
+        """In an authenticated fleet only the aggregator's signed instructions to this robot, of its run,
+        each once; whoever else sends a goal gets a refusal and nothing else."""
+        if self.keys is None:
+            return GoalResponse.ACCEPT
+        header = goal.message.header
+        refusal = instruction_refusal(self.keys.aggregator, goal.message, receiver=self.client_id)
+        if not refusal and header.run_id != self.run_id:
+            with self._registration_changed:  # the aggregator may instruct us before its answer reached us
+                self._registration_changed.wait_for(lambda: self.registered, timeout=REGISTRATION_WAIT_S)
+            if header.run_id != self.run_id:
+                refusal = f"instruction of run {header.run_id}; this robot is registered in run {self.run_id}"
+        if not refusal and not self._instructions_taken.add(header.message_id):
+            refusal = f"instruction {short(header.message_id, 64)} was served before (a replay)"
+        if refusal:
+            self._refusals.error(f"refused an instruction: {refusal}")
+            return GoalResponse.REJECT
+        return GoalResponse.ACCEPT
+
+    def _execute(self, goal_handle) -> Instruction.Result:
+        instruction: FlowerMessage = goal_handle.request.message
+        reply, timing = self._serve(instruction, goal_handle)
+        if goal_handle.is_cancel_requested:
+            goal_handle.canceled()
+            self.log.warning(f"instruction {instruction.header.message_id} was cancelled by the aggregator")
+            return Instruction.Result()
+        goal_handle.succeed()
+        reply = self._finalize_reply(reply)
+        if self.keys is not None:
+            sign_reply(self.keys.signer, reply)
+        self._replies_sent.append(reply.header.message_id)
+        return Instruction.Result(reply=reply, timing=timing)
+
+    def _serve(self, instruction: FlowerMessage, goal_handle) -> tuple[FlowerMessage, Timing]:
+        timing = Timing()
+        header = instruction.header
+        feedback = lambda p: goal_handle.publish_feedback(Instruction.Feedback(  # noqa: E731
+            stage=p.stage, epoch=p.epoch, total_epochs=p.total_epochs, loss=p.loss, progress=p.fraction))
+        feedback(Progress(stage="received"))
+        t0 = time.perf_counter()
+        try:
+            message = decode_message(instruction, Route(src_node_id=SUPERLINK_NODE_ID, dst_node_id=self.node_id),
+                                     resolve_reference=self.host.models.resolve)
+        except Exception as err:  # noqa: BLE001 - a bad instruction is answered, never fatal
+            if not isinstance(err, PayloadError):
+                err = PayloadError(PayloadError.MALFORMED, f"undecodable instruction: {type(err).__name__}: {err}")
+            self.log.error(f"refusing instruction {short(header.message_id, 64)}: {err.reason}")
+            return error_reply(header, sender=self.client_id, code=err.code, reason=err.reason), timing
+        timing.decode_s = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        try:
+            reply = self._run_app(message, header, goal_handle, feedback)
+            if not isinstance(reply, Message):
+                raise TypeError(f"the ClientApp returned {type(reply).__name__}, not a flwr Message")
+        except InstructionCancelled as cancelled:
+            self.log.warning(str(cancelled))
+            return error_reply(header, sender=self.client_id, code=CLIENT_APP_FAILED, reason=str(cancelled)), timing
+        except Exception as err:  # noqa: BLE001 - a failing ClientApp is reported, not fatal
+            reason = short(f"ClientApp failed on '{header.message_type}': {type(err).__name__}: {err}")
+            self.log.error(reason + "\n" + traceback.format_exc(limit=8)[-4000:])
+            return error_reply(header, sender=self.client_id, code=CLIENT_APP_FAILED, reason=reason), timing
+        timing.compute_s = time.perf_counter() - t0
+
+        feedback(Progress(stage="replying", fraction=1.0))
+        t0 = time.perf_counter()
+        try:
+            encoded = encode_message(reply, sender=self.client_id, server_round=header.round)
+        except PayloadError as err:
+            self.log.error(f"cannot send the ClientApp's reply: {err.reason}")
+            return error_reply(header, sender=self.client_id, code=err.code, reason=err.reason), timing
+        timing.encode_s = time.perf_counter() - t0
+        self.log.info(f"round {header.round}: served '{header.message_type}' in "
+                      f"{timing.decode_s + timing.compute_s + timing.encode_s:.2f} s")
+        return encoded, timing
+
+    def _run_app(self, message: Message, header, goal_handle, feedback) -> Message:
+        """The ClientApp, in a worker thread of its own once the host has a free slot: when the
+        aggregator cancels the instruction the robot answers at once and is free for the next one. A
+        ClientApp that hangs is left behind (Python cannot stop a thread), its slot freed, and whatever
+        it returns later is dropped."""
+        outcome: concurrent.futures.Future = concurrent.futures.Future()
+        slot = self.host.app_slots.slot()
+        with reporting_to(feedback):
+            in_context = contextvars.copy_context().run  # the worker reports progress like the caller
+
+        def work():
+            try:
+                if not slot.take():
+                    return  # abandoned while waiting for a slot
+                feedback(Progress(stage="running"))
+                set_task_identity(header.run_id, self.node_id)
+                outcome.set_result(in_context(self.spec.client_app, message, self._flower_context(header.run_id)))
+            except BaseException as err:  # noqa: BLE001 - handed to the waiting instruction
+                outcome.set_exception(err)
+            finally:
+                slot.release()
+
+        feedback(Progress(stage="queued"))
+        threading.Thread(target=work, daemon=True, name=f"clientapp-{self.client_id}").start()
+        try:
+            while True:
+                try:
+                    return outcome.result(timeout=CANCEL_POLL_S)
+                except concurrent.futures.TimeoutError:
+                    if goal_handle.is_cancel_requested:
+                        raise InstructionCancelled(
+                            f"instruction {short(header.message_id, 64)} was cancelled while the ClientApp ran "
+                            f"'{short(header.message_type, 40)}'; it is left behind and its result will be dropped")
+                    if not goal_handle.is_active:
+                        raise InstructionCancelled(f"instruction {short(header.message_id, 64)} ended while the "
+                                                   "ClientApp ran; it is left behind") from None
+        finally:
+            slot.release()  # a left-behind ClientApp no longer holds up the robots waiting for a slot
+
+    def _flower_context(self, run_id: int) -> Context:
+        """One Context per run, kept across rounds as Flower's SuperNode does."""
+        if run_id not in self._contexts:
+            self._contexts[run_id] = Context(run_id=run_id, node_id=self.node_id,
+                                             node_config=dict(self.spec.node_config), state=RecordDict(),
+                                             run_config={})
+        return self._contexts[run_id]

@@ -1,0 +1,191 @@
+"""What the robots of one process share: a node, the global models, the aggregator's services.
+
+A `RobotHost` hosts `HostedRobot`s (flame_client.hosted_robot) on one rclpy node and one
+executor: one registration client, one heartbeat publisher beating for every robot on one
+timer, one subscription each to the aggregator's global models (each model checked and decoded
+once for all robots), verdicts and epoch, and a bound on how many ClientApps run at once. Each
+robot keeps its own id, keys, registration, signed heartbeats and Instruction action server.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+
+from flwr.app import ArrayRecord
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from std_msgs.msg import String
+
+from flame_msgs.msg import GlobalModel, Heartbeat, UpdateVerdict
+from flame_msgs.srv import RegisterClient
+from flame_transport import names
+from flame_transport.codec import decode_array_record
+from flame_transport.errors import PayloadError, short
+from flame_transport.throttled_log import ThrottledLog
+from flame_transport.trust import model_refusal
+
+from .hosted_robot import HostedRobot, ReplyHook, RobotSpec
+
+MODELS_KEPT = 4
+REGISTRATION_PERIOD_S = 1.0  # how often robots not yet registered try again
+
+
+class Slot:
+    """One ClientApp run's claim on the host's bound: taken when a place is free, given back once,
+    by whichever comes first of the run ending and the instruction being abandoned."""
+
+    def __init__(self, semaphore: threading.Semaphore | None):
+        self._semaphore = semaphore
+        self._lock = threading.Lock()
+        self._held = False
+        self._released = threading.Event()
+
+    def take(self) -> bool:
+        """Wait for a place; False when the instruction was abandoned first."""
+        if self._semaphore is None:
+            return not self._released.is_set()
+        while not self._released.is_set():
+            if self._semaphore.acquire(timeout=0.1):
+                with self._lock:
+                    if self._released.is_set():
+                        self._semaphore.release()
+                        return False
+                    self._held = True
+                return True
+        return False
+
+    def release(self) -> None:
+        with self._lock:
+            self._released.set()
+            if self._held:
+                self._held = False
+                self._semaphore.release()
+
+
+class AppSlots:
+    """At most `limit` ClientApps of the host run at once (0: no bound)."""
+
+    def __init__(self, limit: int):
+        self.limit = limit
+        self._semaphore = threading.Semaphore(limit) if limit > 0 else None
+
+    def slot(self) -> Slot:
+        return Slot(self._semaphore)
+
+
+class ModelCache:
+    """The latest global models of the robots' runs, and apart from them the latest of other runs (or
+    of any run, before a robot registered: a latched model may come first). Junk is refused and nothing
+    but our runs' models can push our runs' models out."""
+
+    def __init__(self, log, aggregator_key, source: str, reference_timeout: float,
+                 our_runs: Callable[[], set[int]]):
+        self._log = log
+        self._refusals = ThrottledLog(log)
+        self._aggregator_key = aggregator_key  # None in an open fleet
+        self._source = source
+        self._reference_timeout = reference_timeout
+        self._our_runs = our_runs
+        self._newest_round: dict[int, int] = {}  # of the models received, per run of ours
+        self._ours: OrderedDict[str, ArrayRecord] = OrderedDict()
+        self._others: OrderedDict[str, ArrayRecord] = OrderedDict()
+        self._changed = threading.Condition()
+
+    def forget_rounds(self, run_id: int) -> None:
+        """Another aggregator process serves the run: its rounds count afresh."""
+        with self._changed:
+            self._newest_round.pop(run_id, None)
+
+    def on_model(self, msg: GlobalModel) -> None:
+        header = msg.header
+        refusal = "" if self._aggregator_key is None else model_refusal(self._aggregator_key, msg)
+        if refusal:
+            self._refusals.warning(f"refused a global model from the model topic: {refusal}")
+            return
+        ours = header.run_id in self._our_runs()
+        newest = self._newest_round.get(header.run_id, 0)
+        if ours and header.round < newest:
+            self._log.warning(f"refused a global model of round {header.round}, older than round {newest}")
+            return
+        try:
+            record = decode_array_record(msg.arrays)
+        except Exception as err:  # noqa: BLE001 - whatever arrives on the topic, the robots keep serving
+            reason = err.reason if isinstance(err, PayloadError) else f"{type(err).__name__}: {short(err)}"
+            self._log.error(f"refused a global model from the model topic: {reason}")
+            return
+        with self._changed:
+            if ours:
+                self._newest_round[header.run_id] = max(newest, header.round)
+            cache = self._ours if ours else self._others
+            cache[msg.arrays.sha256] = record
+            while len(cache) > MODELS_KEPT:
+                cache.popitem(last=False)
+            self._changed.notify_all()
+
+    def resolve(self, sha256: str) -> ArrayRecord:
+        """The model an instruction names, waiting for it to arrive (PayloadError if it does not)."""
+        def lookup():
+            return self._ours.get(sha256) or self._others.get(sha256)
+
+        with self._changed:
+            if not self._changed.wait_for(lambda: lookup() is not None, timeout=self._reference_timeout):
+                raise PayloadError(PayloadError.UNKNOWN_REFERENCE,
+                                   f"referenced model {short(sha256, 12)}… did not arrive on {self._source} "
+                                   f"within {self._reference_timeout:g} s")
+            return lookup()
+
+
+class RobotHost:
+    def __init__(self, node, *, aggregator: str, aggregator_key, heartbeat_period: float,
+                 reference_timeout: float, max_running: int = 0):
+        self.node = node
+        self.aggregator = aggregator
+        self.robots: dict[str, HostedRobot] = {}
+        self.app_slots = AppSlots(max_running)
+        self.models = ModelCache(node.get_logger(), aggregator_key, names.model_topic(aggregator),
+                                 reference_timeout, self._registered_runs)
+        # Registration, heartbeats and epochs on one callback group: a robot's registration state is
+        # touched by one thread at a time.
+        joining = MutuallyExclusiveCallbackGroup()
+        self.register_client = node.create_client(RegisterClient, names.register_service(aggregator),
+                                                  qos_profile=names.REGISTRATION_QOS, callback_group=joining)
+        self._heartbeat = node.create_publisher(Heartbeat, names.heartbeat_topic(aggregator), names.HEARTBEAT_QOS)
+        # Models are decoded off the executor's other callbacks: a big one takes a while.
+        node.create_subscription(GlobalModel, names.model_topic(aggregator), self.models.on_model,
+                                 names.MODEL_READER_QOS, callback_group=MutuallyExclusiveCallbackGroup())
+        node.create_subscription(UpdateVerdict, names.verdict_topic(aggregator), self._on_verdict,
+                                 names.VERDICT_QOS)
+        node.create_subscription(String, names.epoch_topic(aggregator), self._on_epoch, names.EPOCH_QOS,
+                                 callback_group=joining)
+        node.create_timer(REGISTRATION_PERIOD_S, self._register_all, callback_group=joining)
+        node.create_timer(heartbeat_period, self._beat_all, callback_group=joining)
+
+    def add(self, spec: RobotSpec, logger=None, finalize_reply: ReplyHook | None = None) -> HostedRobot:
+        if spec.client_id in self.robots:
+            raise ValueError(f"robot '{spec.client_id}' is hosted twice")
+        robot = HostedRobot(self, spec, logger or self.node.get_logger().get_child(spec.client_id),
+                            **({"finalize_reply": finalize_reply} if finalize_reply else {}))
+        self.robots[spec.client_id] = robot
+        robot.try_register()
+        return robot
+
+    def _registered_runs(self) -> set[int]:
+        return {r.run_id for r in self.robots.values() if r.registered}
+
+    def _register_all(self) -> None:
+        for robot in self.robots.values():
+            robot.try_register()
+
+    def _beat_all(self) -> None:
+        for robot in self.robots.values():
+            self._heartbeat.publish(robot.heartbeat())
+
+    def _on_verdict(self, msg: UpdateVerdict) -> None:
+        robot = self.robots.get(msg.client_id)
+        if robot is not None:  # verdicts on other robots' replies are not ours to read
+            robot.on_verdict(msg)
+
+    def _on_epoch(self, msg: String) -> None:
+        for robot in self.robots.values():
+            robot.on_epoch(msg.data)
