@@ -51,7 +51,7 @@ class Driver:
     def reset(self, env_id, seed):
         assert self.reset_client.wait_for_service(timeout_sec=60)
         future = self.reset_client.call_async(contract.RESET_TYPE.Request(env_id=env_id, seed=seed))
-        self.wait(future.done, what="reset")
+        self.wait(future.done, timeout=90.0, what="reset")  # a scene is built: slow on a loaded machine
         return future.result()
 
     def step(self, velocity, gripper):

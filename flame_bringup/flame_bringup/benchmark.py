@@ -1,17 +1,22 @@
 """One FLAME run on this machine: record (or reuse) demonstrations, federate, evaluate, report.
 
-Every robot is its own pair of processes (a sim node and, while recording, a demo recorder;
-then a robot client), the aggregator another; they talk over ROS 2 only.
+Demonstrations are recorded by pairs of processes (a sim node and a demo recorder), each pair
+through a share of the environments; then every robot is a robot-client process of its own, or
+(`Preset.robots_per_host`) one of many in a fleet host, the aggregator another; they talk over
+ROS 2 only.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
+
+import yaml
 
 from flame_bringup.presets import Preset
 from flame_bringup.processes import start_node, start_robot_client, stop_all
@@ -22,6 +27,7 @@ from flame_server.run_records import FinalEvaluation, Progress, RoundRecord
 from flame_transport.trust import aggregator_parameters, ensure_keys, robot_parameters
 
 RECORDERS_AT_ONCE = 2  # robots recording at the same time (one core each)
+ENVS_PER_RECORDER = 25  # at most, so the status line moves and a failed recorder costs little
 EVAL_ROBOT = "/eval_recorder"
 
 
@@ -60,13 +66,17 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
     if not missing:
         print(f"[{_now()}] demonstrations: all {total} found under {bag_root}/{preset.task}, reused")
         return 0.0
-    # Each training robot records its own environment; one extra robot records the held-out ones.
-    jobs = [(f"/robot_{e}", [e], wanted[e]) for e in preset.train_envs if e in missing]
+    # The training environments shared out among recorders (a pair of processes each, so not one
+    # per robot for a fleet of hundreds); one more records the held-out environments.
+    train = [e for e in preset.train_envs if e in missing]
+    share = max(1, min(ENVS_PER_RECORDER, math.ceil(len(train) / RECORDERS_AT_ONCE)))
+    jobs = [(f"/recorder_{k // share}", train[k:k + share], preset.demos_per_client)
+            for k in range(0, len(train), share)]
     held_out = [e for e in preset.validation_env_ids + preset.test_env_ids if e in missing]
     if held_out:
         jobs.append((EVAL_ROBOT, held_out, preset.eval_demos))
     print(f"[{_now()}] recording {sum(n - _complete(bag_root, preset.task, e) for e, n in missing.items())} "
-          f"expert demonstrations through {len(jobs)} robot(s), {RECORDERS_AT_ONCE} at a time -> {bag_root}")
+          f"expert demonstrations through {len(jobs)} recorder(s), {RECORDERS_AT_ONCE} at a time -> {bag_root}")
     started, running, status = time.monotonic(), [], StatusLine()
     try:
         while jobs or running:
@@ -137,6 +147,41 @@ def _robot_app(preset: Preset, env_id: int) -> tuple[str, str]:
     return BYZANTINE_APP, preset.attack_spec.node_config()
 
 
+def _robot_rows(preset: Preset, bag_root: Path, keys: Path, seed: int) -> list[dict]:
+    """Every robot's fields (flame_client.fleet's robot fields): id, app, environment, data, keys."""
+    rows = []
+    for e in preset.train_envs:
+        bag_dir = env_dir(bag_root, preset.task, e)
+        client_app, attack_config = _robot_app(preset, e)
+        client_id = f"robot_{e}"
+        rows.append({"client_id": client_id, "client_app": client_app, "task": preset.task, "env_id": e,
+                     "num_samples": _num_samples(bag_dir, preset.demos_per_client),
+                     "node_config": f"bag-dir='{bag_dir}' demos={preset.demos_per_client} "
+                                    f"image-size={preset.image_size} seed={seed + e} torch-threads=1 "
+                                    f"{attack_config}".rstrip(),
+                     "private_key": robot_parameters(keys, client_id)["private_key"]})
+    return rows
+
+
+def start_robots(preset: Preset, bag_root: Path, keys: Path, logs: Path, env: dict, seed: int) -> list:
+    """The robot clients: a process each, or (`robots_per_host`) fleet hosts of that many robots.
+    Robots share the cores: one torch thread each keeps them from fighting over them."""
+    rows = _robot_rows(preset, bag_root, keys, seed)
+    aggregator_key = robot_parameters(keys, "")["aggregator_key"]
+    if not preset.robots_per_host:
+        return [start_robot_client(row.pop("client_id"), row.pop("client_app"), logs, env=env,
+                                   aggregator_key=aggregator_key, **row) for row in rows]
+    hosts = []
+    for k in range(0, len(rows), preset.robots_per_host):
+        robots_file = logs.parent / "fleet" / f"fleet_{len(hosts)}.yaml"
+        robots_file.parent.mkdir(parents=True, exist_ok=True)
+        robots_file.write_text(yaml.safe_dump({"robots": rows[k:k + preset.robots_per_host]}, sort_keys=False))
+        hosts.append(start_node("flame_client", "fleet", logs / f"fleet_{len(hosts)}.log", env=env,
+                                node_name=f"fleet_{len(hosts)}", robots_file=str(robots_file),
+                                aggregator_key=aggregator_key, torch_threads=1))
+    return hosts
+
+
 def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, seed: int = 0) -> float:
     evaluation = {"task": preset.task, "validation_envs": preset.validation_env_ids,
                   "test_envs": preset.test_env_ids, "bag_root": str(bag_root), "episodes": preset.rollouts_per_env,
@@ -160,16 +205,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
         model="flame_learning.policy:make_policy", model_args=json.dumps({"image_size": preset.image_size}),
         train_config=json.dumps(train_config), evaluation=json.dumps(evaluation), **aggregator_parameters(keys))
     processes.append(aggregator)
-    # Robots share the cores: one torch thread each keeps them from fighting over them.
-    for e in preset.train_envs:
-        bag_dir = env_dir(bag_root, preset.task, e)
-        client_app, attack_config = _robot_app(preset, e)
-        processes.append(start_robot_client(
-            f"robot_{e}", client_app, logs, env=env, task=preset.task, env_id=e,
-            num_samples=_num_samples(bag_dir, preset.demos_per_client),
-            node_config=f"bag-dir='{bag_dir}' demos={preset.demos_per_client} image-size={preset.image_size} "
-                        f"seed={seed + e} torch-threads=1 {attack_config}".rstrip(),
-            **robot_parameters(keys, f"robot_{e}")))
+    processes += start_robots(preset, bag_root, keys, logs, env, seed)
     print(f"[{_now()}] federation: {preset.strategy}, {preset.rounds} rounds, {preset.clients_per_round} of "
           f"{preset.clients} robots per round, {preset.local_epochs} local epochs; logs in {logs}")
     if preset.attackers:

@@ -63,6 +63,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from flame_bringup.bench_transport import run_transport_benchmark
 
         return run_transport_benchmark(args)
+    if args.suite == "fleet":
+        from flame_bringup.bench_fleet import run_fleet_benchmark
+
+        return run_fleet_benchmark(args)
     if args.suite == "train":
         from flame_learning.bench import run_train_benchmark
 
@@ -219,9 +223,13 @@ def build_parser() -> argparse.ArgumentParser:
     generate.set_defaults(func=cmd_keys)
 
     bench = sub.add_parser("bench", help="speed benchmarks")
-    bench.add_argument("suite", choices=["transport", "sim", "train"])
+    bench.add_argument("suite", choices=["transport", "fleet", "sim", "train"])
     bench.add_argument("--clients", type=int, default=20, help="clients in the FedAvg round benchmark")
     bench.add_argument("--repeats", type=int, default=5)
+    bench.add_argument("--robots", type=int, nargs="+", default=[20, 100, 400], help="fleet sizes (fleet)")
+    bench.add_argument("--per-host", type=int, default=100, help="robots per fleet host process (fleet)")
+    bench.add_argument("--rounds", type=int, default=2, help="rounds per fleet size (fleet)")
+    bench.add_argument("--image-size", type=int, default=64, help="the policy whose weights travel (fleet)")
     bench.set_defaults(func=cmd_bench)
     return parser
 

@@ -37,6 +37,8 @@ class Preset:
     attack: str = NO_ATTACK
     attackers: int = 0
     attack_scale: float | None = None  # where the attack takes a scale; None: the attack's default
+    # 0: every robot its own process; N: robots hosted N to a fleet-host process (flame_client fleet)
+    robots_per_host: int = 0
 
     def __post_init__(self):
         checks = {
@@ -46,6 +48,7 @@ class Preset:
             "clients (at most the 400 training environments)": self.clients <= VALIDATION_START,
             "validation_envs": 1 <= self.validation_envs <= HELD_OUT, "test_envs": 1 <= self.test_envs <= HELD_OUT,
             "rollouts_per_env": self.rollouts_per_env >= 1, "image_size": self.image_size % 8 == 0,
+            "robots_per_host": self.robots_per_host >= 0,
             "eval_mode": self.eval_mode in ("inprocess", "ros"),
             "strategy_args (a JSON object)": _is_json_object(self.strategy_args),
             f"attack (one of {NO_ATTACK}, {', '.join(ATTACKS)})": self.attack in (NO_ATTACK, *ATTACKS),
@@ -116,11 +119,16 @@ PRESETS = {
                         demos_per_client=5, eval_demos=2, rounds=5, local_epochs=2, batch_size=32,
                         learning_rate=1e-3, weight_decay=1e-5, image_size=64, validation_envs=3, test_envs=10,
                         rollouts_per_env=1),
-    # The paper's setup, for a machine with a GPU.
+    # The paper's fleet shape (400 robots, 20 per round) with little work per robot: fleet hosts of 100.
+    "fleet": Preset(name="fleet", task="close_box", strategy="fedavg", clients=400, clients_per_round=20,
+                    demos_per_client=2, eval_demos=1, rounds=5, local_epochs=2, batch_size=32, learning_rate=1e-3,
+                    weight_decay=1e-5, image_size=64, validation_envs=2, test_envs=5, rollouts_per_env=1,
+                    robots_per_host=100),
+    # The paper's setup, for a machine with a GPU (the fleet preset's machinery).
     "paper": Preset(name="paper", task="close_box", strategy="fedavg", clients=400, clients_per_round=20,
                     demos_per_client=100, eval_demos=10, rounds=30, local_epochs=50, batch_size=32,
                     learning_rate=1e-4, weight_decay=0.0, image_size=128, validation_envs=10, test_envs=10,
-                    rollouts_per_env=5, round_timeout=86400.0),
+                    rollouts_per_env=5, round_timeout=86400.0, robots_per_host=100),
 }
 
 # What a run of each preset costs, recording included (measured on the project's 2-core machines);
@@ -129,5 +137,6 @@ WALL_TIMES = {
     "smoke": "about a minute (CI)",
     "default": "about 12 minutes on 2 cores",
     "byzantine": "about 3 minutes on 2 cores",
+    "fleet": "about 25 minutes on 2 cores, 400 robots in 4 processes",
     "paper": "days on 2 CPU cores: for a machine with a GPU",
 }

@@ -46,17 +46,19 @@ def ros_params(**params) -> list[str]:
     return [a for key, value in params.items() for a in ("-p", f"{key}:={ros_param_value(value)}")]
 
 
-def ros_args(namespace: str | None = None, **params) -> list[str]:
+def ros_args(namespace: str | None = None, node_name: str | None = None, **params) -> list[str]:
     remap = ["-r", f"__ns:={namespace}"] if namespace else []
+    remap += ["-r", f"__node:={node_name}"] if node_name else []
     return ["--ros-args", *remap, *ros_params(**params)]
 
 
 def start_node(package: str, executable: str, log_path: Path, env: dict | None = None,
-               namespace: str | None = None, **params) -> subprocess.Popen:
+               namespace: str | None = None, node_name: str | None = None, **params) -> subprocess.Popen:
     log_path.parent.mkdir(parents=True, exist_ok=True)
     exe = resolve_executable(package, executable)
     with open(log_path, "wb") as log:
-        return subprocess.Popen([str(exe), *ros_args(namespace, **params)], stdout=log, stderr=subprocess.STDOUT,
+        return subprocess.Popen([str(exe), *ros_args(namespace, node_name, **params)], stdout=log,
+                                stderr=subprocess.STDOUT,
                                 stdin=subprocess.DEVNULL, env=env or dict(os.environ), start_new_session=True)
 
 

@@ -54,7 +54,7 @@ class FleetHostNode(Node):
     def __init__(self):
         super().__init__("fleet")
         p = {name: self.declare_parameter(name, default).value for name, default in {
-            "aggregator": names.AGGREGATOR_NODE, "aggregator_key": "", "heartbeat_period": 1.0,
+            "aggregator": names.AGGREGATOR_NODE, "aggregator_key": "", "heartbeat_period": 2.0,
             "reference_timeout": 60.0, "max_running": 2, "torch_threads": 1,
             "robots_file": "", "client_id": "", "first": 0, "count": 0, "namespace": "/{client_id}",
             "client_app": "", "task": "", "node_config": "", "private_key": "", "num_samples": 0}.items()}

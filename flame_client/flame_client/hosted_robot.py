@@ -101,6 +101,10 @@ class HostedRobot:
             callback_group=MutuallyExclusiveCallbackGroup())
 
     # -- joining -------------------------------------------------------------------------
+    @property
+    def registering(self) -> bool:
+        return self._registration is not None
+
     def try_register(self, challenge: str = "") -> None:
         client = self.host.register_client
         if self.registered or not client.service_is_ready():
@@ -123,6 +127,12 @@ class HostedRobot:
         if future is not self._registration:
             return  # an answer to a request already given up on
         self._registration = None
+        try:
+            self._take_registration_answer(future, request)
+        finally:
+            self.host.register_some()  # the next robots' turn
+
+    def _take_registration_answer(self, future, request) -> None:
         try:
             response = future.result()
         except Exception as err:  # noqa: BLE001 - the host's timer asks again
@@ -158,8 +168,7 @@ class HostedRobot:
         aggregator that answers costs one call, and changes nothing when the epoch was a lie)."""
         if self.registered and epoch != self.epoch:
             self.log.warning(f"{self.host.aggregator} restarted (epoch {short(epoch, 40)}); registering again")
-            self.registered = False
-            self.try_register()
+            self.registered = False  # the host registers it again, with the others
 
     def heartbeat(self) -> Heartbeat:
         self._heartbeats_sent += 1

@@ -29,6 +29,8 @@ from .hosted_robot import HostedRobot, ReplyHook, RobotSpec
 
 MODELS_KEPT = 4
 REGISTRATION_PERIOD_S = 1.0  # how often robots not yet registered try again
+HEARTBEAT_SLICES = 10  # a host's robots beat a slice at a time, spread over the period, not in one burst
+REGISTERING_AT_ONCE = 16  # registrations in flight per host: a fleet's burst must not swamp the aggregator
 
 
 class Slot:
@@ -158,8 +160,11 @@ class RobotHost:
                                  names.VERDICT_QOS)
         node.create_subscription(String, names.epoch_topic(aggregator), self._on_epoch, names.EPOCH_QOS,
                                  callback_group=joining)
-        node.create_timer(REGISTRATION_PERIOD_S, self._register_all, callback_group=joining)
-        node.create_timer(heartbeat_period, self._beat_all, callback_group=joining)
+        node.create_timer(REGISTRATION_PERIOD_S, self.register_some, callback_group=joining)
+        self._joining = joining
+        self._heartbeat_period = heartbeat_period
+        self._beat_timer = None
+        self._beats = 0
 
     def add(self, spec: RobotSpec, logger=None, finalize_reply: ReplyHook | None = None) -> HostedRobot:
         if spec.client_id in self.robots:
@@ -167,19 +172,36 @@ class RobotHost:
         robot = HostedRobot(self, spec, logger or self.node.get_logger().get_child(spec.client_id),
                             **({"finalize_reply": finalize_reply} if finalize_reply else {}))
         self.robots[spec.client_id] = robot
-        robot.try_register()
+        self._plan_heartbeats()
+        self.register_some()
         return robot
+
+    def _plan_heartbeats(self) -> None:
+        slices = min(HEARTBEAT_SLICES, len(self.robots))
+        if self._beat_timer is not None:
+            self.node.destroy_timer(self._beat_timer)
+        self._beat_timer = self.node.create_timer(self._heartbeat_period / slices, lambda: self._beat(slices),
+                                                  callback_group=self._joining)
 
     def _registered_runs(self) -> set[int]:
         return {r.run_id for r in self.robots.values() if r.registered}
 
-    def _register_all(self) -> None:
-        for robot in self.robots.values():
+    def register_some(self) -> None:
+        """Ask again for registrations gone unanswered, and start new ones up to REGISTERING_AT_ONCE
+        (called by the timer, and whenever a registration settles)."""
+        waiting = [r for r in self.robots.values() if not r.registered]
+        in_flight = [r for r in waiting if r.registering]
+        for robot in in_flight:
+            robot.try_register()
+        for robot in [r for r in waiting if not r.registering][:max(0, REGISTERING_AT_ONCE - len(in_flight))]:
             robot.try_register()
 
-    def _beat_all(self) -> None:
-        for robot in self.robots.values():
-            self._heartbeat.publish(robot.heartbeat())
+    def _beat(self, slices: int) -> None:
+        """One slice of the robots beats; only registered robots (the aggregator keeps no one else alive)."""
+        self._beats += 1
+        for robot in list(self.robots.values())[self._beats % slices::slices]:
+            if robot.registered:
+                self._heartbeat.publish(robot.heartbeat())
 
     def _on_verdict(self, msg: UpdateVerdict) -> None:
         robot = self.robots.get(msg.client_id)
@@ -189,3 +211,4 @@ class RobotHost:
     def _on_epoch(self, msg: String) -> None:
         for robot in self.robots.values():
             robot.on_epoch(msg.data)
+        self.register_some()

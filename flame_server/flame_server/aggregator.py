@@ -23,7 +23,9 @@ import numpy as np
 import torch
 from flwr.app import Context, RecordDict
 from flwr.serverapp import ServerApp
+import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.validate_full_topic_name import validate_full_topic_name
 from std_msgs.msg import String
@@ -34,7 +36,7 @@ from flame_transport import names
 from flame_transport.errors import short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
-from flame_transport.node_runner import StartupError, run_node
+from flame_transport.node_runner import SPINNER_STOP_S, StartupError, run_node, spin_serving
 from flame_transport.throttled_log import ThrottledLog
 from flame_transport.trust import (AggregatorKeys, Challenges, TrustError, heartbeat_refusal,
                                    registration_refusal, sign_registration_answer)
@@ -63,6 +65,30 @@ NODE_PARAMETERS = {
 }
 ROS_PARAMETERS = {"use_sim_time", "start_type_description_service"}  # every rclpy node has these
 PROGRESS_PERIOD_S = 2.0
+
+
+class Liveness:
+    """Heartbeats taken on a node and executor of their own: a fleet of hundreds beats hundreds of
+    times a second, and rclpy's executor costs per message grow with the entities it watches (the
+    aggregator's action clients, one per robot instructed). Its node is `<aggregator>/_liveness`,
+    hidden, and takes no remapping of the aggregator's."""
+
+    def __init__(self, owner: Node, topic: str, on_heartbeat):
+        self.node = rclpy.create_node("_liveness", namespace=owner.get_fully_qualified_name(),
+                                      context=owner.context, use_global_arguments=False)
+        self.node.create_subscription(Heartbeat, topic, on_heartbeat, names.HEARTBEAT_QOS)
+        self._executor = SingleThreadedExecutor(context=owner.context)
+        self._executor.add_node(self.node)
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=spin_serving, args=(self._executor, self.node, self._stopping),
+                                        daemon=True, name="liveness")
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stopping.set()
+        self._thread.join(timeout=SPINNER_STOP_S)
+        self._executor.shutdown()
+        self.node.destroy_node()
 
 
 class AggregatorNode(Node):
@@ -108,7 +134,7 @@ class AggregatorNode(Node):
         me = self.get_fully_qualified_name()
         self.create_service(RegisterClient, names.register_service(me), self._on_register,
                             qos_profile=names.REGISTRATION_QOS)
-        self.create_subscription(Heartbeat, names.heartbeat_topic(me), self._on_heartbeat, names.HEARTBEAT_QOS)
+        self._liveness = Liveness(self, names.heartbeat_topic(me), self._on_heartbeat)
         self.model_publisher = self.create_publisher(GlobalModel, names.model_topic(me), names.MODEL_QOS)
         self.verdict_publisher = self.create_publisher(UpdateVerdict, names.verdict_topic(me), names.VERDICT_QOS)
         # A new id each start: robots registered with an earlier process of ours register again.
@@ -227,6 +253,10 @@ class AggregatorNode(Node):
             refusal = f"heartbeat {msg.sequence} of '{entry.client_id}' is not newer than the last (a replay)"
         if refusal:
             self._refusals.warning(f"dropped a heartbeat: {short(refusal)}")
+
+    def destroy_node(self):
+        self._liveness.close()
+        return super().destroy_node()
 
     # -- progress, for dashboards such as `flame demo` -------------------------------------
     def _on_progress(self, client_id: str, server_round: int, feedback) -> None:

@@ -44,7 +44,9 @@ MODEL_READER_QOS = QoSProfile(
 )
 # A fleet registers at once: every request is kept until it is answered (services keep 10 by default).
 REGISTRATION_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
-HEARTBEAT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+# Deep enough for a fleet's heartbeats arriving together (a reader that keeps the last 10 lost most of
+# a fleet host's beats): a robot missing from it looks dead.
+HEARTBEAT_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
 VERDICT_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 EPOCH_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
