@@ -97,31 +97,39 @@ class Fleet:
 
         return {} if self.keys is None else robot_parameters(self.keys, client_id)
 
-    def start(self, name: str, argv: list[str]) -> Process:
-        process = Process(name, argv, self.env, self.log_dir)
+    def start(self, name: str, argv: list[str], netns: str | None = None, env: dict | None = None) -> Process:
+        """`netns`: run inside that network namespace (`ip netns exec`, tests/netns.py); `env`: overrides
+        of the fleet's environment for this process alone (None removes a variable)."""
+        env = {k: v for k, v in {**self.env, **(env or {})}.items() if v is not None}
+        process = Process(name, ["ip", "netns", "exec", netns, *argv] if netns else argv, env, self.log_dir)
         self.processes.append(process)
         return process
 
-    def aggregator(self, name: str = "aggregator", **params) -> Process:
+    def aggregator(self, name: str = "aggregator", *, netns: str | None = None, env: dict | None = None,
+                   **params) -> Process:
         exe = str(resolve_executable("flame_server", "aggregator"))
-        return self.start(name, [exe, "--ros-args", *ros_params(**{**self._aggregator_keys(), **params})])
+        return self.start(name, [exe, "--ros-args", *ros_params(**{**self._aggregator_keys(), **params})],
+                          netns=netns, env=env)
 
-    def toy_aggregator(self, run_dir: Path, name: str = "aggregator", **params) -> Process:
+    def toy_aggregator(self, run_dir: Path, name: str = "aggregator", *, netns: str | None = None,
+                       env: dict | None = None, **params) -> Process:
         """An aggregator running the FLAME ServerApp on the toy model (two FedAvg rounds, two robots)."""
         params = {"strategy": "fedavg", "num_rounds": 2, "min_clients": 2, "model": TOY_MODEL,
                   "run_dir": str(run_dir), **params}
-        return self.aggregator(name, **params)
+        return self.aggregator(name, netns=netns, env=env, **params)
 
     def client(self, client_id: str, client_app: str = "flame_client.apps.toy:app", partition: int = 0,
                node_config: str = "", script: Path | None = None, name: str | None = None,
-               namespace: str | None = None, **params) -> Process:
+               namespace: str | None = None, netns: str | None = None, env: dict | None = None,
+               **params) -> Process:
         config = " ".join(filter(None, [f"partition-id={partition}", node_config]))
         argv = ([sys.executable, str(script)] if script else
                 [str(resolve_executable("flame_client", "robot_client"))])
         params = {**self._robot_keys(client_id), **params}
         return self.start(name or client_id, [*argv, "--ros-args", "-r", f"__ns:={namespace or '/' + client_id}",
                                               *ros_params(client_id=client_id, client_app=client_app,
-                                                          node_config=config, **params)])
+                                                          node_config=config, **params)],
+                          netns=netns, env=env)
 
     def rogue(self, mode: str, *args: str) -> Process:
         """A lying peer on this fleet's domain (tests/rogue_peer.py says what each mode does)."""
