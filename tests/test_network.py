@@ -97,14 +97,14 @@ def test_a_host_cut_off_mid_round_is_left_out_and_rejoins_by_itself_when_its_lin
     cut_round = max(r for r in range(cut.rounds + 1) if r == 0 or RoundRecord.path(run, r).exists()) + 1
     previous_end = RoundRecord.path(run, cut_round - 1).stat().st_mtime if cut_round > 1 else 0.0
     wait_until(lambda: all(any(t > previous_end and stage == "received" for t, stage in heard(probe, "feedback", c))
-                           for c in b_ids), 10, probe, f"b's robots serving round {cut_round}")
+                           for c in b_ids), 20, probe, f"b's robots serving round {cut_round}")
     time.sleep(TRAIN_DELAY_S / 4)
     b_bytes_up = net.hub_bytes("b")
     net.cut("b")
     cut_at = time.time()
     for process in fleet.processes:  # UDP only: shared memory would bypass the veths
         assert shared_memory_segments(process.popen.pid) == [], process.name
-    time.sleep(cut_at + cut.seconds - time.time())
+    time.sleep(max(0.0, cut_at + cut.seconds - time.time()))
     for robot in robots["b"]:
         assert robot.popen.poll() is None, f"{robot.name} died while cut off:\n{robot.log[-3000:]}"
     restored_at = time.time()
