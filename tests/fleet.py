@@ -11,6 +11,8 @@ import sys
 import time
 from pathlib import Path
 
+import yaml
+
 from flame_bringup.processes import resolve_executable, ros_params
 
 TESTS_DIR = Path(__file__).resolve().parent
@@ -131,13 +133,22 @@ class Fleet:
                                                           node_config=config, **params)],
                           netns=netns, env=env)
 
-    def fleet_host(self, name: str, count: int, first: int = 0, client_app: str = "flame_client.apps.toy:app",
-                   node_config: str = "partition-id={i}", **params) -> Process:
-        """A fleet host of `count` robots robot_{first}…, one process (flame_client.fleet)."""
+    def fleet_host(self, name: str, count: int = 0, first: int = 0, client_app: str = "flame_client.apps.toy:app",
+                   node_config: str = "partition-id={i}", robots: dict[str, int] | None = None,
+                   netns: str | None = None, env: dict | None = None, **params) -> Process:
+        """A fleet host (flame_client.fleet) in one process: `count` robots robot_{first}…, or `robots`
+        (client id -> data partition, each with `node_config` added)."""
         exe = str(resolve_executable("flame_client", "fleet"))
-        params = {**self._robot_keys("{client_id}"), "client_id": "robot_{i}", "first": first, "count": count,
-                  "client_app": client_app, "node_config": node_config, **params}
-        return self.start(name, [exe, "--ros-args", "-r", f"__node:={name}", *ros_params(**params)])
+        params = {**self._robot_keys("{client_id}"), "client_app": client_app, **params}
+        if robots is None:
+            params.update(client_id="robot_{i}", first=first, count=count, node_config=node_config)
+        else:
+            robots_file = self.log_dir / f"{name}.yaml"
+            robots_file.write_text(yaml.safe_dump({"robots": [
+                {"client_id": c, "node_config": f"partition-id={p} {node_config}"} for c, p in robots.items()]}))
+            params["robots_file"] = str(robots_file)
+        return self.start(name, [exe, "--ros-args", "-r", f"__node:={name}", *ros_params(**params)],
+                          netns=netns, env=env)
 
     def rogue(self, mode: str, *args: str) -> Process:
         """A lying peer on this fleet's domain (tests/rogue_peer.py says what each mode does)."""

@@ -35,11 +35,15 @@ class Cut:
 WITHIN_LEASE, PAST_LEASE = Cut(seconds=8.0, rounds=10), Cut(seconds=LEASE_S + 6.0, rounds=20)
 
 
-def start_robots(fleet: Fleet, net: Topology, host: str, robots: dict[str, int]) -> list[Process]:
-    """The robots of one host (client id -> data partition): one robot_client process each for now. A single
-    process hosting all of a host's robots (the `fleet` executable) is to replace this body."""
-    return [fleet.client(client_id, partition=partition, node_config=f"train-delay={TRAIN_DELAY_S}", **net.on(host))
-            for client_id, partition in robots.items()]
+def start_robots(fleet: Fleet, net: Topology, host: str, robots: dict[str, int]) -> Process:
+    """The robots of one host (client id -> data partition), in one fleet-host process."""
+    return fleet.fleet_host(f"fleet_{host}", robots=robots, node_config=f"train-delay={TRAIN_DELAY_S}",
+                            heartbeat_period=0.5, **net.on(host))
+
+
+def logged_by(host: Process, robot: str, text: str) -> bool:
+    """Whether the fleet host logged `text` for one of its robots (its lines name the robot)."""
+    return any(f".{robot}]: " in line and text in line for line in host.log.splitlines())
 
 
 @pytest.fixture
@@ -105,8 +109,7 @@ def test_a_host_cut_off_mid_round_is_left_out_and_rejoins_by_itself_when_its_lin
     for process in fleet.processes:  # UDP only: shared memory would bypass the veths
         assert shared_memory_segments(process.popen.pid) == [], process.name
     time.sleep(max(0.0, cut_at + cut.seconds - time.time()))
-    for robot in robots["b"]:
-        assert robot.popen.poll() is None, f"{robot.name} died while cut off:\n{robot.log[-3000:]}"
+    assert robots["b"].popen.poll() is None, f"host b died while cut off:\n{robots['b'].log[-3000:]}"
     restored_at = time.time()
     net.restore("b")
     up_at = time.time()  # the kernel has the veths up (carrier) again
@@ -124,8 +127,8 @@ def test_a_host_cut_off_mid_round_is_left_out_and_rejoins_by_itself_when_its_lin
     for c in b_ids:
         assert not in_cut[c].accepted and f"'{c}' went silent" in in_cut[c].reason, (c, in_cut[c])
     assert RoundRecord.load(RoundRecord.path(run, cut_round)).wall_s < ROUND_TIMEOUT_S
-    for robot in robots["b"]:
-        assert f"round {cut_round}: served 'train'" in robot.log, robot.log[-3000:]
+    for c in b_ids:
+        assert logged_by(robots["b"], c, f"round {cut_round}: served 'train'"), robots["b"].log[-3000:]
 
     # While b is away, rounds go on with a's two robots only: b is not sampled.
     away = [r for r in ledgers if cut_round < r and ended_at[r] < restored_at]
@@ -140,8 +143,9 @@ def test_a_host_cut_off_mid_round_is_left_out_and_rejoins_by_itself_when_its_lin
     for r in range(cut_round, cut.rounds + 1):  # (the first round may start before all four registered)
         assert all(c in ledgers[r] and ledgers[r][c].accepted for c in a_ids), (r, ledgers[r])
     assert RunSummary.load(run).num_rounds == cut.rounds
-    for robot in robots["b"]:
-        assert robot.popen.poll() is None and "update accepted by the aggregator" in robot.log
+    assert robots["b"].popen.poll() is None
+    for c in b_ids:
+        assert logged_by(robots["b"], c, "update accepted by the aggregator"), c
 
     # A bystander in the hub heard nothing from b while the link was down, and b again soon after.
     rediscovery = {}

@@ -151,7 +151,7 @@ ROWS = [  # (label, attribute, format)
     ("idle CPU per robot (% of a core)", "idle_cpu_per_robot", "{:.3%}"),
     ("idle CPU, aggregator (% of a core)", "idle_cpu_aggregator", "{:.1%}"),
     ("RSS per robot (MB)", "rss_per_robot_mb", "{:.1f}"),
-    ("RSS, aggregator process (MB)", "rss_aggregator_mb", "{:.0f}"),
+    ("RSS, aggregator (the benchmark's process, MB)", "rss_aggregator_mb", "{:.0f}"),
     (f"round wall time, {SAMPLED} sampled (s)", "round_s", "{:.2f}"),
     ("  overhead beyond training (s)", "overhead_s", "{:.2f}"),
     ("payload on the wire per round (MB)", "wire_mb", "{:.0f}"),
@@ -160,7 +160,7 @@ ROWS = [  # (label, attribute, format)
 
 def table(figures: list[FleetFigures]) -> str:
     base = figures[0]
-    head = ["robots"] + [str(f.robots) for f in figures] + [f"x vs {base.robots}" for f in figures[1:]]
+    head = ["robots"] + [str(f.robots) for f in figures] + [f"{f.robots}/{base.robots}" for f in figures[1:]]
     lines = [head]
     for label, attr, fmt in ROWS:
         values = [getattr(f, attr) for f in figures]
