@@ -15,7 +15,8 @@ YAML file (`robots_file`):
          private_key: keys/robot_0.key}
 
 Robot fields: client_id (required), namespace (default /<client_id>), client_app, task, env_id,
-num_samples, node_config, private_key. Each robot has its own id, namespace, registration, signed
+num_samples, node_config, private_key; the same given as parameters are defaults under the file's
+`defaults`. Each robot has its own id, namespace, registration, signed
 heartbeats and Instruction action server; the host shares one node and executor, one decoded copy
 of each global model, torch's threads and at most `max_running` ClientApps running at once.
 """
@@ -93,13 +94,15 @@ class FleetHostNode(Node):
         """Every robot's fields, templates filled in."""
         if p["robots_file"] and p["count"]:
             raise StartupError("give robots_file or a template (client_id, count), not both")
+        # The robot fields given as parameters are every robot's defaults (under a robots file's own).
+        defaults = {k: p[k] for k in ROBOT_FIELDS if k not in ("client_id", "env_id") and p[k] != ""}
         if p["robots_file"]:
-            defaults, listed = self._read_robots_file(Path(p["robots_file"]))
+            file_defaults, listed = self._read_robots_file(Path(p["robots_file"]))
+            defaults.update(file_defaults)
         else:
             if p["count"] < 1 or not p["client_id"]:
                 raise StartupError("no robots: give robots_file:=FILE, or client_id:='robot_{i}' with count:=N "
                                    "(and first:=K)")
-            defaults = {k: p[k] for k in ROBOT_FIELDS if k not in ("client_id", "env_id") and p[k] != ""}
             listed = [{"client_id": p["client_id"], "env_id": i} for i in range(p["first"], p["first"] + p["count"])]
         rows, seen = [], set()
         for i, given in enumerate(listed):
