@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 import torch
 from PIL import Image
 
@@ -97,6 +98,20 @@ def test_a_second_run_reuses_the_demonstrations_and_can_evaluate_over_ros(smoke_
     # The same demonstrations and seeds give the same federation, bit for bit.
     first_run, second_run = (load_model(tmp / run, 1) for run in ("run", "ros"))
     assert all(torch.equal(first_run[k], second_run[k]) for k in first_run)
+
+
+def test_robots_in_a_fleet_host_federate_as_robots_in_processes_of_their_own(smoke_run):
+    tmp, first = smoke_run
+    assert first.returncode == 0
+    done = flame(tmp, "demo", "--preset", "smoke", "--rounds", "1", "--robots-per-host", "2", "--out",
+                 str(tmp / "hosted"), "--bags", str(tmp / "bags"))
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    robots = yaml.safe_load((tmp / "hosted" / "fleet" / "fleet_0.yaml").read_text())["robots"]
+    assert [r["client_id"] for r in robots] == ["robot_0", "robot_1"]
+    assert (tmp / "hosted" / "logs" / "fleet_0.log").is_file()
+    assert not (tmp / "hosted" / "logs" / "robot_0.log").exists()
+    standalone, hosted = (load_model(tmp / run, 1) for run in ("run", "hosted"))
+    assert all(torch.equal(standalone[k], hosted[k]) for k in standalone)
 
 
 @pytest.mark.timeout(900)  # four whole smoke runs: the flame call's own timeout governs

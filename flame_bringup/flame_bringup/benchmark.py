@@ -125,7 +125,8 @@ def _robots_line(out: Path, preset: Preset, server_round: int) -> str:
     progress = Progress.load(out)
     clients = progress.clients if progress is not None and progress.round == server_round else {}
     training = [c for c in clients.values() if c.stage == "training"]
-    done = sum(c.stage == "replying" for c in clients.values())
+    # Evaluations follow the round's training, by other sampled robots: count no further than the round's.
+    done = min(sum(c.stage == "replying" for c in clients.values()), preset.clients_per_round)
     line = f"{done}/{preset.clients_per_round} robots trained"
     if training:
         slowest = min(training, key=lambda c: c.epoch)

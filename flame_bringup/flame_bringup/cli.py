@@ -171,6 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--attackers", type=int, default=None, help="how many robots attack (the last ones)")
     demo.add_argument("--attack-scale", type=float, default=None,
                       help="the attack's scale, for sign_flip (default 4) and noise (default 10)")
+    demo.add_argument("--robots-per-host", type=int, default=None,
+                      help="robots per fleet-host process (0: a process per robot; default: the preset's)")
     demo.set_defaults(func=cmd_demo)
 
     experiment = sub.add_parser("experiment", help="the grid methods x tasks (Table II) and ablation curves (Fig. 5)")

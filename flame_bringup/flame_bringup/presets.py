@@ -137,6 +137,6 @@ WALL_TIMES = {
     "smoke": "about a minute (CI)",
     "default": "about 12 minutes on 2 cores",
     "byzantine": "about 3 minutes on 2 cores",
-    "fleet": "about 25 minutes on 2 cores, 400 robots in 4 processes",
+    "fleet": "about 12 minutes on 2 cores (400 robots in 4 processes)",
     "paper": "days on 2 CPU cores: for a machine with a GPU",
 }
