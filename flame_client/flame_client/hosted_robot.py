@@ -18,7 +18,6 @@ import uuid
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 from flwr.app import Context, Message, RecordDict
 from flwr.clientapp import ClientApp
@@ -36,9 +35,6 @@ from flame_transport.trust import (RobotKeys, SeenIds, instruction_refusal, regi
                                    sign_heartbeat, sign_registration, sign_reply, verdict_refusal)
 
 from .progress import Progress, reporting_to
-
-if TYPE_CHECKING:
-    from .robot_host import RobotHost
 
 CLIENT_APP_FAILED = 200
 REPLIES_REMEMBERED = 64  # sent replies whose verdict may still come
@@ -74,7 +70,8 @@ class RobotSpec:
 
 
 class HostedRobot:
-    def __init__(self, host: "RobotHost", spec: RobotSpec, logger, finalize_reply: ReplyHook = lambda r: r):
+    def __init__(self, host, spec: RobotSpec, logger, finalize_reply: ReplyHook = lambda r: r):
+        """`host`: the RobotHost it lives in (node, models, register_client, app_slots, aggregator)."""
         self.host = host
         self.spec = spec
         self.client_id = spec.client_id
