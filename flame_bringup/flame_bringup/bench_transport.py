@@ -20,10 +20,11 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import rclpy
-from flwr.app import ArrayRecord, ConfigRecord, Message, RecordDict
+from flwr.app import Array, ArrayRecord, ConfigRecord, Message, RecordDict
 from flwr.serverapp.strategy import FedAvg
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
@@ -110,6 +111,40 @@ class BenchAggregator:
         self.node.destroy_node()
 
 
+@dataclass
+class ProcessUsage:
+    """CPU seconds, minor page faults and resident memory of some processes (Linux /proc)."""
+
+    cpu_s: float = 0.0
+    faults: int = 0
+    rss_mb: float = 0.0
+
+    @classmethod
+    def of(cls, pids: list[int]) -> "ProcessUsage":
+        usage, tick = cls(), os.sysconf("SC_CLK_TCK")
+        for pid in pids:
+            try:
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                status = Path(f"/proc/{pid}/status").read_text()
+            except OSError:
+                continue
+            usage.faults += int(fields[7])
+            usage.cpu_s += (int(fields[11]) + int(fields[12])) / tick
+            usage.rss_mb += next((int(line.split()[1]) for line in status.splitlines()
+                                  if line.startswith("VmRSS:")), 0) / 1024
+        return usage
+
+    def __sub__(self, earlier: "ProcessUsage") -> "ProcessUsage":
+        return ProcessUsage(self.cpu_s - earlier.cpu_s, self.faults - earlier.faults, self.rss_mb)
+
+
+def _new_model(arrays: ArrayRecord) -> ArrayRecord:
+    """The same weights in new Arrays, as a new round's model is: nothing about it is known yet (a model
+    sent again would cost no hash, see flame_transport.codec.WireRecords)."""
+    return ArrayRecord({name: Array(dtype=a.dtype, shape=tuple(a.shape), stype=a.stype, data=bytes(bytearray(a.data)))
+                        for name, a in arrays.items()})
+
+
 def _payload_bytes(arrays: ArrayRecord) -> bytes:
     return b"".join(a.numpy().tobytes() for a in arrays.values())
 
@@ -123,7 +158,8 @@ def bench_round_trip(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, pa
     node_id = next(iter(agg.grid.get_node_ids()))
     ros, tcp_times, parts = [], [], []
     for i in range(repeats + 1):  # the first is a warm-up
-        message = Message(RecordDict({"arrays": arrays, "config": ConfigRecord({"server-round": 1})}), node_id, "train")
+        message = Message(RecordDict({"arrays": _new_model(arrays), "config": ConfigRecord({"server-round": 1})}),
+                          node_id, "train")
         t0 = time.perf_counter()
         replies = list(agg.grid.send_and_receive([message], timeout=120))
         elapsed = time.perf_counter() - t0
@@ -144,13 +180,17 @@ def bench_round_trip(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, pa
                 transport_s=transport)
 
 
-def bench_round(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload: bytes, clients: int) -> dict:
+def bench_round(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload: bytes, clients: int,
+                robot_pids: list[int]) -> dict:
     strategy, aggregation = observe_aggregation(
         FedAvg(fraction_evaluate=0.0, min_available_nodes=clients, min_train_nodes=clients))
     agg.grid.ledger.drain()
+    arrays = _new_model(arrays)
+    before = ProcessUsage.of([os.getpid()]), ProcessUsage.of(robot_pids)
     t0 = time.perf_counter()
     strategy.start(grid=agg.grid, initial_arrays=arrays, num_rounds=1, timeout=300)
     wall = time.perf_counter() - t0
+    server_usage, robot_usage = ProcessUsage.of([os.getpid()]) - before[0], ProcessUsage.of(robot_pids) - before[1]
     replies, pushes = agg.grid.ledger.drain()
     accepted = sum(r.accepted for r in replies if r.message_type.startswith("train"))
     server_encode = sum(p.encode_s for p in pushes)
@@ -161,7 +201,7 @@ def bench_round(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload
     overhead = wall - compute
     return dict(wall_s=wall, accepted=accepted, server_encode_s=server_encode, server_decode_s=server_decode,
                 slowest_client_s=slowest_client, compute_s=compute, aggregate_s=aggregation.aggregate_s.get(1, 0.0),
-                overhead_s=overhead, tcp_s=tcp_s,
+                overhead_s=overhead, tcp_s=tcp_s, server_usage=server_usage, robot_usage=robot_usage,
                 referenced=sum(p.referenced_records for p in pushes), published_mb=sum(p.bytes_published for p in pushes) / 1e6)
 
 
@@ -234,7 +274,7 @@ def run_transport_benchmark(args) -> int:
                                             node_config=f"partition-id={i}"))
         agg.wait_for_clients(args.clients)
         tcp = TcpEcho(len(payload), args.clients)
-        rd = bench_round(agg, tcp, arrays, payload, args.clients)
+        rd = bench_round(agg, tcp, arrays, payload, args.clients, [p.pid for p in procs])
         tcp.close()
         print(_table([
             ("round wall time", f"{rd['wall_s']:7.2f} s  ({rd['accepted']}/{args.clients} updates aggregated)"),
@@ -245,6 +285,11 @@ def run_transport_benchmark(args) -> int:
             ("  overhead beyond training", f"{rd['overhead_s']:7.2f} s"),
             ("raw loopback TCP, same bytes to and from every client", f"{rd['tcp_s']:7.2f} s"),
             ("ratio round overhead / TCP", f"{rd['overhead_s'] / rd['tcp_s']:7.2f} x"),
+            ("CPU time in the round: aggregator process", f"{rd['server_usage'].cpu_s:7.2f} s  "
+             f"({rd['server_usage'].faults / 1e3:.0f} k page faults, {rd['server_usage'].rss_mb:.0f} MB resident)"),
+            (f"  all {args.clients} robot processes together", f"{rd['robot_usage'].cpu_s:7.2f} s  "
+             f"({rd['robot_usage'].faults / 1e3:.0f} k page faults, {rd['robot_usage'].rss_mb:.0f} MB resident)"),
+            ("  CPUs of this machine", f"{os.cpu_count():7d}"),
         ]))
         print("[3/3] authentication (Ed25519) per message ...", flush=True)
         sg = bench_signing(arrays, work, args.repeats)
