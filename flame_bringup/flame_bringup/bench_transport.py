@@ -32,6 +32,7 @@ from rclpy.parameter import Parameter
 from flame_bringup.processes import start_robot_client, stop_all
 from flame_msgs.msg import Heartbeat
 from flame_transport.codec import encode_message, message_checksum, tensors_digest
+from flame_transport.memory import keep_large_buffers
 from flame_transport.trust import (Signer, generate_keys, heartbeat_refusal, instruction_refusal, load_private_key,
                                    reply_refusal, sign_heartbeat, sign_instruction, sign_reply)
 from flame_learning.policy import BCPolicy, num_parameters
@@ -242,6 +243,7 @@ def run_transport_benchmark(args) -> int:
     env.setdefault("ROS_DOMAIN_ID", "77")
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    keep_large_buffers()  # as run_node does for the aggregator and robot processes
     model = BCPolicy()
     arrays = ArrayRecord(model.state_dict())
     payload = _payload_bytes(arrays)

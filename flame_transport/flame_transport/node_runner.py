@@ -25,6 +25,8 @@ from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 
+from .memory import keep_large_buffers
+
 EXIT_FAILED = 1
 EXIT_BAD_PARAMETER = 2
 EXIT_SIGNALS = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -74,6 +76,7 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     (the aggregator's ServerApp); the process ends when it returns. `threads=1` runs every
     callback on the thread that built the node (needed where a GL context is bound to it).
     """
+    keep_large_buffers()  # before rclpy's and the executor's threads: models are tens of MB a message
     try:
         rclpy.init(args=sys.argv)
     except RCLError as err:
