@@ -2,12 +2,18 @@
 
 import numpy as np
 import pytest
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
+from rclpy.serialization import deserialize_message, serialize_message
 
-from flame_transport.codec import (Route, array_specs, decode_message, encode_array_record, encode_message,
-                                   error_reply, seal)
+from flame_msgs import msg as ros
+from flame_msgs.msg import GlobalModel
+from flame_transport.codec import (Route, WireRecords, array_specs, decode_global_model_cdr, decode_message,
+                                   encode_array_record, encode_message, error_reply, global_model_cdr,
+                                   read_global_model_cdr, reference_to, seal, wire_record)
 from flame_transport.errors import PayloadError
 from flame_transport.flower_compat import assign_message_id, set_task_identity
+from flame_transport.trust import Signer, model_refusal, sign_model
 from flame_transport.validation import Expectation, check_arrays, check_routing
 
 ROUTE = Route(src_node_id=1, dst_node_id=42)
@@ -109,7 +115,6 @@ def test_unsupported_dtype_is_named():
 
 
 def test_by_reference_records_need_a_resolver():
-    from flame_transport.codec import reference_to
     msg = encoded()
     msg.content.array_records[0] = reference_to(msg.content.array_records[0])
     seal(msg)
@@ -186,3 +191,109 @@ def test_a_positional_array_record_is_refused_with_how_to_fix_it():
 def test_misrouted_replies_are_rejected(kwargs, reason):
     with pytest.raises(PayloadError, match=reason):
         check_routing(expectation(), **kwargs)
+
+
+# -- the wire form of records, and pre-serialized global models ----------------------------
+
+def model_header(sha256: str):
+    return ros.Header(run_id=2**63 + 5, round=4, sender="aggregator", message_id="m-7", created_at=1.25, ttl=3.0,
+                      checksum=sha256)
+
+
+def cdr_model():
+    record = sample_message().content["arrays"]
+    wire = wire_record(record)
+    return record, wire, global_model_cdr(model_header(wire.sha256), "arrays", wire)
+
+
+def test_views_serialize_as_copies_do_and_share_the_flower_bytes():
+    record = sample_message().content["arrays"]
+    copied = encode_array_record("arrays", record)
+    shared = encode_array_record("arrays", record, copy=False)
+    assert shared == copied and shared.sha256 == copied.sha256
+    weight = shared.tensors[0].data
+    assert weight.readonly and weight.obj is not None  # a view, not a copy of the Array's bytes
+    assert np.shares_memory(np.asarray(weight), np.frombuffer(record["conv.weight"].data, np.uint8))
+    assert serialize_message(GlobalModel(arrays=shared)) == serialize_message(GlobalModel(arrays=copied))
+    decoded = decode_message(encode_message(sample_message(), sender="a", server_round=3, copy=False), ROUTE)
+    np.testing.assert_array_equal(decoded.content["arrays"]["conv.weight"].numpy(), record["conv.weight"].numpy())
+
+
+def test_a_record_sent_again_is_not_hashed_again():
+    records = WireRecords(size=2)
+    record = sample_message().content["arrays"]
+    first = records.get(record)
+    assert records.get(record) is first
+    assert records.get(ArrayRecord(dict(record.items()))) is first  # the same Arrays in another record
+    same_values = sample_message().content["arrays"]  # equal content, new bytes: hashed, same digest
+    assert records.get(same_values) is not first and records.get(same_values).sha256 == first.sha256
+    changed = ArrayRecord({**dict(record.items()), "steps": Array(np.array(13, dtype=np.int64))})
+    assert records.get(changed).sha256 != first.sha256
+
+
+def test_a_pre_serialized_global_model_is_what_rclpy_serializes():
+    record = sample_message().content["arrays"]
+    wire = wire_record(record)
+    header = model_header(wire.sha256)
+    header.signature = bytes(range(64))
+    raw = global_model_cdr(header, "arrays", wire)
+    typed = GlobalModel(header=header, arrays=encode_array_record("arrays", record))
+    assert deserialize_message(raw, GlobalModel) == typed  # typed subscribers read it
+    for data in (raw, serialize_message(typed)):  # and raw subscribers read what typed publishers send
+        envelope, arrays = decode_global_model_cdr(data)
+        assert envelope.header == header and not envelope.arrays.tensors
+        assert (envelope.arrays.key, envelope.arrays.sha256) == ("arrays", wire.sha256)
+        assert list(arrays.keys()) == list(record.keys())
+        for name, array in record.items():
+            got = arrays[name].numpy()
+            assert got.dtype == array.numpy().dtype and got.shape == array.numpy().shape
+            np.testing.assert_array_equal(got, array.numpy())
+
+
+def test_a_flipped_weight_byte_in_a_pre_serialized_model_is_a_checksum_mismatch():
+    _record, wire, raw = cdr_model()
+    corrupted = bytearray(raw)
+    corrupted[raw.index(bytes(wire.tensors[0].data)) + 5] ^= 0x01
+    received = read_global_model_cdr(bytes(corrupted))  # parsing alone does not hash
+    assert received.envelope.arrays.sha256 == wire.sha256
+    for decode in (received.decode, lambda: decode_global_model_cdr(bytes(corrupted))):
+        with pytest.raises(PayloadError, match="checksum mismatch in array record 'arrays'") as err:
+            decode()
+        assert err.value.code == PayloadError.CHECKSUM_MISMATCH
+
+
+def test_the_envelope_of_a_pre_serialized_model_carries_its_signature():
+    signer = Signer(Ed25519PrivateKey.generate())
+    _record, wire, _raw = cdr_model()
+    envelope = GlobalModel(header=model_header(wire.sha256), arrays=ros.ArrayRecord(key="arrays", sha256=wire.sha256))
+    sign_model(signer, envelope)
+    received = read_global_model_cdr(global_model_cdr(envelope.header, "arrays", wire))
+    assert model_refusal(signer.public_key, received.envelope) == ""
+    other = Signer(Ed25519PrivateKey.generate())
+    assert "does not verify" in model_refusal(other.public_key, received.envelope)
+
+
+def test_a_reference_on_the_model_topic_is_refused():
+    record = encode_array_record("arrays", sample_message().content["arrays"])
+    with pytest.raises(PayloadError, match="is a reference"):
+        decode_global_model_cdr(serialize_message(GlobalModel(arrays=reference_to(record))))
+
+
+def test_malformed_cdr_is_refused_as_malformed_and_nothing_else():
+    _record, _wire, raw = cdr_model()
+    for cut in (0, 3, 4, 11, 100, len(raw) // 2, len(raw) - 1):
+        with pytest.raises(PayloadError) as err:
+            decode_global_model_cdr(raw[:cut])
+        assert err.value.code == PayloadError.MALFORMED
+    with pytest.raises(PayloadError, match="not little-endian CDR"):
+        decode_global_model_cdr(b"\x00\x00\x00\x00" + raw[4:])
+    with pytest.raises(PayloadError, match="bytes after the message"):
+        decode_global_model_cdr(raw + bytes(8))
+    rng = np.random.default_rng(1)
+    for _ in range(300):  # any byte, any value: a refusal, or a model whose checks all passed
+        damaged = bytearray(raw)
+        damaged[int(rng.integers(4, len(raw)))] = int(rng.integers(256))
+        try:
+            decode_global_model_cdr(bytes(damaged))
+        except PayloadError:
+            pass

@@ -4,6 +4,12 @@ Arrays travel as raw little-endian bytes with name, dtype and shape (no pickles,
 headers), so any ROS 2 tool can introspect them. Every record carries a sha256 of its
 tensors and every message a sha256 over its header and content; `decode_message`
 recomputes both and raises `PayloadError` naming what does not match.
+
+The weights are the only large part, and they are touched as few times as the checks allow:
+`wire_record` views a Flower Array's .npy bytes as the raw bytes that travel and hashes them
+once (`WireRecords` remembers the records last sent); a typed message may carry those views
+instead of copies (`copy=False`); the global model goes out pre-serialized (`global_model_cdr`)
+and comes in from CDR bytes (`read_global_model_cdr`), one copy from the wire into each Array.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import math
 import struct
 import time
 import uuid
+from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
@@ -43,14 +50,19 @@ def _feed(h: "hashlib._Hash", data: bytes | memoryview) -> None:
     h.update(data)
 
 
-def tensors_digest(tensors: list[ros.Tensor]) -> str:
+def _digest(tensors) -> str:
+    """sha256 over (name, dtype, shape, raw bytes) of each tensor, in order."""
     h = hashlib.sha256()
-    for t in tensors:
-        _feed(h, t.name.encode())
-        _feed(h, t.dtype.encode())
-        _feed(h, struct.pack(f"<{len(t.shape)}Q", *t.shape))
-        _feed(h, memoryview(t.data).cast("B"))
+    for name, dtype, shape, data in tensors:
+        _feed(h, name.encode())
+        _feed(h, dtype.encode())
+        _feed(h, struct.pack(f"<{len(shape)}Q", *shape))
+        _feed(h, data)
     return h.hexdigest()
+
+
+def tensors_digest(tensors: list[ros.Tensor]) -> str:
+    return _digest((t.name, t.dtype, t.shape, memoryview(t.data).cast("B")) for t in tensors)
 
 
 def _value_bytes(v: ros.Value) -> bytes:
@@ -101,26 +113,94 @@ def message_checksum(header: ros.Header, content: ros.RecordDict, error: ros.Err
 
 # ----------------------------------------------------------------------------- arrays
 
-def _raw_bytes(nd: np.ndarray) -> np.ndarray:
-    """The elements as a flat uint8 array (no copy when already C-contiguous)."""
-    return np.ascontiguousarray(nd).reshape(-1).view(np.uint8)
+@dataclass(frozen=True)
+class WireTensor:
+    """One array as it travels: name, dtype name, shape and its raw little-endian C-order bytes."""
+
+    name: str
+    dtype: str
+    shape: tuple[int, ...]
+    data: memoryview  # format 'B', one dimension
 
 
-def encode_array_record(key: str, record: ArrayRecord) -> ros.ArrayRecord:
-    """An ArrayRecord with its tensors inline and its sha256 set."""
-    out = ros.ArrayRecord(key=key)
+@dataclass(frozen=True)
+class WireRecord:
+    """A record's arrays as they travel and their sha256 (`ArrayRecord.sha256`). The data are views of
+    the Flower Arrays' own bytes where those are already raw, C-order and little-endian: no copy."""
+
+    tensors: tuple[WireTensor, ...]
+    sha256: str
+
+    @property
+    def nbytes(self) -> int:
+        return sum(len(t.data) for t in self.tensors)
+
+
+def _raw_bytes(nd: np.ndarray) -> memoryview:
+    """The elements as flat bytes (no copy when already C-contiguous)."""
+    return memoryview(np.ascontiguousarray(nd).reshape(-1).view(np.uint8))
+
+
+def wire_record(record: ArrayRecord) -> WireRecord:
+    """The record's arrays as they travel, hashed once."""
+    tensors = []
     for name, array in record.items():
         nd = np.require(ndarray_view(array), requirements="C")  # ascontiguousarray would make scalars 1-d
         if nd.dtype.name not in SUPPORTED_DTYPES:
             raise PayloadError(PayloadError.MALFORMED,
                                f"array '{name}' has unsupported dtype {nd.dtype.name}")
         nd = nd.astype(nd.dtype.newbyteorder("<"), copy=False)
-        tensor = ros.Tensor(name=name, dtype=nd.dtype.name, shape=list(nd.shape))
-        data = array_module.array("B")
-        data.frombytes(_raw_bytes(nd))  # one buffer copy; a list would be slow
-        tensor.data = data
+        tensors.append(WireTensor(name=name, dtype=nd.dtype.name, shape=tuple(int(d) for d in nd.shape),
+                                  data=_raw_bytes(nd)))
+    return WireRecord(tensors=tuple(tensors), sha256=_digest((t.name, t.dtype, t.shape, t.data) for t in tensors))
+
+
+class WireRecords:
+    """The wire forms of the last few records encoded, by identity, so that a record sent again (the
+    global model of a train and then an evaluate push; a model no round changed) is not hashed again.
+    Flower's Arrays hold immutable bytes, and an entry holds those bytes, so a record whose Arrays
+    carry the same bytes objects has the same content."""
+
+    def __init__(self, size: int = 2):
+        self._size = size
+        self._entries: OrderedDict[tuple, tuple[tuple, WireRecord]] = OrderedDict()
+
+    def get(self, record: ArrayRecord) -> WireRecord:
+        datas = tuple(array.data for array in record.values())
+        key = tuple(zip(record.keys(), map(id, datas)))
+        entry = self._entries.get(key)
+        if entry is not None and all(a is b for a, b in zip(entry[0], datas)):
+            self._entries.move_to_end(key)
+            return entry[1]
+        wire = wire_record(record)
+        self._entries[key] = (datas, wire)
+        while len(self._entries) > self._size:
+            self._entries.popitem(last=False)
+        return wire
+
+
+def _share(tensor: ros.Tensor, data: memoryview) -> None:
+    """Let a typed Tensor carry a view of the bytes instead of a copy. The generated `data` setter
+    would copy anything but an array.array element by element; rclpy's conversion to the wire reads
+    the field through the buffer protocol, so a read-only view serializes the same."""
+    tensor._data = data
+
+
+def encode_array_record(key: str, record: ArrayRecord, *, wire: WireRecord | None = None,
+                        copy: bool = True) -> ros.ArrayRecord:
+    """An ArrayRecord with its tensors inline and its sha256 set. `copy=False` leaves each tensor's data
+    a read-only view of the Flower Array's bytes (for a message that is sent, not edited)."""
+    wire = wire or wire_record(record)
+    out = ros.ArrayRecord(key=key, sha256=wire.sha256)
+    for t in wire.tensors:
+        tensor = ros.Tensor(name=t.name, dtype=t.dtype, shape=list(t.shape))
+        if copy:
+            data = array_module.array("B")
+            data.frombytes(t.data)  # one buffer copy; a list would be slow
+            tensor.data = data
+        else:
+            _share(tensor, t.data)
         out.tensors.append(tensor)
-    out.sha256 = tensors_digest(out.tensors)
     return out
 
 
@@ -129,22 +209,41 @@ def reference_to(record: ros.ArrayRecord) -> ros.ArrayRecord:
     return ros.ArrayRecord(key=record.key, sha256=record.sha256, by_reference=True)
 
 
-def tensor_to_ndarray(t: ros.Tensor) -> np.ndarray:
-    if t.dtype not in SUPPORTED_DTYPES:
-        raise PayloadError(PayloadError.MALFORMED, f"array '{short(t.name, 80)}' has unsupported dtype "
-                                                   f"'{short(t.dtype, 40)}'")
-    dtype = np.dtype(t.dtype).newbyteorder("<")
-    shape = tuple(int(d) for d in t.shape)
+def _to_ndarray(name: str, dtype_name: str, shape_in, data) -> np.ndarray:
+    """The array a tensor's fields describe, as a view of its bytes, once they are consistent."""
+    if dtype_name not in SUPPORTED_DTYPES:
+        raise PayloadError(PayloadError.MALFORMED, f"array '{short(name, 80)}' has unsupported dtype "
+                                                   f"'{short(dtype_name, 40)}'")
+    dtype = np.dtype(dtype_name).newbyteorder("<")
+    shape = tuple(int(d) for d in shape_in)
     if len(shape) > MAX_DIMS or any(d >= MAX_DIM_SIZE for d in shape):
-        raise PayloadError(PayloadError.MALFORMED, f"array '{short(t.name, 80)}' has shape {short(shape, 80)}: "
+        raise PayloadError(PayloadError.MALFORMED, f"array '{short(name, 80)}' has shape {short(shape, 80)}: "
                                                    f"at most {MAX_DIMS} dimensions below {MAX_DIM_SIZE} each")
     expected = math.prod(shape) * dtype.itemsize
-    buffer = memoryview(t.data).cast("B")
+    buffer = memoryview(data).cast("B")
     if len(buffer) != expected:
         raise PayloadError(PayloadError.MALFORMED,
-                           f"array '{t.name}': {len(buffer)} bytes of data, but dtype {t.dtype} "
+                           f"array '{name}': {len(buffer)} bytes of data, but dtype {dtype_name} "
                            f"and shape {shape} need {expected}")
     return np.frombuffer(buffer, dtype=dtype).reshape(shape)
+
+
+def tensor_to_ndarray(t: ros.Tensor) -> np.ndarray:
+    return _to_ndarray(t.name, t.dtype, t.shape, t.data)
+
+
+def _flower_record(key: str, tensors, declared: str, actual: str) -> ArrayRecord:
+    """A Flower ArrayRecord from verified tensor fields (name, dtype, shape, data): one copy of the
+    data, into each Array's .npy bytes."""
+    if actual != declared:
+        raise PayloadError(PayloadError.CHECKSUM_MISMATCH,
+                           f"checksum mismatch in array record '{key}': "
+                           f"declared {declared[:12]}…, content hashes to {actual[:12]}…")
+    names = [t[0] for t in tensors]
+    if len(set(names)) != len(names):
+        raise PayloadError(PayloadError.MALFORMED, f"array record '{key}' repeats array names")
+    return ArrayRecord({name: ndarray_to_array(_to_ndarray(name, dtype, shape, data))
+                        for name, dtype, shape, data in tensors})
 
 
 def decode_array_record(record: ros.ArrayRecord) -> ArrayRecord:
@@ -152,15 +251,8 @@ def decode_array_record(record: ros.ArrayRecord) -> ArrayRecord:
     if record.by_reference:
         raise PayloadError(PayloadError.MALFORMED,
                            f"array record '{record.key}' is a reference; resolve it instead")
-    actual = tensors_digest(record.tensors)
-    if actual != record.sha256:
-        raise PayloadError(PayloadError.CHECKSUM_MISMATCH,
-                           f"checksum mismatch in array record '{record.key}': "
-                           f"declared {record.sha256[:12]}…, content hashes to {actual[:12]}…")
-    names = [t.name for t in record.tensors]
-    if len(set(names)) != len(names):
-        raise PayloadError(PayloadError.MALFORMED, f"array record '{record.key}' repeats array names")
-    return ArrayRecord({t.name: ndarray_to_array(tensor_to_ndarray(t)) for t in record.tensors})
+    tensors = [(t.name, t.dtype, t.shape, memoryview(t.data).cast("B")) for t in record.tensors]
+    return _flower_record(record.key, tensors, record.sha256, _digest(tensors))
 
 
 # ----------------------------------------------------------------------------- values
@@ -231,8 +323,13 @@ class Route:
 
 
 def encode_message(message: Message, *, sender: str, server_round: int,
-                   encode_arrays: ArrayEncoder = encode_array_record) -> ros.FlowerMessage:
-    """Typed form of a Flower Message; `encode_arrays` may send records by reference."""
+                   encode_arrays: ArrayEncoder | None = None, copy: bool = True) -> ros.FlowerMessage:
+    """Typed form of a Flower Message; `encode_arrays` may send records by reference. Without it records
+    go inline, their tensors copied or, with `copy=False`, read-only views of the Arrays' bytes (for a
+    message that is sent as it is: nothing may edit its tensors' data in place)."""
+    if encode_arrays is None:
+        def encode_arrays(key, record):
+            return encode_array_record(key, record, copy=copy)
     md = message.metadata
     out = ros.FlowerMessage()
     out.header = ros.Header(
@@ -312,3 +409,221 @@ def array_specs(content: RecordDict) -> dict[str, list[tuple[str, str, tuple[int
         key: [(name, a.dtype, tuple(a.shape)) for name, a in record.items()]
         for key, record in content.array_records.items()
     }
+
+
+# ----------------------------------------------------------------------------- pre-serialized messages
+#
+# rclpy publishes CDR bytes as they are (`Publisher.publish(bytes)`) and hands a raw subscription the
+# CDR bytes it received (`create_subscription(..., raw=True)`). For a GlobalModel that saves the typed
+# message's copies of the weights (into array.array, into the C message, out of it); the bytes are the
+# same as rclpy's own serialization, so typed publishers and subscribers interoperate. The layout is
+# plain CDR (XCDR1) as Fast DDS writes it: a 4-byte encapsulation header, then the fields in order,
+# each primitive aligned to its size (8 at most) from the end of that header, strings as a uint32
+# length with the terminating NUL counted, sequences as a uint32 count.
+
+_CDR_LE = b"\x00\x01"  # plain CDR, little-endian: what Fast DDS writes on every host ROS 2 Jazzy runs on
+_MAX_TENSORS = 1 << 20  # more arrays than any honest record has; bounds what a forged count may cost
+
+
+class _CdrWriter:
+    def __init__(self):
+        self._parts: list = [_CDR_LE + b"\x00\x00"]
+        self._pos = 0  # offset from the end of the encapsulation header
+
+    def _put(self, data) -> None:
+        self._parts.append(data)
+        self._pos += len(data)
+
+    def align(self, n: int) -> None:
+        pad = -self._pos % n
+        if pad:
+            self._put(bytes(pad))
+
+    def u32(self, v: int) -> None:
+        self.align(4)
+        self._put(struct.pack("<I", v))
+
+    def u64(self, v: int) -> None:
+        self.align(8)
+        self._put(struct.pack("<Q", v))
+
+    def f64(self, v: float) -> None:
+        self.align(8)
+        self._put(struct.pack("<d", v))
+
+    def boolean(self, v: bool) -> None:
+        self._put(b"\x01" if v else b"\x00")
+
+    def string(self, v: str) -> None:
+        data = v.encode()
+        self.u32(len(data) + 1)
+        self._put(data + b"\x00")
+
+    def octets(self, data) -> None:
+        """A uint8[]: the buffer is joined at the end, not copied now."""
+        self.u32(len(data))
+        if len(data):
+            self._put(data)
+
+    def u64s(self, values) -> None:
+        self.u32(len(values))
+        if len(values):
+            self.align(8)
+            self._put(struct.pack(f"<{len(values)}Q", *values))
+
+    def getvalue(self) -> bytes:
+        return b"".join(self._parts)
+
+
+class _CdrReader:
+    """Bounds-checked reads of CDR bytes; data comes back as views of them."""
+
+    def __init__(self, data: bytes, what: str):
+        self._view = memoryview(data).cast("B")
+        self._what = what
+        if len(self._view) < 4 or bytes(self._view[:2]) != _CDR_LE:
+            self._bad(f"not little-endian CDR (encapsulation {bytes(self._view[:4]).hex() or 'missing'})")
+        self._pos = 4
+
+    def _bad(self, why: str):
+        raise PayloadError(PayloadError.MALFORMED, f"malformed {self._what}: {why}")
+
+    def _take(self, n: int) -> memoryview:
+        end = self._pos + n
+        if n < 0 or end > len(self._view):
+            self._bad(f"{n} bytes needed at offset {self._pos}, {len(self._view) - self._pos} left")
+        out = self._view[self._pos:end]
+        self._pos = end
+        return out
+
+    def align(self, n: int) -> None:
+        self._take(-(self._pos - 4) % n)
+
+    def _unpack(self, fmt: str, size: int):
+        self.align(size)
+        return struct.unpack("<" + fmt, self._take(size))[0]
+
+    def u32(self) -> int:
+        return self._unpack("I", 4)
+
+    def u64(self) -> int:
+        return self._unpack("Q", 8)
+
+    def f64(self) -> float:
+        return self._unpack("d", 8)
+
+    def boolean(self) -> bool:
+        return self._take(1)[0] != 0
+
+    def string(self) -> str:
+        size = self.u32()
+        if size == 0:
+            return ""  # some writers send an empty string as no bytes at all
+        data = self._take(size)
+        if data[-1] != 0:
+            self._bad("a string without its terminating NUL")
+        try:
+            return str(data[:-1], "utf-8")
+        except UnicodeDecodeError:
+            self._bad("a string that is not UTF-8")
+
+    def octets(self) -> memoryview:
+        return self._take(self.u32())
+
+    def count(self, limit: int, what: str) -> int:
+        n = self.u32()
+        if n > limit:
+            self._bad(f"{n} {what} (at most {limit})")
+        return n
+
+    def u64s(self, limit: int, what: str) -> tuple[int, ...]:
+        n = self.count(limit, what)
+        if not n:
+            return ()
+        self.align(8)
+        return struct.unpack(f"<{n}Q", self._take(8 * n))
+
+    def end(self) -> None:
+        if len(self._view) - self._pos >= 4:  # a writer may pad the end to 4
+            self._bad(f"{len(self._view) - self._pos} bytes after the message")
+
+
+_HEADER_STRINGS = ("sender", "message_id", "reply_to", "message_type", "group_id")
+
+
+def _write_header(w: _CdrWriter, h: ros.Header) -> None:
+    w.u64(h.run_id)
+    w.u32(h.round)
+    for name in _HEADER_STRINGS:
+        w.string(getattr(h, name))
+    w.f64(h.created_at)
+    w.f64(h.ttl)
+    w.string(h.checksum)
+    w.octets(memoryview(h.signature).cast("B"))
+
+
+def _read_header(r: _CdrReader) -> ros.Header:
+    h = ros.Header(run_id=r.u64(), round=r.u32())
+    for name in _HEADER_STRINGS:
+        setattr(h, name, r.string())
+    h.created_at, h.ttl, h.checksum = r.f64(), r.f64(), r.string()
+    h.signature = array_module.array("B", bytes(r.octets()))
+    return h
+
+
+def global_model_cdr(header: ros.Header, key: str, wire: WireRecord) -> bytes:
+    """A flame_msgs/GlobalModel carrying `wire` under `key`, serialized: what rclpy would send for the
+    typed message, built from the arrays' bytes in one copy. `header` is sent as it is (signed or not)."""
+    w = _CdrWriter()
+    _write_header(w, header)
+    w.string(key)
+    w.u32(len(wire.tensors))
+    for t in wire.tensors:
+        w.string(t.name)
+        w.string(t.dtype)
+        w.u64s(t.shape)
+        w.octets(t.data)
+    w.string(wire.sha256)
+    w.boolean(False)
+    return w.getvalue()
+
+
+@dataclass(frozen=True)
+class ReceivedModel:
+    """A GlobalModel read from CDR bytes, before its arrays are verified. `envelope` is the typed message
+    without its tensors (header, record key, declared sha256), for the checks that come first (the
+    signature, `trust.model_refusal`, and the run and round); `decode()` then verifies and rebuilds
+    the arrays."""
+
+    envelope: ros.GlobalModel
+    tensors: tuple[WireTensor, ...]
+
+    def decode(self) -> ArrayRecord:
+        """Verify the record's sha256 and build the Flower ArrayRecord (one copy of the data)."""
+        record = self.envelope.arrays
+        if record.by_reference:
+            raise PayloadError(PayloadError.MALFORMED,
+                               f"array record '{record.key}' is a reference; resolve it instead")
+        tensors = [(t.name, t.dtype, t.shape, t.data) for t in self.tensors]
+        return _flower_record(record.key, tensors, record.sha256, _digest(tensors))
+
+
+def read_global_model_cdr(data: bytes) -> ReceivedModel:
+    """Parse a serialized flame_msgs/GlobalModel (raises PayloadError); its arrays stay views of `data`."""
+    r = _CdrReader(data, "global model")
+    envelope = ros.GlobalModel(header=_read_header(r), arrays=ros.ArrayRecord(key=r.string()))
+    tensors = []
+    for _ in range(r.count(_MAX_TENSORS, "arrays")):
+        name, dtype = r.string(), r.string()
+        shape = r.u64s(MAX_DIMS, f"dimensions in array '{short(name, 80)}'")
+        tensors.append(WireTensor(name=name, dtype=dtype, shape=shape, data=r.octets()))
+    envelope.arrays.sha256 = r.string()
+    envelope.arrays.by_reference = r.boolean()
+    r.end()
+    return ReceivedModel(envelope=envelope, tensors=tuple(tensors))
+
+
+def decode_global_model_cdr(data: bytes) -> tuple[ros.GlobalModel, ArrayRecord]:
+    """A serialized GlobalModel's envelope (see ReceivedModel) and its verified arrays."""
+    received = read_global_model_cdr(data)
+    return received.envelope, received.decode()
