@@ -28,9 +28,10 @@ from rclpy.node import Node
 from unique_identifier_msgs.msg import UUID
 
 from flame_msgs.action import Instruction
+from flame_msgs.msg import ArrayRecord as ArrayRecordMsg
 from flame_msgs.msg import GlobalModel, Header, UpdateVerdict
-from flame_transport.codec import (Route, array_specs, decode_message, encode_array_record,
-                                   encode_message, reference_to)
+from flame_transport.codec import (Route, WireRecord, WireRecords, array_specs, decode_message, encode_array_record,
+                                   encode_message, global_model_cdr)
 from flame_transport.errors import NodeUnavailable, PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, Run, assign_message_id, empty_run
 from flame_transport.names import AGGREGATOR_SENDER
@@ -113,6 +114,7 @@ class RosGrid(Grid):
         self._answered: dict[str, _Pending] = {}  # replies delivered whose verdict is still to come
         self._cond = threading.Condition()
         self._latched_sha256 = ""  # the record now latched on the model topic
+        self._wire_records = WireRecords()  # the records last sent, hashed, for the next push
         self.ledger = GridLedger()
         # (client id, server round, feedback): the robots' progress as they report it.
         self.on_progress: Callable[[str, int, Instruction.Feedback], None] | None = None
@@ -230,7 +232,8 @@ class RosGrid(Grid):
 
     # -- internals -------------------------------------------------------------------
     def _array_encoders(self, messages: list[Message], stats: PushStats):
-        """Records shared by several messages go once on the latched model topic."""
+        """Records shared by several messages go once on the latched model topic. Each record is hashed
+        once (and not again while it is sent again: `WireRecords`), its tensors never copied here."""
         users: dict[int, int] = {}
         server_round = max((_round_of(m.content) for m in messages if m.has_content()), default=0)
         for m in messages:
@@ -242,31 +245,32 @@ class RosGrid(Grid):
         def encode(key, record):
             if id(record) in cache:
                 return cache[id(record)]
-            full = encode_array_record(key, record)
+            wire = self._wire_records.get(record)
             if users.get(id(record), 0) < 2:
                 stats.inline_records += 1
-                cache[id(record)] = full
-                return full
-            stats.bytes_published += self._publish_model(full, server_round)
+                cache[id(record)] = encode_array_record(key, record, wire=wire, copy=False)
+                return cache[id(record)]
+            stats.bytes_published += self._publish_model(key, wire, server_round)
             stats.referenced_records += 1
-            cache[id(record)] = reference_to(full)
+            cache[id(record)] = ArrayRecordMsg(key=key, sha256=wire.sha256, by_reference=True)
             return cache[id(record)]
 
         return encode
 
-    def _publish_model(self, record, server_round: int) -> int:
-        """Latch `record` on the model topic unless it is latched already; the bytes sent."""
-        if record.sha256 == self._latched_sha256:
+    def _publish_model(self, key: str, wire: WireRecord, server_round: int) -> int:
+        """Latch the record on the model topic unless it is latched already; the bytes sent. The message
+        goes out pre-serialized, built from the arrays' own bytes."""
+        if wire.sha256 == self._latched_sha256:
             return 0
-        msg = GlobalModel(header=Header(run_id=self._run.run_id, round=server_round, sender=AGGREGATOR_SENDER,
-                                        message_id=str(uuid.uuid4()), created_at=time.time(),
-                                        checksum=record.sha256),
-                          arrays=record)
+        envelope = GlobalModel(header=Header(run_id=self._run.run_id, round=server_round, sender=AGGREGATOR_SENDER,
+                                             message_id=str(uuid.uuid4()), created_at=time.time(),
+                                             checksum=wire.sha256),
+                               arrays=ArrayRecordMsg(key=key, sha256=wire.sha256))
         if self._keys is not None:
-            sign_model(self._keys.signer, msg)
-        self._model_publisher.publish(msg)
-        self._latched_sha256 = record.sha256
-        return sum(len(t.data) for t in record.tensors)
+            sign_model(self._keys.signer, envelope)
+        self._model_publisher.publish(global_model_cdr(envelope.header, key, wire))
+        self._latched_sha256 = wire.sha256
+        return wire.nbytes
 
     def _dispatch(self, call) -> None:
         self._dispatch_queue.put(call)
