@@ -4,6 +4,12 @@
   unless you set your own). Model weights are tens of MB a message: a shared-memory segment
   that holds a whole message avoids fragmenting it (measured ~1.6x faster round trips on one
   host), and UDPv4 with large socket buffers still reaches robots on other hosts.
+
+  Reliable writers announce unacknowledged samples every 100 ms instead of Fast DDS's 3 s, so a
+  sample that did not get through the first time is sent again within 100 ms. The transport
+  benchmark lost some (small goals to a robot that had just exchanged tens of MB), and each loss
+  stalled its round for 3 s. On a link slower than a model per period (a model of 35 MB takes
+  0.3 s at 1 Gbit/s), a reader may ask again for a sample still in flight: raise the period there.
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
@@ -33,7 +39,7 @@
     <times>
       <heartbeatPeriod>
         <sec>0</sec>
-        <nanosec>50000000</nanosec>
+        <nanosec>100000000</nanosec>
       </heartbeatPeriod>
     </times>
   </data_writer>
