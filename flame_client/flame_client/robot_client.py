@@ -26,7 +26,7 @@ from flame_msgs.action import Instruction
 from flame_msgs.msg import FlowerMessage, GlobalModel, Heartbeat, Timing, UpdateVerdict
 from flame_msgs.srv import RegisterClient
 from flame_transport import names
-from flame_transport.codec import Route, decode_array_record, decode_message, encode_message, error_reply
+from flame_transport.codec import Route, decode_message, encode_message, error_reply, read_global_model_cdr
 from flame_transport.errors import PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
@@ -103,7 +103,7 @@ class RobotClientNode(Node):
                                                    qos_profile=names.REGISTRATION_QOS)
         self._heartbeat = self.create_publisher(Heartbeat, names.heartbeat_topic(self.aggregator), names.HEARTBEAT_QOS)
         self.create_subscription(GlobalModel, names.model_topic(self.aggregator), self._on_model,
-                                 names.MODEL_READER_QOS, callback_group=MutuallyExclusiveCallbackGroup())
+                                 names.MODEL_READER_QOS, callback_group=MutuallyExclusiveCallbackGroup(), raw=True)
         self.create_subscription(UpdateVerdict, names.verdict_topic(self.aggregator), self._on_verdict,
                                  names.VERDICT_QOS)
         self.create_subscription(String, names.epoch_topic(self.aggregator), self._on_epoch, names.EPOCH_QOS)
@@ -190,10 +190,17 @@ class RobotClientNode(Node):
         self._heartbeat.publish(beat)
 
     # -- weights sent once for all clients --------------------------------------------------
-    def _on_model(self, msg: GlobalModel) -> None:
+    def _on_model(self, data: bytes) -> None:
         """Keep the latest global models of our run, and apart from them the latest of other runs
         (or of any run, before we registered: a latched model may come first); junk is refused, the
-        robot goes on, and nothing but our run's models can push our run's models out."""
+        robot goes on, and nothing but our run's models can push our run's models out. The model comes
+        as CDR bytes, read straight into its arrays (flame_transport.codec.read_global_model_cdr)."""
+        try:
+            received = read_global_model_cdr(data)
+        except PayloadError as err:
+            self.get_logger().error(f"refused a global model from the model topic: {err.reason}")
+            return
+        msg = received.envelope
         header = msg.header
         refusal = "" if self.keys is None else model_refusal(self.keys.aggregator, msg)
         if refusal:
@@ -205,7 +212,7 @@ class RobotClientNode(Node):
                                       f"{self._newest_round}")
             return
         try:
-            record = decode_array_record(msg.arrays)
+            record = received.decode()
         except Exception as err:  # noqa: BLE001 - whatever arrives on the topic, the robot keeps serving
             reason = err.reason if isinstance(err, PayloadError) else f"{type(err).__name__}: {short(err)}"
             self.get_logger().error(f"refused a global model from the model topic: {reason}")
@@ -315,7 +322,8 @@ class RobotClientNode(Node):
         feedback(Progress(stage="replying", fraction=1.0))
         t0 = time.perf_counter()
         try:
-            encoded = encode_message(reply, sender=self.client_id, server_round=header.round)
+            encoded = encode_message(reply, sender=self.client_id, server_round=header.round,
+                                     copy=type(self).finalize_reply is not RobotClientNode.finalize_reply)
         except PayloadError as err:
             self.get_logger().error(f"cannot send the ClientApp's reply: {err.reason}")
             return error_reply(header, sender=self.client_id, code=err.code, reason=err.reason), timing
