@@ -5,11 +5,15 @@ fresh mapping and unmaps it on free; a model of tens of MB arrives as a few such
 sample, the deserialized message, Python's bytes, the decoded arrays), so every message pays a page
 fault per 4 KiB on each of them: on a virtual machine that costs more than the copies themselves
 (measured: a 35 MB copy 17 ms into fresh pages, 2.5 ms into reused ones). `keep_large_buffers()`
-raises the threshold so that such buffers come from the heap and are reused, puts every thread on
-the main arena (a thread's own arena is capped at 64 MiB and drops whole heaps when they empty), and
-keeps up to `trim_mb` of free heap mapped. The price is a resident size closer to the process's peak.
+raises the threshold so that such buffers come from the heap and are reused, and puts every thread
+on the main arena (a thread's own arena is capped at 64 MiB and drops whole heaps when they empty).
 
-Set FLAME_MALLOC=default to leave glibc's behaviour alone.
+A heap that keeps freed buffers holds on to memory, so a watcher thread hands free heap memory back
+to the system (`malloc_trim`) once more than `retain_mb` of it has been free for a second: a message's
+buffers are reused while it is handled, a robot idle between rounds gives them back.
+
+FLAME_MALLOC=default leaves glibc's behaviour alone; FLAME_MALLOC=<retain_mb> sets how much free heap
+a process keeps.
 """
 
 from __future__ import annotations
@@ -18,26 +22,58 @@ import ctypes
 import ctypes.util
 import os
 import sys
+import threading
 
 M_TRIM_THRESHOLD = -1
 M_MMAP_THRESHOLD = -3
 M_ARENA_MAX = -8
+MMAP_THRESHOLD_MB = 512  # larger buffers than this still get a mapping of their own
+WATCH_PERIOD_S = 1.0
 _applied = False
 
 
-def keep_large_buffers(mmap_mb: int = 512, trim_mb: int = 512) -> bool:
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks",
+                 "keepcost")]
+
+
+def keep_large_buffers(retain_mb: int = 64) -> bool:
     """Tune glibc's malloc for large messages, once per process, before threads start; True when applied."""
     global _applied
     if _applied:
         return True
-    if not sys.platform.startswith("linux") or os.environ.get("FLAME_MALLOC", "") == "default":
+    setting = os.environ.get("FLAME_MALLOC", "")
+    if not sys.platform.startswith("linux") or setting == "default":
         return False
+    if setting:
+        try:
+            retain_mb = int(setting)
+        except ValueError:
+            print(f"FLAME_MALLOC={setting!r} is neither 'default' nor a size in MB; ignored", file=sys.stderr)
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # not glibc (musl has no such knobs that matter here)
+        mallopt, trim, info = libc.mallopt, libc.malloc_trim, libc.mallinfo2
+    except (OSError, AttributeError):  # not glibc, or older than 2.33
         return False
     mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
-    threshold = mallopt(M_MMAP_THRESHOLD, mmap_mb << 20) or mallopt(M_MMAP_THRESHOLD, 32 << 20)  # older glibc caps it
-    _applied = bool(threshold and mallopt(M_TRIM_THRESHOLD, trim_mb << 20) and mallopt(M_ARENA_MAX, 1))
-    return _applied
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+    info.restype = _MallInfo2
+    threshold = mallopt(M_MMAP_THRESHOLD, MMAP_THRESHOLD_MB << 20) or mallopt(M_MMAP_THRESHOLD, 32 << 20)
+    # The top of the heap is trimmed by the watcher too; glibc alone would trim it on every free.
+    if not (threshold and mallopt(M_TRIM_THRESHOLD, MMAP_THRESHOLD_MB << 20) and mallopt(M_ARENA_MAX, 1)):
+        return False
+    _applied = True
+    threading.Thread(target=_watch, args=(info, trim, retain_mb << 20), name="flame-heap-trim", daemon=True).start()
+    return True
+
+
+def _watch(info, trim, retain: int) -> None:
+    free_before = 0
+    event = threading.Event()
+    while not event.wait(WATCH_PERIOD_S):
+        free = info().fordblks
+        if free > retain and free_before > retain:  # free for a whole period: not about to be reused
+            trim(0)
+            free = info().fordblks
+        free_before = free
