@@ -114,11 +114,12 @@ class BenchAggregator:
 
 @dataclass
 class ProcessUsage:
-    """CPU seconds, minor page faults and resident memory of some processes (Linux /proc)."""
+    """CPU seconds, minor page faults and resident memory (now, and at its peak) of some processes (Linux /proc)."""
 
     cpu_s: float = 0.0
     faults: int = 0
     rss_mb: float = 0.0
+    peak_mb: float = 0.0
 
     @classmethod
     def of(cls, pids: list[int]) -> "ProcessUsage":
@@ -131,12 +132,14 @@ class ProcessUsage:
                 continue
             usage.faults += int(fields[7])
             usage.cpu_s += (int(fields[11]) + int(fields[12])) / tick
-            usage.rss_mb += next((int(line.split()[1]) for line in status.splitlines()
-                                  if line.startswith("VmRSS:")), 0) / 1024
+            kib = {line.split(":")[0]: int(line.split()[1]) for line in status.splitlines()
+                   if line.startswith(("VmRSS:", "VmHWM:"))}
+            usage.rss_mb += kib.get("VmRSS", 0) / 1024
+            usage.peak_mb += kib.get("VmHWM", 0) / 1024
         return usage
 
     def __sub__(self, earlier: "ProcessUsage") -> "ProcessUsage":
-        return ProcessUsage(self.cpu_s - earlier.cpu_s, self.faults - earlier.faults, self.rss_mb)
+        return ProcessUsage(self.cpu_s - earlier.cpu_s, self.faults - earlier.faults, self.rss_mb, self.peak_mb)
 
 
 def _new_model(arrays: ArrayRecord) -> ArrayRecord:
@@ -288,9 +291,11 @@ def run_transport_benchmark(args) -> int:
             ("raw loopback TCP, same bytes to and from every client", f"{rd['tcp_s']:7.2f} s"),
             ("ratio round overhead / TCP", f"{rd['overhead_s'] / rd['tcp_s']:7.2f} x"),
             ("CPU time in the round: aggregator process", f"{rd['server_usage'].cpu_s:7.2f} s  "
-             f"({rd['server_usage'].faults / 1e3:.0f} k page faults, {rd['server_usage'].rss_mb:.0f} MB resident)"),
+             f"({rd['server_usage'].faults / 1e3:.0f} k page faults, {rd['server_usage'].rss_mb:.0f} MB resident, "
+             f"peak {rd['server_usage'].peak_mb:.0f} MB)"),
             (f"  all {args.clients} robot processes together", f"{rd['robot_usage'].cpu_s:7.2f} s  "
-             f"({rd['robot_usage'].faults / 1e3:.0f} k page faults, {rd['robot_usage'].rss_mb:.0f} MB resident)"),
+             f"({rd['robot_usage'].faults / 1e3:.0f} k page faults, {rd['robot_usage'].rss_mb:.0f} MB resident, "
+             f"peak {rd['robot_usage'].peak_mb:.0f} MB)"),
             ("  CPUs of this machine", f"{os.cpu_count():7d}"),
         ]))
         print("[3/3] authentication (Ed25519) per message ...", flush=True)
