@@ -45,6 +45,7 @@ REGISTRATION_TIMEOUT_S = 5.0  # unanswered this long, a registration is sent aga
 INSTRUCTIONS_REMEMBERED = 1024  # instruction ids served, to refuse a replayed instruction
 REGISTRATION_WAIT_S = 5.0  # an instruction may overtake the answer to our registration; wait this long for it
 CANCEL_POLL_S = 0.1  # how often a running ClientApp's instruction is checked for cancellation
+RESULT_KEPT_S = 60  # a served goal (its request and reply, weights included) is dropped this long after; rclpy: 900
 
 
 class InstructionCancelled(Exception):
@@ -97,7 +98,7 @@ class RobotClientNode(Node):
             self, Instruction, "instruction", execute_callback=self._execute,
             goal_callback=self._on_goal,
             cancel_callback=lambda _handle: CancelResponse.ACCEPT,
-            callback_group=instruction_group)
+            callback_group=instruction_group, result_timeout=RESULT_KEPT_S)
         self.instruction_action = self.resolve_topic_name("instruction")
         self._register_client = self.create_client(RegisterClient, names.register_service(self.aggregator),
                                                    qos_profile=names.REGISTRATION_QOS)
