@@ -41,6 +41,7 @@ REPLIES_REMEMBERED = 64  # sent replies whose verdict may still come
 REGISTRATION_TIMEOUT_S = 5.0  # unanswered this long, a registration is sent again
 INSTRUCTIONS_REMEMBERED = 1024  # instruction ids served, to refuse a replayed instruction
 REGISTRATION_WAIT_S = 5.0  # an instruction may overtake the answer to our registration; wait this long for it
+RESULT_KEPT_S = 60  # a served goal (its request and reply, weights included) is dropped this long after; rclpy: 900
 CANCEL_POLL_S = 0.1  # how often a running ClientApp's instruction is checked for cancellation
 
 ReplyHook = Callable[[FlowerMessage], FlowerMessage]
@@ -70,8 +71,9 @@ class RobotSpec:
 
 
 class HostedRobot:
-    def __init__(self, host, spec: RobotSpec, logger, finalize_reply: ReplyHook = lambda r: r):
-        """`host`: the RobotHost it lives in (node, models, register_client, app_slots, aggregator)."""
+    def __init__(self, host, spec: RobotSpec, logger, finalize_reply: ReplyHook | None = None):
+        """`host`: the RobotHost it lives in (node, models, register_client, app_slots, aggregator);
+        `finalize_reply`: a last look at each reply before it leaves (fault-injection tests edit it)."""
         self.host = host
         self.spec = spec
         self.client_id = spec.client_id
@@ -95,7 +97,7 @@ class HostedRobot:
         self._action_server = ActionServer(
             host.node, Instruction, spec.instruction_action, execute_callback=self._execute,
             goal_callback=self._on_goal, cancel_callback=lambda _handle: CancelResponse.ACCEPT,
-            callback_group=MutuallyExclusiveCallbackGroup())
+            callback_group=MutuallyExclusiveCallbackGroup(), result_timeout=RESULT_KEPT_S)
 
     # -- joining -------------------------------------------------------------------------
     @property
@@ -216,7 +218,8 @@ class HostedRobot:
             self.log.warning(f"instruction {instruction.header.message_id} was cancelled by the aggregator")
             return Instruction.Result()
         goal_handle.succeed()
-        reply = self._finalize_reply(reply)
+        if self._finalize_reply is not None:
+            reply = self._finalize_reply(reply)
         if self.keys is not None:
             sign_reply(self.keys.signer, reply)
         self._replies_sent.append(reply.header.message_id)
@@ -256,7 +259,9 @@ class HostedRobot:
         feedback(Progress(stage="replying", fraction=1.0))
         t0 = time.perf_counter()
         try:
-            encoded = encode_message(reply, sender=self.client_id, server_round=header.round)
+            # Views of the ClientApp's arrays, unless a last look may edit the reply.
+            encoded = encode_message(reply, sender=self.client_id, server_round=header.round,
+                                     copy=self._finalize_reply is not None)
         except PayloadError as err:
             self.log.error(f"cannot send the ClientApp's reply: {err.reason}")
             return error_reply(header, sender=self.client_id, code=err.code, reason=err.reason), timing

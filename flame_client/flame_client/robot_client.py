@@ -66,7 +66,9 @@ class RobotClientNode(Node):
                          client_app_spec=app_spec, task=task, env_id=env_id, num_samples=num_samples,
                          node_config=config, keys=keys)
         self.get_logger().info(f"'{client_id}' hosting {app_spec}; joining {aggregator}")
-        self.robot = self.host.add(spec, logger=self.get_logger(), finalize_reply=self.finalize_reply)
+        edits_replies = type(self).finalize_reply is not RobotClientNode.finalize_reply
+        self.robot = self.host.add(spec, logger=self.get_logger(),
+                                   finalize_reply=self.finalize_reply if edits_replies else None)
 
     def _required(self, name: str) -> str:
         value = self.declare_parameter(name, "").value

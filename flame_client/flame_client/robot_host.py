@@ -20,7 +20,7 @@ from std_msgs.msg import String
 from flame_msgs.msg import GlobalModel, Heartbeat, UpdateVerdict
 from flame_msgs.srv import RegisterClient
 from flame_transport import names
-from flame_transport.codec import decode_array_record
+from flame_transport.codec import read_global_model_cdr
 from flame_transport.errors import PayloadError, short
 from flame_transport.throttled_log import ThrottledLog
 from flame_transport.trust import model_refusal
@@ -99,7 +99,14 @@ class ModelCache:
         with self._changed:
             self._newest_round.pop(run_id, None)
 
-    def on_model(self, msg: GlobalModel) -> None:
+    def on_model(self, data: bytes) -> None:
+        """A model as CDR bytes, read straight into its arrays (flame_transport.codec.read_global_model_cdr)."""
+        try:
+            received = read_global_model_cdr(data)
+        except PayloadError as err:
+            self._log.error(f"refused a global model from the model topic: {err.reason}")
+            return
+        msg = received.envelope
         header = msg.header
         refusal = "" if self._aggregator_key is None else model_refusal(self._aggregator_key, msg)
         if refusal:
@@ -111,7 +118,7 @@ class ModelCache:
             self._log.warning(f"refused a global model of round {header.round}, older than round {newest}")
             return
         try:
-            record = decode_array_record(msg.arrays)
+            record = received.decode()
         except Exception as err:  # noqa: BLE001 - whatever arrives on the topic, the robots keep serving
             reason = err.reason if isinstance(err, PayloadError) else f"{type(err).__name__}: {short(err)}"
             self._log.error(f"refused a global model from the model topic: {reason}")
@@ -155,7 +162,7 @@ class RobotHost:
         self._heartbeat = node.create_publisher(Heartbeat, names.heartbeat_topic(aggregator), names.HEARTBEAT_QOS)
         # Models are decoded off the executor's other callbacks: a big one takes a while.
         node.create_subscription(GlobalModel, names.model_topic(aggregator), self.models.on_model,
-                                 names.MODEL_READER_QOS, callback_group=MutuallyExclusiveCallbackGroup())
+                                 names.MODEL_READER_QOS, callback_group=MutuallyExclusiveCallbackGroup(), raw=True)
         node.create_subscription(UpdateVerdict, names.verdict_topic(aggregator), self._on_verdict,
                                  names.VERDICT_QOS)
         node.create_subscription(String, names.epoch_topic(aggregator), self._on_epoch, names.EPOCH_QOS,
@@ -169,8 +176,7 @@ class RobotHost:
     def add(self, spec: RobotSpec, logger=None, finalize_reply: ReplyHook | None = None) -> HostedRobot:
         if spec.client_id in self.robots:
             raise ValueError(f"robot '{spec.client_id}' is hosted twice")
-        robot = HostedRobot(self, spec, logger or self.node.get_logger().get_child(spec.client_id),
-                            **({"finalize_reply": finalize_reply} if finalize_reply else {}))
+        robot = HostedRobot(self, spec, logger or self.node.get_logger().get_child(spec.client_id), finalize_reply)
         self.robots[spec.client_id] = robot
         self._plan_heartbeats()
         self.register_some()

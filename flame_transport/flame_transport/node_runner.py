@@ -25,6 +25,8 @@ from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 
+from .memory import keep_large_buffers
+
 EXIT_FAILED = 1
 EXIT_BAD_PARAMETER = 2
 EXIT_SIGNALS = {signal.SIGINT: 130, signal.SIGTERM: 143}
@@ -75,6 +77,7 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     callback on the thread that built the node (needed where a GL context is bound to it);
     `threads` may be a function of the built node (a fleet host wants one per robot).
     """
+    keep_large_buffers()  # before rclpy's and the executor's threads: models are tens of MB a message
     try:
         rclpy.init(args=sys.argv)
     except RCLError as err:
