@@ -16,7 +16,6 @@ import math
 import os
 import statistics
 import tempfile
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,32 +23,14 @@ from pathlib import Path
 import rclpy
 from flwr.app import ArrayRecord
 from flwr.serverapp.strategy import FedAvg
-from rclpy.parameter import Parameter
 
+from flame_bringup.bench_transport import BenchAggregator, ProcessUsage
 from flame_bringup.processes import start_node, stop_all
 from flame_learning.policy import make_policy
-from flame_server.aggregator import AggregatorNode
-from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
-from flame_transport.node_runner import spin_serving
-from flame_transport.trust import aggregator_parameters, generate_keys, robot_parameters
+from flame_transport.trust import generate_keys, robot_parameters
 
 SAMPLED = 20          # robots per round, as in the paper
 IDLE_WINDOW_S = 10.0  # how long idle CPU is measured
-TICKS = os.sysconf("SC_CLK_TCK")
-
-
-def _cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICKS  # utime + stime
-
-
-def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return 0.0
-
-
 @dataclass
 class FleetFigures:
     robots: int
@@ -64,39 +45,11 @@ class FleetFigures:
     wire_mb: float                # payload bytes of one round: the model once, the sampled robots' updates
 
 
-class Aggregator:
-    """The real aggregator node and ROS grid in this process, driven by the benchmark."""
-
-    def __init__(self, run_dir: Path, keys: Path):
-        overrides = [Parameter("run_dir", value=str(run_dir)),
-                     *(Parameter(k, value=v) for k, v in aggregator_parameters(keys).items())]
-        self.node = AggregatorNode(parameter_overrides=overrides)
-        self.executor = rclpy.executors.MultiThreadedExecutor(num_threads=4)
-        self.executor.add_node(self.node)
-        self._stopping = threading.Event()
-        threading.Thread(target=spin_serving, args=(self.executor, self.node, self._stopping), daemon=True).start()
-        set_task_identity(self.node.run_id, SUPERLINK_NODE_ID)
-        self.grid = self.node.make_grid()
-
-    def wait_for(self, count: int, timeout: float) -> None:
-        deadline = time.monotonic() + timeout
-        while len(list(self.grid.get_node_ids())) < count:
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"only {len(list(self.grid.get_node_ids()))} of {count} robots joined "
-                                   f"within {timeout:g} s")
-            time.sleep(0.2)
-
-    def close(self) -> None:
-        self._stopping.set()
-        self.executor.shutdown()
-        self.node.destroy_node()
-
-
 def measure(robots: int, per_host: int, rounds: int, arrays: ArrayRecord, model_mb: float, work: Path,
             env: dict) -> FleetFigures:
     keys = work / f"keys_{robots}"
     generate_keys(keys, [f"robot_{i}" for i in range(robots)])
-    aggregator = Aggregator(work / f"run_{robots}", keys)
+    aggregator = BenchAggregator(work / f"run_{robots}", keys)
     hosts = []
     try:
         started = time.monotonic()
@@ -106,17 +59,18 @@ def measure(robots: int, per_host: int, rounds: int, arrays: ArrayRecord, model_
                 "flame_client", "fleet", work / f"logs_{robots}" / f"fleet_{h}.log", env=env, node_name=f"fleet_{h}",
                 client_id="robot_{i}", first=first, count=count, client_app="flame_client.apps.toy:app",
                 node_config="partition-id={i}", **robot_parameters(keys, "{client_id}")))
-        aggregator.wait_for(robots, timeout=120 + robots)
+        aggregator.wait_for_clients(robots, timeout=120 + robots)
         register_s = time.monotonic() - started
         print(f"  {robots} robots in {len(hosts)} fleet host(s) registered in {register_s:.1f} s; "
               f"idle for {IDLE_WINDOW_S:g} s ...", flush=True)
         time.sleep(2.0)  # registration's tail: the answers' logs, the first heartbeats
-        cpu0, own0, t0 = sum(_cpu_s(p.pid) for p in hosts), time.process_time(), time.monotonic()
+        pids = [p.pid for p in hosts]
+        hosts0, own0, t0 = ProcessUsage.of(pids), ProcessUsage.of([os.getpid()]), time.monotonic()
         time.sleep(IDLE_WINDOW_S)
         elapsed = time.monotonic() - t0
-        idle_hosts = (sum(_cpu_s(p.pid) for p in hosts) - cpu0) / elapsed
-        idle_aggregator = (time.process_time() - own0) / elapsed
-        rss_hosts = sum(_rss_mb(p.pid) for p in hosts)
+        idle = ProcessUsage.of(pids) - hosts0
+        idle_hosts = idle.cpu_s / elapsed
+        idle_aggregator = (ProcessUsage.of([os.getpid()]) - own0).cpu_s / elapsed
         walls, overheads, wire = [], [], []
         for r in range(rounds):
             strategy = FedAvg(fraction_train=SAMPLED / robots, fraction_evaluate=0.0, min_train_nodes=SAMPLED,
@@ -137,7 +91,8 @@ def measure(robots: int, per_host: int, rounds: int, arrays: ArrayRecord, model_
             print(f"  round {r + 1}: {wall:.2f} s ({accepted}/{SAMPLED} updates)", flush=True)
         return FleetFigures(robots=robots, hosts=len(hosts), register_s=register_s,
                             idle_cpu_per_robot=idle_hosts / robots, idle_cpu_aggregator=idle_aggregator,
-                            rss_per_robot_mb=rss_hosts / robots, rss_aggregator_mb=_rss_mb(os.getpid()),
+                            rss_per_robot_mb=idle.rss_mb / robots,
+                            rss_aggregator_mb=ProcessUsage.of([os.getpid()]).rss_mb,
                             round_s=statistics.median(walls), overhead_s=statistics.median(overheads),
                             wire_mb=statistics.median(wire))
     finally:

@@ -33,7 +33,8 @@ from flame_bringup.processes import start_robot_client, stop_all
 from flame_msgs.msg import Heartbeat
 from flame_transport.codec import encode_message, message_checksum, tensors_digest
 from flame_transport.memory import keep_large_buffers
-from flame_transport.trust import (Signer, generate_keys, heartbeat_refusal, instruction_refusal, load_private_key,
+from flame_transport.node_runner import SPINNER_STOP_S, spin_serving
+from flame_transport.trust import (Signer, aggregator_parameters, generate_keys, heartbeat_refusal, instruction_refusal, load_private_key,
                                    reply_refusal, sign_heartbeat, sign_instruction, sign_reply)
 from flame_learning.policy import BCPolicy, num_parameters
 from flame_server.aggregator import AggregatorNode
@@ -92,11 +93,17 @@ class TcpEcho:
 class BenchAggregator:
     """The real aggregator node and ROS grid, driven directly by the benchmark."""
 
-    def __init__(self, run_dir: Path):
-        self.node = AggregatorNode(parameter_overrides=[Parameter("run_dir", value=str(run_dir))])
+    def __init__(self, run_dir: Path, keys: Path | None = None):
+        """`keys`: an authenticated fleet's key folder (`generate_keys`)."""
+        overrides = [Parameter("run_dir", value=str(run_dir)),
+                     *(Parameter(k, value=v) for k, v in (aggregator_parameters(keys) if keys else {}).items())]
+        self.node = AggregatorNode(parameter_overrides=overrides)
         self.executor = MultiThreadedExecutor(num_threads=4)
         self.executor.add_node(self.node)
-        threading.Thread(target=self.executor.spin, daemon=True).start()
+        self._stopping = threading.Event()  # spun as a node is: a failing callback is logged, not fatal
+        self._spinner = threading.Thread(target=spin_serving, args=(self.executor, self.node, self._stopping),
+                                         daemon=True)
+        self._spinner.start()
         set_task_identity(self.node.run_id, SUPERLINK_NODE_ID)
         self.grid = self.node.make_grid()
 
@@ -108,6 +115,8 @@ class BenchAggregator:
             time.sleep(0.2)
 
     def close(self) -> None:
+        self._stopping.set()
+        self._spinner.join(timeout=SPINNER_STOP_S)
         self.executor.shutdown()
         self.node.destroy_node()
 
