@@ -259,6 +259,7 @@ def verdicts(node) -> None:
         print(f"echoed {echoed['n']} verdict(s) flipped", flush=True)
 
     node.create_subscription(UpdateVerdict, names.verdict_topic(AGGREGATOR), flip, names.VERDICT_QOS)
+    print(f"listening on {names.verdict_topic(AGGREGATOR)}", flush=True)
     _spin_forever(node)
 
 

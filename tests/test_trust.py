@@ -270,6 +270,7 @@ def test_forged_and_replayed_instructions_to_a_robot_are_refused(secure_fleet, t
 def test_forged_verdicts_are_not_believed(secure_fleet, tmp_path, clean):
     fleet = secure_fleet
     echo = fleet.rogue("verdicts")
+    echo.wait_for_log("listening on", timeout=60)  # verdicts are volatile: one it was not there for is gone
     aggregator = authenticated_aggregator(fleet, tmp_path / "run")
     robots = [fleet.client(robot, partition=i) for i, robot in enumerate(ROBOTS)]
     assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
