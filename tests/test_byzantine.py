@@ -208,7 +208,8 @@ def test_the_experiment_table_puts_each_attack_beside_the_clean_run(tmp_path):
                             "run": f"{strategy}-{attack}", "clients": 8, "byzantine": byzantine_record(preset),
                             "rmse": (value, 1.0), "success": (0.5, 0.5), "best_round": 3, "episodes": 5, "envs": 5})
     table = write_table(tmp_path, results, "byzantine", {"attack": ["none", "sign_flip"]}).read_text()
-    assert "| method | attack | attackers | RMSE ×1e−2 close_box | success close_box | RMSE vs clean close_box |" in table
+    assert ("| method | attack | attackers | RMSE ×1e−2 (scaled) close_box | success ± envs close_box | "
+            "RMSE vs clean close_box |") in table
     assert "| FedAvg | none | 0 | 10.00 ± 1.00 | 0.50 ± 0.50 | (clean) |" in table
     assert "| FedAvg | sign_flip ×4 | 2 of 8 | 25.00 ± 1.00 | 0.50 ± 0.50 | +150 % |" in table
     assert "| Krum | sign_flip ×4 | 2 of 8 | 12.60 ± 1.00 | 0.50 ± 0.50 | +5 % |" in table

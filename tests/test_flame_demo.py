@@ -67,8 +67,10 @@ def test_the_smoke_demo_writes_a_report_plots_a_gif_and_checkpoints(smoke_run):
     run = tmp / "run"
     assert "recording 6 expert demonstrations" in done.stdout and "best round" in done.stdout
     report = (run / "report.md").read_text()
-    assert "| method | RMSE ×1e−2 (test) | success (test) | paper RMSE ×1e−2 | paper success |" in report
+    assert ("| method | MSE ×1e−2 (ELSA) | paper \"RMSE\" ×1e−2 | success ± episodes | paper success | "
+            "RMSE ×1e−2 (scaled) | success ± envs |") in report
     assert "| FedAvg |" in report and "6.24 ± 0.79" in report  # the paper's close_box FedAvg beside ours
+    assert "of at most 300 steps" in report and "ties broken by the lowest validation RMSE" in report
     for png in ("rmse_per_round.png", "success_per_round.png"):
         assert Image.open(run / png).format == "PNG" and f"({png})" in report
     evaluation = FinalEvaluation.load(run)
@@ -119,17 +121,19 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     tmp, first = smoke_run
     assert first.returncode == 0
     done = flame(tmp, "experiment", "--preset", "smoke", "--tasks", "close_box", "--strategies", "fedavg",
-                 "fedavgm", "--strategy-args", '{"fedavgm": {"server_momentum": 0.9}}', "--rounds", "1", "2",
-                 "--out", str(tmp / "grid"), "--bags", str(tmp / "bags"))
+                 "fedavgm", "--rounds", "1", "2", "--out", str(tmp / "grid"), "--bags", str(tmp / "bags"))
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     table = (tmp / "grid" / "table.md").read_text()
-    rows = [line for line in table.splitlines() if line.startswith("| FedAvg") or line.startswith("| FedAvgM")]
-    assert len(rows) == 4 and all(line.count("±") == 2 for line in rows)
-    assert "*paper FedAvgM*" in table and "11.90 ± 1.03" in table
+    papers, ours = table.split("## Our metrics")
+    for section in (papers, ours):
+        rows = [line for line in section.splitlines() if line.startswith("| FedAvg")]
+        assert len(rows) == 4 and all(line.count("±") == 2 for line in rows), section
+    assert "*paper FedAvgM*" in papers and "11.90 ± 1.03" in papers and "*paper" not in ours
+    assert Image.open(tmp / "grid" / "table_ii.png").format == "PNG" and "(table_ii.png)" in table
     assert Image.open(tmp / "grid" / "ablation_rounds.png").format == "PNG"
     assert len(json.loads((tmp / "grid" / "results.json").read_text())) == 4
     preset = json.loads((tmp / "grid" / "close_box-fedavgm-rounds2" / "preset.json").read_text())
-    assert json.loads(preset["strategy_args"]) == {"server_momentum": 0.9}
+    assert json.loads(preset["strategy_args"]) == {"server_momentum": 0.9}  # the paper's FedAvgM, by default
 
 
 def test_the_readme_states_each_presets_cost_as_the_command_line_does():
@@ -148,8 +152,10 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
                 "rmse": (5.0 + c, 0.5), "success": (0.1 * r, 0.3), "best_round": r, "episodes": 2, "envs": 1}
                for c in (2, 4) for r in (1, 2)]
     table = write_table(tmp_path, results, "smoke", {"clients": [2, 4], "rounds": [1, 2]}).read_text()
-    rows = [line for line in table.splitlines() if line.startswith("| FedAvg |")]
+    papers, ours = table.split("## Our metrics")
+    rows = [line for line in ours.splitlines() if line.startswith("| FedAvg |")]
     assert len(rows) == 4 and "| FedAvg | 4 | 2 | 9.00 ± 0.50 | 0.20 ± 0.30 |" in rows
+    assert "| FedAvg | 4 | 2 | — | — |" in papers  # results of runs before ELSA's metric: dashes, not zeros
     for axis in ("clients", "rounds"):
         assert Image.open(tmp_path / f"ablation_{axis}.png").format == "PNG" and f"(ablation_{axis}.png)" in table
 
@@ -164,3 +170,23 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
 def test_bad_demo_arguments_are_named(tmp_path, args, message):
     done = flame(tmp_path, *args, timeout=120)
     assert done.returncode != 0 and message in done.stderr
+
+
+def test_methods_run_as_the_paper_describes_them_unless_told_otherwise():
+    from flame_bringup.presets import PRESETS
+    from flame_server.strategies import build_strategy
+
+    base = PRESETS["default"]
+    args = lambda preset: json.loads(preset.strategy_args)  # noqa: E731
+    assert args(base.with_overrides(strategy="fedavgm")) == {"server_momentum": 0.9}
+    assert args(base.with_overrides(strategy="fedavgm", strategy_args='{"server_momentum": 0.0}')) == \
+        {"server_momentum": 0.0}
+    assert args(base.with_overrides(strategy="fedadam")) == {"eta": 0.01}
+    assert args(base.with_overrides(strategy="fedavg")) == {} == args(base.with_overrides(rounds=2))
+    momentum = build_strategy("fedavgm", min_clients=2, fraction_train=1.0, fraction_evaluate=1.0,
+                              extra=args(base.with_overrides(strategy="fedavgm")))
+    assert momentum.server_momentum == 0.9
+    with pytest.raises(ValueError, match="bad value for tie_break"):
+        base.with_overrides(tie_break="last")
+    with pytest.raises(ValueError, match="bad value for augment"):
+        base.with_overrides(augment="flip")

@@ -9,12 +9,14 @@ from flwr.app.message_type import MessageType
 from flame_bringup.processes import resolve_executable, ros_params
 from flame_client.apps.bc import app as bc_app
 from flame_learning import bags
+from flame_learning.augmentation import augment, random_shift
 from flame_learning.controller import PolicyController
 from flame_learning.dataset import load_client_data, load_episodes, samples_from
 from flame_learning.evaluation import CentralEvaluator, EvaluationConfig, EvaluationReport, SplitResult, best_round
 from flame_learning.policy import make_policy
 from flame_learning.rollout import SimRobot, run_episode
 from flame_learning.training import TrainConfig, action_rmse, train
+from flame_sim import panda
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
 
 TASK = "slide_block_to_target"
@@ -113,7 +115,17 @@ def test_central_offline_evaluation_reads_the_held_out_bags(bag_root):
     held_out = samples_from(load_episodes(bags.env_dir(bag_root, TASK, 410)), 32)
     assert report.test.rmse[410] == pytest.approx(action_rmse(model, held_out), rel=1e-5)
     assert report.validation.success is None  # no rollouts of the untrained round-0 model
-    assert set(report.summary()) == {"val_rmse", "test_rmse"}
+    assert set(report.summary()) == {"val_rmse", "test_rmse", "val_mse_raw", "test_mse_raw"}
+    # ELSA's figure, computed here from its definition: raw actions (rad/s, gripper 0/1), a mean of
+    # the MSE of each batch of 32.
+    with torch.no_grad():
+        predicted = model(held_out.images.float() / 127.5 - 1.0, held_out.states).numpy()
+    limits = np.append(panda.VELOCITY_LIMITS, 0.5)
+    offset = np.append(np.zeros(7), 0.5)
+    raw_predicted, raw_expert = predicted * limits + offset, held_out.actions.numpy() * limits + offset
+    batches = [((raw_predicted[i:i + 32] - raw_expert[i:i + 32]) ** 2).mean() for i in range(0, len(held_out), 32)]
+    assert report.test.mse_raw[410] == pytest.approx(np.mean(batches), rel=1e-4)
+    assert set(np.unique(raw_expert[:, 7])) <= {0.0, 1.0}
     evaluator.close()
 
 
@@ -176,4 +188,27 @@ def test_evaluation_config_and_best_round():
     rounds = {0: report(0.1), 1: report(0.3, [True, False]), 2: report(0.2, [True, False]),
               3: report(0.1, [False, False])}
     assert best_round(rounds) == 2  # best success, then the lower RMSE; never the untrained round 0
+    assert best_round(rounds, tie_break="first") == 1  # ELSA's: the first round with the best success
     assert best_round({0: rounds[0]}) == 0
+    with pytest.raises(ValueError, match="tie_break must be one of lowest_rmse, first"):
+        EvaluationConfig.from_json({"task": TASK, "validation_envs": [1], "test_envs": [2], "tie_break": "last"})
+    with pytest.raises(ValueError, match="max_steps must be a positive integer"):
+        EvaluationConfig.from_json({"task": TASK, "validation_envs": [1], "test_envs": [2], "max_steps": 0})
+    assert EvaluationConfig.from_json({"task": TASK, "validation_envs": [1], "test_envs": [2]}).max_steps == 300
+
+
+def test_random_shift_moves_whole_frames_and_only_in_training():
+    images = torch.rand(6, 3, 64, 64)
+    shifted = random_shift(images, torch.Generator().manual_seed(1))
+    again = random_shift(images, torch.Generator().manual_seed(1))
+    assert shifted.shape == images.shape and torch.equal(shifted, again)  # seeded
+    pad = 3  # 4/84 of 64 pixels
+    padded = torch.nn.functional.pad(images, (pad,) * 4, mode="replicate")
+    for k in range(len(images)):  # every frame is a window of its padded self, at most `pad` off
+        windows = [(dy, dx) for dy in range(2 * pad + 1) for dx in range(2 * pad + 1)
+                   if torch.equal(padded[k, :, dy:dy + 64, dx:dx + 64], shifted[k])]
+        assert windows, f"frame {k} is not a shifted copy of itself"
+    assert not torch.equal(shifted, images)
+    assert augment(images, "none", torch.Generator()) is images
+    with pytest.raises(ValueError, match="unknown augmentation 'flip'; known: none, random_shift"):
+        TrainConfig(augment="flip")

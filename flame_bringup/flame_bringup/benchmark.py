@@ -186,9 +186,11 @@ def start_robots(preset: Preset, bag_root: Path, keys: Path, logs: Path, env: di
 def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, seed: int = 0) -> float:
     evaluation = {"task": preset.task, "validation_envs": preset.validation_env_ids,
                   "test_envs": preset.test_env_ids, "bag_root": str(bag_root), "episodes": preset.rollouts_per_env,
-                  "demos_per_env": preset.eval_demos, "mode": preset.eval_mode}
+                  "demos_per_env": preset.eval_demos, "mode": preset.eval_mode,
+                  "max_steps": preset.eval_max_steps, "tie_break": preset.tie_break}
     train_config = {"local-epochs": preset.local_epochs, "batch-size": preset.batch_size,
-                    "learning-rate": preset.learning_rate, "weight-decay": preset.weight_decay}
+                    "learning-rate": preset.learning_rate, "weight-decay": preset.weight_decay,
+                    "augment": preset.augment}
     fraction = preset.clients_per_round / preset.clients
     # An authenticated fleet, the default path: keys for this run in its folder.
     keys = out / "keys"

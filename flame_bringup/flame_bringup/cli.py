@@ -136,6 +136,11 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-over-ros", action="store_true",
                         help="online evaluation through a sim node over ROS 2 instead of in the aggregator's process")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--tie-break", default=None,
+                        help="the best round among rounds of equal validation success: the lowest validation RMSE "
+                             "(lowest_rmse, the presets') or the earliest (first, as ELSA)")
+    parser.add_argument("--eval-max-steps", type=int, default=None,
+                        help="step limit of every evaluation rollout (default: the preset's, 300 as ELSA)")
 
 
 ATTACK_HELP = ("none; sign_flip (trains, sends global - scale x update); noise (trains, sends global + "
@@ -171,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--attackers", type=int, default=None, help="how many robots attack (the last ones)")
     demo.add_argument("--attack-scale", type=float, default=None,
                       help="the attack's scale, for sign_flip (default 4) and noise (default 10)")
+    demo.add_argument("--augment", default=None,
+                      help="image augmentation in local training, beyond the paper: random_shift, or none (the "
+                           "preset's); flame_learning.augmentation")
     demo.add_argument("--robots-per-host", type=int, default=None,
                       help="robots per fleet-host process (0: a process per robot; default: the preset's)")
     demo.set_defaults(func=cmd_demo)
@@ -186,6 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
                        ("epochs", "local epochs"), ("rounds", "aggregation rounds")):
         experiment.add_argument(f"--{flag}", nargs="+", type=int, default=None,
                                 help=f"{what}; several values make an ablation curve")
+    experiment.add_argument("--augment", nargs="+", default=None,
+                            help="image augmentation in local training, beyond the paper (none, random_shift); "
+                                 "several values make an axis")
     experiment.add_argument("--attacks", nargs="+", default=None,
                             help=f"an axis of attacks, e.g. none sign_flip noise: {ATTACK_HELP}")
     experiment.add_argument("--attackers", type=int, default=None,

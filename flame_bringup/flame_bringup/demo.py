@@ -16,7 +16,8 @@ def preset_from_args(args) -> Preset:
             task=args.task, strategy=args.strategy, clients=args.clients, demos_per_client=args.demos,
             local_epochs=args.epochs, rounds=args.rounds, eval_mode="ros" if args.eval_over_ros else None,
             strategy_args=args.strategy_args, attack=args.attack, attackers=args.attackers,
-            attack_scale=args.attack_scale, robots_per_host=args.robots_per_host)
+            attack_scale=args.attack_scale, robots_per_host=args.robots_per_host, augment=args.augment,
+            tie_break=args.tie_break, eval_max_steps=args.eval_max_steps)
     except ValueError as err:
         raise SystemExit(f"flame: {err}")
 

@@ -24,19 +24,21 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from flame_bringup.paper import TASK_ORDER, method_name, paper_cell  # noqa: E402
+from flame_bringup.paper import TASK_ORDER, method_name, paper_cell, paper_figures  # noqa: E402
 from flame_bringup.presets import PRESETS  # noqa: E402
-from flame_bringup.report import byzantine_record, test_cells  # noqa: E402
+from flame_bringup.report import METRIC_DEFINITIONS, byzantine_record, fmt_pair, test_cells  # noqa: E402
 from flame_client.attacks import NO_ATTACK, SCALED_ATTACKS  # noqa: E402
 from flame_server.run_records import FinalEvaluation  # noqa: E402
 from flame_sim.tasks import TASKS  # noqa: E402
 
-ABLATIONS = {"clients": "clients", "demos": "demos_per_client", "epochs": "local_epochs", "rounds": "rounds"}
+ABLATIONS = {"clients": "clients", "demos": "demos_per_client", "epochs": "local_epochs", "rounds": "rounds",
+             "augment": "augment"}
 ATTACK_AXIS = "attack"
 
 
 def _cell_name(task: str, strategy: str, knobs: dict) -> str:
-    return "-".join([task, strategy] + [str(v) if k == ATTACK_AXIS else f"{k}{v}" for k, v in knobs.items()])
+    return "-".join([task, strategy] + [str(v) if k == ATTACK_AXIS else f"{k}-{v}" if isinstance(v, str)
+                                        else f"{k}{v}" for k, v in knobs.items()])
 
 
 def _attack_overrides(args, attack: str) -> dict:
@@ -46,10 +48,6 @@ def _attack_overrides(args, attack: str) -> dict:
         return {"attack": NO_ATTACK, "attackers": 0}
     return {"attack": attack, "attackers": args.attackers or 0,
             "attack_scale": args.attack_scale if attack in SCALED_ATTACKS else None}
-
-
-def _fmt(pair) -> str:
-    return f"{pair[0]:.2f} ± {pair[1]:.2f}"
 
 
 def run_experiment(args) -> int:
@@ -72,6 +70,7 @@ def run_experiment(args) -> int:
         attack = _attack_overrides(args, knobs[ATTACK_AXIS]) if ATTACK_AXIS in knobs else {}
         try:
             preset = base.with_overrides(task=task, strategy=strategy, eval_mode="ros" if args.eval_over_ros else None,
+                                         tie_break=args.tie_break, eval_max_steps=args.eval_max_steps,
                                          strategy_args=json.dumps(args.strategy_args.get(strategy, {})),
                                          **{ABLATIONS[k]: v for k, v in knobs.items() if k in ABLATIONS}, **attack)
         except ValueError as err:
@@ -137,41 +136,95 @@ def _finished_run(run_dir: Path, preset) -> FinalEvaluation | None:
 
 
 def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path:
+    """table.md: Table II twice, in the paper's metrics beside the paper's rows, then in ours; and
+    the plots of the grid's axes."""
     tasks = [t for t in TASK_ORDER if any(r["task"] == t for r in results)]
-    lines = [f"# FLAME experiment — {preset} preset", "",
-             "Test environments at the best validation round; ± is the standard deviation over test environments.",
-             "Paper: FLAME Table II (400 clients × 100 demonstrations, 30 rounds × 50 epochs).", ""]
     attacked = ATTACK_AXIS in axes
+    lines = [f"# FLAME experiment — {preset} preset", "",
+             "Test environments at the best validation round. Paper: FLAME Table II (400 clients × 100 "
+             "demonstrations, 30 rounds × 50 epochs).", "", *[f"- {line}" for line in METRIC_DEFINITIONS], ""]
     if attacked:
         lines += ["Attack: what the attacking robots send (flame_client.attacks); attackers: how many of the robots, "
                   "the last ones. RMSE vs clean: the change in test RMSE against the same method and settings "
                   "without an attack.", ""]
-    axis_columns = [c for axis in axes for c in (("attack", "attackers") if axis == ATTACK_AXIS else (axis,))]
-    header = (["method", *axis_columns] + [f"RMSE ×1e−2 {t}" for t in tasks] + [f"success {t}" for t in tasks]
-              + ([f"RMSE vs clean {t}" for t in tasks] if attacked else []))
-    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for strategy in dict.fromkeys(r["strategy"] for r in results):
-        for knobs in [dict(k) for k in dict.fromkeys(tuple(r["knobs"].items()) for r in results)]:
-            cells = {r["task"]: r for r in results if r["strategy"] == strategy and r["knobs"] == knobs}
-            if not cells:
-                continue
-            row = ([method_name(strategy), *_knob_cells(knobs, next(iter(cells.values())))]
-                   + [_fmt(cells[t]["rmse"]) if t in cells else "—" for t in tasks]
-                   + [_fmt(cells[t]["success"]) if t in cells else "—" for t in tasks])
-            if attacked:
-                row += [_vs_clean(results, cells[t]) if t in cells else "—" for t in tasks]
-            lines.append("| " + " | ".join(row) + " |")
-        paper = [paper_cell(strategy, t) for t in tasks]
-        if any(p[0] != "—" for p in paper):
-            lines.append("| " + " | ".join([f"*paper {method_name(strategy)}*", *([""] * len(axis_columns))]
-                                           + [p[0] for p in paper] + [p[1] for p in paper]
-                                           + ([""] * len(tasks) if attacked else [])) + " |")
+    lines += ["## The paper's metrics", ""]
+    lines += _table(results, tasks, axes, ("MSE ×1e−2 (ELSA)", "mse_raw"), ("success ± episodes", "success_episodes"),
+                    with_paper=True)
+    lines += ["", "## Our metrics", ""]
+    lines += _table(results, tasks, axes, ("RMSE ×1e−2 (scaled)", "rmse"), ("success ± envs", "success"),
+                    with_paper=False)
+    if len(tasks) * len({r["strategy"] for r in results}) > 1:
+        lines += ["", f"![Table II]({plot_table(out, results, tasks).name})"]
     for axis, values in axes.items():
         if len(values) > 1:
             plot = plot_attacks(out, results) if axis == ATTACK_AXIS else plot_ablation(out, results, axis)
             lines += ["", f"![{axis}]({plot.name})"]
     path = out / "table.md"
     path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _table(results: list[dict], tasks: list[str], axes: dict, offline: tuple[str, str], online: tuple[str, str],
+           with_paper: bool) -> list[str]:
+    """Methods (and knob settings) × tasks, one offline and one online figure per task; under each
+    method the paper's row where it has one."""
+    attacked = ATTACK_AXIS in axes and not with_paper
+    axis_columns = [c for axis in axes for c in (("attack", "attackers") if axis == ATTACK_AXIS else (axis,))]
+    header = (["method", *axis_columns] + [f"{offline[0]} {t}" for t in tasks] + [f"{online[0]} {t}" for t in tasks]
+              + ([f"RMSE vs clean {t}" for t in tasks] if attacked else []))
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for strategy in dict.fromkeys(r["strategy"] for r in results):
+        for knobs in [dict(k) for k in dict.fromkeys(tuple(r["knobs"].items()) for r in results)]:
+            cells = {r["task"]: r for r in results if r["strategy"] == strategy and r["knobs"] == knobs}
+            if not cells:
+                continue
+            row = ([method_name(strategy), *_knob_cells(knobs, next(iter(cells.values())))]
+                   + [fmt_pair(cells[t].get(offline[1])) if t in cells else "—" for t in tasks]
+                   + [fmt_pair(cells[t].get(online[1])) if t in cells else "—" for t in tasks])
+            if attacked:
+                row += [_vs_clean(results, cells[t]) if t in cells else "—" for t in tasks]
+            lines.append("| " + " | ".join(row) + " |")
+        paper = [paper_cell(strategy, t) for t in tasks]
+        if with_paper and any(p[0] != "—" for p in paper):
+            lines.append("| " + " | ".join([f"*paper {method_name(strategy)}*", *([""] * len(axis_columns))]
+                                           + [p[0] for p in paper] + [p[1] for p in paper]) + " |")
+    return lines
+
+
+def plot_table(out: Path, results: list[dict], tasks: list[str]) -> Path:
+    """Table II as bars: per task, each method's MSE (ELSA) and success ± episodes, the paper's
+    figure as a black tick on the same method's bar."""
+    rows = list(dict.fromkeys((r["strategy"], tuple(r["knobs"].items())) for r in results))
+    fig, axes = plt.subplots(2, len(tasks), figsize=(3.2 * len(tasks) + 1, 6.4), dpi=110, squeeze=False)
+    for column, task in enumerate(tasks):
+        for line, (key, label, paper_index) in enumerate((("mse_raw", "MSE ×1e−2 (ELSA)", 0),
+                                                           ("success_episodes", "success", 2))):
+            ax = axes[line][column]
+            for x, (strategy, knobs) in enumerate(rows):
+                cell = next((r for r in results if r["task"] == task and r["strategy"] == strategy
+                             and tuple(r["knobs"].items()) == knobs), None)
+                figure = cell.get(key) if cell else None
+                if figure is not None and figure[0] == figure[0]:
+                    ax.bar(x, figure[0], 0.7, yerr=figure[1], capsize=2, color=f"C{x % 10}")
+                paper = paper_figures(strategy, task)
+                if paper is not None and not knobs:
+                    ax.errorbar(x, paper[paper_index], yerr=paper[paper_index + 1], fmt="_", color="black",
+                                markersize=18, capsize=3, label="paper" if x == 0 else None)
+            ax.set_xticks(range(len(rows)), [", ".join([method_name(s)] + [f"{k} {v}" for k, v in k_])
+                                             for s, k_ in rows], rotation=35, ha="right", fontsize=7)
+            ax.grid(alpha=0.3, axis="y")
+            if line == 0:
+                ax.set_title(task, fontsize=9)
+            if column == 0:
+                ax.set_ylabel(label)
+    handles, labels = axes[1][0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="upper right", fontsize=8)
+    fig.suptitle("Table II: ours (bars) and the paper's (black)")
+    fig.tight_layout()
+    path = out / "table_ii.png"
+    fig.savefig(path)
+    plt.close(fig)
     return path
 
 

@@ -1,8 +1,16 @@
-"""The FLAME paper's Table II (mean ± std), printed beside our figures for comparison."""
+"""The FLAME paper's Table II (mean ± std), printed beside our figures for comparison.
+
+Its "RMSE" column is ELSA's validation MSE on raw actions (flame_learning.training.OfflineMetrics), and
+its ± on success is the std over all test episodes pooled (flame_bringup.report.METRIC_DEFINITIONS).
+"""
 
 TASK_ORDER = ("slide_block_to_target", "close_box", "insert_onto_square_peg", "scoop_with_spatula")
-METHOD_NAMES = {"fedavg": "FedAvg", "fedavgm": "FedAvgM", "fedopt": "FedOpt", "krum": "Krum", "multikrum": "MultiKrum",
-                "fedmedian": "FedMedian", "fedtrimmedavg": "FedTrimmedAvg", "bulyan": "Bulyan"}
+METHOD_NAMES = {"fedavg": "FedAvg", "fedavgm": "FedAvgM", "fedopt": "FedOpt (Flower's class)",
+                "fedadam": "FedOpt as FedAdam", "krum": "Krum", "multikrum": "MultiKrum", "fedmedian": "FedMedian",
+                "fedtrimmedavg": "FedTrimmedAvg", "bulyan": "Bulyan"}
+# The paper's FedOpt is "an adaptive server optimiser such as Adam"; ELSA's public code runs only FedAvg.
+# So its row stands beside both readings: Flower's FedOpt class (which aggregates as FedAvg) and FedAdam.
+PAPER_ROW = {"fedadam": "fedopt"}
 
 # method -> task -> (RMSE x1e-2 mean, std, success mean, std)
 TABLE_II = {
@@ -23,7 +31,13 @@ def method_name(strategy: str) -> str:
 
 def paper_cell(strategy: str, task: str) -> tuple[str, str]:
     """The paper's (RMSE x1e-2, success) cells for a method and task, or dashes."""
-    row = TABLE_II.get(strategy.lower(), {}).get(task)
+    row = paper_figures(strategy, task)
     if row is None:
         return "—", "—"
     return f"{row[0]:.2f} ± {row[1]:.2f}", f"{row[2]:.2f} ± {row[3]:.2f}"
+
+
+def paper_figures(strategy: str, task: str) -> tuple[float, float, float, float] | None:
+    """The paper's (MSE x1e-2, std, success, std) for a method and task, or None."""
+    strategy = strategy.lower()
+    return TABLE_II.get(PAPER_ROW.get(strategy, strategy), {}).get(task)

@@ -6,10 +6,23 @@ import json
 from dataclasses import asdict, dataclass, replace
 
 from flame_client.attacks import ATTACKS, NO_ATTACK, Attack
+from flame_learning.augmentation import AUGMENTATIONS, NO_AUGMENTATION
+from flame_learning.evaluation import BEST_ROUND_TIE_BREAKS
 from flame_sim.envs import FLAME_ENVS_PER_TASK, HELD_OUT
 
 VALIDATION_START = FLAME_ENVS_PER_TASK - 2 * HELD_OUT  # env 400: FLAME's first validation environment
 TEST_START = FLAME_ENVS_PER_TASK - HELD_OUT            # env 410: the first test environment
+
+# The methods as the paper describes them, where Flower's defaults would run another method: a strategy
+# picked by name gets these arguments unless the run gives its own (docs/ARCHITECTURE.md, "Methods").
+METHOD_ARGS = {
+    # Flower's FedAvgM defaults to server_momentum 0, which is FedAvg; the paper's FedAvgM is far from
+    # FedAvg, so it had momentum: 0.9, Hsu et al.'s and the usual choice (the paper gives no value).
+    "fedavgm": {"server_momentum": 0.9},
+    # The paper's FedOpt is "an adaptive server optimiser such as Adam". Flower's eta 0.1 (with tau 1e-3)
+    # takes server steps about 10x FedAvg's for updates of ~1e-3 a weight; 1e-2 keeps them alike.
+    "fedadam": {"eta": 1e-2},
+}
 
 
 @dataclass(frozen=True)
@@ -39,6 +52,10 @@ class Preset:
     attack_scale: float | None = None  # where the attack takes a scale; None: the attack's default
     # 0: every robot its own process; N: robots hosted N to a fleet-host process (flame_client fleet)
     robots_per_host: int = 0
+    eval_max_steps: int = 300    # per rollout, every task (ELSA's online evaluation)
+    tie_break: str = "lowest_rmse"  # best round among equal validation success (lowest_rmse; first: ELSA's)
+    # Beyond the paper: image augmentation in local training (flame_learning.augmentation); "none" is the paper's.
+    augment: str = NO_AUGMENTATION
 
     def __post_init__(self):
         checks = {
@@ -48,7 +65,9 @@ class Preset:
             "clients (at most the 400 training environments)": self.clients <= VALIDATION_START,
             "validation_envs": 1 <= self.validation_envs <= HELD_OUT, "test_envs": 1 <= self.test_envs <= HELD_OUT,
             "rollouts_per_env": self.rollouts_per_env >= 1, "image_size": self.image_size % 8 == 0,
-            "robots_per_host": self.robots_per_host >= 0,
+            "robots_per_host": self.robots_per_host >= 0, "eval_max_steps": self.eval_max_steps >= 1,
+            f"tie_break (one of {', '.join(BEST_ROUND_TIE_BREAKS)})": self.tie_break in BEST_ROUND_TIE_BREAKS,
+            f"augment (one of {', '.join(AUGMENTATIONS)})": self.augment in AUGMENTATIONS,
             "eval_mode": self.eval_mode in ("inprocess", "ros"),
             "strategy_args (a JSON object)": _is_json_object(self.strategy_args),
             f"attack (one of {NO_ATTACK}, {', '.join(ATTACKS)})": self.attack in (NO_ATTACK, *ATTACKS),
@@ -89,7 +108,13 @@ class Preset:
         return self.train_envs[len(self.train_envs) - self.attackers:]
 
     def with_overrides(self, **overrides) -> "Preset":
+        """This preset with some fields changed. A strategy named here gets METHOD_ARGS for it, under
+        the strategy_args given (which win key by key)."""
         given = {k: v for k, v in overrides.items() if v is not None}
+        if "strategy" in given or "strategy_args" in given:
+            strategy = given.get("strategy", self.strategy)
+            own = given.get("strategy_args", self.strategy_args if "strategy" not in given else "{}")
+            given["strategy_args"] = json.dumps({**METHOD_ARGS.get(strategy.lower(), {}), **_json_object(own)})
         if "clients" in given and "clients_per_round" not in given:
             given["clients_per_round"] = min(self.clients_per_round, given["clients"]) \
                 if self.clients_per_round < self.clients else given["clients"]
@@ -101,6 +126,12 @@ def _is_json_object(text: str) -> bool:
         return isinstance(json.loads(text), dict)
     except json.JSONDecodeError:
         return False
+
+
+def _json_object(text: str) -> dict:
+    if not _is_json_object(text):
+        raise ValueError(f"strategy_args must be a JSON object, got {text!r}")
+    return json.loads(text)
 
 
 PRESETS = {

@@ -21,6 +21,8 @@ from flame_server.run_records import FinalEvaluation, RoundRecord, load_rounds  
 
 
 BYZANTINE_FILE = "byzantine.json"  # who attacked in a run, and how
+TIE_BREAKS = {"lowest_rmse": "ties broken by the lowest validation RMSE",
+              "first": "ties broken by the earliest round, as ELSA"}
 
 
 def byzantine_record(preset) -> dict:
@@ -39,8 +41,8 @@ def byzantine_line(preset) -> str:
             "(flame_client.attacks); the others train honestly.")
 
 
-ROUND_COLUMNS = ("round", "updates", "train loss", "clients' val RMSE", "val RMSE", "test RMSE", "val success",
-                 "wall s")
+ROUND_COLUMNS = ("round", "updates", "train loss", "clients' val RMSE", "val RMSE", "test RMSE", "test MSE (ELSA)",
+                 "val success", "wall s")
 
 
 def round_cells(record: RoundRecord) -> list[str]:
@@ -49,17 +51,39 @@ def round_cells(record: RoundRecord) -> list[str]:
     central = record.central.summary() if record.central is not None else {}
     return [str(record.round), str(record.updates_aggregated) if record.round else "—",
             fmt(record.train_metrics.get("train_loss")), fmt(record.evaluate_metrics.get("val_rmse")),
-            fmt(central.get("val_rmse")), fmt(central.get("test_rmse")), fmt(central.get("val_success")),
+            fmt(central.get("val_rmse")), fmt(central.get("test_rmse")), fmt(central.get("test_mse_raw")),
+            fmt(central.get("val_success")),
             f"{record.wall_s + record.evaluate_s:.1f}"]
 
 
+# One line each, in every table that shows them.
+METRIC_DEFINITIONS = (
+    "MSE (ELSA): the paper's \"RMSE\", ELSA's validate_one_epoch — the mean over batches of 32 of the mean squared "
+    "error on raw actions (joint velocities in rad/s, gripper 0/1), no square root; mean ± std over test environments.",
+    "RMSE (scaled): ours — the root mean squared error on actions scaled to [−1, 1] by the Panda's velocity "
+    "limits (gripper ±1); mean ± std over test environments.",
+    "success ± episodes: the paper's ± — the std of the outcomes of all test episodes pooled, √(p(1−p)).",
+    "success ± envs: the std over test environments of each environment's success rate.",
+)
+
+
 def test_cells(evaluation: FinalEvaluation) -> dict:
-    """RMSE x1e-2 and success at the best validation round, each mean ± std over test environments."""
+    """The figures at the best validation round on test (metrics x1e-2): mean ± std over test
+    environments, and success over all test episodes pooled (the paper's ±)."""
     test = evaluation.test
-    rmse = mean_std(100 * v for v in test.rmse.values())
-    success = mean_std(np.mean(s) for s in test.success.values())
-    return {"rmse": rmse, "success": success, "best_round": evaluation.best_round,
-            "episodes": sum(len(s) for s in test.success.values()), "envs": len(test.success)}
+    outcomes = [float(ok) for s in test.success.values() for ok in s]
+    return {"rmse": mean_std(100 * v for v in test.rmse.values()),
+            "mse_raw": mean_std(100 * v for v in test.mse_raw.values()),
+            "success": mean_std(np.mean(s) for s in test.success.values()),
+            "success_episodes": mean_std(outcomes),
+            "best_round": evaluation.best_round, "episodes": len(outcomes), "envs": len(test.success)}
+
+
+def fmt_pair(pair) -> str:
+    """A (mean, std) cell; a dash where a run predates the figure (NaN or missing)."""
+    if pair is None or any(v != v for v in pair):
+        return "—"
+    return f"{pair[0]:.2f} ± {pair[1]:.2f}"
 
 
 def _series_value(record: RoundRecord, source: str, key: str) -> float | None:
@@ -120,23 +144,28 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         f"({evaluation.mode}).", "",
         f"Byzantine robots: {byzantine_line(preset)}", "",
         "## Result (Table II layout)", "",
-        f"Best round on validation: **{best}**, reported on test ({cells['envs']} environments, "
-        f"{cells['episodes']} episodes). ± is the standard deviation over test environments.", "",
-        "| method | RMSE ×1e−2 (test) | success (test) | paper RMSE ×1e−2 | paper success |",
-        "|---|---|---|---|---|",
-        f"| {method_name(preset.strategy)} | {cells['rmse'][0]:.2f} ± {cells['rmse'][1]:.2f} | "
-        f"{cells['success'][0]:.2f} ± {cells['success'][1]:.2f} | {paper_rmse} | {paper_success} |", "",
-        "The paper's numbers come from 400 clients × 100 demonstrations, 30 rounds × 50 epochs; "
-        "RMSE here is over actions scaled to [−1, 1] by the Panda's velocity limits.", "",
+        f"Best round on validation ({TIE_BREAKS[preset.tie_break]}): **{best}**, reported on test "
+        f"({cells['envs']} environments, {cells['episodes']} episodes of at most {preset.eval_max_steps} steps).", "",
+        "| method | MSE ×1e−2 (ELSA) | paper \"RMSE\" ×1e−2 | success ± episodes | paper success | "
+        "RMSE ×1e−2 (scaled) | success ± envs |",
+        "|---|---|---|---|---|---|---|",
+        f"| {method_name(preset.strategy)} | {fmt_pair(cells['mse_raw'])} | {paper_rmse} | "
+        f"{fmt_pair(cells['success_episodes'])} | {paper_success} | {fmt_pair(cells['rmse'])} | "
+        f"{fmt_pair(cells['success'])} |", "",
+        *[f"- {line}" for line in METRIC_DEFINITIONS], "",
+        "The paper's numbers come from 400 clients × 100 demonstrations, 30 rounds × 50 epochs.", "",
         "## Rounds", "",
         "| " + " | ".join(ROUND_COLUMNS) + " |", "|" + "---|" * len(ROUND_COLUMNS),
     ]
     lines += ["| " + " | ".join(round_cells(r)) + " |" for r in rounds]
     per_env = evaluation.test
-    lines += ["", "## Test environments at the best round", "", "| env | RMSE ×1e−2 | successes |", "|---|---|---|"]
+    lines += ["", "## Test environments at the best round", "",
+              "| env | MSE ×1e−2 (ELSA) | RMSE ×1e−2 (scaled) | successes |", "|---|---|---|---|"]
     for env, rmse in per_env.rmse.items():
         outcomes = per_env.success.get(env, [])
-        lines.append(f"| {env} | {100 * rmse:.2f} | {sum(outcomes)}/{len(outcomes)} |")
+        mse = per_env.mse_raw.get(env)
+        lines.append(f"| {env} | {'—' if mse is None else f'{100 * mse:.2f}'} | {100 * rmse:.2f} | "
+                     f"{sum(outcomes)}/{len(outcomes)} |")
     lines += ["", f"![offline]({rmse_png.name})", f"![online]({success_png.name})", "",
               f"The best round's policy on test environment {evaluation.gif_episode.env_id} "
               f"({'success' if evaluation.gif_episode.success else 'failure'} after "

@@ -1,7 +1,7 @@
 """Central evaluation of the global policy, as FLAME judges it (docs/ARCHITECTURE.md, "Evaluation").
 
-Offline: action RMSE (normalised units) on the demonstration bags of the validation and test
-environments. Online: success over rollouts in those environments, the policy in the loop of
+Offline, on the demonstration bags of the validation and test environments: our action RMSE on
+scaled actions, and ELSA's validation MSE on raw actions (the paper's "RMSE"; training.OfflineMetrics). Online: success over rollouts in those environments, the policy in the loop of
 the sim (in this process, or over ROS 2 through a sim node). Validation is measured every
 round; the best round on validation is then rolled out on test.
 """
@@ -17,13 +17,18 @@ import numpy as np
 import torch
 
 from flame_sim.envs import make_env
-from flame_sim.tasks import TASKS, make_task
+from flame_sim.tasks import TASKS
 
 from . import bags
 from .controller import PolicyController
 from .dataset import Samples, load_episodes, samples_from
 from .rollout import RosRobot, SimRobot, rollout_seed, run_episode
-from .training import action_rmse
+from .training import offline_metrics
+
+# Among rounds of equal validation success: the lowest validation RMSE (ours), or the earliest (ELSA
+# keeps the first checkpoint that reaches its best reward).
+BEST_ROUND_TIE_BREAKS = ("lowest_rmse", "first")
+
 
 @dataclass(frozen=True)
 class EvaluationConfig:
@@ -37,6 +42,8 @@ class EvaluationConfig:
     sim_namespace: str = "/evaluator"
     index_seed: int = 0
     online_validation: bool = True  # roll out on validation every round (else offline only)
+    max_steps: int = 300           # per rollout: ELSA's online evaluation gives every task 300
+    tie_break: str = "lowest_rmse"  # among rounds of equal validation success (BEST_ROUND_TIE_BREAKS)
 
     @classmethod
     def from_json(cls, data: dict) -> "EvaluationConfig":
@@ -59,6 +66,12 @@ class EvaluationConfig:
             raise ValueError(f"evaluation: mode must be 'inprocess' or 'ros', got {values['mode']!r}")
         if not isinstance(values.get("episodes", 1), int) or values.get("episodes", 1) < 1:
             raise ValueError(f"evaluation: episodes must be a positive integer, got {values['episodes']!r}")
+        steps = values.get("max_steps", 300)
+        if not isinstance(steps, int) or steps < 1:
+            raise ValueError(f"evaluation: max_steps must be a positive integer, got {steps!r}")
+        if values.get("tie_break", "lowest_rmse") not in BEST_ROUND_TIE_BREAKS:
+            raise ValueError(f"evaluation: tie_break must be one of {', '.join(BEST_ROUND_TIE_BREAKS)}, "
+                             f"got {values['tie_break']!r}")
         demos = values.get("demos_per_env", 0)
         if not isinstance(demos, int) or demos < 0:
             raise ValueError(f"evaluation: demos_per_env must be a non-negative integer (0: all), got {demos!r}")
@@ -75,19 +88,25 @@ def mean_std(values) -> tuple[float, float]:
 
 @dataclass
 class SplitResult:
-    """One split's figures, per environment: offline RMSE and, where rolled out, each episode's success."""
+    """One split's figures, per environment: both offline metrics and, where rolled out, each
+    episode's success."""
 
-    rmse: dict[int, float] = field(default_factory=dict)
+    rmse: dict[int, float] = field(default_factory=dict)      # ours, on scaled actions
     success: dict[int, list[bool]] | None = None
+    mse_raw: dict[int, float] = field(default_factory=dict)   # ELSA's, on raw actions
 
     def mean_rmse(self) -> float:
         return mean_std(self.rmse.values())[0]
+
+    def mean_mse_raw(self) -> float:
+        return mean_std(self.mse_raw.values())[0]
 
     def mean_success(self) -> float | None:
         return None if self.success is None else mean_std(np.mean(s) for s in self.success.values())[0]
 
     def to_json(self) -> dict:
-        out = {"rmse": {str(env): value for env, value in self.rmse.items()}}
+        out = {"rmse": {str(env): value for env, value in self.rmse.items()},
+               "mse_raw": {str(env): value for env, value in self.mse_raw.items()}}
         if self.success is not None:
             out["success"] = {str(env): list(outcomes) for env, outcomes in self.success.items()}
         return out
@@ -96,6 +115,7 @@ class SplitResult:
     def from_json(cls, data: dict) -> "SplitResult":
         success = data.get("success")
         return cls(rmse={int(env): float(v) for env, v in data["rmse"].items()},
+                   mse_raw={int(env): float(v) for env, v in data.get("mse_raw", {}).items()},  # older runs: none
                    success=None if success is None else {int(env): [bool(x) for x in v] for env, v in success.items()})
 
 
@@ -105,11 +125,14 @@ class EvaluationReport:
     test: SplitResult
 
     def summary(self) -> dict[str, float]:
-        """Means over environments: val_rmse, test_rmse, and val_success / test_success where rolled out."""
+        """Means over environments: val_rmse, test_rmse, val_mse_raw, test_mse_raw, and val_success /
+        test_success where rolled out."""
         out = {}
         for part, short in ((self.validation, "val"), (self.test, "test")):
             if part.rmse:
                 out[f"{short}_rmse"] = part.mean_rmse()
+            if part.mse_raw:
+                out[f"{short}_mse_raw"] = part.mean_mse_raw()
             if part.success is not None:
                 out[f"{short}_success"] = part.mean_success()
         return out
@@ -125,7 +148,6 @@ class EvaluationReport:
 class CentralEvaluator:
     def __init__(self, config: EvaluationConfig, make_model, log=print):
         self.config, self.make_model, self.log = config, make_model, log
-        self.max_steps = make_task(config.task).max_steps
         self._samples: dict[tuple[int, int], Samples] = {}
         self._robot = None
 
@@ -137,9 +159,11 @@ class CentralEvaluator:
             self._samples[key] = samples_from(load_episodes(directory, self.config.demos_per_env or None), image_size)
         return self._samples[key]
 
-    def offline(self, model: torch.nn.Module, split: str) -> dict[int, float]:
-        return {env: action_rmse(model, self._held_out_samples(env, model.config.image_size))
-                for env in self.config.envs(split)}
+    def offline(self, model: torch.nn.Module, split: str) -> SplitResult:
+        metrics = {env: offline_metrics(model, self._held_out_samples(env, model.config.image_size))
+                   for env in self.config.envs(split)}
+        return SplitResult(rmse={env: m.rmse for env, m in metrics.items()},
+                           mse_raw={env: m.mse_raw for env, m in metrics.items()})
 
     # -- online ----------------------------------------------------------------------------
     @property
@@ -157,13 +181,14 @@ class CentralEvaluator:
 
     def _rollout(self, controller: PolicyController, env: int, episode: int, frames: list | None = None):
         env_seed = make_env(self.config.task, env, self.config.index_seed).seed
-        return run_episode(self.robot, controller, env, rollout_seed(env_seed, episode), self.max_steps, frames)
+        return run_episode(self.robot, controller, env, rollout_seed(env_seed, episode), self.config.max_steps,
+                           frames)
 
     # -- per round and at the end ----------------------------------------------------------
     def evaluate_round(self, arrays, server_round: int) -> EvaluationReport:
         model = self._model(arrays)
         started = time.perf_counter()
-        report = EvaluationReport(SplitResult(self.offline(model, "validation")), SplitResult(self.offline(model, "test")))
+        report = EvaluationReport(self.offline(model, "validation"), self.offline(model, "test"))
         # Round 0 is the untrained model: its rollouts would only run out the clock.
         if self.config.online_validation and server_round > 0:
             report.validation.success = self.online(model, "validation")
@@ -205,13 +230,15 @@ class RolloutFrames:
     images: list = field(default_factory=list, repr=False)
 
 
-def best_round(rounds: dict[int, EvaluationReport]) -> int:
-    """The round with the highest validation success, ties (and rounds without rollouts) broken
-    by the lowest validation RMSE. Round 0, the untrained model, only when it is all there is."""
+def best_round(rounds: dict[int, EvaluationReport], tie_break: str = "lowest_rmse") -> int:
+    """The round with the highest validation success, ties (and rounds without rollouts) broken by
+    `tie_break`. Round 0, the untrained model, only when it is all there is."""
+    if tie_break not in BEST_ROUND_TIE_BREAKS:
+        raise ValueError(f"tie_break must be one of {', '.join(BEST_ROUND_TIE_BREAKS)}, got {tie_break!r}")
     candidates = {r: s for r, s in rounds.items() if r > 0} or rounds
 
     def key(r):
         validation = candidates[r].validation
-        return -(validation.mean_success() or 0.0), validation.mean_rmse()
+        return -(validation.mean_success() or 0.0), validation.mean_rmse() if tie_break == "lowest_rmse" else r
 
     return min(candidates, key=key)

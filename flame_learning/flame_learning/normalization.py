@@ -38,6 +38,13 @@ def action_to_command(action: np.ndarray) -> tuple[np.ndarray, float]:
     return action[:7] * panda.VELOCITY_LIMITS, 1.0 if action[7] >= 0.0 else 0.0
 
 
+def raw_actions(actions: torch.Tensor) -> torch.Tensor:
+    """Scaled actions (N, 8) -> the robot's units as ELSA stores them: joint velocities in rad/s and
+    the gripper in [0, 1] (1 open). A policy output maps to a gripper value between the two commands."""
+    limits = torch.as_tensor(panda.VELOCITY_LIMITS, dtype=actions.dtype)
+    return torch.cat([actions[:, :7] * limits, (actions[:, 7:] + 1.0) / 2.0], dim=1)
+
+
 def prepare_images(images: np.ndarray, size: int) -> torch.Tensor:
     """(N, H, W, 3) uint8 frames -> (N, 3, size, size) uint8, area-resampled when sizes differ.
     Kept as uint8 (a quarter of the memory) until a batch enters the policy (`pixels`)."""
@@ -48,5 +55,6 @@ def prepare_images(images: np.ndarray, size: int) -> torch.Tensor:
 
 
 def pixels(images: torch.Tensor) -> torch.Tensor:
-    """A batch of prepared uint8 images -> the policy's image input, float in [0, 1]."""
-    return images.float().div_(255.0)
+    """A batch of prepared uint8 images -> the policy's image input, float in [-1, 1] (ELSA normalises
+    with mean 0.5 and std 0.5 per channel)."""
+    return images.float().div_(127.5).sub_(1.0)

@@ -1,4 +1,5 @@
-"""Local behaviour cloning (MSE on normalised actions, Adam; as in the paper) and action RMSE."""
+"""Local behaviour cloning (MSE on normalised actions, Adam; as in the paper) and the offline metrics:
+our action RMSE on scaled actions, and ELSA's validation MSE on the robot's units."""
 
 from __future__ import annotations
 
@@ -8,8 +9,9 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from .augmentation import NO_AUGMENTATION, augment, check_augmentation
 from .dataset import Samples
-from .normalization import pixels
+from .normalization import pixels, raw_actions
 
 
 @dataclass(frozen=True)
@@ -19,6 +21,7 @@ class TrainConfig:
     learning_rate: float = 1e-4   # the paper's; ELSA's config: 1e-3 with weight decay 1e-5
     weight_decay: float = 0.0
     seed: int = 0
+    augment: str = NO_AUGMENTATION  # flame_learning.augmentation; the paper trains without
 
     def __post_init__(self):
         if self.local_epochs < 1 or self.batch_size < 1:
@@ -27,15 +30,17 @@ class TrainConfig:
         if not self.learning_rate > 0 or self.weight_decay < 0:
             raise ValueError(f"learning_rate must be positive and weight_decay non-negative, got "
                              f"{self.learning_rate}, {self.weight_decay}")
+        check_augmentation(self.augment)
 
     @classmethod
     def from_flower(cls, config, seed: int) -> "TrainConfig":
-        """From a Flower ConfigRecord (keys local-epochs, batch-size, learning-rate, weight-decay)."""
+        """From a Flower ConfigRecord (keys local-epochs, batch-size, learning-rate, weight-decay, augment)."""
         get = lambda key, default: config[key] if key in config else default  # noqa: E731
         return cls(local_epochs=int(get("local-epochs", cls.local_epochs)),
                    batch_size=int(get("batch-size", cls.batch_size)),
                    learning_rate=float(get("learning-rate", cls.learning_rate)),
-                   weight_decay=float(get("weight-decay", cls.weight_decay)), seed=seed)
+                   weight_decay=float(get("weight-decay", cls.weight_decay)),
+                   augment=str(get("augment", cls.augment)), seed=seed)
 
 
 def train(model: nn.Module, data: Samples, config: TrainConfig,
@@ -53,7 +58,8 @@ def train(model: nn.Module, data: Samples, config: TrainConfig,
         total, seen = 0.0, 0
         for start in range(0, len(data), config.batch_size):
             batch = order[start:start + config.batch_size]
-            prediction = model(pixels(data.images[batch]), data.states[batch])
+            images = augment(pixels(data.images[batch]), config.augment, generator)
+            prediction = model(images, data.states[batch])
             loss = loss_fn(prediction, data.actions[batch])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -66,15 +72,34 @@ def train(model: nn.Module, data: Samples, config: TrainConfig,
     return epoch_loss
 
 
+# ELSA's validation loader (dataset_config.yaml: batch_size 32, not shuffled); its metric is a mean of batch means.
+ELSA_BATCH_SIZE = 32
+
+
+@dataclass(frozen=True)
+class OfflineMetrics:
+    rmse: float     # ours: root mean squared error on actions scaled to [-1, 1], gripper as ±1
+    mse_raw: float  # ELSA's `validate_one_epoch` ("RMSE" in the paper): the mean over batches of 32 of
+    #                 nn.MSELoss on raw actions (joint velocities in rad/s, gripper 0/1), no square root
+
+
 @torch.no_grad()
-def action_rmse(model: nn.Module, data: Samples, batch_size: int = 256) -> float:
-    """Root mean squared error between predicted and expert actions (normalised units)."""
+def offline_metrics(model: nn.Module, data: Samples) -> OfflineMetrics:
+    """Both offline metrics of the policy on held-out demonstrations, in one pass over batches of 32."""
     if len(data) == 0:
         raise ValueError("no samples to evaluate")
     model.eval()
-    squared = 0.0
-    for start in range(0, len(data), batch_size):
-        end = start + batch_size
+    squared, batch_means, batches = 0.0, 0.0, 0
+    for start in range(0, len(data), ELSA_BATCH_SIZE):
+        end = start + ELSA_BATCH_SIZE
         prediction = model(pixels(data.images[start:end]), data.states[start:end])
-        squared += float(((prediction - data.actions[start:end]) ** 2).sum())
-    return (squared / data.actions.numel()) ** 0.5
+        target = data.actions[start:end]
+        squared += float(((prediction - target) ** 2).sum())
+        batch_means += float(((raw_actions(prediction) - raw_actions(target)) ** 2).mean())
+        batches += 1
+    return OfflineMetrics(rmse=(squared / data.actions.numel()) ** 0.5, mse_raw=batch_means / batches)
+
+
+def action_rmse(model: nn.Module, data: Samples) -> float:
+    """Root mean squared error between predicted and expert actions (scaled units)."""
+    return offline_metrics(model, data).rmse

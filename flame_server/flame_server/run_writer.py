@@ -86,12 +86,13 @@ class RunWriter:
 
     def _evaluate_best_round(self) -> None:
         """FLAME's protocol: the round best on validation is the one reported on test."""
-        best = best_round(self.central)
+        best = best_round(self.central, self.evaluator.config.tie_break)
         self.logger.info(f"best round on validation: {best}; rolling it out on the test environments")
         started = time.perf_counter()
         success, shown = self.evaluator.evaluate_test(load_model(self.run_dir, best))
         at_best = self.central[best]
-        report = EvaluationReport(validation=at_best.validation, test=SplitResult(at_best.test.rmse, success))
+        report = EvaluationReport(validation=at_best.validation, test=SplitResult(at_best.test.rmse, success,
+                                                                            at_best.test.mse_raw))
         outcome = "success" if shown.success else "failure"
         gif = save_gif(shown.images, self.run_dir / f"best_policy_test_env{shown.env_id}_{outcome}.gif")
         config = self.evaluator.config
