@@ -114,7 +114,9 @@ class Preset:
         if "strategy" in given or "strategy_args" in given:
             strategy = given.get("strategy", self.strategy)
             own = given.get("strategy_args", self.strategy_args if "strategy" not in given else "{}")
-            given["strategy_args"] = json.dumps({**METHOD_ARGS.get(strategy.lower(), {}), **_json_object(own)})
+            if _is_json_object(own):  # otherwise __post_init__ names it
+                own = json.dumps({**METHOD_ARGS.get(strategy.lower(), {}), **json.loads(own)})
+            given["strategy_args"] = own
         if "clients" in given and "clients_per_round" not in given:
             given["clients_per_round"] = min(self.clients_per_round, given["clients"]) \
                 if self.clients_per_round < self.clients else given["clients"]
@@ -126,12 +128,6 @@ def _is_json_object(text: str) -> bool:
         return isinstance(json.loads(text), dict)
     except json.JSONDecodeError:
         return False
-
-
-def _json_object(text: str) -> dict:
-    if not _is_json_object(text):
-        raise ValueError(f"strategy_args must be a JSON object, got {text!r}")
-    return json.loads(text)
 
 
 PRESETS = {
