@@ -6,12 +6,16 @@ import sys
 from flame_client.robot_client import RobotClientNode
 from flame_transport.codec import seal
 from flame_transport.node_runner import run_node
+from flame_transport.parameters import ParameterSpec
 
 
 class TamperingClient(RobotClientNode):
+    EXTRA_PARAMETERS = [ParameterSpec("tamper", "checksum", "how replies are tampered with: checksum, "
+                                      "stale_round, sender or long_sender")]
+
     def __init__(self):
         super().__init__()
-        self.tamper = self.declare_parameter("tamper", "checksum").value
+        self.tamper = self.get_parameter("tamper").value
 
     def finalize_reply(self, reply):
         if self.tamper == "checksum":

@@ -30,7 +30,7 @@ STARTUP_CHECKS = {
     ("flame_server", "aggregator"): (["-p", "num_rounds:=-1"], "num_rounds must be at least 1, got -1"),
     ("flame_client", "robot_client"): ([], "parameter 'client_id' is required"),
     ("flame_sim", "sim_node"): (["-p", "task:=fly_to_moon"], "unknown task 'fly_to_moon'"),
-    ("flame_client", "demo_recorder"): (["-p", "demos:=0"], "demos must be at least 1, got 0"),
+    ("flame_client", "demo_recorder"): (["-p", "demos:=0"], "parameter 'demos' must be at least 1, got 0"),
     ("flame_client", "fleet"): (["-p", "count:=3"], "no robots: give robots_file:=FILE, or client_id:='robot_{i}' with count:=N"),
 }
 
@@ -83,14 +83,15 @@ def flame_run(tmp_path, *args, timeout=60):
      "evaluation: mode must be 'inprocess' or 'ros', got 'gpu'"),
     (["""evaluation:='{"task": "close_box", "validation_envs": [400], "test_envs": [410], "episode": 3}'"""],
      "evaluation: unknown key(s) episode"),
-    (["num_round:=3"], "unknown parameter(s) num_round; the FLAME ServerApp takes: strategy"),
+    (["num_round:=3"], "unknown parameter(s) num_round (did you mean num_rounds?); the FLAME ServerApp takes: "
+                       "strategy"),
     (["server_app:=json:loads"], "server_app 'json:loads' is a function, not a flwr ServerApp"),
     (["server_app:=no_such_app:app"], "cannot import module 'no_such_app'"),
     (["num_rounds:=2", "run_config:='num_rounds=3'"], "num_rounds given both as parameters and in run_config"),
-    (["heartbeat_timeout:=-1.0"], "heartbeat_timeout must be positive"),
+    (["heartbeat_timeout:=-1.0"], "parameter 'heartbeat_timeout' must be at least 0.001, got -1.0"),
     (["strategy:=bulyan", "min_clients:=4", """strategy_args:='{"num_malicious_nodes": 1}'"""],
      "needs at least 7 (4f + 3) replies per round, but rounds may sample only 4"),
-    (["max_num_examples:=0"], "max_num_examples must be at least 1, got 0"),
+    (["max_num_examples:=0"], "parameter 'max_num_examples' must be at least 1, got 0"),
 ])
 def test_bad_aggregator_parameters_fail_at_start_up(tmp_path, params, message):
     args = [a for p in params for a in ("-p", p)]

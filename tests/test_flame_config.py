@@ -17,6 +17,12 @@ def test_defaults_and_typed_values():
     assert config.strategy_args == {"num_malicious_nodes": 1} and config.model_args == {"image_size": 64}
     assert config.evaluation.test_envs == (410,) and config.evaluation.mode == "ros"
     assert FlameConfig.from_run_config({"evaluation": ""}).evaluation is None
+    # A YAML mapping in a params file arrives as one parameter per key: taken as the JSON object.
+    mapped = FlameConfig.from_run_config({"strategy_args.server_momentum": 0.9, "train_config.local-epochs": 2,
+                                          "evaluation.task": "close_box", "evaluation.validation_envs": [400],
+                                          "evaluation.test_envs": [410]})
+    assert mapped.strategy_args == {"server_momentum": 0.9} and mapped.train_config == {"local-epochs": 2}
+    assert mapped.evaluation.validation_envs == (400,)
 
 
 @pytest.mark.parametrize("run_config, message", [
@@ -29,9 +35,8 @@ def test_defaults_and_typed_values():
     ({"train_config": "[1]"}, "parameter 'train_config' must be a JSON object, got list"),
     ({"train_config": 5}, "parameter 'train_config' must be a JSON object in a string, got 5"),
     ({"evaluation": '{"task": "fly"}'}, "evaluation: missing key(s) validation_envs, test_envs"),
-    ({"num_round": 3}, "unknown parameter(s) num_round"),
-    # A YAML mapping in a params file arrives as one parameter per key.
-    ({"strategy_args.server_momentum": 0.9}, "strategy_args must be a JSON string"),
+    ({"num_round": 3}, "unknown parameter(s) num_round (did you mean num_rounds?)"),
+    ({"strategy_args": "{}", "strategy_args.beta": 0.2}, "'strategy_args' is given both as a value and as a mapping"),
 ])
 def test_bad_values_are_named(run_config, message):
     with pytest.raises(StartupError) as refused:

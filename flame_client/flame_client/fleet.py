@@ -24,19 +24,20 @@ of each global model, torch's threads and at most `max_running` ClientApps runni
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import yaml
 from rclpy.node import Node
 
-from flame_transport import names
 from flame_transport.flower_compat import parse_config
 from flame_transport.node_runner import StartupError, run_node
+from flame_transport.parameters import AUTO_DECLARE, ParameterSpec, declare_parameters
 from flame_transport.trust import RobotKeys, TrustError, load_public_key
 
 from .hosted_robot import RobotSpec
 from .robot_client import load_client_app
-from .robot_host import RobotHost
+from .robot_host import ROBOT_PARAMETERS, RobotHost, host_parameters
 
 ROBOT_FIELDS = {"client_id": str, "namespace": str, "client_app": str, "task": str, "env_id": int,
                 "num_samples": int, "node_config": str, "private_key": str}
@@ -53,16 +54,19 @@ def _filled(template: str, fields: dict, what: str) -> str:
 
 class FleetHostNode(Node):
     def __init__(self):
-        super().__init__("fleet")
-        p = {name: self.declare_parameter(name, default).value for name, default in {
-            "aggregator": names.AGGREGATOR_NODE, "aggregator_key": "", "heartbeat_period": 2.0,
-            "reference_timeout": 60.0, "max_running": 2, "torch_threads": 1,
-            "robots_file": "", "client_id": "", "first": 0, "count": 0, "namespace": "/{client_id}",
-            "client_app": "", "task": "", "node_config": "", "private_key": "", "num_samples": 0}.items()}
-        if not p["heartbeat_period"] > 0:
-            raise StartupError(f"heartbeat_period must be positive (seconds), got {p['heartbeat_period']}")
-        if p["max_running"] < 0:
-            raise StartupError(f"max_running must be 0 (no bound) or more, got {p['max_running']}")
+        super().__init__("fleet", **AUTO_DECLARE)
+        p = declare_parameters(self, host_parameters(heartbeat_period=2.0, reference_timeout=60.0) + [
+            ParameterSpec("max_running", 2, "ClientApps running at once in this process (0: no bound)", low=0),
+            ParameterSpec("torch_threads", 1, "torch threads the hosted ClientApps share (0: torch's default)",
+                          low=0),
+            ParameterSpec("robots_file", "", "a YAML file listing the robots (and their defaults); or use the "
+                          "template parameters client_id, first and count"),
+            ParameterSpec("first", 0, "template: the first robot's index i (and env_id)", low=0),
+            ParameterSpec("count", 0, "template: how many robots, i = first .. first + count - 1", low=0),
+            ParameterSpec("namespace", "/{client_id}", "each robot's namespace, a template"),
+        ] + [replace(spec, description=f"every robot's {spec.name} unless its row gives one (templates: {{i}}, "
+                     f"{{env_id}}, {{client_id}}): {spec.description}") for spec in ROBOT_PARAMETERS
+             if spec.name != "env_id"])
         if p["torch_threads"] > 0:
             import torch  # the robots' ClientApps share the process's torch threads
 

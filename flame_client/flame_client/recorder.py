@@ -30,6 +30,7 @@ from flame_sim.sim import FlameSim
 from flame_sim.tasks import TASKS, make_task
 from flame_transport import robot_contract as contract
 from flame_transport.node_runner import StartupError, run_node
+from flame_transport.parameters import AUTO_DECLARE, ParameterSpec, declare_parameters
 
 DRIFT_TOLERANCE = 1e-6  # rad between the robot's joints and the expert's copy of the scene
 
@@ -47,24 +48,29 @@ def episode_seed(env_seed: int, attempt: int) -> int:
     return int.from_bytes(digest[:4], "little")
 
 
+PARAMETERS = [
+    ParameterSpec("task", "slide_block_to_target", "the FLAME task whose expert teleoperates the robot"),
+    ParameterSpec("env_ids", [0], "the environments to record, one after the other (the robot is reset to each)"),
+    ParameterSpec("demos", 10, "successful demonstrations wanted per environment", low=1),
+    ParameterSpec("bag_root", "bags", "folder of the bags: <bag_root>/<task>/env_<id>/episode_<k>/"),
+    ParameterSpec("index_seed", 0, "seed of the environment index, as the sim node's"),
+    ParameterSpec("env_index", "", "a JSON environment index (./flame envs); empty: derived from task and index_seed"),
+    ParameterSpec("max_attempts", 3, "episodes tried per demonstration wanted before giving up on an environment",
+                  low=1),
+    ParameterSpec("step_timeout", 10.0, "seconds to wait for the robot's state after a command", low=0.001),
+    ParameterSpec("max_steps", 0, "control steps per episode; 0: the task's own step limit", low=0),
+]
+
+
 class DemoRecorder(Node):
     def __init__(self):
-        super().__init__("demo_recorder")
-        self.task = self.declare_parameter("task", "slide_block_to_target").value
-        self.env_ids = list(self.declare_parameter("env_ids", [0]).value)
-        self.demos = self.declare_parameter("demos", 10).value
-        self.bag_root = Path(self.declare_parameter("bag_root", "bags").value)
-        self.index_seed = self.declare_parameter("index_seed", 0).value
-        index_path = self.declare_parameter("env_index", "").value
-        self.max_attempts = self.declare_parameter("max_attempts", 3).value  # per demo wanted
-        self.step_timeout = self.declare_parameter("step_timeout", 10.0).value
-        self.max_steps = self.declare_parameter("max_steps", 0).value  # 0: the task's own step limit
+        super().__init__("demo_recorder", **AUTO_DECLARE)
+        p = declare_parameters(self, PARAMETERS)
+        self.task, self.env_ids, self.demos = p["task"], p["env_ids"], p["demos"]
+        self.bag_root, self.index_seed, index_path = Path(p["bag_root"]), p["index_seed"], p["env_index"]
+        self.max_attempts, self.step_timeout, self.max_steps = p["max_attempts"], p["step_timeout"], p["max_steps"]
         if self.task not in TASKS:
             raise StartupError(f"unknown task '{self.task}'; known: {', '.join(TASKS)}")
-        if self.demos < 1:
-            raise StartupError(f"demos must be at least 1, got {self.demos}")
-        if self.max_steps < 0:
-            raise StartupError(f"max_steps must be 0 (the task's limit) or positive, got {self.max_steps}")
         if not self.env_ids or min(self.env_ids) < 0:
             raise StartupError(f"env_ids must list non-negative environment ids, got {self.env_ids}")
         try:

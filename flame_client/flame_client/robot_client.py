@@ -15,14 +15,14 @@ from flwr.clientapp import ClientApp
 from rclpy.node import Node
 
 from flame_msgs.msg import FlowerMessage
-from flame_transport import names
 from flame_transport.flower_compat import parse_config
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError, run_node
+from flame_transport.parameters import AUTO_DECLARE, ParameterSpec, declare_parameters
 from flame_transport.trust import RobotKeys, TrustError
 
 from .hosted_robot import RobotSpec
-from .robot_host import RobotHost
+from .robot_host import ROBOT_PARAMETERS, RobotHost, host_parameters
 
 
 def load_client_app(spec: str) -> ClientApp:
@@ -36,20 +36,19 @@ def load_client_app(spec: str) -> ClientApp:
 
 
 class RobotClientNode(Node):
+    EXTRA_PARAMETERS: list[ParameterSpec] = []  # a subclass's own (fault-injection tests)
+
     def __init__(self):
-        super().__init__("robot_client")
-        client_id = self._required("client_id")
-        app_spec = self._required("client_app")
-        aggregator = self.declare_parameter("aggregator", names.AGGREGATOR_NODE).value
-        task = self.declare_parameter("task", "").value
-        env_id = self.declare_parameter("env_id", -1).value
-        num_samples = self.declare_parameter("num_samples", 0).value
-        node_config = self.declare_parameter("node_config", "").value
-        heartbeat_period = self.declare_parameter("heartbeat_period", 0.5).value
-        reference_timeout = self.declare_parameter("reference_timeout", 30.0).value
-        # Authenticated fleet (flame_transport.trust): this robot's key and the aggregator's public key.
-        private_key = self.declare_parameter("private_key", "").value
-        aggregator_key = self.declare_parameter("aggregator_key", "").value
+        super().__init__("robot_client", **AUTO_DECLARE)
+        p = declare_parameters(self, host_parameters(heartbeat_period=0.5, reference_timeout=30.0)
+                               + ROBOT_PARAMETERS + self.EXTRA_PARAMETERS)
+        for name in ("client_id", "client_app"):
+            if not p[name]:
+                raise StartupError(f"parameter '{name}' is required (e.g. -p {name}:=...)")
+        client_id, app_spec, aggregator = p["client_id"], p["client_app"], p["aggregator"]
+        task, env_id, num_samples, node_config = p["task"], p["env_id"], p["num_samples"], p["node_config"]
+        heartbeat_period, reference_timeout = p["heartbeat_period"], p["reference_timeout"]
+        private_key, aggregator_key = p["private_key"], p["aggregator_key"]
 
         app = load_client_app(app_spec)
         try:
@@ -57,8 +56,6 @@ class RobotClientNode(Node):
             keys = RobotKeys.load(private_key, aggregator_key)
         except (ValueError, TrustError) as err:
             raise StartupError(str(err)) from None
-        if not heartbeat_period > 0:
-            raise StartupError(f"heartbeat_period must be positive (seconds), got {heartbeat_period}")
 
         self.host = RobotHost(self, aggregator=aggregator, aggregator_key=keys.aggregator if keys else None,
                               heartbeat_period=heartbeat_period, reference_timeout=reference_timeout)
@@ -69,12 +66,6 @@ class RobotClientNode(Node):
         edits_replies = type(self).finalize_reply is not RobotClientNode.finalize_reply
         self.robot = self.host.add(spec, logger=self.get_logger(),
                                    finalize_reply=self.finalize_reply if edits_replies else None)
-
-    def _required(self, name: str) -> str:
-        value = self.declare_parameter(name, "").value
-        if not value:
-            raise StartupError(f"parameter '{name}' is required (e.g. -p {name}:=...)")
-        return value
 
     def finalize_reply(self, reply: FlowerMessage) -> FlowerMessage:
         """Last look at a reply before it leaves; fault-injection tests override this."""

@@ -22,10 +22,37 @@ from flame_msgs.srv import RegisterClient
 from flame_transport import names
 from flame_transport.codec import read_global_model_cdr
 from flame_transport.errors import PayloadError, short
+from flame_transport.parameters import ParameterSpec
 from flame_transport.throttled_log import ThrottledLog
 from flame_transport.trust import model_refusal
 
 from .hosted_robot import HostedRobot, ReplyHook, RobotSpec
+
+
+
+def host_parameters(heartbeat_period: float, reference_timeout: float) -> list[ParameterSpec]:
+    """The parameters of any process hosting robots (a robot client, a fleet host), with its defaults."""
+    return [
+        ParameterSpec("aggregator", names.AGGREGATOR_NODE, "the aggregator node to join (its fully qualified name)"),
+        ParameterSpec("aggregator_key", "", "the aggregator's public key (PEM): instructions, models and verdicts "
+                      "not signed by it are refused; empty: an open fleet"),
+        ParameterSpec("heartbeat_period", heartbeat_period, "seconds between a robot's heartbeats", low=1e-3),
+        ParameterSpec("reference_timeout", reference_timeout, "seconds an instruction may wait for the global "
+                      "model it names before it is answered with an error", low=1e-3),
+    ]
+
+
+# A robot's own fields: a robot client's parameters, a fleet host's defaults for the robots it hosts.
+ROBOT_PARAMETERS = [
+    ParameterSpec("client_id", "", "the robot's id at the aggregator (required)"),
+    ParameterSpec("client_app", "", "'module:attribute' of the flwr ClientApp serving instructions (required), "
+                  "e.g. flame_client.apps.bc:app"),
+    ParameterSpec("task", "", "the FLAME task this robot's data is of, told to the aggregator"),
+    ParameterSpec("env_id", -1, "the robot's training environment, told to the aggregator (-1: none)"),
+    ParameterSpec("num_samples", 0, "training samples the robot declares at registration", low=0),
+    ParameterSpec("node_config", "", "the ClientApp's node config, Flower's syntax: \"bag-dir='bags/x' seed=1\""),
+    ParameterSpec("private_key", "", "the robot's Ed25519 private key (PEM, mode 600); with aggregator_key"),
+]
 
 MODELS_KEPT = 4
 REGISTRATION_PERIOD_S = 1.0  # how often robots not yet registered try again

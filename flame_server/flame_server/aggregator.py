@@ -37,6 +37,8 @@ from flame_transport.errors import short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import SPINNER_STOP_S, StartupError, run_node, spin_serving
+from flame_transport.parameters import (AUTO_DECLARE, ROS_PARAMETERS, ParameterSpec, declare_parameters,
+                                        refuse_changes)
 from flame_transport.throttled_log import ThrottledLog
 from flame_transport.trust import (AggregatorKeys, Challenges, TrustError, heartbeat_refusal,
                                    registration_refusal, sign_registration_answer)
@@ -48,22 +50,24 @@ from .run_records import ClientProgress, Progress
 
 DEFAULT_SERVER_APP = "flame_server.apps.flame:app"
 # The node's own parameters; all others go to the ServerApp's run config.
-NODE_PARAMETERS = {
-    "server_app": DEFAULT_SERVER_APP,  # 'module:attribute' of a flwr ServerApp
-    "run_config": "",                  # more run config, Flower's syntax: "num-server-rounds=3 lr=0.1"
-    "run_dir": "",                     # the run folder (default runs/<timestamp>); in the run config too
-    "run_id": 0,                       # 0: a fresh random run id
-    "seed": 0,                         # seeds random, numpy and torch before the app starts (Flower's sampling)
-    "heartbeat_timeout": 10.0,         # a client that lags the fleet's heartbeats this long is dropped
+NODE_PARAMETERS = [
+    ParameterSpec("server_app", DEFAULT_SERVER_APP, "'module:attribute' of the flwr ServerApp this node hosts"),
+    ParameterSpec("run_config", "", "more run config for the ServerApp, Flower's syntax: \"num-server-rounds=3 lr=0.1\""),
+    ParameterSpec("run_dir", "", "the run folder (default runs/<timestamp>); also in the run config"),
+    ParameterSpec("run_id", 0, "the run id (0: a fresh random one)", low=0),
+    ParameterSpec("seed", 0, "seeds random, numpy and torch before the app starts (Flower's sampling)"),
+    ParameterSpec("heartbeat_timeout", 10.0, "seconds: a client that lags the fleet's heartbeats this long is "
+                  "dropped", low=1e-3),
     # Authenticated fleet (flame_transport.trust; `./flame keys generate`): both, or neither for an open fleet.
-    "private_key": "",                 # the aggregator's Ed25519 private key (PEM, mode 600)
-    "authorized_keys": "",             # the allow-list: robot id -> public key
+    ParameterSpec("private_key", "", "the aggregator's Ed25519 private key (PEM, mode 600); with authorized_keys"),
+    ParameterSpec("authorized_keys", "", "the allow-list (YAML): robot id -> public key; empty: an open fleet"),
     # Bounds on what a robot may send (flame_transport.validation.ReplyLimits).
-    "max_num_examples": ReplyLimits.max_num_examples,  # the cap on a reply's num-examples, and on num_samples
-    "max_reply_string": ReplyLimits.max_string_chars,  # characters in any header string, and in a client id
-    "max_reply_entries": ReplyLimits.max_entries,      # metric and config entries in a reply
-}
-ROS_PARAMETERS = {"use_sim_time", "start_type_description_service"}  # every rclpy node has these
+    ParameterSpec("max_num_examples", ReplyLimits.max_num_examples, "the cap on a reply's num-examples, and on "
+                  "the num_samples a robot declares", low=1),
+    ParameterSpec("max_reply_string", ReplyLimits.max_string_chars, "characters in any header string of a reply, "
+                  "and in a client id", low=1),
+    ParameterSpec("max_reply_entries", ReplyLimits.max_entries, "metric and config entries in a reply", low=1),
+]
 PROGRESS_PERIOD_S = 2.0
 
 
@@ -94,8 +98,9 @@ class Liveness:
 class AggregatorNode(Node):
     def __init__(self, **node_options):
         # Parameters are the hosted app's to define: take every override, not only those declared here.
-        super().__init__("aggregator", automatically_declare_parameters_from_overrides=True, **node_options)
-        own = {name: self._own_parameter(name, default) for name, default in NODE_PARAMETERS.items()}
+        super().__init__("aggregator", **AUTO_DECLARE, **node_options)
+        # Every other override is the hosted app's run config, which the app checks (FlameConfig does).
+        own = declare_parameters(self, NODE_PARAMETERS, also_accept=lambda _name: True)
         self.server_app_spec = own["server_app"]
         try:
             self.server_app = load_object(self.server_app_spec, "server_app")
@@ -104,11 +109,6 @@ class AggregatorNode(Node):
         if not isinstance(self.server_app, ServerApp):
             raise StartupError(f"server_app '{self.server_app_spec}' is a {type(self.server_app).__name__}, "
                                "not a flwr ServerApp")
-        if not own["heartbeat_timeout"] > 0:
-            raise StartupError(f"heartbeat_timeout must be positive (seconds), got {own['heartbeat_timeout']}")
-        for name in ("max_num_examples", "max_reply_string", "max_reply_entries"):
-            if own[name] < 1:
-                raise StartupError(f"{name} must be at least 1, got {own[name]}")
         self.limits = ReplyLimits(max_string_chars=own["max_reply_string"], max_entries=own["max_reply_entries"],
                                   max_num_examples=own["max_num_examples"])
         self.run_id = own["run_id"] or uuid.uuid4().int >> 65
@@ -145,22 +145,13 @@ class AggregatorNode(Node):
         self._progress_changed = False
         self._progress_lock = threading.Lock()  # feedback arrives on executor threads, the timer reads
         self._grid: RosGrid | None = None
+        refuse_changes(self)  # the app's run config is read once too
 
     # -- parameters ----------------------------------------------------------------------
-    def _own_parameter(self, name: str, default):
-        if not self.has_parameter(name):
-            return self.declare_parameter(name, default).value
-        value = self.get_parameter(name).value
-        if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
-            return float(value)
-        if type(value) is not type(default):
-            raise StartupError(f"parameter '{name}' must be {type(default).__name__}, got {value!r}")
-        return value
-
     def _run_config(self, text: str) -> dict:
-        declared = self.list_parameters([], 0).names
-        config = {name: self.get_parameter(name).value for name in declared
-                  if name not in NODE_PARAMETERS and name not in ROS_PARAMETERS}
+        own = {spec.name for spec in NODE_PARAMETERS}
+        config = {name: self.get_parameter(name).value for name in self.list_parameters([], 0).names
+                  if name not in own and name not in ROS_PARAMETERS}
         try:
             extra = parse_config(text)
         except ValueError as err:

@@ -8,11 +8,13 @@ before it waits for any robot, with a message naming the parameter.
 
 from __future__ import annotations
 
+import difflib
 import json
 from dataclasses import MISSING, dataclass, field, fields
 
 from flame_learning.evaluation import EvaluationConfig
 from flame_transport.node_runner import StartupError
+from flame_transport.parameters import fold_mappings
 
 JSON_OBJECTS = ("strategy_args", "model_args", "train_config", "evaluate_config", "evaluation")
 
@@ -46,13 +48,15 @@ class FlameConfig:
 
     @classmethod
     def from_run_config(cls, run_config: dict) -> "FlameConfig":
+        """From the run config; a JSON-object entry may also come as a mapping, or flattened into one
+        entry per key (`strategy_args.beta`: a YAML mapping in a ROS params file, a TOML table in Flower's)."""
+        run_config = fold_mappings(run_config, JSON_OBJECTS)
         known = {f.name: f for f in fields(cls)}
         unknown = sorted(set(run_config) - set(known))
         if unknown:
-            nested = sorted({k.split(".")[0] for k in unknown if "." in k} & set(JSON_OBJECTS))
-            hint = (f" ({', '.join(nested)} must be a JSON string: a YAML mapping in a params file becomes "
-                    "one parameter per key)") if nested else ""
-            raise StartupError(f"unknown parameter(s) {', '.join(unknown)}{hint}; the FLAME ServerApp takes: "
+            close = {name: difflib.get_close_matches(name, sorted(known), n=1) for name in unknown}
+            hints = [f"{name} (did you mean {match[0]}?)" if match else name for name, match in close.items()]
+            raise StartupError(f"unknown parameter(s) {', '.join(hints)}; the FLAME ServerApp takes: "
                                f"{', '.join(known)}")
         values = {}
         for name, value in run_config.items():

@@ -28,6 +28,7 @@ from std_msgs.msg import Bool, Float64, Float64MultiArray, String
 from flame_transport import robot_contract as contract
 from flame_transport.errors import short
 from flame_transport.node_runner import StartupError, run_node
+from flame_transport.parameters import AUTO_DECLARE, ParameterSpec, declare_parameters
 
 from .envs import EnvSpec, load_index, make_env
 from .sim import CONTROL_DT, CommandError, FlameSim
@@ -36,17 +37,28 @@ from .tasks import TASKS, make_task
 STALE_COMMAND_S = 0.2  # realtime mode: a velocity command older than this counts as zero
 
 
+PARAMETERS = [
+    ParameterSpec("task", "slide_block_to_target", "the FLAME task simulated (slide_block_to_target, close_box, "
+                  "insert_onto_square_peg, scoop_with_spatula)"),
+    ParameterSpec("env_id", 0, "the environment loaded at start-up; each reset_episode request names its own", low=0),
+    ParameterSpec("env_index", "", "a JSON environment index (./flame envs) to take environments from; "
+                  "empty: derived from task and index_seed"),
+    ParameterSpec("index_seed", 0, "seed of the environment index (FLAME's split of 420 environments per task)"),
+    ParameterSpec("image_size", 128, "camera image width and height in pixels (a multiple of 8)", low=8, high=1024),
+    ParameterSpec("mode", "lockstep", "lockstep: each velocity command steps the physics once and /clock is "
+                  "published; realtime: a timer steps at the control rate with the latest command"),
+    ParameterSpec("joint_prefix", "panda_", "prefix of the joint names in joint_states (panda_ or fr3_)"),
+    ParameterSpec("seed", 0, "episode seed of the scene loaded at start-up"),
+]
+
+
 class SimNode(Node):
     def __init__(self):
-        super().__init__("sim_node")
-        self.task_name = self.declare_parameter("task", "slide_block_to_target").value
-        env_id = self.declare_parameter("env_id", 0).value
-        index_path = self.declare_parameter("env_index", "").value
-        self.index_seed = self.declare_parameter("index_seed", 0).value
-        self.image_size = self.declare_parameter("image_size", 128).value
-        self.mode = self.declare_parameter("mode", "lockstep").value
-        self.prefix = self.declare_parameter("joint_prefix", "panda_").value
-        seed = self.declare_parameter("seed", 0).value
+        super().__init__("sim_node", **AUTO_DECLARE)
+        p = declare_parameters(self, PARAMETERS)
+        self.task_name, env_id, index_path = p["task"], p["env_id"], p["env_index"]
+        self.index_seed, self.image_size, self.mode = p["index_seed"], p["image_size"], p["mode"]
+        self.prefix, seed = p["joint_prefix"], p["seed"]
         if self.task_name not in TASKS:
             raise StartupError(f"unknown task '{self.task_name}'; known: {', '.join(TASKS)}")
         if self.mode not in ("lockstep", "realtime"):
