@@ -74,7 +74,8 @@ def declare_parameters(node: Node, specs: list[ParameterSpec],
             node.undeclare_parameter(spec.name)
         for name in [n for n in overrides if spec.json_object and n.startswith(spec.name + ".")]:
             node.undeclare_parameter(name)
-        node.declare_parameter(spec.name, values[spec.name], spec.descriptor())
+        # The override was taken above (typed, folded): rclpy must not put its raw form back.
+        node.declare_parameter(spec.name, values[spec.name], spec.descriptor(), ignore_override=True)
     return values
 
 

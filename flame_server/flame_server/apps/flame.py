@@ -92,7 +92,8 @@ def main(grid: Grid, context: Context) -> None:
     writer.explain_unchanged = functools.partial(infeasibility, strategy)
     train_config, evaluate_config = ConfigRecord(config.train_config), ConfigRecord(config.evaluate_config)
     if resume is None:
-        logger.info(f"run {context.run_id}: {type(strategy).__name__}, {config.num_rounds} round(s), "
+        logger.info(f"run {context.run_id}: {type(strategy).__name__} {config.strategy_args}, "
+                    f"{config.num_rounds} round(s), "
                     f"waiting for {config.min_clients} client(s); writing to {config.run_dir}")
         watched.start(grid=grid, initial_arrays=ArrayRecord(model.state_dict()), num_rounds=config.num_rounds,
                       timeout=config.round_timeout, train_config=train_config, evaluate_config=evaluate_config,
