@@ -9,12 +9,11 @@ before it waits for any robot, with a message naming the parameter.
 from __future__ import annotations
 
 import difflib
-import json
 from dataclasses import MISSING, dataclass, field, fields
 
 from flame_learning.evaluation import EvaluationConfig
 from flame_transport.node_runner import StartupError
-from flame_transport.parameters import fold_mappings
+from flame_transport.parameters import fold_mappings, parse_json_object, typed_value
 
 JSON_OBJECTS = ("strategy_args", "model_args", "train_config", "evaluate_config", "evaluation")
 
@@ -71,19 +70,9 @@ class FlameConfig:
 
 
 def _typed(name: str, value, default):
-    """`value` as the type of the field's default; ints pass for floats (YAML writes 60 for 60.0)."""
     if name in JSON_OBJECTS:
         return _json_object(name, value)
-    if isinstance(default, bool) or isinstance(value, bool):
-        ok = isinstance(default, bool) and isinstance(value, bool)
-    elif isinstance(default, float):
-        ok = isinstance(value, (int, float))
-        value = float(value) if ok else value
-    else:
-        ok = isinstance(value, type(default))
-    if not ok:
-        raise StartupError(f"parameter '{name}' must be {type(default).__name__}, got {value!r}")
-    return value
+    return typed_value(name, value, default)
 
 
 def _json_object(name: str, value) -> dict | None:
@@ -93,10 +82,4 @@ def _json_object(name: str, value) -> dict | None:
         raise StartupError(f"parameter '{name}' must be a JSON object in a string, got {value!r}")
     if name == "evaluation" and not value:
         return None
-    try:
-        parsed = json.loads(value or "{}")
-    except json.JSONDecodeError as err:
-        raise StartupError(f"parameter '{name}' is not valid JSON: {err}") from None
-    if not isinstance(parsed, dict):
-        raise StartupError(f"parameter '{name}' must be a JSON object, got {type(parsed).__name__}")
-    return parsed
+    return parse_json_object(name, value)

@@ -121,9 +121,19 @@ def _folded_into(name: str, specs: list[ParameterSpec]) -> bool:
 
 
 def _typed(spec: ParameterSpec, value):
-    """The override as the spec's type: ints pass for floats, arrays become lists; anything else that
-    differs is refused by name."""
-    default = spec.default
+    value = typed_value(spec.name, value, spec.default)
+    if spec.json_object:
+        parse_json_object(spec.name, value)
+    if (spec.low is not None and value < spec.low) or (spec.high is not None and value > spec.high):
+        bound = (f"at least {spec.low:g}" if spec.high is None else f"at most {spec.high:g}" if spec.low is None
+                 else f"in [{spec.low:g}, {spec.high:g}]")
+        raise StartupError(f"parameter '{spec.name}' must be {bound}, got {value!r}")
+    return value
+
+
+def typed_value(name: str, value, default):
+    """`value` as the type of `default`: ints pass for floats (YAML writes 60 for 60.0), arrays become
+    lists; anything else that differs is refused by name."""
     if isinstance(value, array.array):
         value = list(value)
     if isinstance(default, bool) or isinstance(value, bool):
@@ -137,19 +147,19 @@ def _typed(spec: ParameterSpec, value):
     else:
         ok = isinstance(value, type(default))
     if not ok:
-        raise StartupError(f"parameter '{spec.name}' must be {_type_name(default)}, got {value!r}")
-    if spec.json_object:
-        try:
-            parsed = json.loads(value or "{}")
-        except json.JSONDecodeError as err:
-            raise StartupError(f"parameter '{spec.name}' is not valid JSON: {err}") from None
-        if not isinstance(parsed, dict):
-            raise StartupError(f"parameter '{spec.name}' must be a JSON object, got {type(parsed).__name__}")
-    if (spec.low is not None and value < spec.low) or (spec.high is not None and value > spec.high):
-        bound = (f"at least {spec.low:g}" if spec.high is None else f"at most {spec.high:g}" if spec.low is None
-                 else f"in [{spec.low:g}, {spec.high:g}]")
-        raise StartupError(f"parameter '{spec.name}' must be {bound}, got {value!r}")
+        raise StartupError(f"parameter '{name}' must be {_type_name(default)}, got {value!r}")
     return value
+
+
+def parse_json_object(name: str, text: str) -> dict:
+    """A JSON object in a string ("" is {}), or a StartupError naming the parameter."""
+    try:
+        parsed = json.loads(text or "{}")
+    except json.JSONDecodeError as err:
+        raise StartupError(f"parameter '{name}' is not valid JSON: {err}") from None
+    if not isinstance(parsed, dict):
+        raise StartupError(f"parameter '{name}' must be a JSON object, got {type(parsed).__name__}")
+    return parsed
 
 
 def _type_name(default) -> str:
