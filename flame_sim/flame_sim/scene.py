@@ -15,6 +15,14 @@ TABLE_HALF = (0.75, 0.6, 0.02)
 # The front camera faces the robot across the table, as RLBench's `front` camera does.
 CAMERA_POS = np.array([0.9, 0.0, 0.95])
 CAMERA_TARGET = np.array([-0.3, 0.0, 0.3])
+# The scene's lights, each lit with the environment's light colour as its diffuse and specular, as
+# Colosseum's light_color variation sets both on every light of RLBench's scene (DefaultLightA, B, D).
+LIGHTS = (("key", (0.3, -0.6, 2.0), (-0.1, 0.3, -1.0)),
+          ("fill", (0.3, 0.8, 1.6), (0.0, -0.4, -1.0)),
+          ("front", (1.0, 0.0, 1.6), (-0.6, 0.0, -1.0)))
+# Fixed ambient light, as CoppeliaSim's scene ambient, which no variation changes: all the scene
+# keeps when a light colour is drawn near black (the headlight adds no diffuse or specular).
+AMBIENT = 0.3
 
 
 def _fmt(values) -> str:
@@ -50,6 +58,8 @@ def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames)
                                          (factors.background_texture, factors.table_texture, factors.object_texture))
     cam_pos, cam_axes = camera_xyaxes(factors.camera_offset, factors.camera_rotation)
     light = _fmt(factors.light_color)
+    lights = "".join(f'<light name="{name}" pos="{_fmt(pos)}" dir="{_fmt(direction)}" diffuse="{light}" '
+                     f'specular="{light}" castshadow="false"/>' for name, pos, direction in LIGHTS)
     return f"""
 <mujoco model="flame_{task.name}">
   <compiler angle="radian" autolimits="true"/>
@@ -57,7 +67,7 @@ def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames)
   <visual>
     <quality shadowsize="0" offsamples="0" numslices="12" numstacks="6" numquads="1"/>
     <global offwidth="{image_size}" offheight="{image_size}" fovy="55"/>
-    <headlight ambient="0.35 0.35 0.35" diffuse="0.25 0.25 0.25" specular="0 0 0"/>
+    <headlight ambient="{_fmt([AMBIENT] * 3)}" diffuse="0 0 0" specular="0 0 0"/>
   </visual>
   <default>{panda.mjcf_defaults()}
     <default class="object"><geom contype="1" conaffinity="3" group="2" friction="0.8 0.01 0.001" condim="4"/></default>
@@ -74,8 +84,7 @@ def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames)
     {task.assets_xml(factors)}
   </asset>
   <worldbody>
-    <light name="key" pos="0.3 -0.6 2.0" dir="-0.1 0.3 -1" diffuse="{light}" specular="0.1 0.1 0.1" castshadow="false"/>
-    <light name="fill" pos="0.3 0.8 1.6" dir="0 -0.4 -1" diffuse="{light}" specular="0 0 0" castshadow="false"/>
+    {lights}
     <geom name="floor" type="plane" pos="0 0 -0.76" size="4 4 0.1" material="background" class="marker"/>
     <geom name="backdrop" type="box" pos="-1.6 0 0.5" size="0.01 3 1.5" material="background" class="marker"/>
     <geom name="table" type="box" pos="0 0 {-TABLE_HALF[2]}" size="{_fmt(TABLE_HALF)}" material="table" class="static"/>

@@ -92,6 +92,19 @@ def world_to_base_xy(sim, world_xy) -> np.ndarray:
     return rotate_z(np.asarray(world_xy) - sim.base_pos[:2], -sim.base_yaw)
 
 
+def rectangles_overlap(centre_a, yaw_a: float, half_a: float, centre_b, yaw_b: float, half_b: float) -> bool:
+    """Whether two squares in the plane (centre, yaw, half side) share any area (separating axes)."""
+    corners = lambda c, yaw, h: [np.asarray(c) + rotate_z([sx * h, sy * h], yaw)  # noqa: E731
+                                 for sx in (-1, 1) for sy in (-1, 1)]
+    a, b = corners(centre_a, yaw_a, half_a), corners(centre_b, yaw_b, half_b)
+    for yaw in (yaw_a, yaw_b):
+        for axis in (rotate_z([1.0, 0.0], yaw), rotate_z([0.0, 1.0], yaw)):
+            pa, pb = [float(np.dot(p, axis)) for p in a], [float(np.dot(p, axis)) for p in b]
+            if max(pa) <= min(pb) or max(pb) <= min(pa):
+                return False
+    return True
+
+
 def yaw_quat(yaw: float) -> np.ndarray:
     return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 

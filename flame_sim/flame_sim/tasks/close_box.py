@@ -13,7 +13,8 @@ import numpy as np
 from ..factors import Factors
 from .base import Task, Waypoint, base_to_world
 
-BOX = np.array([0.36, 0.26, 0.15])  # outer size at scale 1
+# Sizes at scale 1. Colosseum's object-size factor scales the box model (box_base and its lid) as a whole.
+BOX = np.array([0.36, 0.26, 0.15])  # outer size
 WALL = 0.01
 LID = np.array([0.35, 0.27, 0.01])
 HINGE_RANGE = (-0.253, 2.365)
@@ -30,24 +31,27 @@ class CloseBox(Task):
     workspace_y = (-0.12, 0.12)
 
     def _size(self, factors: Factors) -> tuple[np.ndarray, np.ndarray]:
-        return BOX * factors.object_scale, LID * np.array([factors.object_scale, factors.object_scale, 1.0])
+        return BOX * factors.object_scale, LID * factors.object_scale
 
     def base_xml(self, factors: Factors) -> str:
         box, lid = self._size(factors)
         hx, hy, h = box[0] / 2, box[1] / 2, box[2]
+        wall = WALL * factors.object_scale
         walls = [
-            ("box_bottom", (0, 0, WALL / 2), (hx, hy, WALL / 2)),
-            ("box_front", (0, -hy + WALL / 2, h / 2), (hx, WALL / 2, h / 2)),
-            ("box_back", (0, hy - WALL / 2, h / 2), (hx, WALL / 2, h / 2)),
-            ("box_left", (-hx + WALL / 2, 0, h / 2), (WALL / 2, hy, h / 2)),
-            ("box_right", (hx - WALL / 2, 0, h / 2), (WALL / 2, hy, h / 2)),
+            ("box_bottom", (0, 0, wall / 2), (hx, hy, wall / 2)),
+            ("box_front", (0, -hy + wall / 2, h / 2), (hx, wall / 2, h / 2)),
+            ("box_back", (0, hy - wall / 2, h / 2), (hx, wall / 2, h / 2)),
+            ("box_left", (-hx + wall / 2, 0, h / 2), (wall / 2, hy, h / 2)),
+            ("box_right", (hx - wall / 2, 0, h / 2), (wall / 2, hy, h / 2)),
         ]
         geoms = "".join(f'<geom name="{n}" type="box" pos="{p[0]} {p[1]} {p[2]}" size="{s[0]} {s[1]} {s[2]}" '
                         f'material="object" class="static"/>' for n, p, s in walls)
         # The lid body is defined shut; the hinge's ref makes that pose the joint's -0.253.
+        k = factors.object_scale
         lid_geom = (f'<geom name="lid" type="box" pos="0 {lid[1] / 2} {lid[2] / 2}" '
                     f'size="{lid[0] / 2} {lid[1] / 2} {lid[2] / 2}" mass="0.94" material="object" class="object"/>'
-                    f'<geom name="lid_handle" type="box" pos="0 {lid[1] - 0.01} {lid[2] + 0.005}" size="0.03 0.008 0.005" '
+                    f'<geom name="lid_handle" type="box" pos="0 {lid[1] - 0.01 * k} {lid[2] + 0.005 * k}" '
+                    f'size="{0.03 * k} {0.008 * k} {0.005 * k}" '
                     f'rgba="0.2 0.2 0.2 1" class="object"/>')
         return (geoms + f'<body name="lid" pos="0 {-hy} {h}">'
                 f'<joint name="lid_hinge" type="hinge" axis="1 0 0" ref="{HINGE_RANGE[0]}" '

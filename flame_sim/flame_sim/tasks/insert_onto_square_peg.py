@@ -13,16 +13,21 @@ from .base import Task, Waypoint, base_to_world, rotate_z, within_reach, world_t
 BASE = np.array([0.4, 0.1, 0.02])
 PEG_X = (-0.125, 0.0, 0.125)
 PEG_HALF, PEG_HEIGHT = 0.0125, 0.12
-RING_OUTER, RING_BAR, RING_HEIGHT = 0.05, 0.01, 0.012  # at scale 1; the opening is 3 cm
+# At scale 1; the opening is 3 cm. Colosseum's object-size factor scales the ring as a whole (all three axes).
+RING_OUTER, RING_BAR, RING_HEIGHT = 0.05, 0.01, 0.012
 GRASP_HEIGHT = 0.011  # TCP height at which the fingertip pads cover the ring without touching the table
 # The held ring's centre (the TCP) comes down level with the peg top before letting go: the peg
 # is then already inside the ring, so a few millimetres of error no longer leave it on top.
 INSERT_DEPTH = 0.0
-# The 20 colours a target peg can take (RLBench's colour variations); the other pegs stay grey.
+# The colours a peg can take, with their names: RLBench's `rlbench.const.colors`. As in RLBench's
+# insert_onto_square_peg, the target peg takes one and the two other pegs two others of the list.
 PEG_COLOURS = [
-    (1, 0, 0), (0.5, 0, 0), (0, 1, 0), (0, 0.5, 0), (0, 0, 1), (0, 0, 0.5), (1, 1, 0), (0.5, 0.5, 0),
-    (0, 1, 1), (0, 0.5, 0.5), (1, 0, 1), (0.5, 0, 0.5), (1, 0.5, 0), (0.5, 0.25, 0), (0.5, 0, 1),
-    (1, 0.4, 0.7), (0.6, 0.3, 0.1), (0.2, 0.2, 0.2), (1, 1, 1), (0.6, 0.9, 0.2),
+    ("red", (1.0, 0.0, 0.0)), ("maroon", (0.5, 0.0, 0.0)), ("lime", (0.0, 1.0, 0.0)), ("green", (0.0, 0.5, 0.0)),
+    ("blue", (0.0, 0.0, 1.0)), ("navy", (0.0, 0.0, 0.5)), ("yellow", (1.0, 1.0, 0.0)), ("cyan", (0.0, 1.0, 1.0)),
+    ("magenta", (1.0, 0.0, 1.0)), ("silver", (0.75, 0.75, 0.75)), ("gray", (0.5, 0.5, 0.5)),
+    ("orange", (1.0, 0.5, 0.0)), ("olive", (0.5, 0.5, 0.0)), ("purple", (0.5, 0.0, 0.5)), ("teal", (0.0, 0.5, 0.5)),
+    ("azure", (0.0, 0.5, 1.0)), ("violet", (0.5, 0.0, 1.0)), ("rose", (1.0, 0.0, 0.5)), ("black", (0.0, 0.0, 0.0)),
+    ("white", (1.0, 1.0, 1.0)),
 ]
 
 
@@ -41,14 +46,18 @@ class InsertOntoSquarePeg(Task):
     max_steps = 300
     scale_range = (1.0, 1.5)
     yaw_range = (-math.pi / 4, math.pi / 4)
+    # The grasped ring sticks to the hand, as RLBench (PyRep) attaches a grasped object to the gripper.
+    attach_on_grasp = ("ring",)
     workspace_x = (-0.15, -0.05)
     workspace_y = (-0.1, 0.1)
 
     def __init__(self):
         self.target_peg = 0
+        self.peg_colours = ["gray"] * len(PEG_X)  # colour names, peg by peg (the instruction names the target's)
 
     def assets_xml(self, factors: Factors) -> str:
-        return "".join(f'<material name="peg_colour_{i}" rgba="{r} {g} {b} 1"/>' for i, (r, g, b) in enumerate(PEG_COLOURS))
+        return "".join(f'<material name="peg_colour_{i}" rgba="{r} {g} {b} 1"/>'
+                       for i, (_, (r, g, b)) in enumerate(PEG_COLOURS))
 
     def base_xml(self, factors: Factors) -> str:
         pegs = "".join(
@@ -60,7 +69,7 @@ class InsertOntoSquarePeg(Task):
 
     def objects_xml(self, factors: Factors) -> str:
         s = factors.object_scale
-        outer, bar, h = RING_OUTER * s, RING_BAR * s, RING_HEIGHT
+        outer, bar, h = RING_OUTER * s, RING_BAR * s, RING_HEIGHT * s
         off = outer / 2 - bar / 2
         bars = [(0, off, outer / 2, bar / 2), (0, -off, outer / 2, bar / 2),
                 (off, 0, bar / 2, outer / 2 - bar), (-off, 0, bar / 2, outer / 2 - bar)]
@@ -71,9 +80,12 @@ class InsertOntoSquarePeg(Task):
     def place_objects(self, sim, rng: np.random.Generator) -> None:
         self.target_peg = int(rng.integers(0, 3))
         colour = int(rng.integers(0, len(PEG_COLOURS)))
-        for i in range(3):
-            geom = sim.model.geom(f"peg_{i}")
-            geom.rgba = (*PEG_COLOURS[colour], 1) if i == self.target_peg else (0.6, 0.6, 0.6, 1)
+        others = iter(rng.choice([c for c in range(len(PEG_COLOURS)) if c != colour], size=len(PEG_X) - 1,
+                                 replace=False))
+        for i in range(len(PEG_X)):
+            name, rgb = PEG_COLOURS[colour if i == self.target_peg else int(next(others))]
+            sim.model.geom(f"peg_{i}").rgba = (*rgb, 1)
+            self.peg_colours[i] = name
         # In front of the pegs (towards the robot), far enough that the hand, turned with the
         # ring by up to 45 degrees, clears them, and where the arm reaches the table.
         while True:
@@ -81,14 +93,16 @@ class InsertOntoSquarePeg(Task):
             xy = sim.base_pos[:2] + rotate_z(local, sim.base_yaw)
             if within_reach(xy):
                 break
-        sim.set_free_pose("ring_joint", [*xy, RING_HEIGHT / 2], sim.base_yaw + rng.uniform(-math.pi, math.pi))
+        sim.set_free_pose("ring_joint", [*xy, RING_HEIGHT * sim.factors.object_scale / 2],
+                          sim.base_yaw + rng.uniform(-math.pi, math.pi))
 
     def success(self, sim) -> bool:
         ring = sim.body_pos("ring")
         local = world_to_base_xy(sim, ring[:2]) - np.array([PEG_X[self.target_peg], 0.0])
         opening = RING_OUTER * sim.factors.object_scale / 2 - RING_BAR * sim.factors.object_scale
         around = np.all(np.abs(local) < opening - PEG_HALF + 0.003)
-        return bool(around and ring[2] < BASE[2] + 0.03)
+        # Down on the peg base (its centre half its height over it), not resting on a peg's top.
+        return bool(around and ring[2] < BASE[2] + RING_HEIGHT * sim.factors.object_scale / 2 + 0.01)
 
     def expert_waypoints(self, sim) -> list:
         ring = sim.body_pos("ring")

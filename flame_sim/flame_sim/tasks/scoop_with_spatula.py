@@ -9,10 +9,15 @@ import numpy as np
 from ..factors import Factors
 from .base import Task, Waypoint, rotate_z, within_reach
 
-BLADE = np.array([0.12, 0.13, 0.002])  # at scale 1
+# Sizes at scale 1. Colosseum's object-size factor scales the spatula model as a whole (blade, riser
+# and handle, all three axes); the lip below is a contact device, not part of the model's look.
+BLADE = np.array([0.12, 0.13, 0.002])
 # A bevelled front edge, a ramp from the blade's top down to just below the table top. It
 # does not collide with the table (the blade carries the spatula), so it slips under the cube.
 LIP_LENGTH, LIP_DIP, LIP_THICKNESS = 0.02, 0.0015, 0.001
+# The ramp keeps the slope it has at scale 1 (about 10 degrees; the cube rides up to ~12), so a
+# thicker blade gets a longer lip.
+LIP_SLOPE = (BLADE[2] + LIP_DIP) / LIP_LENGTH
 # The handle rises from the blade's back edge, then runs level where the hand grips it.
 RISER_LENGTH, RISER_PITCH, GRIP_LENGTH, HANDLE_RADIUS = 0.07, math.radians(35), 0.09, 0.007
 GRASP_ALONG_GRIP = 0.045
@@ -40,23 +45,32 @@ class ScoopWithSpatula(Task):
         return ""
 
     def _blade(self, factors: Factors) -> np.ndarray:
+        return BLADE * factors.object_scale
+
+    def _lip_length(self, factors: Factors) -> float:
+        return (self._blade(factors)[2] + LIP_DIP) / LIP_SLOPE
+
+    def _handle(self, factors: Factors) -> tuple[float, float, float]:
+        """Riser length, grip length and handle radius at this size."""
         s = factors.object_scale
-        return BLADE * np.array([s, s, 1.0])
+        return RISER_LENGTH * s, GRIP_LENGTH * s, HANDLE_RADIUS * s
 
     def objects_xml(self, factors: Factors) -> str:
         blade = self._blade(factors)
+        riser_length, grip_length, radius = self._handle(factors)
         hx, hy, hz = blade / 2
         # The blade's front (scooping) edge faces -y; the handle rises from its back edge towards +y.
         drop = 2 * hz + LIP_DIP
-        pitch = math.atan2(drop, LIP_LENGTH)
-        ramp = math.hypot(drop, LIP_LENGTH)
+        lip_length = self._lip_length(factors)
+        pitch = math.atan2(drop, lip_length)
+        ramp = math.hypot(drop, lip_length)
         # Centre of the ramp's top face, then half its thickness under it; relative to the blade centre.
-        lip_y = -hy - LIP_LENGTH / 2 + LIP_THICKNESS / 2 * math.sin(pitch)
+        lip_y = -hy - lip_length / 2 + LIP_THICKNESS / 2 * math.sin(pitch)
         lip_z = hz - drop / 2 - LIP_THICKNESS / 2 * math.cos(pitch)
         # The riser's capsule starts with its underside level with the blade's, so the blade lies flat.
-        riser_start = np.array([0.0, hy, HANDLE_RADIUS - hz])
-        riser_end = riser_start + RISER_LENGTH * np.array([0.0, math.cos(RISER_PITCH), math.sin(RISER_PITCH)])
-        grip_end = riser_end + np.array([0.0, GRIP_LENGTH, 0.0])
+        riser_start = np.array([0.0, hy, radius - hz])
+        riser_end = riser_start + riser_length * np.array([0.0, math.cos(RISER_PITCH), math.sin(RISER_PITCH)])
+        grip_end = riser_end + np.array([0.0, grip_length, 0.0])
         lip_quat = f"{math.cos(pitch / 2)} {math.sin(pitch / 2)} 0 0"
         return (
             f'<body name="spatula" pos="0 0 {hz}"><freejoint name="spatula_joint"/>'
@@ -66,9 +80,9 @@ class ScoopWithSpatula(Task):
             f'size="{hx} {ramp / 2} {LIP_THICKNESS / 2}" mass="0.005" material="object" class="object" '
             f'contype="4" conaffinity="4" friction="0.05 0.01 0.001"/>'
             f'<geom name="riser" type="capsule" fromto="0 {hy} {riser_start[2]} 0 {riser_end[1]} {riser_end[2]}" '
-            f'size="{HANDLE_RADIUS}" mass="0.01" rgba="0.15 0.15 0.15 1" class="object"/>'
+            f'size="{radius}" mass="0.01" rgba="0.15 0.15 0.15 1" class="object"/>'
             f'<geom name="handle" type="capsule" fromto="0 {riser_end[1]} {riser_end[2]} 0 {grip_end[1]} {grip_end[2]}" '
-            f'size="{HANDLE_RADIUS}" mass="0.015" rgba="0.15 0.15 0.15 1" class="object"/>'
+            f'size="{radius}" mass="0.015" rgba="0.15 0.15 0.15 1" class="object"/>'
             "</body>"
             f'<body name="cube" pos="0 0 {CUBE_HALF}"><freejoint name="cube_joint"/>'
             f'<geom name="cube" type="box" size="{CUBE_HALF} {CUBE_HALF} {CUBE_HALF}" mass="0.02" rgba="0.9 0.75 0.1 1" '
@@ -80,19 +94,23 @@ class ScoopWithSpatula(Task):
 
     def _grasp_along(self, factors: Factors) -> float:
         """Distance from the blade's centre, along the spatula, to where the hand grips the handle."""
-        return self._blade(factors)[1] / 2 + RISER_LENGTH * math.cos(RISER_PITCH) + GRASP_ALONG_GRIP
+        riser_length = self._handle(factors)[0]
+        return (self._blade(factors)[1] / 2 + riser_length * math.cos(RISER_PITCH)
+                + GRASP_ALONG_GRIP * factors.object_scale)
 
     def base_ok(self, sim) -> bool:
         blade = self._blade(sim.factors)
         grasp = sim.base_pos[:2] + rotate_z([0.0, self._grasp_along(sim.factors)], sim.base_yaw)
-        cube = sim.base_pos[:2] + rotate_z([0.0, -blade[1] / 2 - LIP_LENGTH - CUBE_GAP], sim.base_yaw)
+        cube = sim.base_pos[:2] + rotate_z([0.0, -blade[1] / 2 - self._lip_length(sim.factors) - CUBE_GAP],
+                                             sim.base_yaw)
         # The handle is gripped low and pulled back: keep it well inside the arm's reach.
         return within_reach(grasp, (0.40, 0.64)) and within_reach(cube)
 
     def place_objects(self, sim, rng: np.random.Generator) -> None:
         blade = self._blade(sim.factors)
         sim.set_free_pose("spatula_joint", [*sim.base_pos[:2], blade[2] / 2], sim.base_yaw)
-        cube_local = np.array([rng.uniform(-0.02, 0.02), -blade[1] / 2 - LIP_LENGTH - CUBE_GAP - CUBE_HALF])
+        cube_local = np.array([rng.uniform(-0.02, 0.02), -blade[1] / 2 - self._lip_length(sim.factors) - CUBE_GAP
+                               - CUBE_HALF])
         sim.set_free_pose("cube_joint", [*(sim.base_pos[:2] + rotate_z(cube_local, sim.base_yaw)), CUBE_HALF],
                           sim.base_yaw + rng.uniform(-0.3, 0.3))
 
@@ -105,7 +123,8 @@ class ScoopWithSpatula(Task):
     def expert_waypoints(self, sim) -> list:
         blade = self._blade(sim.factors)
         along = self._grasp_along(sim.factors)
-        height = HANDLE_RADIUS + RISER_LENGTH * math.sin(RISER_PITCH)
+        riser_length, _, radius = self._handle(sim.factors)
+        height = radius + riser_length * math.sin(RISER_PITCH)
         spatula = sim.body_pos("spatula")
         grasp = spatula[:2] + rotate_z([0.0, along], sim.base_yaw)
         yaw = sim.base_yaw + math.pi / 2  # fingers close across the handle

@@ -5,12 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 from ..factors import Factors
-from .base import Task, Waypoint, base_to_world, rotate_z, world_to_base_xy
+from .base import Task, Waypoint, base_to_world, rectangles_overlap, rotate_z, world_to_base_xy
 
 BLOCK_HALF = 0.028
 BLOCK_START = np.array([0.025, -0.025])
 TARGET = np.array([0.025, 0.15])
 TARGET_HALF = 0.05
+# RLBench's success is a proximity sensor over the target that detects the block (DetectedCondition):
+# it fires as soon as any part of the block is over the target area, so that is success here too.
+DETECTED_BELOW = 0.1  # block centre height (m): the sensor's volume is a flat slab over the target
 
 
 class SlideBlockToTarget(Task):
@@ -31,8 +34,12 @@ class SlideBlockToTarget(Task):
         sim.set_free_pose("block_joint", [*xy, BLOCK_HALF], sim.base_yaw)
 
     def success(self, sim) -> bool:
-        block = world_to_base_xy(sim, sim.body_pos("block")[:2])
-        return bool(np.all(np.abs(block - TARGET) <= TARGET_HALF - 0.01))
+        pos = sim.body_pos("block")
+        block = world_to_base_xy(sim, pos[:2])
+        quat = sim.body_quat("block")
+        block_yaw = 2 * np.arctan2(quat[3], quat[0]) - sim.base_yaw  # the block stays upright when pushed
+        return bool(pos[2] < DETECTED_BELOW and
+                    rectangles_overlap(block, block_yaw, BLOCK_HALF, TARGET, 0.0, TARGET_HALF))
 
     def expert_waypoints(self, sim) -> list[Waypoint]:
         yaw = sim.base_yaw
