@@ -19,6 +19,9 @@ GRASP_HEIGHT = 0.011  # TCP height at which the fingertip pads cover the ring wi
 # The held ring's centre (the TCP) comes down level with the peg top before letting go: the peg
 # is then already inside the ring, so a few millimetres of error no longer leave it on top.
 INSERT_DEPTH = 0.0
+# The Panda's top-down reach over the table, measured with the expert's controller (0.30-0.75 m
+# from its base): a little inside it for the pegs, more for the ring, which is grasped low and turned.
+PEG_REACH, RING_REACH = (0.32, 0.72), (0.35, 0.66)
 # The colours a peg can take, with their names: RLBench's `rlbench.const.colors`. As in RLBench's
 # insert_onto_square_peg, the target peg takes one and the two other pegs two others of the list.
 PEG_COLOURS = [
@@ -45,11 +48,12 @@ class InsertOntoSquarePeg(Task):
     name = "insert_onto_square_peg"
     max_steps = 300
     scale_range = (1.0, 1.5)
-    yaw_range = (-math.pi / 4, math.pi / 4)
+    # RLBench's default base_rotation_bounds: any turn about z (insert_onto_square_peg keeps it).
+    yaw_range = (-math.pi, math.pi)
     # The grasped ring sticks to the hand, as RLBench (PyRep) attaches a grasped object to the gripper.
     attach_on_grasp = ("ring",)
-    workspace_x = (-0.15, -0.05)
-    workspace_y = (-0.1, 0.1)
+    # Anywhere on the task workspace (RLBench samples the base over its whole workspace boundary);
+    # poses whose pegs or ring area the arm cannot reach are drawn again (base_ok).
 
     def __init__(self):
         self.target_peg = 0
@@ -77,6 +81,13 @@ class InsertOntoSquarePeg(Task):
                         f'material="object" class="object"/>' for k, (x, y, sx, sy) in enumerate(bars))
         return f'<body name="ring" pos="0 0 {h / 2}"><freejoint name="ring_joint"/>{geoms}</body>'
 
+    def base_ok(self, sim) -> bool:
+        # RLBench re-draws a placement whose demonstration fails; here: every peg and the middle of
+        # the ring's spawn area within reach (the ring itself is drawn again until it is).
+        points = [(x, 0.0) for x in PEG_X] + [(0.0, -0.15)]
+        reach = [PEG_REACH] * len(PEG_X) + [RING_REACH]
+        return all(within_reach(sim.base_pos[:2] + rotate_z(p, sim.base_yaw), r) for p, r in zip(points, reach))
+
     def place_objects(self, sim, rng: np.random.Generator) -> None:
         self.target_peg = int(rng.integers(0, 3))
         colour = int(rng.integers(0, len(PEG_COLOURS)))
@@ -88,10 +99,10 @@ class InsertOntoSquarePeg(Task):
             self.peg_colours[i] = name
         # In front of the pegs (towards the robot), far enough that the hand, turned with the
         # ring by up to 45 degrees, clears them, and where the arm reaches the table.
-        while True:
+        for _ in range(100):
             local = np.array([rng.uniform(-0.15, 0.15), -rng.uniform(0.11, 0.19)])
             xy = sim.base_pos[:2] + rotate_z(local, sim.base_yaw)
-            if within_reach(xy):
+            if within_reach(xy, RING_REACH):
                 break
         sim.set_free_pose("ring_joint", [*xy, RING_HEIGHT * sim.factors.object_scale / 2],
                           sim.base_yaw + rng.uniform(-math.pi, math.pi))
