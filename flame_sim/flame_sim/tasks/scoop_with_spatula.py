@@ -9,14 +9,15 @@ import numpy as np
 from ..factors import Factors
 from .base import Task, Waypoint, rotate_z, within_reach
 
-# Sizes at scale 1. Colosseum's object-size factor scales the spatula model as a whole (blade, riser
-# and handle, all three axes); the lip below is a contact device, not part of the model's look.
+# Sizes at scale 1. Colosseum's object-size factor scales the spatula model as a whole: so do the
+# blade's length and width, the riser and the handle (length and thickness). Only the blade's 2 mm
+# sheet keeps its thickness (invisible at 128 px): from 2.2 mm on the blade pushed the cube off
+# instead of slipping under it (6 of 100 expert episodes failed).
 BLADE = np.array([0.12, 0.13, 0.002])
 # A bevelled front edge, a ramp from the blade's top down to just below the table top. It
 # does not collide with the table (the blade carries the spatula), so it slips under the cube.
 LIP_LENGTH, LIP_DIP, LIP_THICKNESS = 0.02, 0.0015, 0.001
-# The ramp keeps the slope it has at scale 1 (about 10 degrees; the cube rides up to ~12), so a
-# thicker blade gets a longer lip.
+# The ramp's slope, about 10 degrees (the cube rides up to ~12).
 LIP_SLOPE = (BLADE[2] + LIP_DIP) / LIP_LENGTH
 # The handle rises from the blade's back edge, then runs level where the hand grips it.
 RISER_LENGTH, RISER_PITCH, GRIP_LENGTH, HANDLE_RADIUS = 0.07, math.radians(35), 0.09, 0.007
@@ -25,7 +26,8 @@ GRASP_ALONG_GRIP = 0.045
 # steeper one), then tips nose up (negative pitch) while lifting, cradling the cube against the riser.
 LIFT_PITCH = math.radians(-8)
 LIFT_CLEARANCE = 0.015
-PRESS = 0.01
+PRESS = 0.02
+SLIDE_PAST = 0.025
 CUBE_HALF = 0.01
 CUBE_GAP = 0.06  # between the blade's front edge and the cube
 LIFT = 0.125
@@ -36,16 +38,15 @@ class ScoopWithSpatula(Task):
     name = "scoop_with_spatula"
     max_steps = 300
     scale_range = (0.75, 1.25)
-    yaw_range = (-math.pi / 6, math.pi / 6)
+    # RLBench's default base_rotation_bounds: any turn about z (scoop_with_spatula keeps it).
+    yaw_range = (-math.pi, math.pi)
     attach_on_grasp = ("spatula",)
-    workspace_x = (-0.08, 0.04)
-    workspace_y = (0.0, 0.16)
 
     def base_xml(self, factors: Factors) -> str:
         return ""
 
     def _blade(self, factors: Factors) -> np.ndarray:
-        return BLADE * factors.object_scale
+        return BLADE * np.array([factors.object_scale, factors.object_scale, 1.0])
 
     def _lip_length(self, factors: Factors) -> float:
         return (self._blade(factors)[2] + LIP_DIP) / LIP_SLOPE
@@ -136,7 +137,9 @@ class ScoopWithSpatula(Task):
             hand_in_spatula = (s_rot.T @ (tcp - s_pos), s_rot.T @ tcp_rot)
             forward = rotate_z([0.0, 1.0, 0.0], sim.base_yaw)
             cube = sim.body_pos("cube")
-            slide = float(np.dot(cube[:2] - s_pos[:2], forward[:2]))  # to put the cube mid-blade
+            # To put the cube a little behind mid-blade: the lip pushes it ahead a few cm before it
+            # slips on, the more so when the blade is pushed away from the robot.
+            slide = float(np.dot(cube[:2] - s_pos[:2], forward[:2])) - SLIDE_PAST
 
             def hand_for(shift: float, pitch: float, centre_height: float, tolerance: float = 0.006) -> Waypoint:
                 rot = rotation_z(sim.base_yaw) @ rotation_x(pitch)
