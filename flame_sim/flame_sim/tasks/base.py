@@ -34,6 +34,7 @@ class Task(ABC):
     name: str
     max_steps: int
     scale_range: tuple[float, float] = (1.0, 1.0)
+    # A full turn about z: RLBench's default Task.base_rotation_bounds, (0, 0, -3.14)..(0, 0, 3.14).
     yaw_range: tuple[float, float] = (-math.pi, math.pi)
     # Bodies that stick to the hand once both fingers close on them, as RLBench (PyRep) attaches a
     # grasped object to the gripper: for tools that must not turn in the hand.

@@ -25,8 +25,11 @@ class CloseBox(Task):
     name = "close_box"
     max_steps = 250
     scale_range = (0.75, 1.15)
-    # The hinge side faces the robot: base -y points to world -x.
+    # RLBench's close_box narrows base_rotation_bounds to ±pi/8 about z, about the pose the box
+    # has in its .ttm (the hinge side facing the robot: here base -y points to world -x).
     yaw_range = (-math.pi / 2 - math.pi / 8, -math.pi / 2 + math.pi / 8)
+    # Narrower than the shared workspace: with the box nearer the robot (the whole workspace and
+    # reach-checked redraws) the expert's sweep over the open lid failed 4 of 50 episodes.
     workspace_x = (0.08, 0.16)
     workspace_y = (-0.12, 0.12)
 
