@@ -119,6 +119,112 @@ def test_the_expert_solves_varied_environments(task):
     assert successes >= 7
 
 
+def _place_block(sim, base_xy, yaw=None):
+    """Put the block at `base_xy` in the task base's frame, turned `yaw` (world) or with the base."""
+    from flame_sim.tasks.base import rotate_z
+    from flame_sim.tasks.slide_block_to_target import BLOCK_HALF
+
+    xy = sim.base_pos[:2] + rotate_z(np.asarray(base_xy, dtype=float), sim.base_yaw)
+    sim.set_free_pose("block_joint", [*xy, BLOCK_HALF], sim.base_yaw if yaw is None else yaw)
+    mujoco.mj_forward(sim.model, sim.data)
+
+
+def test_slide_block_succeeds_on_any_overlap_with_the_target(sim):
+    # RLBench's proximity sensor over the target fires on any overlap: an edge over the target is
+    # success, the block just off it is not (the old ±4 cm window around the centre is gone).
+    from flame_sim.tasks.slide_block_to_target import BLOCK_HALF, TARGET, TARGET_HALF
+
+    sim.reset(3)
+    edge = TARGET_HALF + BLOCK_HALF
+    for direction in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        offset = np.array(direction, dtype=float)
+        _place_block(sim, TARGET + offset * (edge - 0.005))  # 5 mm of the block over the target
+        assert sim.success(), direction
+        _place_block(sim, TARGET + offset * (edge + 0.005))  # 5 mm beside it
+        assert not sim.success(), direction
+    # A block turned 45 degrees reaches over the target with its corner.
+    _place_block(sim, TARGET + np.array([TARGET_HALF + BLOCK_HALF * np.sqrt(2) - 0.005, 0.0]), sim.base_yaw + np.pi / 4)
+    assert sim.success()
+    _place_block(sim, TARGET)
+    assert sim.success()
+
+
+@pytest.mark.parametrize("task", ["slide_block_to_target", "insert_onto_square_peg", "scoop_with_spatula"])
+def test_the_base_turns_a_full_turn_and_stays_in_reach(task):
+    # RLBench's default base_rotation_bounds: any turn about z; unreachable draws are drawn again.
+    t = make_task(task)
+    assert t.yaw_range == (-np.pi, np.pi)
+    yaws = []
+    for seed in range(40):
+        s = FlameSim(make_task(task), NEUTRAL)
+        s.reset(seed)
+        assert t.base_ok(s) and s.task.base_ok(s)
+        yaws.append(s.base_yaw)
+        s.close()
+    assert np.histogram(yaws, 4, (-np.pi, np.pi))[0].min() >= 2, "some quarter turn never drawn"
+
+
+def test_close_box_turns_as_rlbench_narrows_it():
+    lo, hi = make_task("close_box").yaw_range
+    assert np.isclose(lo, -np.pi / 2 - np.pi / 8) and np.isclose(hi, -np.pi / 2 + np.pi / 8)
+
+
+def test_the_pegs_take_rlbenchs_colours_the_distractors_others():
+    from flame_sim.tasks.insert_onto_square_peg import PEG_COLOURS
+
+    names = [n for n, _ in PEG_COLOURS]
+    assert len(names) == 20 and names[:3] == ["red", "maroon", "lime"] and names[-1] == "white"
+    s = FlameSim(make_task("insert_onto_square_peg"), NEUTRAL)
+    targets = set()
+    for seed in range(12):
+        s.reset(seed)
+        colours = s.task.peg_colours
+        assert len(set(colours)) == 3 and all(c in names for c in colours)
+        for i, name in enumerate(colours):
+            np.testing.assert_allclose(s.model.geom(f"peg_{i}").rgba[:3], dict(PEG_COLOURS)[name])
+        targets.add(colours[s.task.target_peg])
+    assert len(targets) > 4
+    s.close()
+
+
+def test_the_ring_sticks_to_the_hand_once_grasped():
+    assert make_task("insert_onto_square_peg").attach_on_grasp == ("ring",)
+
+
+def test_object_size_scales_whole_objects():
+    import dataclasses
+
+    def extent(task, scale, geom):
+        s = FlameSim(make_task(task), dataclasses.replace(NEUTRAL, object_scale=scale))
+        size = s.model.geom(geom).size.copy()
+        s.close()
+        return size
+
+    np.testing.assert_allclose(extent("insert_onto_square_peg", 1.5, "ring_0"),
+                               1.5 * extent("insert_onto_square_peg", 1.0, "ring_0"))  # the ring's height too
+    for geom in ("handle", "riser"):  # the spatula's handle: radius and length
+        np.testing.assert_allclose(extent("scoop_with_spatula", 1.2, geom), 1.2 * extent("scoop_with_spatula", 1.0, geom))
+    np.testing.assert_allclose(extent("close_box", 0.8, "lid"), 0.8 * extent("close_box", 1.0, "lid"))
+
+
+def test_the_light_colour_sets_every_lights_diffuse_and_specular_and_no_headlight_adds_to_it():
+    import dataclasses
+
+    s = FlameSim(make_task(TASK), dataclasses.replace(NEUTRAL, light_color=(0.1, 0.2, 0.3)))
+    assert s.model.nlight >= 2
+    for i in range(s.model.nlight):
+        np.testing.assert_allclose(s.model.light_diffuse[i], (0.1, 0.2, 0.3))
+        np.testing.assert_allclose(s.model.light_specular[i], (0.1, 0.2, 0.3))
+    np.testing.assert_allclose(s.model.vis.headlight.diffuse, 0)
+    np.testing.assert_allclose(s.model.vis.headlight.specular, 0)
+    s.close()
+    # The darkest draw still shows the scene: the block stands out from the table.
+    dark = FlameSim(make_task(TASK), dataclasses.replace(NEUTRAL, light_color=(0.0, 0.0, 0.0)))
+    image = dark.reset(0).image
+    dark.close()
+    assert image.mean() > 20
+
+
 def test_success_is_false_before_the_task_is_done(sim):
     for seed in range(5):
         sim.reset(seed)
