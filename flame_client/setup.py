@@ -20,5 +20,6 @@ setup(
         "robot_client = flame_client.robot_client:main",
         "fleet = flame_client.fleet:main",
         "demo_recorder = flame_client.recorder:main",
+        "bag_player = flame_client.bag_player:main",
     ]},
 )

@@ -108,11 +108,12 @@ def test_sigterm_stops_an_aggregator_waiting_for_robots_and_a_robot(fleet, tmp_p
     robot = fleet.client("robot_0", partition=0)
     aggregator.wait_for_log("waiting for 3 client(s)", timeout=60)
     robot.wait_for_log("registered with /aggregator", timeout=60)
-    for process, code in ((aggregator, 143), (robot, 0)):
+    for process in (aggregator, robot):
         started = time.monotonic()
         process.popen.send_signal(signal.SIGTERM)
-        assert process.wait(timeout=10) == code, process.log[-2000:]
+        assert process.wait(timeout=10) == 0, process.log[-2000:]
         assert time.monotonic() - started < 5
+    assert "SIGTERM: stopping before its job finished" in aggregator.log
 
 
 def test_a_sim_node_names_bad_input_without_echoing_it(fleet, tmp_path):

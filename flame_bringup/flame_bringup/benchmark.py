@@ -23,7 +23,7 @@ from flame_bringup.processes import start_node, start_robot_client, stop_all
 from flame_bringup.report import (BYZANTINE_FILE, ROUND_COLUMNS, byzantine_line, byzantine_record, round_cells,
                                   write_report)
 from flame_learning.bags import env_dir, list_bags, read_description
-from flame_server.run_records import FinalEvaluation, Progress, RoundRecord
+from flame_server.run_records import FinalEvaluation, Progress, RoundRecord, RunSummary
 from flame_transport.trust import aggregator_parameters, ensure_keys, robot_parameters
 
 RECORDERS_AT_ONCE = 2  # robots recording at the same time (one core each)
@@ -105,6 +105,9 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
         for _name, sim, recorder in running:
             stop_all([recorder, sim])
     elapsed = time.monotonic() - started
+    have = sum(min(_complete(bag_root, preset.task, e), n) for e, n in wanted.items())
+    if have < total:  # a recorder stopped by a signal exits 0 with its job unfinished
+        raise RuntimeError(f"the recorders ended with {have} of {total} demonstrations; see {logs}/*_recorder.log")
     status.done(f"[{_now()}] demonstrations {total}/{total} recorded in {elapsed:.0f} s")
     return elapsed
 
@@ -232,6 +235,9 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
         stop_all(processes)
     if aggregator.returncode != 0:
         raise RuntimeError(f"the aggregator exited with {aggregator.returncode}; see {logs / 'aggregator.log'}")
+    if not (out / RunSummary.FILE).is_file():  # stopped by a signal: exit 0, the run unfinished
+        raise RuntimeError(f"the aggregator stopped before the run finished; see {logs / 'aggregator.log'} "
+                           "(an aggregator started again on its run folder resumes the run)")
     return time.monotonic() - started
 
 

@@ -90,6 +90,10 @@ class FleetHostNode(Node):
                                f"with {', '.join(apps)}; at most {p['max_running'] or 'any number of'} ClientApp(s) "
                                f"at once; joining {p['aggregator']}")
 
+    def prepare_shutdown(self) -> None:
+        """Called by run_node before the node is destroyed."""
+        self.host.close()
+
     @property
     def executor_threads(self) -> int:
         return len(self.host.robots) + EXECUTOR_THREADS_SPARE

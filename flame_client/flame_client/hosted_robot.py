@@ -93,6 +93,8 @@ class HostedRobot:
         self._replies_sent: deque[str] = deque(maxlen=REPLIES_REMEMBERED)
         self._registration = None
         self._registration_sent = 0.0
+        self.serving = 0  # instructions being executed now (the host waits for them when it closes)
+        self._serving_lock = threading.Lock()
         # One instruction at a time per robot; the robots of a host serve theirs side by side.
         self._action_server = ActionServer(
             host.node, Instruction, spec.instruction_action, execute_callback=self._execute,
@@ -211,8 +213,19 @@ class HostedRobot:
         return GoalResponse.ACCEPT
 
     def _execute(self, goal_handle) -> Instruction.Result:
+        with self._serving_lock:
+            self.serving += 1
+        try:
+            return self._execute_goal(goal_handle)
+        finally:
+            with self._serving_lock:
+                self.serving -= 1
+
+    def _execute_goal(self, goal_handle) -> Instruction.Result:
         instruction: FlowerMessage = goal_handle.request.message
         reply, timing = self._serve(instruction, goal_handle)
+        if self.host.closing.is_set():  # the process is stopping: the goal ends with it (rclpy aborts it)
+            return Instruction.Result()
         if goal_handle.is_cancel_requested:
             goal_handle.canceled()
             self.log.warning(f"instruction {instruction.header.message_id} was cancelled by the aggregator")
@@ -228,8 +241,11 @@ class HostedRobot:
     def _serve(self, instruction: FlowerMessage, goal_handle) -> tuple[FlowerMessage, Timing]:
         timing = Timing()
         header = instruction.header
-        feedback = lambda p: goal_handle.publish_feedback(Instruction.Feedback(  # noqa: E731
-            stage=p.stage, epoch=p.epoch, total_epochs=p.total_epochs, loss=p.loss, progress=p.fraction))
+        def feedback(p: Progress) -> None:
+            if not self.host.closing.is_set():  # a left-behind ClientApp may report after the node is gone
+                goal_handle.publish_feedback(Instruction.Feedback(
+                    stage=p.stage, epoch=p.epoch, total_epochs=p.total_epochs, loss=p.loss, progress=p.fraction))
+
         feedback(Progress(stage="received"))
         t0 = time.perf_counter()
         try:
@@ -299,6 +315,9 @@ class HostedRobot:
                 try:
                     return outcome.result(timeout=CANCEL_POLL_S)
                 except concurrent.futures.TimeoutError:
+                    if self.host.closing.is_set():
+                        raise InstructionCancelled(f"instruction {short(header.message_id, 64)}: the robot is "
+                                                   "stopping; its ClientApp is left behind") from None
                     if goal_handle.is_cancel_requested:
                         raise InstructionCancelled(
                             f"instruction {short(header.message_id, 64)} was cancelled while the ClientApp ran "

@@ -107,6 +107,8 @@ class DemoRecorder(Node):
         attempt = max((bags.read_description(b)["attempt"] + 1 for b in listing.complete), default=0)
         shadow = FlameSim(make_task(spec.task), spec.factors)  # physics only: never rendered
         failures = 0
+        if have < self.demos:
+            self.get_logger().info(f"{spec.task} env {spec.env_id}: recording {self.demos - have} demonstration(s)")
         while have < self.demos:
             if failures >= self.max_attempts * self.demos:
                 raise RecordingError(f"env {spec.env_id}: {failures} failed expert episodes, only {have} of "

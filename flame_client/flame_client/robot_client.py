@@ -67,6 +67,10 @@ class RobotClientNode(Node):
         self.robot = self.host.add(spec, logger=self.get_logger(),
                                    finalize_reply=self.finalize_reply if edits_replies else None)
 
+    def prepare_shutdown(self) -> None:
+        """Called by run_node before the node is destroyed."""
+        self.host.close()
+
     def finalize_reply(self, reply: FlowerMessage) -> FlowerMessage:
         """Last look at a reply before it leaves; fault-injection tests override this."""
         return reply

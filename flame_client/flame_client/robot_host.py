@@ -10,6 +10,7 @@ robot keeps its own id, keys, registration, signed heartbeats and Instruction ac
 from __future__ import annotations
 
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable
 
@@ -55,6 +56,7 @@ ROBOT_PARAMETERS = [
 ]
 
 MODELS_KEPT = 4
+CLOSE_WAIT_S = 3.0  # for the instructions in flight when the process stops
 REGISTRATION_PERIOD_S = 1.0  # how often robots not yet registered try again
 HEARTBEAT_SLICES = 10  # a host's robots beat a slice at a time, spread over the period, not in one burst
 REGISTERING_AT_ONCE = 16  # registrations in flight per host: a fleet's burst must not swamp the aggregator
@@ -177,6 +179,7 @@ class RobotHost:
                  reference_timeout: float, max_running: int = 0):
         self.node = node
         self.aggregator = aggregator
+        self.closing = threading.Event()
         self.robots: dict[str, HostedRobot] = {}
         self.app_slots = AppSlots(max_running)
         self.models = ModelCache(node.get_logger(), aggregator_key, names.model_topic(aggregator),
@@ -199,6 +202,14 @@ class RobotHost:
         self._heartbeat_period = heartbeat_period
         self._beat_timer = None
         self._beats = 0
+
+    def close(self, timeout: float = CLOSE_WAIT_S) -> None:
+        """Before the node goes: robots stop serving, and the instructions being executed end (they
+        poll every CANCEL_POLL_S), so nothing touches an action server that is being destroyed."""
+        self.closing.set()
+        deadline = time.monotonic() + timeout
+        while any(robot.serving for robot in self.robots.values()) and time.monotonic() < deadline:
+            time.sleep(0.02)
 
     def add(self, spec: RobotSpec, logger=None, finalize_reply: ReplyHook | None = None) -> HostedRobot:
         if spec.client_id in self.robots:

@@ -4,10 +4,11 @@
   a message naming the problem.
 - An exception that escapes a callback is logged with its traceback and the node goes on
   serving: one bad message or peer must not stop a node while its process lives.
-- SIGINT and SIGTERM stop the node in any state, a main thread that is waiting included: a
-  serving node exits 0; one whose main thread had not finished its job (the aggregator's run,
-  a recording) exits 130 (SIGINT) or 143 (SIGTERM). An exception in the main thread ends the
-  process with exit 1.
+- SIGINT and SIGTERM stop the node in any state, a main thread that is waiting included, and the
+  process exits 0, as a ROS node does on Ctrl-C. One whose main thread had not finished its job
+  (the aggregator's run, a recording) says so in its log; what it leaves is safe to start again on
+  (the aggregator resumes its run folder, a recording's half-written bag is never trained on).
+  An exception in the main thread ends the process with exit 1.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from .memory import keep_large_buffers
 
 EXIT_FAILED = 1
 EXIT_BAD_PARAMETER = 2
-EXIT_SIGNALS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPINNER_STOP_S = 5.0  # how long a stopping node waits for its spinning thread
 ERROR_LOG_PERIOD_S = 1.0  # the same failing callback is logged at most this often
 
@@ -84,7 +85,7 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         print(f"{name}: bad --ros-args: {err}", file=sys.stderr)
         return EXIT_BAD_PARAMETER
     # rclpy's own handlers shut the context down but leave a waiting main thread waiting.
-    for signum in EXIT_SIGNALS:
+    for signum in STOP_SIGNALS:
         signal.signal(signum, _raise_stopped)
     try:
         node = factory()
@@ -108,11 +109,10 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
             spinner = threading.Thread(target=spin_serving, args=(executor, node, stopping), daemon=True)
             spinner.start()
             main_thread(node)
-    except _Stopped as stopped:
-        node.get_logger().info(f"{stopped}: stopping")
-        return EXIT_SIGNALS[stopped.signum] if main_thread else 0
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return EXIT_SIGNALS[signal.SIGINT] if main_thread else 0
+    except (_Stopped, KeyboardInterrupt, ExternalShutdownException) as stopped:
+        why = stopped if isinstance(stopped, _Stopped) else "shutdown"
+        node.get_logger().info(f"{why}: stopping" + (" before its job finished" if main_thread else ""))
+        return 0
     except StartupError as err:
         node.get_logger().fatal(f"bad parameter: {err}")
         return EXIT_BAD_PARAMETER
@@ -123,6 +123,11 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         stopping.set()
         if spinner is not None:  # out of its wait first: a node destroyed under a waiting executor can abort
             spinner.join(timeout=SPINNER_STOP_S)
+        # rclpy's executor shutdown does not wait for callbacks still running on its threads: a node
+        # with such work (a robot executing an instruction) ends it before its entities are destroyed.
+        prepare = getattr(node, "prepare_shutdown", None)
+        if prepare is not None:
+            prepare()
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()

@@ -1,0 +1,82 @@
+"""Clean shutdown: the sim node (both modes), the demo recorder, the robot client and the aggregator
+exit 0 on SIGINT and SIGTERM at any moment of their work, and nothing in their logs looks like a crash.
+Each is stopped mid-work STOPS times, at random moments, alternating the two signals."""
+
+from __future__ import annotations
+
+import random
+import signal
+import time
+
+import pytest
+
+from flame_bringup.processes import resolve_executable, ros_params
+
+STOPS = 10
+SIGNALS = (signal.SIGINT, signal.SIGTERM)
+CRASH_SIGNS = ("Traceback", "RCLError", "Segmentation fault", "terminate called", "Aborted", "a callback failed")
+
+
+def _stopped_cleanly(process, signum) -> None:
+    process.popen.send_signal(signum)
+    code = process.wait(timeout=30)
+    log = process.log
+    assert code == 0, f"{process.name}: exit {code} on {signal.Signals(signum).name}:\n{log[-3000:]}"
+    signs = [sign for sign in CRASH_SIGNS if sign in log]
+    assert not signs, f"{process.name}: {signs} after {signal.Signals(signum).name}:\n{log[-3000:]}"
+
+
+def _sim(fleet, name: str, namespace: str, **params):
+    return fleet.start(name, [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r",
+                              f"__ns:={namespace}", *ros_params(task="close_box", image_size=64, **params)])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_a_realtime_sim_node_stops_cleanly_while_it_steps(fleet):
+    rng = random.Random(1)
+    for k in range(STOPS):
+        sim = _sim(fleet, f"sim_{k}", f"/rt_{k}", env_id=k, mode="realtime")
+        sim.wait_for_log("commands on", timeout=120)
+        time.sleep(rng.uniform(0.0, 1.0))  # its timer steps and publishes at the control rate
+        _stopped_cleanly(sim, SIGNALS[k % 2])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_lockstep_sim_node_and_its_recorder_stop_cleanly_mid_recording(fleet, tmp_path):
+    rng = random.Random(2)
+    recorder_exe = str(resolve_executable("flame_client", "demo_recorder"))
+    for k in range(STOPS):
+        namespace = f"/ls_{k}"
+        sim = _sim(fleet, f"sim_{k}", namespace, env_id=k, mode="lockstep")
+        sim.wait_for_log("commands on", timeout=120)
+        recorder = fleet.start(f"recorder_{k}", [recorder_exe, "--ros-args", "-r", f"__ns:={namespace}",
+                                                 *ros_params(task="close_box", env_ids=[k], demos=3,
+                                                             bag_root=str(tmp_path / "bags"))])
+        recorder.wait_for_log(f"close_box env {k}: recording 3 demonstration(s)", timeout=120)
+        time.sleep(rng.uniform(0.0, 2.0))  # the expert steps the robot meanwhile
+        # Either may go first: a robot that vanishes under its driver, a driver that stops mid-episode.
+        first, second = (sim, recorder) if k % 2 else (recorder, sim)
+        _stopped_cleanly(first, SIGNALS[k % 2])
+        _stopped_cleanly(second, SIGNALS[(k + 1) % 2])
+    # Nothing half-written is left where it would be trained on.
+    for episode in (tmp_path / "bags").glob("close_box/env_*/episode_*"):
+        assert (episode / "metadata.yaml").is_file(), episode
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_robot_clients_and_the_aggregator_stop_cleanly_mid_round(fleet, tmp_path):
+    rng = random.Random(3)
+    for k in range(STOPS):
+        aggregator = fleet.toy_aggregator(tmp_path / f"run_{k}", name=f"aggregator_{k}", num_rounds=100,
+                                          min_clients=2)
+        robots = [fleet.client(f"robot_{i}", partition=i, node_config="train-delay=0.3", name=f"robot_{i}_{k}")
+                  for i in range(2)]
+        aggregator.wait_for_log("round 1/100 done", timeout=120)
+        time.sleep(rng.uniform(0.0, 1.0))  # instructions in flight, replies being aggregated
+        _stopped_cleanly(robots[0], SIGNALS[k % 2])
+        time.sleep(rng.uniform(0.0, 0.5))
+        _stopped_cleanly(aggregator, SIGNALS[(k + 1) % 2])
+        _stopped_cleanly(robots[1], SIGNALS[k % 2])
