@@ -45,7 +45,8 @@ def _rotation(rx, ry, rz) -> np.ndarray:
 
 
 def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames) -> str:
-    arm, actuators = panda.mjcf(names, base_pos=ROBOT_BASE)
+    appearance = panda.look()
+    arm, actuators = panda.mjcf(names, base_pos=ROBOT_BASE, appearance=appearance)
     background, table_tex, object_tex = (texture(i) for i in
                                          (factors.background_texture, factors.table_texture, factors.object_texture))
     cam_pos, cam_axes = camera_xyaxes(factors.camera_offset, factors.camera_rotation)
@@ -59,7 +60,7 @@ def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames)
     <global offwidth="{image_size}" offheight="{image_size}" fovy="55"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.25 0.25 0.25" specular="0 0 0"/>
   </visual>
-  <default>{panda.mjcf_defaults()}
+  <default>{panda.mjcf_defaults(appearance)}
     <default class="object"><geom contype="1" conaffinity="3" group="2" friction="0.8 0.01 0.001" condim="4"/></default>
     <default class="static"><geom contype="1" conaffinity="3" group="2" friction="0.8 0.01 0.001"/></default>
     <default class="marker"><geom contype="0" conaffinity="0" group="2"/></default>
@@ -72,6 +73,7 @@ def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames)
     <material name="table" texture="table_tex" texrepeat="{table_tex.repeat} {table_tex.repeat}" rgba="{_fmt(factors.table_color)} 1"/>
     <material name="object" texture="object_tex" texrepeat="1 1" texuniform="true" rgba="{_fmt(factors.object_color)} 1"/>
     {task.assets_xml(factors)}
+    {panda.mjcf_assets(appearance)}
   </asset>
   <worldbody>
     <light name="key" pos="0.3 -0.6 2.0" dir="-0.1 0.3 -1" diffuse="{light}" specular="0.1 0.1 0.1" castshadow="false"/>
