@@ -103,7 +103,7 @@ def test_a_stock_bag_without_flame_metadata_plays_with_its_timing_remapped_and_w
     listeners, player = _listen(
         fleet, monkeypatch, {"/robot_9/talk": String, "/robot_9/other": String, "/clock": Clock},
         lambda: _player(fleet, "player", bag=str(bag), rate=0.5, start_offset=0.2, topics=["/chatter"],
-                        remap=["/chatter:=/talk"], namespace="/robot_9"),
+                        remap=["/chatter:=/talk"], namespace="/robot_9", wait_for_subscribers=1),
         until=lambda ls: len(ls["/robot_9/talk"].messages) >= 5)
     assert player.wait(timeout=60) == 0, player.log[-3000:]
     talk = listeners["/robot_9/talk"]
@@ -121,7 +121,8 @@ def test_our_bag_plays_onto_the_robots_topics(recorded, fleet, tmp_path, monkeyp
     steps = decode_bag(recorded).steps
     listeners, player = _listen(
         fleet, monkeypatch, {"/robot_6/joint_states": JointState},
-        lambda: _player(fleet, "player", bag=str(recorded), rate=20.0, clock=False),
+        lambda: _player(fleet, "player", bag=str(recorded), rate=20.0, clock=False, wait_for_subscribers=1,
+                        topics=["/robot_6/joint_states"]),
         until=lambda ls: len(ls["/robot_6/joint_states"].messages) >= steps + 1)
     assert player.wait(timeout=60) == 0, player.log[-3000:]
     assert len(listeners["/robot_6/joint_states"].messages) == steps + 1

@@ -39,6 +39,7 @@ from flame_transport.parameters import AUTO_DECLARE, ParameterSpec, declare_para
 
 MODES = ("timed", "lockstep")
 PLAYBACK_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
+SUBSCRIBER_WAIT_S = 30.0
 
 PARAMETERS = [
     ParameterSpec("bag", "", "the bag folder to play (holding metadata.yaml), MCAP or sqlite3 (required)"),
@@ -50,6 +51,9 @@ PARAMETERS = [
     ParameterSpec("topics", [""], "timed: the topics to play, as recorded; [''] plays every topic"),
     ParameterSpec("remap", [""], "timed: renames, each '/recorded:=/played'"),
     ParameterSpec("namespace", "", "timed: a namespace put in front of every played topic, e.g. /robot_9"),
+    ParameterSpec("wait_for_subscribers", 0, "timed: before playing, wait (up to 30 s) until every played topic "
+                  "has this many subscribers, so that the first messages are not lost to discovery", low=0),
+    ParameterSpec("delay", 0.0, "timed: seconds to wait before playing (for discovery)", low=0.0),
     ParameterSpec("clock", True, "timed: publish /clock with the bag's time (for use_sim_time nodes)"),
     ParameterSpec("clock_rate", 40.0, "timed: /clock messages per second of wall time between messages", low=1.0),
     ParameterSpec("step_timeout", 10.0, "lockstep: seconds to wait for the robot's state after a command",
@@ -107,6 +111,8 @@ class BagPlayer(Node):
             raise StartupError(f"cannot open bag {self.bag}: {type(err).__name__}: {err}") from None
         try:
             connections = self._open_publishers(reader)
+            self._wait_for_subscribers(set(connections.values()))
+            time.sleep(self.p["delay"])
             first = reader.start_time + int(self.p["start_offset"] * 1e9)
             chosen = [c for c in reader.connections if c.id in connections]
             self.get_logger().info(
@@ -146,6 +152,16 @@ class BagPlayer(Node):
         if not publishers:
             raise StartupError(f"bag {self.bag}: nothing to play")
         return publishers
+
+    def _wait_for_subscribers(self, publishers: set) -> None:
+        wanted, deadline = self.p["wait_for_subscribers"], time.monotonic() + SUBSCRIBER_WAIT_S
+        while wanted and any(p.get_subscription_count() < wanted for p in publishers):
+            if time.monotonic() > deadline:
+                lonely = sorted(p.topic_name for p in publishers if p.get_subscription_count() < wanted)
+                self.get_logger().warning(f"playing although {', '.join(lonely)} has fewer than {wanted} "
+                                          f"subscriber(s) after {SUBSCRIBER_WAIT_S:g} s")
+                return
+            time.sleep(0.05)
 
     def _play_once(self, reader: Reader, publishers: dict, first: int) -> int:
         wall_start, rate, played = time.monotonic(), self.p["rate"], 0
