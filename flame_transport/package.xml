@@ -11,6 +11,7 @@
   <exec_depend>flame_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-cryptography</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
 

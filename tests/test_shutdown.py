@@ -52,9 +52,9 @@ def test_a_lockstep_sim_node_and_its_recorder_stop_cleanly_mid_recording(fleet, 
         sim = _sim(fleet, f"sim_{k}", namespace, env_id=k, mode="lockstep")
         sim.wait_for_log("commands on", timeout=120)
         recorder = fleet.start(f"recorder_{k}", [recorder_exe, "--ros-args", "-r", f"__ns:={namespace}",
-                                                 *ros_params(task="close_box", env_ids=[k], demos=3,
+                                                 *ros_params(task="close_box", env_ids=[k], demos=10,
                                                              bag_root=str(tmp_path / "bags"))])
-        recorder.wait_for_log(f"close_box env {k}: recording 3 demonstration(s)", timeout=120)
+        recorder.wait_for_log(f"close_box env {k}: recording 10 demonstration(s)", timeout=120)
         time.sleep(rng.uniform(0.0, 2.0))  # the expert steps the robot meanwhile
         # Either may go first: a robot that vanishes under its driver, a driver that stops mid-episode.
         first, second = (sim, recorder) if k % 2 else (recorder, sim)

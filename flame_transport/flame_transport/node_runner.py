@@ -120,6 +120,8 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         node.get_logger().fatal(f"{name} failed: {type(err).__name__}: {err}\n{traceback.format_exc(limit=12)}")
         return EXIT_FAILED
     finally:
+        for signum in STOP_SIGNALS:  # already stopping: a signal now must not cut the clean-up short
+            signal.signal(signum, signal.SIG_IGN)
         stopping.set()
         if spinner is not None:  # out of its wait first: a node destroyed under a waiting executor can abort
             spinner.join(timeout=SPINNER_STOP_S)
