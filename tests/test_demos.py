@@ -1,9 +1,12 @@
 """Expert demonstrations recorded over ROS 2 into rosbag2 MCAP bags, and the dataset read from them."""
 
 import shutil
+import subprocess
+import sys
 import signal
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -195,3 +198,19 @@ def test_failed_expert_episodes_are_not_kept(fleet, tmp_path):
     assert "2 failed expert episodes, only 0 of 1 demonstrations recorded" in recorder.log
     directory = bags.env_dir(tmp_path, TASK, 6)
     assert bags.list_bags(directory) == bags.BagListing([], [])
+
+
+def test_a_rosbags_convert_copy_of_a_demonstration_trains_as_the_original(recorded, tmp_path):
+    """Our MCAP bag converted to sqlite3 by the stock `rosbags-convert`: the same episode."""
+    root, _ = recorded
+    original = bags.list_bags(bags.env_dir(root, TASK, 3)).complete[0]
+    copies = tmp_path / "converted"
+    copies.mkdir()
+    done = subprocess.run([str(Path(sys.executable).parent / "rosbags-convert"), "--src", str(original), "--dst",
+                           str(copies / "rosbag2_copy"), "--dst-storage", "sqlite3"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert list((copies / "rosbag2_copy").glob("*.db3"))
+    mine, theirs = decode_bag(original), load_episodes(copies)[0]
+    for field in ("images", "arm_positions", "velocities", "gripper"):
+        np.testing.assert_array_equal(getattr(mine, field), getattr(theirs, field), err_msg=field)
+    assert load_episodes(copies / "rosbag2_copy")[0].steps == mine.steps  # a bag folder itself, too

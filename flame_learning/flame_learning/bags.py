@@ -48,9 +48,12 @@ class BagListing:
 
 
 def list_bags(directory: Path) -> BagListing:
-    """The complete episode bags of one environment, in episode order, and any half-written ones."""
+    """The complete bags of one environment folder, in episode order, and any half-written ones. A
+    complete bag is any sub-folder with its metadata.yaml (our episode_<k>, or a stock bag's
+    rosbag2_<date>); an episode_<k> without one is half-written."""
     directory = Path(directory)
-    complete = sorted(p for p in directory.glob("episode_*") if p.is_dir() and (p / "metadata.yaml").is_file())
+    complete = sorted(p for p in directory.iterdir() if p.is_dir() and p.name != PARTIAL_DIR
+                      and (p / "metadata.yaml").is_file()) if directory.is_dir() else []
     half = sorted(p for p in directory.glob("episode_*") if p.is_dir() and not (p / "metadata.yaml").is_file())
     partial = directory / PARTIAL_DIR
     if partial.is_dir():

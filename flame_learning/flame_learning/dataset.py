@@ -43,55 +43,135 @@ class Episode:
         return normalize_action(self.velocities, self.gripper)
 
 
-def _contract_topic(recorded_name: str) -> contract.Topic | None:
-    """The contract topic a bag connection holds: recorded under its full graph name
-    (`/robot_3/joint_states`), whatever the robot's namespace was."""
-    return next((t for t in bags.RECORDED_TOPICS if recorded_name == t.name or recorded_name.endswith("/" + t.name)),
-                None)
+STREAMS = (contract.IMAGE, contract.JOINT_STATES, contract.VELOCITY_COMMAND, contract.GRIPPER_COMMAND)
+GRIPPER_AT_START = 1.0  # open, until a bag's first gripper command (ELSA's convention: 1 open)
+
+
+@dataclass(frozen=True)
+class BagTopics:
+    """Which recorded topics hold the robot contract's streams. By default the contract's own names
+    under any namespace (`/robot_3/joint_states`); a bag recorded from another driver names its own
+    (e.g. image=/camera/color/image_raw)."""
+
+    image: str = ""
+    joint_states: str = ""
+    velocity_command: str = ""
+    gripper_command: str = ""
+
+    def stream_of(self, recorded_name: str) -> contract.Topic | None:
+        for topic, given in zip(STREAMS, (self.image, self.joint_states, self.velocity_command, self.gripper_command)):
+            if recorded_name == given if given else (recorded_name == topic.name
+                                                    or recorded_name.endswith("/" + topic.name)):
+                return topic
+        return None
+
+    @classmethod
+    def from_node_config(cls, config) -> "BagTopics":
+        """From a ClientApp's node config: topic-image, topic-joint-states, topic-velocity, topic-gripper."""
+        get = lambda key: str(config[key]) if key in config else ""  # noqa: E731
+        return cls(image=get("topic-image"), joint_states=get("topic-joint-states"),
+                   velocity_command=get("topic-velocity"), gripper_command=get("topic-gripper"))
+
+
+def _frame(msg, bag) -> np.ndarray:
+    pixels = np.frombuffer(bytes(msg.data), dtype=np.uint8)
+    if msg.encoding not in ("rgb8", "bgr8") or len(pixels) != msg.height * msg.step or msg.step < 3 * msg.width:
+        raise bags.BagError(f"{bag}: image encoding '{msg.encoding}' ({msg.width}x{msg.height}, step {msg.step}); "
+                            "rgb8 or bgr8 wanted")
+    frame = pixels.reshape(msg.height, msg.step)[:, :3 * msg.width].reshape(msg.height, msg.width, 3)
+    return frame[..., ::-1].copy() if msg.encoding == "bgr8" else frame.copy()
+
+
+def _arm_positions(msg, bag) -> np.ndarray:
+    """The 7 arm joints' positions, by name where the message names them (panda_joint1 … or
+    fr3_joint1 …, in any order, fingers anywhere), else the first 7."""
+    names = list(msg.name)
+    if names:
+        index = {name.rsplit("_", 1)[-1]: i for i, name in reversed(list(enumerate(names))) if "finger" not in name}
+        missing = [f"joint{k}" for k in range(1, 8) if f"joint{k}" not in index]
+        if missing:
+            raise bags.BagError(f"{bag}: joint_states names {names[:9]}, without {', '.join(missing)}")
+        return np.asarray([msg.position[index[f"joint{k}"]] for k in range(1, 8)], dtype=np.float64)
+    if len(msg.position) < 7:
+        raise bags.BagError(f"{bag}: a joint_states message holds {len(msg.position)} positions, 7 wanted")
+    return np.asarray(msg.position[:7], dtype=np.float64)
 
 
 @functools.lru_cache(maxsize=4096)
-def _decode_cached(bag: str, _mtime_ns: int) -> Episode:
-    frames, positions, velocities, gripper = [], [], [], []
+def _decode_cached(bag: str, _mtime_ns: int, topics: BagTopics) -> Episode:
+    streams: dict[contract.Topic, list] = {topic: [] for topic in STREAMS}  # (log time, value), in bag order
     try:
         with Reader(bag) as reader:
-            for connection, _stamp, raw in reader.messages():
-                topic = _contract_topic(connection.topic)
-                if topic not in (contract.IMAGE, contract.JOINT_STATES, contract.VELOCITY_COMMAND,
-                                 contract.GRIPPER_COMMAND):
+            for connection, stamp, raw in reader.messages():
+                topic = topics.stream_of(connection.topic)
+                if topic is None:
                     continue
                 msg = bags.TYPESTORE.deserialize_cdr(raw, connection.msgtype)
                 if topic == contract.IMAGE:
-                    if msg.encoding != "rgb8":
-                        raise bags.BagError(f"{bag}: image encoding '{msg.encoding}', expected rgb8")
-                    frames.append(np.asarray(msg.data, dtype=np.uint8).reshape(msg.height, msg.width, 3))
+                    value = _frame(msg, bag)
                 elif topic == contract.JOINT_STATES:
-                    positions.append(np.asarray(msg.position[:7], dtype=np.float64))
+                    value = _arm_positions(msg, bag)
                 elif topic == contract.VELOCITY_COMMAND:
-                    velocities.append(np.asarray(msg.data, dtype=np.float64))
+                    value = np.asarray(msg.data, dtype=np.float64)
+                    if value.shape != (7,):
+                        raise bags.BagError(f"bag {bag}: a velocity command holds {value.size} values, 7 wanted")
                 else:
-                    gripper.append(float(msg.data))
+                    value = float(msg.data)
+                streams[topic].append((stamp, value))
     except bags.BagError:
         raise
     except Exception as err:  # noqa: BLE001 - rosbags raises many types for a damaged file
         raise bags.BagError(f"cannot read bag {bag}: {type(err).__name__}: {err}") from None
+    try:
+        description = bags.read_description(Path(bag))
+    except bags.BagError:
+        description = {}  # a stock bag: no environment, no seeds
+    if description:
+        return _by_step(streams, description, bag)
+    return _by_time(streams, bag)
+
+
+def _by_step(streams: dict, description: dict, bag) -> Episode:
+    """A lockstep robot's bag (ours): the k-th state of each topic is the state after k commands."""
+    frames, positions, velocities, gripper = ([v for _t, v in streams[t]] for t in STREAMS)
     steps = len(velocities)
     if not frames or len(frames) != steps + 1 or len(positions) != steps + 1 or len(gripper) != steps:
         raise bags.BagError(f"bag {bag} is inconsistent: {len(frames)} images, {len(positions)} joint states, "
                             f"{steps} velocity and {len(gripper)} gripper commands (expected T+1, T+1, T, T)")
-    if any(v.shape != (7,) for v in velocities):
-        raise bags.BagError(f"bag {bag}: a velocity command does not hold 7 joint velocities")
     return Episode(np.stack(frames), np.stack(positions), np.stack(velocities).reshape(steps, 7),
-                   np.asarray(gripper), bags.read_description(Path(bag)))
+                   np.asarray(gripper), description)
 
 
-def decode_bag(bag: Path) -> Episode:
-    """Decode one episode bag; a process decodes each bag once (cached while the file is unchanged)."""
+def _by_time(streams: dict, bag) -> Episode:
+    """A real-time robot's bag: streams at their own rates, aligned by the time they were logged. Each
+    velocity command is a step; its observation is the latest image and joint state logged before it,
+    its gripper command the latest one before it (open before the first)."""
+    images, joints, commands, grips = (streams[t] for t in STREAMS)
+    if not images or not joints or not commands:
+        raise bags.BagError(f"bag {bag} holds {len(images)} images, {len(joints)} joint states and "
+                            f"{len(commands)} velocity commands: it needs all three")
+    image_times, joint_times = np.array([t for t, _ in images]), np.array([t for t, _ in joints])
+    grip_times = np.array([t for t, _ in grips])
+    usable = [(t, v) for t, v in commands if t >= image_times[0] and t >= joint_times[0]]
+    if not usable:
+        raise bags.BagError(f"bag {bag}: every velocity command comes before the first image or joint state")
+    latest = lambda times, t: int(np.searchsorted(times, t, side="right")) - 1  # noqa: E731
+    frames = [images[latest(image_times, t)][1] for t, _ in usable] + [images[-1][1]]
+    positions = [joints[latest(joint_times, t)][1] for t, _ in usable] + [joints[-1][1]]
+    gripper = [grips[k][1] if (k := latest(grip_times, t)) >= 0 else GRIPPER_AT_START for t, _ in usable]
+    return Episode(np.stack(frames), np.stack(positions), np.stack([v for _, v in usable]), np.asarray(gripper),
+                   {"aligned": "by time", "steps": len(usable)})
+
+
+def decode_bag(bag: Path, topics: BagTopics = BagTopics()) -> Episode:
+    """Decode one rosbag2 bag (MCAP or sqlite3): ours, stepped in lockstep, by step; any other (a
+    stock `ros2 bag record` of a real-time robot) by time. A process decodes each bag once (cached
+    while its metadata is unchanged)."""
     bag = Path(bag).resolve()
-    mcap = next(bag.glob("*.mcap"), None)
-    if mcap is None:
-        raise bags.BagError(f"bag {bag} holds no .mcap file")
-    return _decode_cached(str(bag), mcap.stat().st_mtime_ns)
+    if not (bag / "metadata.yaml").is_file():
+        raise bags.BagError(f"bag {bag} has no metadata.yaml (not a rosbag2 bag, or half-written)")
+    changed = max(f.stat().st_mtime_ns for f in bag.iterdir() if f.is_file())
+    return _decode_cached(str(bag), changed, topics)
 
 
 @dataclass(frozen=True)
@@ -115,12 +195,14 @@ def samples_from(episodes: list[Episode], image_size: int) -> Samples:
     )
 
 
-def load_episodes(directory: Path, limit: int | None = None) -> list[Episode]:
-    """The complete episode bags of one environment folder, in episode order (the first `limit`
-    of them if given); half-written bags are reported and skipped."""
+def load_episodes(directory: Path, limit: int | None = None, topics: BagTopics = BagTopics()) -> list[Episode]:
+    """The complete bags of one environment folder, in episode order (the first `limit` of them if
+    given), or the one bag `directory` is; half-written bags are reported and skipped."""
     directory = Path(directory)
     if not directory.is_dir():
         raise bags.BagError(f"no demonstration folder {directory} (record demos with demo_recorder)")
+    if (directory / "metadata.yaml").is_file():
+        return [decode_bag(directory, topics)]
     listing = bags.list_bags(directory)
     for half in listing.half_written:
         warnings.warn(f"skipping half-written bag {half}", stacklevel=2)
@@ -129,7 +211,7 @@ def load_episodes(directory: Path, limit: int | None = None) -> list[Episode]:
     if limit is not None and len(listing.complete) < limit:
         raise bags.BagError(f"{directory} holds {len(listing.complete)} complete demonstration bag(s), "
                             f"{limit} wanted")
-    return [decode_bag(b) for b in listing.complete[:limit]]
+    return [decode_bag(b, topics) for b in listing.complete[:limit]]
 
 
 @dataclass(frozen=True)
@@ -151,7 +233,7 @@ def split_episodes(episodes: list[Episode], validation_fraction: float, seed: in
 
 
 def load_client_data(directory: Path, image_size: int, train_fraction: float = 0.9, seed: int = 0,
-                     demos: int | None = None) -> ClientData:
-    train, validation = split_episodes(load_episodes(directory, demos), 1.0 - train_fraction, seed)
+                     demos: int | None = None, topics: BagTopics = BagTopics()) -> ClientData:
+    train, validation = split_episodes(load_episodes(directory, demos, topics), 1.0 - train_fraction, seed)
     return ClientData(samples_from(train, image_size), samples_from(validation, image_size), len(train),
                       len(validation))

@@ -1,7 +1,11 @@
 """The FLAME ClientApp: behaviour cloning of the robot's own demonstrations.
 
 Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
-  bag-dir         the robot's demonstration bags (required)
+  bag-dir         the robot's demonstration bags (required): a folder of rosbag2 bags (ours, or
+                  stock ones of a real-time robot, MCAP or sqlite3), or one bag
+  topic-image, topic-joint-states, topic-velocity, topic-gripper
+                  where a stock bag holds the robot contract's streams (default: the contract's
+                  names under any namespace)
   demos           how many of them to use, the first ones (default: all)
   image-size      policy input size (default 128; bags are resampled to it)
   train-fraction  share of episodes trained on, the rest is the local validation split (0.9)
@@ -23,7 +27,7 @@ from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
 from flame_client.progress import report
-from flame_learning.dataset import ClientData, Samples, load_client_data
+from flame_learning.dataset import BagTopics, ClientData, Samples, load_client_data
 from flame_learning.policy import BCPolicy, make_policy
 from flame_learning.training import TrainConfig, action_rmse, train
 
@@ -31,8 +35,9 @@ app = ClientApp()
 
 
 @functools.lru_cache(maxsize=8)
-def _client_data(bag_dir: str, image_size: int, train_fraction: float, seed: int, demos: int | None) -> ClientData:
-    return load_client_data(bag_dir, image_size, train_fraction, seed, demos)
+def _client_data(bag_dir: str, image_size: int, train_fraction: float, seed: int, demos: int | None,
+                 topics: BagTopics) -> ClientData:
+    return load_client_data(bag_dir, image_size, train_fraction, seed, demos, topics)
 
 
 def robot_setup(msg: Message, context: Context) -> tuple[BCPolicy, ClientData, int]:
@@ -46,7 +51,8 @@ def robot_setup(msg: Message, context: Context) -> tuple[BCPolicy, ClientData, i
     image_size = int(config.get("image-size", 128))
     seed = int(config.get("seed", 0))
     demos = int(config["demos"]) if "demos" in config else None
-    data = _client_data(str(config["bag-dir"]), image_size, float(config.get("train-fraction", 0.9)), seed, demos)
+    data = _client_data(str(config["bag-dir"]), image_size, float(config.get("train-fraction", 0.9)), seed, demos,
+                        BagTopics.from_node_config(config))
     model = make_policy(image_size)
     model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
     return model, data, seed
