@@ -127,6 +127,12 @@ def cmd_experts(args: argparse.Namespace) -> int:
     return print_expert_table(args.tasks, args.episodes, args.seed)
 
 
+def cmd_check_robot(args: argparse.Namespace) -> int:
+    from flame_bringup.check_robot import check_robot, print_checks
+
+    return print_checks(args.namespace, check_robot(args.namespace, move=args.move, timeout=args.timeout))
+
+
 def add_run_options(parser: argparse.ArgumentParser) -> None:
     from flame_bringup.presets import PRESETS, WALL_TIMES
 
@@ -204,6 +210,13 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--attack-scale", type=float, default=None,
                             help="the scale of the attacks that take one (sign_flip, noise)")
     experiment.set_defaults(func=cmd_experiment)
+
+    check = sub.add_parser("check-robot", help="check a running robot driver against the robot contract")
+    check.add_argument("--namespace", required=True, help="the robot's namespace, e.g. /robot_1")
+    check.add_argument("--move", action="store_true",
+                       help="also turn the wrist (joint 7) by about 0.1 rad and back, slowly")
+    check.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the robot's first state")
+    check.set_defaults(func=cmd_check_robot)
 
     envs = sub.add_parser("envs", help="write the environment index (JSON) of a task")
     envs.add_argument("--task", required=True)
