@@ -21,5 +21,6 @@ setup(
         "fleet = flame_client.fleet:main",
         "demo_recorder = flame_client.recorder:main",
         "bag_player = flame_client.bag_player:main",
+        "policy_node = flame_client.policy_node:main",
     ]},
 )

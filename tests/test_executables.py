@@ -32,6 +32,7 @@ STARTUP_CHECKS = {
     ("flame_sim", "sim_node"): (["-p", "task:=fly_to_moon"], "unknown task 'fly_to_moon'"),
     ("flame_client", "demo_recorder"): (["-p", "demos:=0"], "parameter 'demos' must be at least 1, got 0"),
     ("flame_client", "bag_player"): ([], "parameter 'bag' is required"),
+    ("flame_client", "policy_node"): ([], "give checkpoint:=FILE, or run_dir:=RUN with round:=N|best"),
     ("flame_client", "fleet"): (["-p", "count:=3"], "no robots: give robots_file:=FILE, or client_id:='robot_{i}' with count:=N"),
 }
 

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from flwr.app import ArrayRecord
 
+from flame_learning.checkpoints import EVALUATION_FILE, model_path
 from flame_learning.evaluation import EvaluationReport, SplitResult
 from flame_transport.errors import short
 
@@ -136,10 +137,6 @@ def load_rounds(run_dir: Path) -> list[RoundRecord]:
     return [RoundRecord.load(p) for p in sorted(Path(run_dir).glob("round_[0-9][0-9][0-9].json"))]
 
 
-def model_path(run_dir: Path, server_round: int) -> Path:
-    return Path(run_dir) / f"round_{server_round:03d}.pt"
-
-
 def save_model(run_dir: Path, server_round: int, arrays: ArrayRecord) -> Path:
     state_dict = arrays.to_torch_state_dict()
     path = model_path(run_dir, server_round)
@@ -211,7 +208,7 @@ class FinalEvaluation:
     gif_episode: RolloutShown
     test_rollout_s: float
 
-    FILE = "evaluation.json"
+    FILE = EVALUATION_FILE
 
     @property
     def summary(self) -> dict[str, float]:

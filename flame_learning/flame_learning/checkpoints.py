@@ -1,0 +1,66 @@
+"""Where a run keeps its global policies, and loading one back: for the aggregator that writes
+them, and for whoever deploys one (the policy node)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import torch
+
+from .policy import BCPolicy, make_policy
+
+EVALUATION_FILE = "evaluation.json"  # the run's final evaluation; its best_round is the round to deploy
+_FIRST_DENSE = "image_encoder.7.weight"  # (256, 128 * (size/8)^2): the image size it was built for
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used, with the reason."""
+
+
+def model_path(run_dir: Path, server_round: int) -> Path:
+    return Path(run_dir) / f"round_{server_round:03d}.pt"
+
+
+def best_round(run_dir: Path) -> int:
+    """The round a finished run found best on validation (its evaluation.json)."""
+    path = Path(run_dir) / EVALUATION_FILE
+    try:
+        return int(json.loads(path.read_text())["best_round"])
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(f"{path}: no best round ({type(err).__name__}: {err}); is the run finished?") from None
+
+
+def image_size_of(state_dict: dict) -> int:
+    """The image size a BC policy's weights were built for."""
+    weight = state_dict.get(_FIRST_DENSE)
+    if weight is None or weight.dim() != 2 or weight.shape[1] % 128:
+        raise CheckpointError(f"not a BC policy's weights: no {_FIRST_DENSE} of shape (256, 128·k²)")
+    side = math.isqrt(weight.shape[1] // 128)
+    if side * side * 128 != weight.shape[1]:
+        raise CheckpointError(f"{_FIRST_DENSE} has {weight.shape[1]} inputs: not 128 × a square")
+    return 8 * side
+
+
+def load_policy(path: Path, image_size: int = 0) -> BCPolicy:
+    """The BC policy in a checkpoint (a torch state_dict, as the aggregator writes them); with
+    `image_size`, the checkpoint must be for that size."""
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"no checkpoint {path}") from None
+    except Exception as err:  # noqa: BLE001 - torch raises many types for a bad file
+        raise CheckpointError(f"cannot read checkpoint {path}: {type(err).__name__}: {err}") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path} holds a {type(state).__name__}, not a state_dict")
+    size = image_size_of(state)
+    if image_size and size != image_size:
+        raise CheckpointError(f"{path} is a policy for {size}x{size} images, not {image_size}x{image_size}")
+    model = make_policy(size)
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: its arrays do not fit the BC policy: {str(err)[:500]}") from None
+    return model.eval()
