@@ -30,9 +30,11 @@ def authenticated_aggregator(fleet: Fleet, run_dir, **params):
 
 def slow_robots(fleet: Fleet) -> None:
     """Robots that take a moment on every answer, so a rogue server's answer arrives first (the case
-    the verifying client exists for); the rogue accepts only every other goal, evaluations among them."""
+    the verifying client exists for); the rogue accepts only every other goal, evaluations among them.
+    Training is long enough for discovery: the aggregator makes its action client for a robot for
+    the first instruction, and the rogue's server must be matched by it before the later ones."""
     for i, robot in enumerate(ROBOTS):
-        fleet.client(robot, partition=i, node_config="train-delay=1.0 evaluate-delay=1.0")
+        fleet.client(robot, partition=i, node_config="train-delay=4.0 evaluate-delay=1.0")
 
 
 def final_weights(run_dir) -> dict[str, np.ndarray]:
