@@ -217,9 +217,10 @@ def plot_table(out: Path, results: list[dict], tasks: list[str]) -> Path:
                 ax.set_title(task, fontsize=9)
             if column == 0:
                 ax.set_ylabel(label)
-    handles, labels = axes[1][0].get_legend_handles_labels()
-    if handles:
-        fig.legend(handles, labels, loc="upper right", fontsize=8)
+    for ax in axes.flat:  # once, in the first panel that has the paper's figures
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+            break
     fig.suptitle("Table II: ours (bars) and the paper's (black)")
     fig.tight_layout()
     path = out / "table_ii.png"
