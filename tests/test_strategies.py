@@ -77,3 +77,27 @@ def test_a_strategy_that_overrides_start_cannot_be_watched():
         observe_aggregation(OwnLoop())
     watched, log = observe_aggregation(FedAvg(fraction_train=0.5))
     assert type(watched).__name__ == "FedAvg" and watched.fraction_train == 0.5 and log.aggregate_s == {}
+
+
+def test_the_global_model_keeps_the_dtypes_it_started_with_under_a_float64_server_optimiser():
+    """FedAdam and the other server optimisers compute in float64; robots train float32 and their
+    updates would be refused as of another dtype from round 2 on (found by the Table II grid)."""
+    import numpy as np
+    from flwr.app import Array, ArrayRecord
+    from flwr.serverapp.strategy import FedAvg
+
+    from flame_transport.flower_compat import observe_aggregation
+
+    class Float64Server(FedAvg):
+        def configure_train(self, server_round, arrays, config, grid):
+            return []
+
+        def aggregate_train(self, server_round, replies):
+            return ArrayRecord({"w": Array(np.full(3, 0.5, np.float64)), "n": Array(np.ones(2, np.int64))}), None
+
+    watched, _log = observe_aggregation(Float64Server())
+    start = ArrayRecord({"w": Array(np.zeros(3, np.float32)), "n": Array(np.zeros(2, np.int64))})
+    watched.configure_train(1, start, None, None)
+    arrays, _ = watched.aggregate_train(1, [])
+    assert arrays["w"].dtype == "float32" and arrays["n"].dtype == "int64"
+    np.testing.assert_array_equal(arrays["w"].numpy(), np.full(3, 0.5, np.float32))

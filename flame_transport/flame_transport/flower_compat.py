@@ -94,16 +94,21 @@ class _Observed(Strategy):
 
     def __init__(self, inner: Strategy, log: AggregationLog):
         self._inner, self._log = inner, log
+        self._dtypes: dict[str, str] = {}
 
     def __getattr__(self, name):  # the strategy's own settings (fraction_train, ...) stay readable
         return getattr(self._inner, name)
 
     def configure_train(self, server_round, arrays, config, grid):
+        self._dtypes = self._dtypes or {name: array.dtype for name, array in arrays.items()}
         return self._inner.configure_train(server_round, arrays, config, grid)
 
     def aggregate_train(self, server_round: int, replies) -> tuple[ArrayRecord | None, MetricRecord | None]:
         started = time.perf_counter()
         arrays, metrics = self._inner.aggregate_train(server_round, replies)
+        # The server optimisers (FedAdam, FedYogi, FedAdagrad) compute in float64: the global model
+        # keeps the dtypes it started with, or every robot's float32 update would be refused.
+        arrays = None if arrays is None else _with_dtypes(arrays, self._dtypes)
         self._log.aggregate_s[server_round] = time.perf_counter() - started
         self._log.train_metrics[server_round] = dict(metrics) if metrics else {}
         if arrays is None:  # Flower then keeps the old model and says so only in its log
@@ -120,6 +125,13 @@ class _Observed(Strategy):
 
     def summary(self) -> None:
         self._inner.summary()
+
+
+def _with_dtypes(arrays: ArrayRecord, dtypes: dict[str, str]) -> ArrayRecord:
+    if all(dtypes.get(name, array.dtype) == array.dtype for name, array in arrays.items()):
+        return arrays
+    return ArrayRecord({name: Array(array.numpy().astype(dtypes[name])) if dtypes.get(name, array.dtype) != array.dtype
+                        else array for name, array in arrays.items()})
 
 
 def observe_aggregation(strategy: Strategy) -> tuple[Strategy, AggregationLog]:
