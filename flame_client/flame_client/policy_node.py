@@ -57,6 +57,20 @@ def _image(msg) -> np.ndarray:
     return frame[..., ::-1] if msg.encoding == "bgr8" else frame
 
 
+def _unusable(image_msg, joints_msg) -> str:
+    """Why an observation cannot be fed to the policy ("" if it can)."""
+    if image_msg.encoding not in ("rgb8", "bgr8"):
+        return f"image encoding '{image_msg.encoding[:40]}', rgb8 or bgr8 wanted"
+    if not (image_msg.width and image_msg.height and image_msg.step >= 3 * image_msg.width
+            and len(image_msg.data) == image_msg.height * image_msg.step):
+        return (f"image {image_msg.width}x{image_msg.height}, step {image_msg.step}, holds {len(image_msg.data)} "
+                "bytes")
+    positions = np.asarray(joints_msg.position[:7], dtype=float)
+    if len(positions) < 7 or not np.isfinite(positions).all():
+        return f"joint_states with {len(joints_msg.position)} positions, 7 finite wanted"
+    return ""
+
+
 class PolicyNode(Node):
     def __init__(self):
         super().__init__("policy_node", **AUTO_DECLARE)
@@ -120,6 +134,12 @@ class PolicyNode(Node):
         self.velocity_pub.publish(contract.VELOCITY_COMMAND.msg_type(data=[float(v) for v in clamped]))
 
     def _act(self, image_msg, joints_msg) -> None:
+        problem = _unusable(image_msg, joints_msg)
+        if problem:  # any peer may publish on the robot's topics: named, and the arm held still
+            self._stale.warning(f"observation refused: {problem}; the arm is stopped")
+            if self.mode == "realtime":
+                self._send(np.zeros(7), None)
+            return
         stamp = (joints_msg.header.stamp.sec, joints_msg.header.stamp.nanosec)
         if self._last_stamp is None or stamp < self._last_stamp:
             self.controller.reset()  # the robot's clock went back: a new episode
