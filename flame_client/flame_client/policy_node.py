@@ -51,20 +51,12 @@ PARAMETERS = [
 ]
 
 
-def _image(msg) -> np.ndarray:
-    pixels = np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(msg.height, msg.step)[:, :3 * msg.width]
-    frame = pixels.reshape(msg.height, msg.width, 3)
-    return frame[..., ::-1] if msg.encoding == "bgr8" else frame
-
-
 def _unusable(image_msg, joints_msg) -> str:
     """Why an observation cannot be fed to the policy ("" if it can)."""
-    if image_msg.encoding not in ("rgb8", "bgr8"):
-        return f"image encoding '{image_msg.encoding[:40]}', rgb8 or bgr8 wanted"
-    if not (image_msg.width and image_msg.height and image_msg.step >= 3 * image_msg.width
-            and len(image_msg.data) == image_msg.height * image_msg.step):
-        return (f"image {image_msg.width}x{image_msg.height}, step {image_msg.step}, holds {len(image_msg.data)} "
-                "bytes")
+    try:
+        contract.image_pixels(image_msg)
+    except ValueError as err:
+        return str(err)
     positions = np.asarray(joints_msg.position[:7], dtype=float)
     if len(positions) < 7 or not np.isfinite(positions).all():
         return f"joint_states with {len(joints_msg.position)} positions, 7 finite wanted"
@@ -144,7 +136,8 @@ class PolicyNode(Node):
         if self._last_stamp is None or stamp < self._last_stamp:
             self.controller.reset()  # the robot's clock went back: a new episode
         self._last_stamp = stamp
-        velocity, gripper = self.controller.act(_image(image_msg), np.asarray(joints_msg.position[:7]))
+        image = contract.image_pixels(image_msg)
+        velocity, gripper = self.controller.act(image, np.asarray(joints_msg.position[:7]))
         self._send(velocity, gripper)
 
     # -- observations ----------------------------------------------------------------------

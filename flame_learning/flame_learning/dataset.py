@@ -74,12 +74,10 @@ class BagTopics:
 
 
 def _frame(msg, bag) -> np.ndarray:
-    pixels = np.frombuffer(bytes(msg.data), dtype=np.uint8)
-    if msg.encoding not in ("rgb8", "bgr8") or len(pixels) != msg.height * msg.step or msg.step < 3 * msg.width:
-        raise bags.BagError(f"{bag}: image encoding '{msg.encoding}' ({msg.width}x{msg.height}, step {msg.step}); "
-                            "rgb8 or bgr8 wanted")
-    frame = pixels.reshape(msg.height, msg.step)[:, :3 * msg.width].reshape(msg.height, msg.width, 3)
-    return frame[..., ::-1].copy() if msg.encoding == "bgr8" else frame.copy()
+    try:
+        return contract.image_pixels(msg).copy()
+    except ValueError as err:
+        raise bags.BagError(f"{bag}: {err}") from None
 
 
 def _arm_positions(msg, bag) -> np.ndarray:

@@ -15,6 +15,7 @@ import threading
 import time
 from dataclasses import dataclass
 
+import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Bool, Float64, Float64MultiArray
@@ -51,6 +52,17 @@ COMMAND_TOPICS = (VELOCITY_COMMAND, GRIPPER_COMMAND)
 # that a reader busy for a few steps loses nothing.
 QOS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                  durability=DurabilityPolicy.VOLATILE)
+
+
+def image_pixels(msg) -> np.ndarray:
+    """An rgb8 or bgr8 sensor_msgs/Image as (H, W, 3) uint8 RGB; ValueError naming what does not fit."""
+    if msg.encoding not in ("rgb8", "bgr8"):
+        raise ValueError(f"image encoding '{msg.encoding[:40]}', rgb8 or bgr8 wanted")
+    if not (msg.width and msg.height and msg.step >= 3 * msg.width and len(msg.data) == msg.height * msg.step):
+        raise ValueError(f"image {msg.width}x{msg.height}, step {msg.step}, holds {len(msg.data)} bytes")
+    rows = np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(msg.height, msg.step)[:, :3 * msg.width]
+    frame = rows.reshape(msg.height, msg.width, 3)
+    return frame[..., ::-1].copy() if msg.encoding == "bgr8" else frame
 
 
 class StepInbox:
