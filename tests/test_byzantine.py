@@ -236,7 +236,7 @@ def test_the_command_line_names_bad_attack_settings_before_any_robot_starts(tmp_
 
 def test_an_experiment_folder_accumulates_the_cells_run_in_it(tmp_path):
     """A grid run in parts (all methods clean and under sign_flip, then two under more attacks) gives one table."""
-    from flame_bringup.experiment import _earlier_results, _merged
+    from flame_bringup.experiment import _earlier_results, _merged, _same_axes
 
     def cell(run, knobs, rmse):
         (tmp_path / run).mkdir(exist_ok=True)
@@ -247,8 +247,11 @@ def test_an_experiment_folder_accumulates_the_cells_run_in_it(tmp_path):
     for run in ("fedavg-none", "krum-none", "fedavg-rounds2"):
         (tmp_path / run / "report.md").write_text("done")  # krum-sign_flip never finished
     (tmp_path / "results.json").write_text(json.dumps(earlier))
-    kept = _earlier_results(tmp_path, {"attack": ["none", "noise"]})
-    assert [r["run"] for r in kept] == ["fedavg-none", "krum-none"]  # finished, and with the same axes
+    kept = _earlier_results(tmp_path)
+    assert [r["run"] for r in kept] == ["fedavg-none", "krum-none", "fedavg-rounds2"]  # the finished ones
     merged = _merged(kept, [cell("fedavg-none", {"attack": "none"}, 10.5), cell("fedavg-noise", {"attack": "noise"}, 20)])
+    # results.json keeps the cell of other axes; the table holds the cells with the same axes.
     assert [(r["run"], r["rmse"][0]) for r in merged] == [("fedavg-none", 10.5), ("krum-none", 12.0),
-                                                          ("fedavg-noise", 20)]
+                                                          ("fedavg-rounds2", 9.0), ("fedavg-noise", 20)]
+    assert [r["run"] for r in _same_axes(merged, {"attack": ["none", "noise"]})] == [
+        "fedavg-none", "krum-none", "fedavg-noise"]

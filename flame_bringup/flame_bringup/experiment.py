@@ -80,8 +80,8 @@ def run_experiment(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print(f"FLAME experiment ({args.preset} preset): {len(grid)} run(s) -> {out}")
     names = {_cell_name(task, strategy, knobs) for task, strategy, knobs, _preset in cells}
-    earlier = _earlier_results(out, axes)
-    others = [r["run"] for r in earlier if r["run"] not in names]
+    earlier = _earlier_results(out)
+    others = [r["run"] for r in _same_axes(earlier, axes) if r["run"] not in names]
     if others:
         print(f"the table also covers {len(others)} cell(s) run in {out} before: {', '.join(others)}")
     results = []
@@ -102,21 +102,26 @@ def run_experiment(args) -> int:
         # Written after every cell, so an experiment cut short still has the table of what it ran.
         every_cell = _merged(earlier, results)
         (out / "results.json").write_text(json.dumps(every_cell, indent=1) + "\n")
-        table = write_table(out, every_cell, args.preset, axes)
+        table = write_table(out, _same_axes(every_cell, axes), args.preset, axes)
     print(f"\ntable: {table}")
     print(table.read_text())
     return 0
 
 
-def _earlier_results(out: Path, axes: dict) -> list[dict]:
-    """The cells an experiment with the same axes wrote to this folder before: an experiment folder
-    accumulates, so a grid can be run in parts (e.g. a few methods under more attacks) into one table."""
+def _earlier_results(out: Path) -> list[dict]:
+    """The finished cells experiments wrote to this folder before, whatever their axes: an experiment
+    folder accumulates, so a grid can be run in parts (e.g. a few methods under more attacks) into one
+    table, and a run with other axes in the same folder keeps the cells it does not tabulate."""
     try:
         earlier = json.loads((out / "results.json").read_text())
     except (OSError, ValueError):
         return []
-    return [r for r in earlier if isinstance(r, dict) and set(r.get("knobs", {})) == set(axes)
-            and (out / r.get("run", "") / "report.md").exists()]
+    return [r for r in earlier if isinstance(r, dict) and (out / str(r.get("run", "")) / "report.md").exists()]
+
+
+def _same_axes(results: list[dict], axes: dict) -> list[dict]:
+    """The cells one table holds: those varied along the same axes."""
+    return [r for r in results if set(r.get("knobs", {})) == set(axes)]
 
 
 def _merged(earlier: list[dict], results: list[dict]) -> list[dict]:
