@@ -71,6 +71,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from flame_learning.bench import run_train_benchmark
 
         return run_train_benchmark(args.repeats)
+    if args.suite == "rollout":
+        from flame_learning.bench import run_rollout_benchmark
+
+        return run_rollout_benchmark(args.repeats)
     from flame_bringup.bench_sim import run_sim_node_benchmark
 
     return run_sim_node_benchmark()
@@ -249,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
     generate.set_defaults(func=cmd_keys)
 
     bench = sub.add_parser("bench", help="speed benchmarks")
-    bench.add_argument("suite", choices=["transport", "fleet", "sim", "train"])
+    bench.add_argument("suite", choices=["transport", "fleet", "sim", "train", "rollout"])
     bench.add_argument("--clients", type=int, default=20, help="clients in the FedAvg round benchmark")
     bench.add_argument("--repeats", type=int, default=5)
     bench.add_argument("--robots", type=int, nargs="+", default=[20, 100, 400], help="fleet sizes (fleet)")

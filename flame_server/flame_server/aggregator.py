@@ -56,6 +56,10 @@ NODE_PARAMETERS = [
     ParameterSpec("run_dir", "", "the run folder (default runs/<timestamp>); also in the run config"),
     ParameterSpec("run_id", 0, "the run id (0: a fresh random one)", low=0),
     ParameterSpec("seed", 0, "seeds random, numpy and torch before the app starts (Flower's sampling)"),
+    # The central evaluation rolls policies out one frame at a time beside the robots on the same cores:
+    # torch's default (a thread per core) spins its threads against them, ten times slower (docs/ARCHITECTURE.md).
+    ParameterSpec("torch_threads", 1, "torch threads of the ServerApp's evaluation in this process "
+                  "(0: torch's default)", low=0),
     ParameterSpec("heartbeat_timeout", 10.0, "seconds: a client that lags the fleet's heartbeats this long is "
                   "dropped", low=1e-3),
     # Authenticated fleet (flame_transport.trust; `./flame keys generate`): both, or neither for an open fleet.
@@ -113,6 +117,7 @@ class AggregatorNode(Node):
                                   max_num_examples=own["max_num_examples"])
         self.run_id = own["run_id"] or uuid.uuid4().int >> 65
         self.seed = own["seed"]
+        self.torch_threads = own["torch_threads"]
         self.run_dir = Path(own["run_dir"] or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
         self.run_config = self._run_config(own["run_config"])
         try:
@@ -287,6 +292,8 @@ class AggregatorNode(Node):
         random.seed(self.seed)  # Flower samples clients with `random`
         np.random.seed(self.seed)
         torch.manual_seed(self.seed)
+        if self.torch_threads:
+            torch.set_num_threads(self.torch_threads)
         set_task_identity(self.run_id, SUPERLINK_NODE_ID)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.create_timer(PROGRESS_PERIOD_S, self._write_progress)
