@@ -201,7 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
                             help="""JSON object: strategy name -> its arguments, e.g. '{"fedavgm": {"server_momentum": 0.9}}'""")
     experiment.add_argument("--out", type=Path, default=None, help="experiment folder (default runs/experiment-<ts>)")
     for flag, what in (("clients", "numbers of robots"), ("demos", "demonstrations per robot"),
-                       ("epochs", "local epochs"), ("rounds", "aggregation rounds")):
+                       ("epochs", "local epochs"), ("rounds", "aggregation rounds"),
+                       ("image-size", "the policy's image sizes in pixels (the paper's: 128)")):
         experiment.add_argument(f"--{flag}", nargs="+", type=int, default=None,
                                 help=f"{what}; several values make an ablation curve")
     experiment.add_argument("--augment", nargs="+", default=None,

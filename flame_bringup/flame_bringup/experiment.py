@@ -32,7 +32,7 @@ from flame_server.run_records import FinalEvaluation  # noqa: E402
 from flame_sim.tasks import TASKS  # noqa: E402
 
 ABLATIONS = {"clients": "clients", "demos": "demos_per_client", "epochs": "local_epochs", "rounds": "rounds",
-             "augment": "augment"}
+             "image_size": "image_size", "augment": "augment"}
 ATTACK_AXIS = "attack"
 
 
