@@ -51,16 +51,13 @@ PARAMETERS = [
 ]
 
 
-def _unusable(image_msg, joints_msg) -> str:
-    """Why an observation cannot be fed to the policy ("" if it can)."""
-    try:
-        contract.image_pixels(image_msg)
-    except ValueError as err:
-        return str(err)
+def _observation(image_msg, joints_msg) -> tuple[np.ndarray, np.ndarray]:
+    """The camera frame (H, W, 3) RGB and the 7 arm positions; ValueError naming what cannot be used."""
+    image = contract.image_pixels(image_msg)
     positions = np.asarray(joints_msg.position[:7], dtype=float)
     if len(positions) < 7 or not np.isfinite(positions).all():
-        return f"joint_states with {len(joints_msg.position)} positions, 7 finite wanted"
-    return ""
+        raise ValueError(f"joint_states with {len(joints_msg.position)} positions, 7 finite wanted")
+    return image, positions
 
 
 class PolicyNode(Node):
@@ -126,8 +123,9 @@ class PolicyNode(Node):
         self.velocity_pub.publish(contract.VELOCITY_COMMAND.msg_type(data=[float(v) for v in clamped]))
 
     def _act(self, image_msg, joints_msg) -> None:
-        problem = _unusable(image_msg, joints_msg)
-        if problem:  # any peer may publish on the robot's topics: named, and the arm held still
+        try:
+            image, positions = _observation(image_msg, joints_msg)
+        except ValueError as problem:  # any peer may publish on the robot's topics: named, and the arm held still
             self._stale.warning(f"observation refused: {problem}; the arm is stopped")
             if self.mode == "realtime":
                 self._send(np.zeros(7), None)
@@ -136,8 +134,7 @@ class PolicyNode(Node):
         if self._last_stamp is None or stamp < self._last_stamp:
             self.controller.reset()  # the robot's clock went back: a new episode
         self._last_stamp = stamp
-        image = contract.image_pixels(image_msg)
-        velocity, gripper = self.controller.act(image, np.asarray(joints_msg.position[:7]))
+        velocity, gripper = self.controller.act(image, positions)
         self._send(velocity, gripper)
 
     # -- observations ----------------------------------------------------------------------

@@ -128,10 +128,11 @@ class _Observed(Strategy):
 
 
 def _with_dtypes(arrays: ArrayRecord, dtypes: dict[str, str]) -> ArrayRecord:
-    if all(dtypes.get(name, array.dtype) == array.dtype for name, array in arrays.items()):
+    recast = {name for name, array in arrays.items() if dtypes.get(name, array.dtype) != array.dtype}
+    if not recast:
         return arrays
-    return ArrayRecord({name: Array(array.numpy().astype(dtypes[name])) if dtypes.get(name, array.dtype) != array.dtype
-                        else array for name, array in arrays.items()})
+    return ArrayRecord({name: Array(array.numpy().astype(dtypes[name])) if name in recast else array
+                        for name, array in arrays.items()})
 
 
 def observe_aggregation(strategy: Strategy) -> tuple[Strategy, AggregationLog]:
