@@ -258,8 +258,13 @@ def verdicts(node) -> None:
         echoed["n"] += 1
         print(f"echoed {echoed['n']} verdict(s) flipped", flush=True)
 
-    node.create_subscription(UpdateVerdict, names.verdict_topic(AGGREGATOR), flip, names.VERDICT_QOS)
+    listener = node.create_subscription(UpdateVerdict, names.verdict_topic(AGGREGATOR), flip, names.VERDICT_QOS)
     print(f"listening on {names.verdict_topic(AGGREGATOR)}", flush=True)
+    # Verdicts are volatile: say when the aggregator's publisher (beside our own) is matched, so
+    # a test starts the robots only once no verdict can pass us by.
+    while listener.get_publisher_count() < 2:
+        rclpy.spin_once(node, timeout_sec=0.1)
+    print("matched the aggregator's verdict publisher", flush=True)
     _spin_forever(node)
 
 

@@ -274,7 +274,9 @@ def test_forged_verdicts_are_not_believed(secure_fleet, tmp_path, clean):
     echo = fleet.rogue("verdicts")
     echo.wait_for_log("listening on", timeout=60)  # verdicts are volatile: one it was not there for is gone
     aggregator = authenticated_aggregator(fleet, tmp_path / "run")
-    robots = [fleet.client(robot, partition=i) for i, robot in enumerate(ROBOTS)]
+    echo.wait_for_log("matched the aggregator's verdict publisher", timeout=60)
+    # Training takes a moment, so the robots' verdict listeners have matched the forger's publisher too.
+    robots = [fleet.client(robot, partition=i, node_config="train-delay=2.0") for i, robot in enumerate(ROBOTS)]
     assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
     echo.wait_for_log("verdict(s) flipped", timeout=30)
     time.sleep(1.0)

@@ -48,25 +48,40 @@ class _Stopped(KeyboardInterrupt):
         self.signum = signum
 
 
+_signalled: list[int] = []  # the stop signals received, kept even where their exception was swallowed
+
+
 def _raise_stopped(signum, _frame):
+    # Remembered first: a signal landing while pybind11 converts a call argument (rclpy taking a
+    # message) has its exception turned into a RuntimeError, and the stop would be lost.
+    _signalled.append(signum)
     raise _Stopped(signum)
 
 
 def spin_serving(executor: Executor, node: Node, stopping: threading.Event) -> None:
     """Spin until shutdown; an exception escaping a callback is logged and serving goes on."""
     last_logged: dict[str, float] = {}
+    on_main_thread = threading.current_thread() is threading.main_thread()
     while executor.context.ok() and not stopping.is_set():
+        if _signalled and on_main_thread:  # signal handlers run on the main thread only
+            raise _Stopped(_signalled[0])
         try:
             executor.spin_once(timeout_sec=0.2)
         except (KeyboardInterrupt, ExternalShutdownException):
             raise
         except Exception as err:  # noqa: BLE001 - nothing a peer sends may stop the node
+            if _signalled and on_main_thread:
+                continue  # the stop signal's own exception, disguised: stop, do not report a failure
             key = f"{type(err).__name__}: {err}"[:200]
             now = time.monotonic()
             if now - last_logged.get(key, -ERROR_LOG_PERIOD_S) >= ERROR_LOG_PERIOD_S:
                 last_logged[key] = now
                 node.get_logger().error("a callback failed; the node goes on serving:\n"
                                         + traceback.format_exc(limit=8)[-4000:])
+
+
+def _log_stopping(node: Node, why, had_a_job: bool) -> None:
+    node.get_logger().info(f"{why}: stopping" + (" before its job finished" if had_a_job else ""))
 
 
 def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node], None] | None = None,
@@ -110,13 +125,15 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
             spinner.start()
             main_thread(node)
     except (_Stopped, KeyboardInterrupt, ExternalShutdownException) as stopped:
-        why = stopped if isinstance(stopped, _Stopped) else "shutdown"
-        node.get_logger().info(f"{why}: stopping" + (" before its job finished" if main_thread else ""))
+        _log_stopping(node, stopped if isinstance(stopped, _Stopped) else "shutdown", main_thread is not None)
         return 0
     except StartupError as err:
         node.get_logger().fatal(f"bad parameter: {err}")
         return EXIT_BAD_PARAMETER
     except Exception as err:  # noqa: BLE001 - the main thread's job failed: say so, exit non-zero
+        if _signalled:  # a stop signal whose exception came out disguised
+            _log_stopping(node, signal.Signals(_signalled[0]).name, main_thread is not None)
+            return 0
         node.get_logger().fatal(f"{name} failed: {type(err).__name__}: {err}\n{traceback.format_exc(limit=12)}")
         return EXIT_FAILED
     finally:
