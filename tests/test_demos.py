@@ -15,11 +15,10 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.rosbag2 import Reader
 
 from flame_bringup.processes import resolve_executable, ros_params
-from flame_client.recorder import episode_seed
 from flame_learning import bags
 from flame_learning.dataset import decode_bag, load_client_data, load_episodes, split_episodes
 from flame_learning.normalization import normalize_action, normalize_state
-from flame_sim.envs import make_env
+from flame_sim.envs import demo_seed, make_env
 from flame_sim.factors import Factors
 from flame_sim.expert import WaypointExpert
 from flame_sim.sim import FlameSim
@@ -65,7 +64,7 @@ def test_a_recorded_episode_is_a_rosbag2_mcap_bag_with_the_environment_in_its_me
         description = bags.read_description(bag)
         assert Factors.from_json(description["factors"]) == spec.factors
         assert (description["env_id"], description["seed"], description["split"]) == (3, spec.seed, "train")
-        assert description["episode_seed"] == episode_seed(spec.seed, description["attempt"])
+        assert description["episode_seed"] == demo_seed(spec.seed, description["attempt"])
         assert description["success"] is True and description["steps"] > 10
         with Reader(bag) as reader:
             counts = {c.topic: c.msgcount for c in reader.connections}

@@ -131,6 +131,27 @@ def cmd_experts(args: argparse.Namespace) -> int:
     return print_expert_table(args.tasks, args.episodes, args.seed)
 
 
+def cmd_views(args: argparse.Namespace) -> int:
+    from flame_bringup.presets import PRESETS
+    from flame_sim.camera_view import coverage_table, view_coverage
+    from flame_sim.tasks import TASKS
+
+    if args.envs is None:
+        if args.preset not in PRESETS:
+            raise SystemExit(f"flame views: no preset {args.preset!r}; presets: {', '.join(PRESETS)}")
+        preset = PRESETS[args.preset]
+        args.envs = preset.train_envs + preset.validation_env_ids + preset.test_env_ids
+    views = []
+    for task in args.tasks or list(TASKS):
+        try:
+            views += view_coverage(task, args.envs, args.episodes)
+        except (KeyError, ValueError) as err:
+            raise SystemExit(f"flame views: {err}")
+        print(f"{task}: {len(args.envs)} environments × {args.episodes} episode(s) measured", file=sys.stderr)
+    print(coverage_table(views))
+    return 0
+
+
 def cmd_check_robot(args: argparse.Namespace) -> int:
     from flame_bringup.check_robot import check_robot, print_checks
 
@@ -235,6 +256,14 @@ def build_parser() -> argparse.ArgumentParser:
     experts.add_argument("--episodes", type=int, default=50)
     experts.add_argument("--seed", type=int, default=0)
     experts.set_defaults(func=cmd_experts)
+
+    views = sub.add_parser("views", help="how often the front camera shows each task's objects at an episode's start")
+    views.add_argument("--tasks", nargs="+", default=None)
+    views.add_argument("--envs", nargs="+", type=int, default=None, help="default: the preset's train, validation "
+                       "and test environments")
+    views.add_argument("--preset", default="default", help="whose environments, where --envs is not given")
+    views.add_argument("--episodes", type=int, default=2, help="per environment (demonstrations or rollouts)")
+    views.set_defaults(func=cmd_views)
 
     pictures = sub.add_parser("pictures", help="first-frame grid (PNG) or expert episodes (GIF)")
     pictures.add_argument("kind", choices=["grid", "episode"])

@@ -14,7 +14,6 @@ either; a fresh seed is tried instead.
 
 from __future__ import annotations
 
-import hashlib
 import sys
 import time
 from pathlib import Path
@@ -24,7 +23,7 @@ from rclpy.node import Node
 from rclpy.serialization import deserialize_message, serialize_message
 
 from flame_learning import bags
-from flame_sim.envs import EnvSpec, load_index, make_env
+from flame_sim.envs import EnvSpec, demo_seed, load_index, make_env
 from flame_sim.expert import WaypointExpert
 from flame_sim.sim import FlameSim
 from flame_sim.tasks import TASKS, make_task
@@ -41,11 +40,6 @@ class RecordingError(RuntimeError):
 
 class DriftError(RecordingError):
     """The robot left the expert's copy of the scene; only this episode is lost."""
-
-
-def episode_seed(env_seed: int, attempt: int) -> int:
-    digest = hashlib.sha256(f"demo/{env_seed}/{attempt}".encode()).digest()
-    return int.from_bytes(digest[:4], "little")
 
 
 PARAMETERS = [
@@ -113,7 +107,7 @@ class DemoRecorder(Node):
             if failures >= self.max_attempts * self.demos:
                 raise RecordingError(f"env {spec.env_id}: {failures} failed expert episodes, only {have} of "
                                      f"{self.demos} demonstrations recorded")
-            seed = episode_seed(spec.seed, attempt)
+            seed = demo_seed(spec.seed, attempt)
             started = time.perf_counter()
             steps = self._record_episode(spec, shadow, directory, have, attempt, seed)
             attempt += 1

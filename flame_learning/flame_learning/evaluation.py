@@ -16,13 +16,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flame_sim.envs import make_env
+from flame_sim.envs import make_env, rollout_seed
 from flame_sim.tasks import TASKS
 
 from . import bags
 from .controller import PolicyController
 from .dataset import Samples, load_episodes, samples_from
-from .rollout import RosRobot, SimRobot, rollout_seed, run_episode
+from .rollout import RosRobot, SimRobot, run_episode
 from .training import offline_metrics
 
 # Among rounds of equal validation success: the lowest validation RMSE (ours), or the earliest (ELSA

@@ -8,7 +8,6 @@ the same episode on either.
 
 from __future__ import annotations
 
-import hashlib
 import threading
 from dataclasses import dataclass
 
@@ -24,11 +23,6 @@ from flame_transport import robot_contract as contract
 from .controller import PolicyController
 
 CAMERA_SIZE = 128  # the sim node's default camera; the policy resamples to its own input size
-
-
-def rollout_seed(env_seed: int, episode: int) -> int:
-    digest = hashlib.sha256(f"rollout/{env_seed}/{episode}".encode()).digest()
-    return int.from_bytes(digest[:4], "little")
 
 
 @dataclass

@@ -47,9 +47,22 @@ def split_of(env_id: int, count: int) -> str:
     return "train"
 
 
+def _hashed_seed(text: str) -> int:
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little")
+
+
 def _env_seed(task: str, index_seed: int, env_id: int) -> int:
-    digest = hashlib.sha256(f"{task}/{index_seed}/{env_id}".encode()).digest()
-    return int.from_bytes(digest[:4], "little")
+    return _hashed_seed(f"{task}/{index_seed}/{env_id}")
+
+
+def demo_seed(env_seed: int, attempt: int) -> int:
+    """The scene seed of an environment's demonstration attempt (the recorder's episodes)."""
+    return _hashed_seed(f"demo/{env_seed}/{attempt}")
+
+
+def rollout_seed(env_seed: int, episode: int) -> int:
+    """The scene seed of an environment's evaluation rollout."""
+    return _hashed_seed(f"rollout/{env_seed}/{episode}")
 
 
 def make_env(task: str, env_id: int, index_seed: int = 0, count: int = FLAME_ENVS_PER_TASK) -> EnvSpec:

@@ -41,6 +41,8 @@ class Task(ABC):
     attach_on_grasp: tuple[str, ...] = ()
     workspace_x: tuple[float, float] = WORKSPACE_X
     workspace_y: tuple[float, float] = WORKSPACE_Y
+    # The geoms a policy must see in the front camera to do the task (flame_sim.camera_view measures it).
+    in_view: tuple[str, ...] = ()
 
     def assets_xml(self, factors: Factors) -> str:
         return ""

@@ -24,6 +24,7 @@ SHUT_BELOW = -0.235
 class CloseBox(Task):
     name = "close_box"
     max_steps = 250
+    in_view = ("lid", "lid_handle")
     scale_range = (0.75, 1.15)
     # RLBench's close_box narrows base_rotation_bounds to ±pi/8 about z, about the pose the box
     # has in its .ttm (the hinge side facing the robot: here base -y points to world -x).

@@ -47,6 +47,7 @@ def _wrap_quarter(angle: float) -> float:
 class InsertOntoSquarePeg(Task):
     name = "insert_onto_square_peg"
     max_steps = 300
+    in_view = ("ring_0", "ring_1", "ring_2", "ring_3", "peg_0", "peg_1", "peg_2")
     scale_range = (1.0, 1.5)
     # RLBench's default base_rotation_bounds: any turn about z (insert_onto_square_peg keeps it).
     yaw_range = (-math.pi, math.pi)

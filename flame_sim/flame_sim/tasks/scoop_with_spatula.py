@@ -37,6 +37,7 @@ LIFTED = 0.105  # success: the cube's underside about 11 cm above the table
 class ScoopWithSpatula(Task):
     name = "scoop_with_spatula"
     max_steps = 300
+    in_view = ("cube", "blade", "handle")
     scale_range = (0.75, 1.25)
     # RLBench's default base_rotation_bounds: any turn about z (scoop_with_spatula keeps it).
     yaw_range = (-math.pi, math.pi)

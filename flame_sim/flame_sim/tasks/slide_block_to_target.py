@@ -19,6 +19,7 @@ DETECTED_BELOW = 0.1  # block centre height (m): the sensor's volume is a flat s
 class SlideBlockToTarget(Task):
     name = "slide_block_to_target"
     max_steps = 200
+    in_view = ("block", "target")
     # yaw_range: Task's default, a full turn about z, as RLBench's default base_rotation_bounds
     # (slide_block_to_target keeps it); placed anywhere on the shared workspace.
 
