@@ -88,3 +88,11 @@ def test_views_command_prints_the_table():
     assert "| close_box | test | 1 |" in done.stdout
     bad = subprocess.run(["./flame", "views", "--tasks", "stack_cups", "--envs", "0"], capture_output=True, text=True)
     assert bad.returncode != 0 and "unknown task 'stack_cups'" in bad.stderr
+
+
+@pytest.mark.parametrize("task", ["slide_block_to_target", "close_box", "insert_onto_square_peg",
+                                  "scoop_with_spatula"])
+def test_every_tasks_objects_begin_their_episodes_in_the_frame(task):
+    views = view_coverage(task, [0, 1, 2, 400, 410, 411], episodes=2)
+    partly = [(v.env_id, v.seed, {g: round(f, 2) for g, f in v.fractions.items()}) for v in views if not v.all_fully]
+    assert len(partly) <= 1, f"{task}: episodes beginning with an object partly out of the front camera's frame: {partly}"

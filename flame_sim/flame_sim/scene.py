@@ -12,9 +12,11 @@ from .textures import texture
 
 ROBOT_BASE = (-0.55, 0.0, 0.0)
 TABLE_HALF = (0.75, 0.6, 0.02)
-# The front camera faces the robot across the table, as RLBench's `front` camera does.
+# The front camera faces the robot across the table and frames the whole workspace, as RLBench's
+# `front` camera does: aimed at the table just before the robot, every task's objects begin every
+# episode inside the frame (`./flame views`); aimed higher, at the arm, half of slide_block's did not.
 CAMERA_POS = np.array([0.9, 0.0, 0.95])
-CAMERA_TARGET = np.array([-0.3, 0.0, 0.3])
+CAMERA_TARGET = np.array([-0.2, 0.0, 0.0])
 # The scene's lights, each lit with the environment's light colour as its diffuse and specular, as
 # Colosseum's light_color variation sets both on every light of RLBench's scene (DefaultLightA, B, D).
 LIGHTS = (("key", (0.3, -0.6, 2.0), (-0.1, 0.3, -1.0)),
