@@ -1,5 +1,7 @@
 """Expert demonstrations recorded over ROS 2 into rosbag2 MCAP bags, and the dataset read from them."""
 
+import dataclasses
+import json
 import shutil
 import subprocess
 import sys
@@ -10,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.rosbag2 import Reader
@@ -21,6 +24,7 @@ from flame_learning.normalization import normalize_action, normalize_state
 from flame_sim.envs import demo_seed, make_env
 from flame_sim.factors import Factors
 from flame_sim.expert import WaypointExpert
+from flame_sim.scene import scene_digest
 from flame_sim.sim import FlameSim
 from flame_sim.tasks import make_task
 
@@ -65,6 +69,7 @@ def test_a_recorded_episode_is_a_rosbag2_mcap_bag_with_the_environment_in_its_me
         assert Factors.from_json(description["factors"]) == spec.factors
         assert (description["env_id"], description["seed"], description["split"]) == (3, spec.seed, "train")
         assert description["episode_seed"] == demo_seed(spec.seed, description["attempt"])
+        assert description["scene"] == scene_digest(make_task(TASK), spec.factors)
         assert description["success"] is True and description["steps"] > 10
         with Reader(bag) as reader:
             counts = {c.topic: c.msgcount for c in reader.connections}
@@ -165,6 +170,49 @@ def test_a_damaged_bag_is_refused_with_its_name(recorded, tmp_path):
         load_episodes(damaged.parent)
     with pytest.raises(bags.BagError, match="no demonstration folder"):
         load_episodes(tmp_path / "nowhere")
+
+
+def _with_scene(bag: Path, scene: str | None) -> None:
+    """Rewrite the scene fingerprint a bag's FLAME description holds (None: drop it, as older recordings)."""
+    path = bag / "metadata.yaml"
+    metadata = yaml.safe_load(path.read_text())
+    custom = metadata["rosbag2_bagfile_information"]["custom_data"]
+    description = json.loads(custom[bags.METADATA_KEY])
+    description.pop("scene", None)
+    if scene is not None:
+        description["scene"] = scene
+    custom[bags.METADATA_KEY] = json.dumps(description)
+    path.write_text(yaml.safe_dump(metadata))
+
+
+def test_the_scene_fingerprint_follows_the_scene_not_the_machine():
+    spec = make_env(TASK, 3)
+    digest = scene_digest(make_task(TASK), spec.factors)
+    assert digest == scene_digest(make_task(TASK), make_env(TASK, 3).factors)
+    moved = dataclasses.replace(spec.factors, camera_offset=(0.01, 0.0, 0.0))
+    assert scene_digest(make_task(TASK), moved) != digest
+    assert scene_digest(make_task("close_box"), spec.factors) != digest
+
+
+def test_demonstrations_of_another_scene_are_refused_not_mixed_in(recorded, tmp_path, fleet):
+    root, _ = recorded
+    for bag in bags.list_bags(bags.env_dir(root, TASK, 3)).complete:
+        shutil.copytree(bag, bags.env_dir(tmp_path, TASK, 3) / bag.name)
+    first = bags.list_bags(bags.env_dir(tmp_path, TASK, 3)).complete[0]
+    _with_scene(first, None)  # recorded before the camera was moved, say
+    _sim, recorder = start_robot(fleet, "/stale_3", 3, tmp_path, demos=3)
+    assert recorder.wait(120) == 1, recorder.log
+    assert "1 demonstration(s) in" in recorder.log and "show another scene" in recorder.log
+    assert "episode_000: recorded before scenes were fingerprinted" in recorder.log
+    assert len(bags.list_bags(bags.env_dir(tmp_path, TASK, 3)).complete) == 2  # nothing recorded beside them
+    # The benchmark, which reuses a complete folder without starting a recorder, refuses it too.
+    from flame_bringup.benchmark import record_demos
+    from flame_bringup.presets import PRESETS
+
+    preset = PRESETS["smoke"].with_overrides(task=TASK, clients=4)
+    _with_scene(first, "0123456789abcdef")
+    with pytest.raises(RuntimeError, match="episode_000: 0123456789abcdef, now"):
+        record_demos(preset, tmp_path, tmp_path / "logs", env={})
 
 
 def test_a_killed_recorder_leaves_a_bag_that_is_detected_and_not_trained_on(fleet, tmp_path):

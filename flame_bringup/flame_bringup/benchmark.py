@@ -22,7 +22,10 @@ from flame_bringup.presets import Preset
 from flame_bringup.processes import start_node, start_robot_client, stop_all
 from flame_bringup.report import (BYZANTINE_FILE, ROUND_COLUMNS, byzantine_line, byzantine_record, round_cells,
                                   write_report)
-from flame_learning.bags import env_dir, list_bags, read_description
+from flame_learning.bags import BagError, env_dir, list_bags, read_description, refuse_another_scene
+from flame_sim.envs import make_env
+from flame_sim.scene import scene_digest
+from flame_sim.tasks import make_task
 from flame_server.run_records import FinalEvaluation, Progress, RoundRecord, RunSummary
 from flame_transport.trust import aggregator_parameters, ensure_keys, robot_parameters
 
@@ -61,6 +64,14 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
     """Make sure every environment has its demonstrations; returns the seconds spent."""
     wanted = {e: preset.demos_per_client for e in preset.train_envs}
     wanted.update({e: preset.eval_demos for e in preset.validation_env_ids + preset.test_env_ids})
+    task = make_task(preset.task)
+    for env_id in wanted:
+        directory = env_dir(bag_root, preset.task, env_id)
+        try:
+            scene = scene_digest(task, make_env(preset.task, env_id).factors)
+            refuse_another_scene(list_bags(directory).complete, scene, directory)
+        except BagError as err:
+            raise RuntimeError(str(err)) from None
     missing = {e: n for e, n in wanted.items() if _complete(bag_root, preset.task, e) < n}
     total = sum(wanted.values())
     if not missing:

@@ -25,6 +25,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from flame_learning import bags
 from flame_sim.envs import EnvSpec, demo_seed, load_index, make_env
 from flame_sim.expert import WaypointExpert
+from flame_sim.scene import scene_digest
 from flame_sim.sim import FlameSim
 from flame_sim.tasks import TASKS, make_task
 from flame_transport import robot_contract as contract
@@ -97,6 +98,11 @@ class DemoRecorder(Node):
         listing = bags.list_bags(directory)
         for half in listing.half_written:
             self.get_logger().warning(f"ignoring half-written bag {half} (its recorder was stopped)")
+        scene = scene_digest(make_task(spec.task), spec.factors)
+        try:
+            bags.refuse_another_scene(listing.complete, scene, directory)
+        except bags.BagError as err:
+            raise RecordingError(str(err)) from None
         have = len(listing.complete)
         attempt = max((bags.read_description(b)["attempt"] + 1 for b in listing.complete), default=0)
         shadow = FlameSim(make_task(spec.task), spec.factors)  # physics only: never rendered
@@ -109,7 +115,7 @@ class DemoRecorder(Node):
                                      f"{self.demos} demonstrations recorded")
             seed = demo_seed(spec.seed, attempt)
             started = time.perf_counter()
-            steps = self._record_episode(spec, shadow, directory, have, attempt, seed)
+            steps = self._record_episode(spec, shadow, directory, have, attempt, seed, scene)
             attempt += 1
             if steps is None:
                 failures += 1
@@ -120,7 +126,7 @@ class DemoRecorder(Node):
         shadow.close()
 
     def _record_episode(self, spec: EnvSpec, shadow: FlameSim, directory: Path, episode: int, attempt: int,
-                        seed: int) -> int | None:
+                        seed: int, scene: str) -> int | None:
         """Record one episode; its number of steps if it succeeded and was kept, else None."""
         try:
             first_state = self.robot.reset(spec.env_id, seed)
@@ -130,7 +136,7 @@ class DemoRecorder(Node):
         expert = WaypointExpert(shadow, shadow.task.expert_waypoints(shadow))
         bag = bags.EpisodeBag(directory, episode, {
             **spec.to_json(), "index_seed": self.index_seed, "episode": episode, "attempt": attempt,
-            "episode_seed": seed, "namespace": self.namespace, "expert": "flame_sim.expert.WaypointExpert"},
+            "episode_seed": seed, "scene": scene, "namespace": self.namespace, "expert": "flame_sim.expert.WaypointExpert"},
             namespace=self.namespace)
         try:
             step, success, state = 0, False, first_state

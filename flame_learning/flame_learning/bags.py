@@ -61,6 +61,19 @@ def list_bags(directory: Path) -> BagListing:
     return BagListing(complete, half)
 
 
+def refuse_another_scene(recorded: list[Path], scene: str, directory: Path) -> None:
+    """Demonstrations are only mixed with ones of the same scene (`flame_sim.scene.scene_digest`):
+    a folder recorded before the camera, objects, lights or textures changed is named, not reused."""
+    stale = [(bag, read_description(bag).get("scene")) for bag in recorded]
+    stale = [(bag, old) for bag, old in stale if old != scene]
+    if stale:
+        bag, old = stale[0]
+        raise BagError(f"{len(stale)} demonstration(s) in {directory} show another scene than this environment's "
+                       f"now ({bag.name}: {old or 'recorded before scenes were fingerprinted'}, now {scene}: the "
+                       f"camera, objects, lights or textures changed since); record into a fresh bag folder "
+                       f"or remove them")
+
+
 def read_description(bag: Path) -> dict:
     """The FLAME description (task, env, seeds, factors, outcome) stored in a bag's metadata."""
     try:

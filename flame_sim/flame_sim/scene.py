@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
+import re
 
 import numpy as np
 
@@ -104,3 +106,13 @@ def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames)
   <actuator>{actuators}</actuator>
 </mujoco>
 """
+
+
+def scene_digest(task, factors: Factors) -> str:
+    """A fingerprint of an environment's scene as this code builds it: the same on every machine
+    (files are named, not located), another once the camera, the objects, the lights or the textures
+    change. Recordings keep it, so demonstrations of an older scene are never mixed with new ones."""
+    xml = build_mjcf(task, factors, 128, panda.PandaNames("panda_"))
+    xml = re.sub(r'file="[^"]*/([^"/]*)"', r'file="\1"', xml)
+    return hashlib.sha256(xml.encode()).hexdigest()[:16]
+
