@@ -136,7 +136,8 @@ class DemoRecorder(Node):
         expert = WaypointExpert(shadow, shadow.task.expert_waypoints(shadow))
         bag = bags.EpisodeBag(directory, episode, {
             **spec.to_json(), "index_seed": self.index_seed, "episode": episode, "attempt": attempt,
-            "episode_seed": seed, "scene": scene, "namespace": self.namespace, "expert": "flame_sim.expert.WaypointExpert"},
+            "episode_seed": seed, "scene": scene, "namespace": self.namespace,
+            "expert": "flame_sim.expert.WaypointExpert"},
             namespace=self.namespace)
         try:
             step, success, state = 0, False, first_state
