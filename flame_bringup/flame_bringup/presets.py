@@ -162,7 +162,7 @@ PRESETS = {
 # the help of `flame demo` and the README's preset table say the same.
 WALL_TIMES = {
     "smoke": "about a minute (CI)",
-    "default": "about 12 minutes on 2 cores",
+    "default": "12–20 minutes on 2 cores (as busy as the machine is)",
     "byzantine": "about 3 minutes on 2 cores",
     "fleet": "about 12 minutes on 2 cores (400 robots in 4 processes)",
     "paper": "days on 2 CPU cores: for a machine with a GPU",
