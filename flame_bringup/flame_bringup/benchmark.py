@@ -66,10 +66,9 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
     wanted.update({e: preset.eval_demos for e in preset.validation_env_ids + preset.test_env_ids})
     task = make_task(preset.task)
     for env_id in wanted:
-        directory = env_dir(bag_root, preset.task, env_id)
         try:
-            scene = scene_digest(task, make_env(preset.task, env_id).factors)
-            refuse_another_scene(list_bags(directory).complete, scene, directory)
+            refuse_another_scene(env_dir(bag_root, preset.task, env_id),
+                                 scene_digest(task, make_env(preset.task, env_id).factors))
         except BagError as err:
             raise RuntimeError(str(err)) from None
     missing = {e: n for e, n in wanted.items() if _complete(bag_root, preset.task, e) < n}

@@ -100,7 +100,7 @@ class DemoRecorder(Node):
             self.get_logger().warning(f"ignoring half-written bag {half} (its recorder was stopped)")
         scene = scene_digest(make_task(spec.task), spec.factors)
         try:
-            bags.refuse_another_scene(listing.complete, scene, directory)
+            bags.refuse_another_scene(directory, scene)
         except bags.BagError as err:
             raise RecordingError(str(err)) from None
         have = len(listing.complete)

@@ -61,11 +61,11 @@ def list_bags(directory: Path) -> BagListing:
     return BagListing(complete, half)
 
 
-def refuse_another_scene(recorded: list[Path], scene: str, directory: Path) -> None:
+def refuse_another_scene(directory: Path, scene: str) -> None:
     """Demonstrations are only mixed with ones of the same scene (`flame_sim.scene.scene_digest`):
     a folder recorded before the camera, objects, lights or textures changed is named, not reused."""
-    stale = [(bag, read_description(bag).get("scene")) for bag in recorded]
-    stale = [(bag, old) for bag, old in stale if old != scene]
+    stale = [(bag, old) for bag in list_bags(directory).complete
+             if (old := read_description(bag).get("scene")) != scene]
     if stale:
         bag, old = stale[0]
         raise BagError(f"{len(stale)} demonstration(s) in {directory} show another scene than this environment's "
