@@ -9,7 +9,7 @@ from flwr.app.message_type import MessageType
 from flame_bringup.processes import resolve_executable, ros_params
 from flame_client.apps.bc import app as bc_app
 from flame_learning import bags
-from flame_learning.augmentation import augment, random_shift
+from flame_learning.augmentation import augment, colour_jitter, random_shift
 from flame_learning.controller import PolicyController
 from flame_learning.dataset import load_client_data, load_episodes, samples_from
 from flame_learning.evaluation import CentralEvaluator, EvaluationConfig, EvaluationReport, SplitResult, best_round
@@ -210,5 +210,27 @@ def test_random_shift_moves_whole_frames_and_only_in_training():
         assert windows, f"frame {k} is not a shifted copy of itself"
     assert not torch.equal(shifted, images)
     assert augment(images, "none", torch.Generator()) is images
-    with pytest.raises(ValueError, match="unknown augmentation 'flip'; known: none, random_shift"):
+    with pytest.raises(ValueError, match="unknown augmentation 'flip'; known: none, random_shift, colour_jitter"):
         TrainConfig(augment="flip")
+
+
+def test_colour_jitter_changes_each_frames_colours_within_range_and_composes():
+    from flame_learning.normalization import pixels
+    images = pixels(torch.randint(0, 256, (8, 3, 32, 32), dtype=torch.uint8))
+    jittered = colour_jitter(images, torch.Generator().manual_seed(3))
+    assert torch.equal(jittered, colour_jitter(images, torch.Generator().manual_seed(3)))  # seeded
+    assert jittered.shape == images.shape and jittered.min() >= -1.0 and jittered.max() <= 1.0
+    # Each frame gets its own colours: the channel means move by different amounts frame to frame.
+    shift = (jittered - images).mean(dim=(2, 3))
+    assert shift.abs().min() > 0 and len(set(shift[:, 0].round(decimals=3).tolist())) == len(images)
+    # Colours only: where a pixel sits is kept (the jitter is monotone in each channel's intensity).
+    flat, flat_jittered = images[0, 0].flatten(), jittered[0, 0].flatten()
+    order = flat.argsort()
+    assert bool((flat_jittered[order].diff() >= -1e-6).all())
+    # Joined names apply left to right with one generator, as a training batch sees them.
+    both = augment(images, "random_shift+colour_jitter", torch.Generator().manual_seed(5))
+    generator = torch.Generator().manual_seed(5)
+    assert torch.equal(both, colour_jitter(random_shift(images, generator), generator))
+    for bad in ("random_shift+random_shift", "random_shift+", "none+colour_jitter"):
+        with pytest.raises(ValueError, match="unknown augmentation"):
+            TrainConfig(augment=bad)

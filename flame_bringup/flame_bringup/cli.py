@@ -208,8 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--attack-scale", type=float, default=None,
                       help="the attack's scale, for sign_flip (default 4) and noise (default 10)")
     demo.add_argument("--augment", default=None,
-                      help="image augmentation in local training, beyond the paper: random_shift, or none (the "
-                           "preset's); flame_learning.augmentation")
+                      help="image augmentation in local training, beyond the paper: random_shift, colour_jitter, "
+                           "both joined by '+', or none (the preset's); flame_learning.augmentation")
     demo.add_argument("--robots-per-host", type=int, default=None,
                       help="robots per fleet-host process (0: a process per robot; default: the preset's)")
     demo.set_defaults(func=cmd_demo)
@@ -227,8 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
         experiment.add_argument(f"--{flag}", nargs="+", type=int, default=None,
                                 help=f"{what}; several values make an ablation curve")
     experiment.add_argument("--augment", nargs="+", default=None,
-                            help="image augmentation in local training, beyond the paper (none, random_shift); "
-                                 "several values make an axis")
+                            help="image augmentation in local training, beyond the paper (none, random_shift, "
+                                 "colour_jitter, or joined by '+': random_shift+colour_jitter); several values "
+                                 "make an axis")
     experiment.add_argument("--attacks", nargs="+", default=None,
                             help=f"an axis of attacks, e.g. none sign_flip noise: {ATTACK_HELP}")
     experiment.add_argument("--attackers", type=int, default=None,

@@ -6,7 +6,7 @@ import json
 from dataclasses import asdict, dataclass, replace
 
 from flame_client.attacks import ATTACKS, NO_ATTACK, Attack
-from flame_learning.augmentation import AUGMENTATIONS, NO_AUGMENTATION
+from flame_learning.augmentation import AUGMENTATIONS, COMBINE, NO_AUGMENTATION, is_augmentation
 from flame_learning.evaluation import BEST_ROUND_TIE_BREAKS
 from flame_sim.envs import FLAME_ENVS_PER_TASK, HELD_OUT
 
@@ -67,7 +67,8 @@ class Preset:
             "rollouts_per_env": self.rollouts_per_env >= 1, "image_size": self.image_size % 8 == 0,
             "robots_per_host": self.robots_per_host >= 0, "eval_max_steps": self.eval_max_steps >= 1,
             f"tie_break (one of {', '.join(BEST_ROUND_TIE_BREAKS)})": self.tie_break in BEST_ROUND_TIE_BREAKS,
-            f"augment (one of {', '.join(AUGMENTATIONS)})": self.augment in AUGMENTATIONS,
+            f"augment (one of {', '.join(AUGMENTATIONS)}, or several joined by '{COMBINE}')":
+                is_augmentation(self.augment),
             "eval_mode": self.eval_mode in ("inprocess", "ros"),
             "strategy_args (a JSON object)": _is_json_object(self.strategy_args),
             f"attack (one of {NO_ATTACK}, {', '.join(ATTACKS)})": self.attack in (NO_ATTACK, *ATTACKS),
