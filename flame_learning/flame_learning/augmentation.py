@@ -24,8 +24,8 @@ COMBINE = "+"
 # DrQ pads 84-pixel frames by 4: about 5 % of the side.
 SHIFT_FRACTION = 4 / 84
 # Drawn per frame, on intensities in [0, 1]: brightness added, contrast about the frame's mean, and a
-# gain per channel (a light's colour tints the whole frame). torchvision's ColorJitter defaults in
-# DrQ-v2-style pipelines are of this size (0.2-0.4).
+# gain per channel (a light's colour tints the whole frame). Moderate ranges, chosen once and not tuned:
+# the frames stay recognisable while no training environment's colours are the only ones seen.
 BRIGHTNESS = 0.2
 CONTRAST = 0.4
 CHANNEL_GAIN = 0.4
