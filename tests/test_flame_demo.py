@@ -190,3 +190,50 @@ def test_methods_run_as_the_paper_describes_them_unless_told_otherwise():
         base.with_overrides(tie_break="last")
     with pytest.raises(ValueError, match="bad value for augment"):
         base.with_overrides(augment="flip")
+
+
+def _domain_processes(domain: str) -> list[str]:
+    """The live processes that carry ROS_DOMAIN_ID=`domain` (a fleet's private domain)."""
+    found = []
+    for pid in Path("/proc").glob("[0-9]*"):
+        try:
+            environ = (pid / "environ").read_bytes()
+        except OSError:
+            continue
+        if f"ROS_DOMAIN_ID={domain}".encode() in environ.split(b"\0") and pid.name != str(os.getpid()):
+            found.append(pid.name)
+    return found
+
+
+@pytest.mark.parametrize("stage", ["recording", "federation"])
+def test_a_stop_between_two_process_starts_leaves_none_behind(tmp_path, monkeypatch, stage):
+    """A signal can land while the fleet is still starting: the sim up and its recorder not yet, or the
+    aggregator up and the robots not yet. What was started is stopped all the same."""
+    from flame_bringup import benchmark
+    from flame_bringup.presets import PRESETS
+
+    env = Fleet(tmp_path / "fleet").env
+    started, real_start_node = [], benchmark.start_node
+    second = "demo_recorder" if stage == "recording" else None
+
+    def start_node(package, executable, *args, **kwargs):
+        if executable == second:
+            raise KeyboardInterrupt  # as the signal handler raises it, between two starts
+        process = real_start_node(package, executable, *args, **kwargs)
+        started.append(process)
+        return process
+
+    def start_robot_client(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(benchmark, "start_node", start_node)
+    monkeypatch.setattr(benchmark, "start_robot_client", start_robot_client)
+    preset, run = PRESETS["smoke"], tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        if stage == "recording":
+            benchmark.record_demos(preset, tmp_path / "bags", run / "logs", env)
+        else:
+            benchmark.federate(preset, tmp_path / "bags", run, run / "logs", env)
+    assert [Path(p.args[0]).name for p in started] == ["sim_node" if stage == "recording" else "aggregator"]
+    assert all(p.poll() is not None for p in started)
+    assert not _domain_processes(env["ROS_DOMAIN_ID"]), "processes left running"

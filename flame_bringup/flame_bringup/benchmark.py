@@ -88,6 +88,7 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
     print(f"[{_now()}] recording {sum(n - _complete(bag_root, preset.task, e) for e, n in missing.items())} "
           f"expert demonstrations through {len(jobs)} recorder(s), {RECORDERS_AT_ONCE} at a time -> {bag_root}")
     started, running, status = time.monotonic(), [], StatusLine()
+    processes = []  # every process started here, so a signal between two starts leaves none behind
     try:
         while jobs or running:
             while jobs and len(running) < RECORDERS_AT_ONCE:
@@ -95,9 +96,11 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
                 name = namespace.strip("/")
                 sim = start_node("flame_sim", "sim_node", logs / f"{name}_sim.log", env=env, namespace=namespace,
                                  task=preset.task, env_id=env_ids[0])
+                processes.append(sim)
                 recorder = start_node("flame_client", "demo_recorder", logs / f"{name}_recorder.log", env=env,
                                       namespace=namespace, task=preset.task, env_ids=env_ids, demos=demos,
                                       bag_root=str(bag_root))
+                processes.append(recorder)
                 running.append((name, sim, recorder))
             for job in list(running):
                 name, sim, recorder = job
@@ -112,8 +115,7 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
                             f"({time.monotonic() - started:.0f} s; recording: {', '.join(j[0] for j in running)})")
             time.sleep(0.5)
     finally:
-        for _name, sim, recorder in running:
-            stop_all([recorder, sim])
+        stop_all(processes)
     elapsed = time.monotonic() - started
     have = sum(min(_complete(bag_root, preset.task, e), n) for e, n in wanted.items())
     if have < total:  # a recorder stopped by a signal exits 0 with its job unfinished
@@ -177,23 +179,25 @@ def _robot_rows(preset: Preset, bag_root: Path, keys: Path, seed: int) -> list[d
     return rows
 
 
-def start_robots(preset: Preset, bag_root: Path, keys: Path, logs: Path, env: dict, seed: int) -> list:
-    """The robot clients: a process each, or (`robots_per_host`) fleet hosts of that many robots.
+def start_robots(preset: Preset, bag_root: Path, keys: Path, logs: Path, env: dict, seed: int,
+                 processes: list) -> None:
+    """The robot clients: a process each, or (`robots_per_host`) fleet hosts of that many robots, each
+    appended to `processes` as it starts (a signal midway leaves the caller all there is to stop).
     Robots share the cores: one torch thread each keeps them from fighting over them."""
     rows = _robot_rows(preset, bag_root, keys, seed)
     aggregator_key = robot_parameters(keys, "")["aggregator_key"]
     if not preset.robots_per_host:
-        return [start_robot_client(row.pop("client_id"), row.pop("client_app"), logs, env=env,
-                                   aggregator_key=aggregator_key, **row) for row in rows]
-    hosts = []
-    for k in range(0, len(rows), preset.robots_per_host):
-        robots_file = logs.parent / "fleet" / f"fleet_{len(hosts)}.yaml"
+        for row in rows:
+            processes.append(start_robot_client(row.pop("client_id"), row.pop("client_app"), logs, env=env,
+                                                aggregator_key=aggregator_key, **row))
+        return
+    for host, k in enumerate(range(0, len(rows), preset.robots_per_host)):
+        robots_file = logs.parent / "fleet" / f"fleet_{host}.yaml"
         robots_file.parent.mkdir(parents=True, exist_ok=True)
         robots_file.write_text(yaml.safe_dump({"robots": rows[k:k + preset.robots_per_host]}, sort_keys=False))
-        hosts.append(start_node("flame_client", "fleet", logs / f"fleet_{len(hosts)}.log", env=env,
-                                node_name=f"fleet_{len(hosts)}", robots_file=str(robots_file),
-                                aggregator_key=aggregator_key, torch_threads=1))
-    return hosts
+        processes.append(start_node("flame_client", "fleet", logs / f"fleet_{host}.log", env=env,
+                                    node_name=f"fleet_{host}", robots_file=str(robots_file),
+                                    aggregator_key=aggregator_key, torch_threads=1))
 
 
 def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, seed: int = 0) -> float:
@@ -208,27 +212,30 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
     # An authenticated fleet, the default path: keys for this run in its folder.
     keys = out / "keys"
     ensure_keys(keys, [f"robot_{e}" for e in preset.train_envs])
-    processes = []
-    if preset.eval_mode == "ros":
-        processes.append(start_node("flame_sim", "sim_node", logs / "evaluator_sim.log", env=env,
-                                    namespace="/evaluator", task=preset.task, env_id=preset.validation_env_ids[0]))
-    aggregator = start_node(
-        "flame_server", "aggregator", logs / "aggregator.log", env=env, strategy=preset.strategy,
-        num_rounds=preset.rounds, min_clients=preset.clients, fraction_train=fraction, fraction_evaluate=fraction,
-        strategy_args=json.dumps({"min_train_nodes": preset.clients_per_round,
-                                  "min_evaluate_nodes": preset.clients_per_round, **json.loads(preset.strategy_args)}),
-        round_timeout=preset.round_timeout, run_dir=str(out), seed=seed,
-        model="flame_learning.policy:make_policy", model_args=json.dumps({"image_size": preset.image_size}),
-        train_config=json.dumps(train_config), evaluation=json.dumps(evaluation), **aggregator_parameters(keys))
-    processes.append(aggregator)
-    processes += start_robots(preset, bag_root, keys, logs, env, seed)
-    print(f"[{_now()}] federation: {preset.strategy}, {preset.rounds} rounds, {preset.clients_per_round} of "
-          f"{preset.clients} robots per round, {preset.local_epochs} local epochs; logs in {logs}")
-    if preset.attackers:
-        print(f"[{_now()}] Byzantine robots: {byzantine_line(preset)}")
-    print(_row(ROUND_COLUMNS), flush=True)
-    started, shown, status = time.monotonic(), 0, StatusLine()
+    processes = []  # every process started, so a signal between two starts leaves none behind
     try:
+        if preset.eval_mode == "ros":
+            processes.append(start_node("flame_sim", "sim_node", logs / "evaluator_sim.log", env=env,
+                                        namespace="/evaluator", task=preset.task,
+                                        env_id=preset.validation_env_ids[0]))
+        aggregator = start_node(
+            "flame_server", "aggregator", logs / "aggregator.log", env=env, strategy=preset.strategy,
+            num_rounds=preset.rounds, min_clients=preset.clients, fraction_train=fraction,
+            fraction_evaluate=fraction,
+            strategy_args=json.dumps({"min_train_nodes": preset.clients_per_round,
+                                      "min_evaluate_nodes": preset.clients_per_round,
+                                      **json.loads(preset.strategy_args)}),
+            round_timeout=preset.round_timeout, run_dir=str(out), seed=seed,
+            model="flame_learning.policy:make_policy", model_args=json.dumps({"image_size": preset.image_size}),
+            train_config=json.dumps(train_config), evaluation=json.dumps(evaluation), **aggregator_parameters(keys))
+        processes.append(aggregator)
+        start_robots(preset, bag_root, keys, logs, env, seed, processes)
+        print(f"[{_now()}] federation: {preset.strategy}, {preset.rounds} rounds, {preset.clients_per_round} of "
+              f"{preset.clients} robots per round, {preset.local_epochs} local epochs; logs in {logs}")
+        if preset.attackers:
+            print(f"[{_now()}] Byzantine robots: {byzantine_line(preset)}")
+        print(_row(ROUND_COLUMNS), flush=True)
+        started, shown, status = time.monotonic(), 0, StatusLine()
         while True:
             path = RoundRecord.path(out, shown)
             if path.exists():
