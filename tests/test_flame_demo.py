@@ -31,6 +31,19 @@ def flame(tmp_path, *args, timeout=600) -> subprocess.CompletedProcess:
     return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
 
 
+def _domain_processes(domain: str) -> list[str]:
+    """The live processes that carry ROS_DOMAIN_ID=`domain` (a fleet's private domain)."""
+    found = []
+    for pid in Path("/proc").glob("[0-9]*"):
+        try:
+            environ = (pid / "environ").read_bytes()
+        except OSError:
+            continue
+        if f"ROS_DOMAIN_ID={domain}".encode() in environ.split(b"\0") and pid.name != str(os.getpid()):
+            found.append(pid.name)
+    return found
+
+
 def test_sigterm_stops_the_whole_fleet(tmp_path):
     env = Fleet(tmp_path / "fleet").env
     process = subprocess.Popen([str(ROOT / "flame"), "demo", "--preset", "smoke", "--rounds", "5", "--out",
@@ -43,14 +56,7 @@ def test_sigterm_stops_the_whole_fleet(tmp_path):
     process.terminate()
     _out, err = process.communicate(timeout=60)
     assert process.returncode == 130 and "the fleet's processes were stopped" in err
-    survivors = []  # processes of this fleet: they carry its private ROS_DOMAIN_ID
-    for pid in Path("/proc").glob("[0-9]*"):
-        try:
-            environ = (pid / "environ").read_bytes()
-        except OSError:
-            continue
-        if f"ROS_DOMAIN_ID={env['ROS_DOMAIN_ID']}".encode() in environ.split(b"\0"):
-            survivors.append(pid.name)
+    survivors = _domain_processes(env["ROS_DOMAIN_ID"])
     assert not survivors, f"processes left running after SIGTERM: {survivors}"
 
 
@@ -190,19 +196,6 @@ def test_methods_run_as_the_paper_describes_them_unless_told_otherwise():
         base.with_overrides(tie_break="last")
     with pytest.raises(ValueError, match="bad value for augment"):
         base.with_overrides(augment="flip")
-
-
-def _domain_processes(domain: str) -> list[str]:
-    """The live processes that carry ROS_DOMAIN_ID=`domain` (a fleet's private domain)."""
-    found = []
-    for pid in Path("/proc").glob("[0-9]*"):
-        try:
-            environ = (pid / "environ").read_bytes()
-        except OSError:
-            continue
-        if f"ROS_DOMAIN_ID={domain}".encode() in environ.split(b"\0") and pid.name != str(os.getpid()):
-            found.append(pid.name)
-    return found
 
 
 @pytest.mark.parametrize("stage", ["recording", "federation"])
