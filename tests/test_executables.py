@@ -77,7 +77,7 @@ def flame_run(tmp_path, *args, timeout=60):
     (["strategy:=krum", """strategy_args:='{"momentum": 1}'"""], "strategy 'krum' takes no argument(s) momentum"),
     (["strategy_args:={unclosed"], "bad --ros-args"),
     (["model:=flame_learning.policy:NoSuchModel"], "has no attribute 'NoSuchModel'"),
-    (["""model_args:='{"image_size": 60}'"""], "image_size must be a multiple of 8, got 60"),
+    (["""model_args:='{"image_size": 60}'"""], "image_size must be a positive multiple of 8, got 60"),
     (["""evaluation:='{"task": "close_box", "test_envs": [410]}'"""], "evaluation: missing key(s) validation_envs"),
     (["""evaluation:='{"task": "close_box", "validation_envs": [400], "test_envs": [], "mode": "ros"}'"""],
      "evaluation: test_envs must be a non-empty list of environment ids, got []"),

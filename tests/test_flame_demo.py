@@ -140,6 +140,28 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     assert len(json.loads((tmp / "grid" / "results.json").read_text())) == 4
     preset = json.loads((tmp / "grid" / "close_box-fedavgm-rounds2" / "preset.json").read_text())
     assert json.loads(preset["strategy_args"]) == {"server_momentum": 0.9}  # the paper's FedAvgM, by default
+    # Cells of an older commit, before a preset field existed, are those cells when the field keeps its default.
+    for cell in (tmp / "grid").glob("close_box-*/preset.json"):
+        recorded = json.loads(cell.read_text())
+        del recorded["image_norm"]
+        cell.write_text(json.dumps(recorded))
+    again = flame(tmp, "experiment", "--preset", "smoke", "--tasks", "close_box", "--strategies", "fedavg",
+                  "fedavgm", "--rounds", "1", "2", "--out", str(tmp / "grid"), "--bags", str(tmp / "bags"))
+    assert again.returncode == 0 and again.stdout.count(", reused ===") == 4, again.stdout[-3000:]
+
+
+def test_a_run_with_a_normalised_image_encoder_federates_that_encoder(smoke_run):
+    from flame_learning.checkpoints import load_policy
+
+    tmp, first = smoke_run
+    assert first.returncode == 0
+    done = flame(tmp, "demo", "--preset", "smoke", "--rounds", "1", "--image-norm", "group", "--out",
+                 str(tmp / "grouped"), "--bags", str(tmp / "bags"))
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "make_policy(image_size=64, image_norm='group')" in (tmp / "grouped" / "report.md").read_text()
+    trained, initial = (load_policy(tmp / "grouped" / f"round_00{k}.pt") for k in (1, 0))
+    assert trained.config.image_norm == "group" and isinstance(trained.image_encoder[1], torch.nn.GroupNorm)
+    assert any(not torch.equal(a, b) for a, b in zip(trained.state_dict().values(), initial.state_dict().values()))
 
 
 def test_the_readme_states_each_presets_cost_as_the_command_line_does():
@@ -171,6 +193,7 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
     (["demo", "--preset", "smoke", "--demos", "1"], "bad value for demos_per_client"),
     (["demo", "--preset", "huge"], "invalid choice: 'huge'"),
     (["demo", "--preset", "smoke", "--strategy-args", "[1]"], "bad value for strategy_args (a JSON object)"),
+    (["demo", "--preset", "smoke", "--image-norm", "batch"], "bad value for image_norm (one of none, group)"),
     (["experiment", "--tasks", "fly_to_moon"], "unknown task(s) fly_to_moon"),
 ])
 def test_bad_demo_arguments_are_named(tmp_path, args, message):

@@ -13,7 +13,8 @@ from flame_learning.augmentation import augment, colour_jitter, random_shift
 from flame_learning.controller import PolicyController
 from flame_learning.dataset import load_client_data, load_episodes, samples_from
 from flame_learning.evaluation import CentralEvaluator, EvaluationConfig, EvaluationReport, SplitResult, best_round
-from flame_learning.policy import make_policy
+from flame_learning.checkpoints import load_policy
+from flame_learning.policy import IMAGE_NORMS, make_policy
 from flame_learning.rollout import SimRobot, run_episode
 from flame_learning.training import TrainConfig, action_rmse, train
 from flame_sim import panda
@@ -93,6 +94,29 @@ def test_the_client_app_trains_and_evaluates_on_the_robots_bags(bag_root):
     reply = bc_app(_message(MessageType.EVALUATE, model, {"server-round": 1}), _context(node_config))
     assert reply.content["metrics"]["num-examples"] == len(data.validation)
     assert reply.content["metrics"]["val_rmse"] == pytest.approx(action_rmse(model, data.validation), rel=1e-5)
+
+
+def test_the_client_app_trains_the_image_encoder_its_node_config_names(bag_root):
+    node_config = {"bag-dir": str(bags.env_dir(bag_root, TASK, ENV)), "image-size": 32, "image-norm": "group"}
+    model = make_policy(32, "group")
+    reply = bc_app(_message(MessageType.TRAIN, model, {"server-round": 1, "local-epochs": 1}), _context(node_config))
+    assert not reply.has_error(), reply.error
+    assert reply.content["arrays"].to_torch_state_dict().keys() == model.state_dict().keys()
+    # The paper's encoder sent to a robot configured for the other one: refused, not half-loaded.
+    with pytest.raises(RuntimeError, match="image_encoder.10.weight"):
+        bc_app(_message(MessageType.TRAIN, make_policy(32), {"server-round": 1}), _context(node_config))
+
+
+def test_a_checkpoint_says_which_image_encoder_it_holds(tmp_path):
+    image, state = torch.rand(1, 3, 32, 32) * 2 - 1, torch.zeros(1, 8)
+    for image_norm in IMAGE_NORMS:
+        model = make_policy(32, image_norm)
+        torch.save(model.state_dict(), tmp_path / f"{image_norm}.pt")
+        loaded = load_policy(tmp_path / f"{image_norm}.pt")
+        assert loaded.config == model.config
+        assert torch.equal(loaded(image, state), model.eval()(image, state))
+    with pytest.raises(ValueError, match="image_norm must be one of none, group, got 'batch'"):
+        make_policy(32, "batch")
 
 
 def test_the_client_app_names_what_is_missing(tmp_path):

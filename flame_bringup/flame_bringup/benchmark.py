@@ -173,7 +173,8 @@ def _robot_rows(preset: Preset, bag_root: Path, keys: Path, seed: int) -> list[d
         rows.append({"client_id": client_id, "client_app": client_app, "task": preset.task, "env_id": e,
                      "num_samples": _num_samples(bag_dir, preset.demos_per_client),
                      "node_config": f"bag-dir='{bag_dir}' demos={preset.demos_per_client} "
-                                    f"image-size={preset.image_size} seed={seed + e} torch-threads=1 "
+                                    f"image-size={preset.image_size} image-norm='{preset.image_norm}' seed={seed + e} "
+                                    f"torch-threads=1 "
                                     f"{attack_config}".rstrip(),
                      "private_key": robot_parameters(keys, client_id)["private_key"]})
     return rows
@@ -226,7 +227,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
                                       "min_evaluate_nodes": preset.clients_per_round,
                                       **json.loads(preset.strategy_args)}),
             round_timeout=preset.round_timeout, run_dir=str(out), seed=seed,
-            model="flame_learning.policy:make_policy", model_args=json.dumps({"image_size": preset.image_size}),
+            model="flame_learning.policy:make_policy", model_args=json.dumps(preset.policy_args),
             train_config=json.dumps(train_config), evaluation=json.dumps(evaluation), **aggregator_parameters(keys))
         processes.append(aggregator)
         start_robots(preset, bag_root, keys, logs, env, seed, processes)

@@ -210,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--augment", default=None,
                       help="image augmentation in local training, beyond the paper: random_shift, colour_jitter, "
                            "both joined by '+', or none (the preset's); flame_learning.augmentation")
+    demo.add_argument("--image-norm", default=None,
+                      help="norms in the policy's image encoder, beyond the paper: group (GroupNorm after each "
+                           "convolution, LayerNorm on the image features) or none (the paper's, the preset's)")
     demo.add_argument("--robots-per-host", type=int, default=None,
                       help="robots per fleet-host process (0: a process per robot; default: the preset's)")
     demo.set_defaults(func=cmd_demo)
@@ -230,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
                             help="image augmentation in local training, beyond the paper (none, random_shift, "
                                  "colour_jitter, or joined by '+': random_shift+colour_jitter); several values "
                                  "make an axis")
+    experiment.add_argument("--image-norm", nargs="+", default=None,
+                            help="norms in the policy's image encoder, beyond the paper (none: the paper's; "
+                                 "group); several values make an axis")
     experiment.add_argument("--attacks", nargs="+", default=None,
                             help=f"an axis of attacks, e.g. none sign_flip noise: {ATTACK_HELP}")
     experiment.add_argument("--attackers", type=int, default=None,

@@ -16,7 +16,7 @@ import itertools
 import json
 import sys
 import time
-from dataclasses import asdict
+from dataclasses import MISSING, asdict, fields
 from pathlib import Path
 
 import matplotlib
@@ -32,7 +32,7 @@ from flame_server.run_records import FinalEvaluation  # noqa: E402
 from flame_sim.tasks import TASKS  # noqa: E402
 
 ABLATIONS = {"clients": "clients", "demos": "demos_per_client", "epochs": "local_epochs", "rounds": "rounds",
-             "image_size": "image_size", "augment": "augment"}
+             "image_size": "image_size", "augment": "augment", "image_norm": "image_norm"}
 ATTACK_AXIS = "attack"
 
 
@@ -134,9 +134,12 @@ def _finished_run(run_dir: Path, preset) -> FinalEvaluation | None:
     """The evaluation of a run of this very preset that finished in `run_dir` before (an experiment
     started again on its folder goes on where it stopped), or None."""
     try:
-        same = json.loads((run_dir / "preset.json").read_text()) == json.loads(json.dumps(asdict(preset)))
+        recorded = json.loads((run_dir / "preset.json").read_text())
+        # A field newer than the run is the setting the run had when it is at its default.
+        defaults = {f.name: f.default for f in fields(preset) if f.default is not MISSING}
+        same = {**json.loads(json.dumps(defaults)), **recorded} == json.loads(json.dumps(asdict(preset)))
         return FinalEvaluation.load(run_dir) if same and (run_dir / "report.md").exists() else None
-    except (OSError, ValueError):
+    except (OSError, ValueError, TypeError):
         return None
 
 

@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass, replace
 from flame_client.attacks import ATTACKS, NO_ATTACK, Attack
 from flame_learning.augmentation import AUGMENTATIONS, COMBINE, NO_AUGMENTATION, is_augmentation
 from flame_learning.evaluation import BEST_ROUND_TIE_BREAKS
+from flame_learning.policy import IMAGE_NORMS, PAPER_IMAGE_NORM
 from flame_sim.envs import FLAME_ENVS_PER_TASK, HELD_OUT
 
 VALIDATION_START = FLAME_ENVS_PER_TASK - 2 * HELD_OUT  # env 400: FLAME's first validation environment
@@ -56,6 +57,8 @@ class Preset:
     tie_break: str = "lowest_rmse"  # best round among equal validation success (lowest_rmse; first: ELSA's)
     # Beyond the paper: image augmentation in local training (flame_learning.augmentation); "none" is the paper's.
     augment: str = NO_AUGMENTATION
+    # Beyond the paper: norms in the policy's image encoder (flame_learning.policy); "none" is the paper's.
+    image_norm: str = PAPER_IMAGE_NORM
 
     def __post_init__(self):
         checks = {
@@ -69,6 +72,7 @@ class Preset:
             f"tie_break (one of {', '.join(BEST_ROUND_TIE_BREAKS)})": self.tie_break in BEST_ROUND_TIE_BREAKS,
             f"augment (one of {', '.join(AUGMENTATIONS)}, or several joined by '{COMBINE}')":
                 is_augmentation(self.augment),
+            f"image_norm (one of {', '.join(IMAGE_NORMS)})": self.image_norm in IMAGE_NORMS,
             "eval_mode": self.eval_mode in ("inprocess", "ros"),
             "strategy_args (a JSON object)": _is_json_object(self.strategy_args),
             f"attack (one of {NO_ATTACK}, {', '.join(ATTACKS)})": self.attack in (NO_ATTACK, *ATTACKS),
@@ -97,6 +101,16 @@ class Preset:
     @property
     def test_env_ids(self) -> list[int]:
         return list(range(TEST_START, TEST_START + self.test_envs))
+
+    @property
+    def policy_args(self) -> dict:
+        """The keyword arguments of flame_learning.policy.make_policy: the aggregator and every robot
+        build the same policy from them."""
+        return {"image_size": self.image_size, "image_norm": self.image_norm}
+
+    @property
+    def policy_call(self) -> str:
+        return ", ".join(f"{key}={value!r}" for key, value in self.policy_args.items())
 
     @property
     def attack_spec(self) -> Attack | None:

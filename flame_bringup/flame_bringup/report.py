@@ -171,7 +171,7 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
               f"({'success' if evaluation.gif_episode.success else 'failure'} after "
               f"{evaluation.gif_episode.steps} steps): ![rollout]({evaluation.gif})", "",
               f"Checkpoints: `round_000.pt` … `round_{len(rounds) - 1:03d}.pt` (torch state_dicts of "
-              f"`flame_learning.policy.make_policy(image_size={preset.image_size})`); metrics per round in "
+              f"`flame_learning.policy.make_policy({preset.policy_call})`); metrics per round in "
               "`round_*.json`, the evaluation in `evaluation.json`, the preset in `preset.json`.", "",
               "```", json.dumps(asdict(preset)), "```", ""]
     out = run_dir / "report.md"

@@ -9,10 +9,12 @@ from pathlib import Path
 
 import torch
 
-from .policy import BCPolicy, make_policy
+from .policy import BCPolicy, PolicyConfig, make_policy
 
 EVALUATION_FILE = "evaluation.json"  # the run's final evaluation; its best_round is the round to deploy
-_FIRST_DENSE = "image_encoder.7.weight"  # (256, 128 * (size/8)^2): the image size it was built for
+# The image encoder's dense layer, (256, 128 * (size/8)^2): the image size the policy was built for. Its
+# index in the encoder tells the encoder: the paper's (7), or with a norm after each convolution (10).
+_FIRST_DENSE = {"image_encoder.7.weight": "none", "image_encoder.10.weight": "group"}
 
 
 class CheckpointError(ValueError):
@@ -32,15 +34,20 @@ def best_round(run_dir: Path) -> int:
         raise CheckpointError(f"{path}: no best round ({type(err).__name__}: {err}); is the run finished?") from None
 
 
-def image_size_of(state_dict: dict) -> int:
-    """The image size a BC policy's weights were built for."""
-    weight = state_dict.get(_FIRST_DENSE)
-    if weight is None or weight.dim() != 2 or weight.shape[1] % 128:
-        raise CheckpointError(f"not a BC policy's weights: no {_FIRST_DENSE} of shape (256, 128·k²)")
+def policy_config_of(state_dict: dict) -> PolicyConfig:
+    """The image size and image encoder a BC policy's weights were built for."""
+    # (The grouped encoder's 7 is a GroupNorm's weight, a vector.)
+    found = [(key, norm) for key, norm in _FIRST_DENSE.items()
+             if isinstance(state_dict.get(key), torch.Tensor) and state_dict[key].dim() == 2]
+    weight = state_dict[found[0][0]] if len(found) == 1 else None
+    if weight is None or weight.shape[1] % 128:
+        raise CheckpointError(f"not a BC policy's weights: not one of {' or '.join(_FIRST_DENSE)} "
+                              "of shape (256, 128·k²)")
+    key, image_norm = found[0]
     side = math.isqrt(weight.shape[1] // 128)
     if side * side * 128 != weight.shape[1]:
-        raise CheckpointError(f"{_FIRST_DENSE} has {weight.shape[1]} inputs: not 128 × a square")
-    return 8 * side
+        raise CheckpointError(f"{key} has {weight.shape[1]} inputs: not 128 × a square")
+    return PolicyConfig(image_size=8 * side, image_norm=image_norm)
 
 
 def load_policy(path: Path, image_size: int = 0) -> BCPolicy:
@@ -55,10 +62,11 @@ def load_policy(path: Path, image_size: int = 0) -> BCPolicy:
         raise CheckpointError(f"cannot read checkpoint {path}: {type(err).__name__}: {err}") from None
     if not isinstance(state, dict):
         raise CheckpointError(f"{path} holds a {type(state).__name__}, not a state_dict")
-    size = image_size_of(state)
+    config = policy_config_of(state)
+    size = config.image_size
     if image_size and size != image_size:
         raise CheckpointError(f"{path} is a policy for {size}x{size} images, not {image_size}x{image_size}")
-    model = make_policy(size)
+    model = make_policy(size, config.image_norm)
     try:
         model.load_state_dict(state)
     except RuntimeError as err:

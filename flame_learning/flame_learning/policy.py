@@ -8,30 +8,40 @@ import torch
 from torch import nn
 
 
+# How the image encoder normalises its activations. "none" is the paper's encoder. "group" puts a
+# GroupNorm (8 groups) after each convolution and a LayerNorm on the 256 image features, each before
+# its ReLU: in the paper's encoder the image features start ~100x smaller than the state's and, on
+# scoop_with_spatula, every image unit's ReLU is dead by round 4 (the policy drives blind). Neither
+# norm keeps running statistics, so federated averaging averages every array the same way.
+PAPER_IMAGE_NORM = "none"
+IMAGE_NORMS = (PAPER_IMAGE_NORM, "group")
+GROUPS = 8
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     image_size: int = 128
     state_dim: int = 8
     action_dim: int = 8
+    image_norm: str = PAPER_IMAGE_NORM
+
+    def __post_init__(self):
+        if self.image_size < 8 or self.image_size % 8:
+            raise ValueError(f"image_size must be a positive multiple of 8, got {self.image_size}")
+        if self.image_norm not in IMAGE_NORMS:
+            raise ValueError(f"image_norm must be one of {', '.join(IMAGE_NORMS)}, got {self.image_norm!r}")
 
 
 class BCPolicy(nn.Module):
     """RGB image -> CNN (32, 64, 128; 3x3, stride 2) -> FC 256; state -> MLP 256 -> 128;
     concatenated (384) -> FC 512 -> action with Tanh (actions are normalised to [-1, 1]).
-    About 8.7 M parameters at 128x128."""
+    About 8.7 M parameters at 128x128. `config.image_norm` adds norms to the image encoder
+    (beyond the paper; the paper's encoder keeps its layer indices, so its checkpoints load)."""
 
     def __init__(self, config: PolicyConfig = PolicyConfig()):
         super().__init__()
         self.config = config
-        if config.image_size % 8:
-            raise ValueError(f"image_size must be a multiple of 8, got {config.image_size}")
-        feature = config.image_size // 8
-        self.image_encoder = nn.Sequential(
-            nn.Conv2d(3, 32, 3, stride=2, padding=1), nn.ReLU(),
-            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.ReLU(),
-            nn.Conv2d(64, 128, 3, stride=2, padding=1), nn.ReLU(),
-            nn.Flatten(), nn.Linear(128 * feature * feature, 256), nn.ReLU(),
-        )
+        self.image_encoder = _image_encoder(config)
         self.state_encoder = nn.Sequential(
             nn.Linear(config.state_dim, 256), nn.ReLU(), nn.Linear(256, 128), nn.ReLU(),
         )
@@ -42,11 +52,25 @@ class BCPolicy(nn.Module):
         return self.head(torch.cat([self.image_encoder(image), self.state_encoder(state)], dim=1))
 
 
+def _image_encoder(config: PolicyConfig) -> nn.Sequential:
+    grouped = config.image_norm == "group"
+    layers: list[nn.Module] = []
+    for channels_in, channels_out in ((3, 32), (32, 64), (64, 128)):
+        layers.append(nn.Conv2d(channels_in, channels_out, 3, stride=2, padding=1))
+        layers += [nn.GroupNorm(GROUPS, channels_out)] if grouped else []
+        layers.append(nn.ReLU())
+    feature = config.image_size // 8
+    layers += [nn.Flatten(), nn.Linear(128 * feature * feature, 256)]
+    layers += [nn.LayerNorm(256)] if grouped else []
+    return nn.Sequential(*layers, nn.ReLU())
+
+
 def num_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def make_policy(image_size: int = 128) -> BCPolicy:
+def make_policy(image_size: int = 128, image_norm: str = PAPER_IMAGE_NORM) -> BCPolicy:
     """The policy at `image_size`, seeded so every process builds the same initial weights."""
+    config = PolicyConfig(image_size=image_size, image_norm=image_norm)
     torch.manual_seed(0)
-    return BCPolicy(PolicyConfig(image_size=image_size))
+    return BCPolicy(config)

@@ -8,6 +8,8 @@ Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
                   names under any namespace)
   demos           how many of them to use, the first ones (default: all)
   image-size      policy input size (default 128; bags are resampled to it)
+  image-norm      norms in the policy's image encoder: 'none' (the paper's, default) or 'group'
+                  (flame_learning.policy); the aggregator's model must be built the same
   train-fraction  share of episodes trained on, the rest is the local validation split (0.9)
   seed            split and shuffling seed (0)
   torch-threads   threads torch may use in this process (0: torch's default)
@@ -28,7 +30,7 @@ from flwr.clientapp import ClientApp
 
 from flame_client.progress import report
 from flame_learning.dataset import BagTopics, ClientData, Samples, load_client_data
-from flame_learning.policy import BCPolicy, make_policy
+from flame_learning.policy import PAPER_IMAGE_NORM, BCPolicy, make_policy
 from flame_learning.training import TrainConfig, action_rmse, train
 
 app = ClientApp()
@@ -53,7 +55,7 @@ def robot_setup(msg: Message, context: Context) -> tuple[BCPolicy, ClientData, i
     demos = int(config["demos"]) if "demos" in config else None
     data = _client_data(str(config["bag-dir"]), image_size, float(config.get("train-fraction", 0.9)), seed, demos,
                         BagTopics.from_node_config(config))
-    model = make_policy(image_size)
+    model = make_policy(image_size, str(config.get("image-norm", PAPER_IMAGE_NORM)))
     model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
     return model, data, seed
 
