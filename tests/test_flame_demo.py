@@ -150,6 +150,7 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     assert again.returncode == 0 and again.stdout.count(", reused ===") == 4, again.stdout[-3000:]
 
 
+@pytest.mark.timeout(600)  # a whole smoke run: the flame call's own timeout governs
 def test_a_run_with_a_normalised_image_encoder_federates_that_encoder(smoke_run):
     from flame_learning.checkpoints import load_policy
 
