@@ -9,12 +9,10 @@ from pathlib import Path
 
 import torch
 
-from .policy import BCPolicy, PolicyConfig, make_policy
+from .policy import IMAGE_NORMS, BCPolicy, PolicyConfig, dense_weight_key, make_policy
 
 EVALUATION_FILE = "evaluation.json"  # the run's final evaluation; its best_round is the round to deploy
-# The image encoder's dense layer, (256, 128 * (size/8)^2): the image size the policy was built for. Its
-# index in the encoder tells the encoder: the paper's (7), or with a norm after each convolution (10).
-_FIRST_DENSE = {"image_encoder.7.weight": "none", "image_encoder.10.weight": "group"}
+_FIRST_DENSE = {dense_weight_key(image_norm): image_norm for image_norm in IMAGE_NORMS}
 
 
 class CheckpointError(ValueError):
@@ -36,7 +34,7 @@ def best_round(run_dir: Path) -> int:
 
 def policy_config_of(state_dict: dict) -> PolicyConfig:
     """The image size and image encoder a BC policy's weights were built for."""
-    # (The grouped encoder's 7 is a GroupNorm's weight, a vector.)
+    # Only the dense layer's weight is a matrix (the grouped encoder's image_encoder.7 is a GroupNorm's).
     found = [(key, norm) for key, norm in _FIRST_DENSE.items()
              if isinstance(state_dict.get(key), torch.Tensor) and state_dict[key].dim() == 2]
     weight = state_dict[found[0][0]] if len(found) == 1 else None

@@ -66,6 +66,14 @@ def _image_encoder(config: PolicyConfig) -> nn.Sequential:
     return nn.Sequential(*layers, nn.ReLU())
 
 
+def dense_weight_key(image_norm: str) -> str:
+    """The state_dict key of the image encoder's dense layer, (256, 128 * (size/8)^2), in the encoder
+    with `image_norm`: where it sits tells a checkpoint's encoder, and its shape the image size."""
+    layers = _image_encoder(PolicyConfig(image_size=8, image_norm=image_norm))
+    index = next(i for i, layer in enumerate(layers) if isinstance(layer, nn.Linear))
+    return f"image_encoder.{index}.weight"
+
+
 def num_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
