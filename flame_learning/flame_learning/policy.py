@@ -11,9 +11,9 @@ from torch import nn
 # How the image encoder normalises its activations. "none" is the paper's encoder. "group" puts a
 # GroupNorm (8 groups) after each convolution and a LayerNorm on the 256 image features, each before
 # its ReLU: in the paper's encoder the image features' spread over frames starts 20-30x smaller than
-# the state features', and on scoop_with_spatula every image unit's ReLU is dead by round 4 (the
-# policy drives blind). Neither norm keeps running statistics, so federated averaging averages every
-# array the same way.
+# the state features', and on scoop_with_spatula trained with shifts and colour jitter every image
+# unit's ReLU is dead by round 4 (the policy drives blind). Neither norm keeps running statistics, so
+# federated averaging averages every array the same way.
 PAPER_IMAGE_NORM = "none"
 IMAGE_NORMS = (PAPER_IMAGE_NORM, "group")
 GROUPS = 8
