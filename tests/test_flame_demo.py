@@ -108,12 +108,18 @@ def test_a_second_run_reuses_the_demonstrations_and_can_evaluate_over_ros(smoke_
     assert all(torch.equal(first_run[k], second_run[k]) for k in first_run)
 
 
-def test_robots_in_a_fleet_host_federate_as_robots_in_processes_of_their_own(smoke_run):
+def _one_round_after_the_smoke_run(smoke_run, out: str, *flags: str) -> Path:
+    """One more smoke round into `out`, on the smoke run's demonstrations, with `flags`; its tmp folder."""
     tmp, first = smoke_run
     assert first.returncode == 0
-    done = flame(tmp, "demo", "--preset", "smoke", "--rounds", "1", "--robots-per-host", "2", "--out",
-                 str(tmp / "hosted"), "--bags", str(tmp / "bags"))
+    done = flame(tmp, "demo", "--preset", "smoke", "--rounds", "1", *flags, "--out", str(tmp / out),
+                 "--bags", str(tmp / "bags"))
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return tmp
+
+
+def test_robots_in_a_fleet_host_federate_as_robots_in_processes_of_their_own(smoke_run):
+    tmp = _one_round_after_the_smoke_run(smoke_run, "hosted", "--robots-per-host", "2")
     robots = yaml.safe_load((tmp / "hosted" / "fleet" / "fleet_0.yaml").read_text())["robots"]
     assert [r["client_id"] for r in robots] == ["robot_0", "robot_1"]
     assert (tmp / "hosted" / "logs" / "fleet_0.log").is_file()
@@ -154,11 +160,7 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
 def test_a_run_with_a_normalised_image_encoder_federates_that_encoder(smoke_run):
     from flame_learning.checkpoints import load_policy
 
-    tmp, first = smoke_run
-    assert first.returncode == 0
-    done = flame(tmp, "demo", "--preset", "smoke", "--rounds", "1", "--image-norm", "group", "--out",
-                 str(tmp / "grouped"), "--bags", str(tmp / "bags"))
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    tmp = _one_round_after_the_smoke_run(smoke_run, "grouped", "--image-norm", "group")
     assert "make_policy(image_size=64, image_norm='group')" in (tmp / "grouped" / "report.md").read_text()
     trained, initial = (load_policy(tmp / "grouped" / f"round_00{k}.pt") for k in (1, 0))
     assert trained.config.image_norm == "group" and isinstance(trained.image_encoder[1], torch.nn.GroupNorm)
