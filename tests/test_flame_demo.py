@@ -197,6 +197,7 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
     (["demo", "--preset", "huge"], "invalid choice: 'huge'"),
     (["demo", "--preset", "smoke", "--strategy-args", "[1]"], "bad value for strategy_args (a JSON object)"),
     (["demo", "--preset", "smoke", "--image-norm", "batch"], "bad value for image_norm (one of none, group)"),
+    (["demo", "--preset", "smoke", "--gripper-input", "copy"], "bad value for gripper_input (one of flag, none)"),
     (["experiment", "--tasks", "fly_to_moon"], "unknown task(s) fly_to_moon"),
 ])
 def test_bad_demo_arguments_are_named(tmp_path, args, message):

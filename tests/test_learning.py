@@ -1,5 +1,7 @@
 """Local behaviour cloning in the ClientApp, and central evaluation (offline and online)."""
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
@@ -14,7 +16,7 @@ from flame_learning.controller import PolicyController
 from flame_learning.dataset import load_client_data, load_episodes, samples_from
 from flame_learning.evaluation import CentralEvaluator, EvaluationConfig, EvaluationReport, SplitResult, best_round
 from flame_learning.checkpoints import load_policy
-from flame_learning.policy import IMAGE_NORMS, make_policy
+from flame_learning.policy import GRIPPER_INPUTS, IMAGE_NORMS, make_policy
 from flame_learning.rollout import SimRobot, run_episode
 from flame_learning.training import TrainConfig, action_rmse, train
 from flame_sim import panda
@@ -96,9 +98,10 @@ def test_the_client_app_trains_and_evaluates_on_the_robots_bags(bag_root):
     assert reply.content["metrics"]["val_rmse"] == pytest.approx(action_rmse(model, data.validation), rel=1e-5)
 
 
-def test_the_client_app_trains_the_image_encoder_its_node_config_names(bag_root):
-    node_config = {"bag-dir": str(bags.env_dir(bag_root, TASK, ENV)), "image-size": 32, "image-norm": "group"}
-    model = make_policy(32, "group")
+def test_the_client_app_trains_the_policy_its_node_config_names(bag_root):
+    node_config = {"bag-dir": str(bags.env_dir(bag_root, TASK, ENV)), "image-size": 32, "image-norm": "group",
+                   "gripper-input": "none"}
+    model = make_policy(32, "group", "none")
     reply = bc_app(_message(MessageType.TRAIN, model, {"server-round": 1, "local-epochs": 1}), _context(node_config))
     assert not reply.has_error(), reply.error
     assert reply.content["arrays"].to_torch_state_dict().keys() == model.state_dict().keys()
@@ -107,16 +110,29 @@ def test_the_client_app_trains_the_image_encoder_its_node_config_names(bag_root)
         bc_app(_message(MessageType.TRAIN, make_policy(32), {"server-round": 1}), _context(node_config))
 
 
-def test_a_checkpoint_says_which_image_encoder_it_holds(tmp_path):
+def test_a_checkpoint_says_which_image_encoder_and_state_input_it_holds(tmp_path):
     image, state = torch.rand(1, 3, 32, 32) * 2 - 1, torch.zeros(1, 8)
-    for image_norm in IMAGE_NORMS:
-        model = make_policy(32, image_norm)
-        torch.save(model.state_dict(), tmp_path / f"{image_norm}.pt")
-        loaded = load_policy(tmp_path / f"{image_norm}.pt")
+    for image_norm, gripper_input in itertools.product(IMAGE_NORMS, GRIPPER_INPUTS):
+        model = make_policy(32, image_norm, gripper_input)
+        torch.save(model.state_dict(), tmp_path / f"{image_norm}-{gripper_input}.pt")
+        loaded = load_policy(tmp_path / f"{image_norm}-{gripper_input}.pt")
         assert loaded.config == model.config
         assert torch.equal(loaded(image, state), model.eval()(image, state))
     with pytest.raises(ValueError, match="image_norm must be one of none, group, got 'batch'"):
         make_policy(32, "batch")
+    with pytest.raises(ValueError, match="gripper_input must be one of flag, none, got 'copy'"):
+        make_policy(32, gripper_input="copy")
+
+
+def test_a_policy_without_the_gripper_input_ignores_the_gripper_flag():
+    image = torch.rand(4, 3, 32, 32) * 2 - 1
+    state = torch.rand(4, 8) * 2 - 1
+    flipped = state.clone()
+    flipped[:, 7] = -flipped[:, 7]
+    blind, sighted = make_policy(32, gripper_input="none").eval(), make_policy(32).eval()
+    assert blind.state_encoder[0].in_features == 7
+    assert torch.equal(blind(image, state), blind(image, flipped))
+    assert not torch.equal(sighted(image, state), sighted(image, flipped))
 
 
 def test_the_client_app_names_what_is_missing(tmp_path):

@@ -173,7 +173,8 @@ def _robot_rows(preset: Preset, bag_root: Path, keys: Path, seed: int) -> list[d
         rows.append({"client_id": client_id, "client_app": client_app, "task": preset.task, "env_id": e,
                      "num_samples": _num_samples(bag_dir, preset.demos_per_client),
                      "node_config": f"bag-dir='{bag_dir}' demos={preset.demos_per_client} "
-                                    f"image-size={preset.image_size} image-norm='{preset.image_norm}' seed={seed + e} "
+                                    f"image-size={preset.image_size} image-norm='{preset.image_norm}' "
+                                    f"gripper-input='{preset.gripper_input}' seed={seed + e} "
                                     f"torch-threads=1 "
                                     f"{attack_config}".rstrip(),
                      "private_key": robot_parameters(keys, client_id)["private_key"]})

@@ -213,6 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--image-norm", default=None,
                       help="norms in the policy's image encoder, beyond the paper: group (GroupNorm after each "
                            "convolution, LayerNorm on the image features) or none (the paper's, the preset's)")
+    demo.add_argument("--gripper-input", default=None,
+                      help="whether the policy sees the gripper flag, beyond the paper: none leaves it out of the "
+                           "state (the gripper is told from the image and joints), flag keeps it (the paper's)")
     demo.add_argument("--robots-per-host", type=int, default=None,
                       help="robots per fleet-host process (0: a process per robot; default: the preset's)")
     demo.set_defaults(func=cmd_demo)
@@ -236,6 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--image-norm", nargs="+", default=None,
                             help="norms in the policy's image encoder, beyond the paper (none: the paper's; "
                                  "group); several values make an axis")
+    experiment.add_argument("--gripper-input", nargs="+", default=None,
+                            help="whether the policy sees the gripper flag, beyond the paper (flag: the paper's; "
+                                 "none); several values make an axis")
     experiment.add_argument("--attacks", nargs="+", default=None,
                             help=f"an axis of attacks, e.g. none sign_flip noise: {ATTACK_HELP}")
     experiment.add_argument("--attackers", type=int, default=None,

@@ -32,7 +32,8 @@ from flame_server.run_records import FinalEvaluation  # noqa: E402
 from flame_sim.tasks import TASKS  # noqa: E402
 
 ABLATIONS = {"clients": "clients", "demos": "demos_per_client", "epochs": "local_epochs", "rounds": "rounds",
-             "image_size": "image_size", "augment": "augment", "image_norm": "image_norm"}
+             "image_size": "image_size", "augment": "augment", "image_norm": "image_norm",
+             "gripper_input": "gripper_input"}
 ATTACK_AXIS = "attack"
 
 

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass, replace
 from flame_client.attacks import ATTACKS, NO_ATTACK, Attack
 from flame_learning.augmentation import AUGMENTATIONS, COMBINE, NO_AUGMENTATION, is_augmentation
 from flame_learning.evaluation import BEST_ROUND_TIE_BREAKS
-from flame_learning.policy import IMAGE_NORMS, PAPER_IMAGE_NORM
+from flame_learning.policy import GRIPPER_INPUTS, IMAGE_NORMS, PAPER_GRIPPER_INPUT, PAPER_IMAGE_NORM
 from flame_sim.envs import FLAME_ENVS_PER_TASK, HELD_OUT
 
 VALIDATION_START = FLAME_ENVS_PER_TASK - 2 * HELD_OUT  # env 400: FLAME's first validation environment
@@ -59,6 +59,8 @@ class Preset:
     augment: str = NO_AUGMENTATION
     # Beyond the paper: norms in the policy's image encoder (flame_learning.policy); "none" is the paper's.
     image_norm: str = PAPER_IMAGE_NORM
+    # Beyond the paper: whether the policy sees the gripper flag (flame_learning.policy); "flag" is the paper's.
+    gripper_input: str = PAPER_GRIPPER_INPUT
 
     def __post_init__(self):
         checks = {
@@ -73,6 +75,7 @@ class Preset:
             f"augment (one of {', '.join(AUGMENTATIONS)}, or several joined by '{COMBINE}')":
                 is_augmentation(self.augment),
             f"image_norm (one of {', '.join(IMAGE_NORMS)})": self.image_norm in IMAGE_NORMS,
+            f"gripper_input (one of {', '.join(GRIPPER_INPUTS)})": self.gripper_input in GRIPPER_INPUTS,
             "eval_mode": self.eval_mode in ("inprocess", "ros"),
             "strategy_args (a JSON object)": _is_json_object(self.strategy_args),
             f"attack (one of {NO_ATTACK}, {', '.join(ATTACKS)})": self.attack in (NO_ATTACK, *ATTACKS),
@@ -106,7 +109,7 @@ class Preset:
     def policy_args(self) -> dict:
         """The keyword arguments of flame_learning.policy.make_policy: the aggregator and every robot
         build the same policy from them."""
-        return {"image_size": self.image_size, "image_norm": self.image_norm}
+        return {"image_size": self.image_size, "image_norm": self.image_norm, "gripper_input": self.gripper_input}
 
     @property
     def policy_call(self) -> str:

@@ -9,10 +9,12 @@ from pathlib import Path
 
 import torch
 
-from .policy import IMAGE_NORMS, BCPolicy, PolicyConfig, dense_weight_key, make_policy
+from .policy import (GRIPPER_INPUTS, IMAGE_NORMS, STATE_ENCODER_KEY, BCPolicy, PolicyConfig, dense_weight_key,
+                     make_policy)
 
 EVALUATION_FILE = "evaluation.json"  # the run's final evaluation; its best_round is the round to deploy
 _FIRST_DENSE = {dense_weight_key(image_norm): image_norm for image_norm in IMAGE_NORMS}
+_GRIPPER_INPUT_OF_STATE_DIM = {PolicyConfig(gripper_input=g).state_dim: g for g in GRIPPER_INPUTS}
 
 
 class CheckpointError(ValueError):
@@ -33,7 +35,7 @@ def best_round(run_dir: Path) -> int:
 
 
 def policy_config_of(state_dict: dict) -> PolicyConfig:
-    """The image size and image encoder a BC policy's weights were built for."""
+    """The image size, image encoder and state input a BC policy's weights were built for."""
     # Only the dense layer's weight is a matrix (the grouped encoder's image_encoder.7 is a GroupNorm's).
     found = [(key, norm) for key, norm in _FIRST_DENSE.items()
              if isinstance(state_dict.get(key), torch.Tensor) and state_dict[key].dim() == 2]
@@ -45,7 +47,13 @@ def policy_config_of(state_dict: dict) -> PolicyConfig:
     side = math.isqrt(weight.shape[1] // 128)
     if side * side * 128 != weight.shape[1]:
         raise CheckpointError(f"{key} has {weight.shape[1]} inputs: not 128 × a square")
-    return PolicyConfig(image_size=8 * side, image_norm=image_norm)
+    state_weight = state_dict.get(STATE_ENCODER_KEY)
+    state_dim = state_weight.shape[1] if isinstance(state_weight, torch.Tensor) and state_weight.dim() == 2 else None
+    if state_dim not in _GRIPPER_INPUT_OF_STATE_DIM:
+        raise CheckpointError(f"not a BC policy's weights: {STATE_ENCODER_KEY} is not of shape (256, "
+                              f"{' or '.join(map(str, _GRIPPER_INPUT_OF_STATE_DIM))})")
+    return PolicyConfig(image_size=8 * side, image_norm=image_norm,
+                        gripper_input=_GRIPPER_INPUT_OF_STATE_DIM[state_dim])
 
 
 def load_policy(path: Path, image_size: int = 0) -> BCPolicy:
@@ -64,7 +72,7 @@ def load_policy(path: Path, image_size: int = 0) -> BCPolicy:
     size = config.image_size
     if image_size and size != image_size:
         raise CheckpointError(f"{path} is a policy for {size}x{size} images, not {image_size}x{image_size}")
-    model = make_policy(size, config.image_norm)
+    model = make_policy(size, config.image_norm, config.gripper_input)
     try:
         model.load_state_dict(state)
     except RuntimeError as err:

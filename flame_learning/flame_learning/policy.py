@@ -18,26 +18,44 @@ PAPER_IMAGE_NORM = "none"
 IMAGE_NORMS = (PAPER_IMAGE_NORM, "group")
 GROUPS = 8
 
+# Whether the policy sees the gripper flag, the 8th number of the robot's state (the gripper command in
+# force). "flag" is the paper's. With it, every frame but one of a demonstration has an action gripper
+# equal to the flag: the one frame that closes on the object. A regression that copies the flag fits all
+# the others, so the policy never closes (the copycat problem of behaviour cloning from histories);
+# "none" leaves it out, and the gripper is then told from the image and the joint positions.
+PAPER_GRIPPER_INPUT = "flag"
+GRIPPER_INPUTS = (PAPER_GRIPPER_INPUT, "none")
+JOINTS = 7  # the state's first numbers: the arm's joint positions
+
 
 @dataclass(frozen=True)
 class PolicyConfig:
     image_size: int = 128
-    state_dim: int = 8
     action_dim: int = 8
     image_norm: str = PAPER_IMAGE_NORM
+    gripper_input: str = PAPER_GRIPPER_INPUT
 
     def __post_init__(self):
         if self.image_size < 8 or self.image_size % 8:
             raise ValueError(f"image_size must be a positive multiple of 8, got {self.image_size}")
         if self.image_norm not in IMAGE_NORMS:
             raise ValueError(f"image_norm must be one of {', '.join(IMAGE_NORMS)}, got {self.image_norm!r}")
+        if self.gripper_input not in GRIPPER_INPUTS:
+            raise ValueError(f"gripper_input must be one of {', '.join(GRIPPER_INPUTS)}, "
+                             f"got {self.gripper_input!r}")
+
+    @property
+    def state_dim(self) -> int:
+        """How many of the robot's state numbers (normalization.normalize_state) the policy reads."""
+        return JOINTS + (self.gripper_input == PAPER_GRIPPER_INPUT)
 
 
 class BCPolicy(nn.Module):
     """RGB image -> CNN (32, 64, 128; 3x3, stride 2) -> FC 256; state -> MLP 256 -> 128;
     concatenated (384) -> FC 512 -> action with Tanh (actions are normalised to [-1, 1]).
     About 8.7 M parameters at 128x128. `config.image_norm` adds norms to the image encoder
-    (beyond the paper; the paper's encoder keeps its layer indices, so its checkpoints load)."""
+    (beyond the paper; the paper's encoder keeps its layer indices, so its checkpoints load), and
+    `config.gripper_input` "none" leaves the gripper flag out of the state it reads (beyond the paper)."""
 
     def __init__(self, config: PolicyConfig = PolicyConfig()):
         super().__init__()
@@ -49,7 +67,9 @@ class BCPolicy(nn.Module):
         self.head = nn.Sequential(nn.Linear(256 + 128, 512), nn.ReLU(), nn.Linear(512, config.action_dim), nn.Tanh())
 
     def forward(self, image: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """image: (B, 3, H, W) in [0, 1] (see normalization.pixels); state: (B, state_dim) normalised."""
+        """image: (B, 3, H, W) in [-1, 1] (see normalization.pixels); state: (B, 8) normalised, of which
+        the policy reads the first `config.state_dim`."""
+        state = state[:, :self.config.state_dim]
         return self.head(torch.cat([self.image_encoder(image), self.state_encoder(state)], dim=1))
 
 
@@ -78,8 +98,12 @@ def num_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def make_policy(image_size: int = 128, image_norm: str = PAPER_IMAGE_NORM) -> BCPolicy:
+STATE_ENCODER_KEY = "state_encoder.0.weight"  # (256, state_dim): its shape tells a checkpoint's gripper_input
+
+
+def make_policy(image_size: int = 128, image_norm: str = PAPER_IMAGE_NORM,
+                gripper_input: str = PAPER_GRIPPER_INPUT) -> BCPolicy:
     """The policy at `image_size`, seeded so every process builds the same initial weights."""
-    config = PolicyConfig(image_size=image_size, image_norm=image_norm)
+    config = PolicyConfig(image_size=image_size, image_norm=image_norm, gripper_input=gripper_input)
     torch.manual_seed(0)
     return BCPolicy(config)

@@ -30,7 +30,7 @@ from flwr.clientapp import ClientApp
 
 from flame_client.progress import report
 from flame_learning.dataset import BagTopics, ClientData, Samples, load_client_data
-from flame_learning.policy import PAPER_IMAGE_NORM, BCPolicy, make_policy
+from flame_learning.policy import PAPER_GRIPPER_INPUT, PAPER_IMAGE_NORM, BCPolicy, make_policy
 from flame_learning.training import TrainConfig, action_rmse, train
 
 app = ClientApp()
@@ -55,7 +55,8 @@ def robot_setup(msg: Message, context: Context) -> tuple[BCPolicy, ClientData, i
     demos = int(config["demos"]) if "demos" in config else None
     data = _client_data(str(config["bag-dir"]), image_size, float(config.get("train-fraction", 0.9)), seed, demos,
                         BagTopics.from_node_config(config))
-    model = make_policy(image_size, str(config.get("image-norm", PAPER_IMAGE_NORM)))
+    model = make_policy(image_size, str(config.get("image-norm", PAPER_IMAGE_NORM)),
+                        str(config.get("gripper-input", PAPER_GRIPPER_INPUT)))
     model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
     return model, data, seed
 
