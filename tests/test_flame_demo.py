@@ -157,13 +157,15 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
 
 
 @pytest.mark.timeout(600)  # a whole smoke run: the flame call's own timeout governs
-def test_a_run_with_a_normalised_image_encoder_federates_that_encoder(smoke_run):
+def test_a_run_with_a_normalised_encoder_and_no_gripper_flag_federates_that_policy(smoke_run):
     from flame_learning.checkpoints import load_policy
 
-    tmp = _one_round_after_the_smoke_run(smoke_run, "grouped", "--image-norm", "group")
-    assert "make_policy(image_size=64, image_norm='group')" in (tmp / "grouped" / "report.md").read_text()
+    tmp = _one_round_after_the_smoke_run(smoke_run, "grouped", "--image-norm", "group", "--gripper-input", "none")
+    assert ("make_policy(image_size=64, image_norm='group', gripper_input='none')"
+            in (tmp / "grouped" / "report.md").read_text())
     trained, initial = (load_policy(tmp / "grouped" / f"round_00{k}.pt") for k in (1, 0))
     assert trained.config.image_norm == "group" and isinstance(trained.image_encoder[1], torch.nn.GroupNorm)
+    assert trained.config.gripper_input == "none" and trained.state_encoder[0].in_features == 7
     assert any(not torch.equal(a, b) for a, b in zip(trained.state_dict().values(), initial.state_dict().values()))
 
 
