@@ -149,7 +149,7 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     # Cells of an older commit, before a preset field existed, are those cells when the field keeps its default.
     for cell in (tmp / "grid").glob("close_box-*/preset.json"):
         recorded = json.loads(cell.read_text())
-        del recorded["image_norm"]
+        del recorded["image_norm"], recorded["gripper_input"]
         cell.write_text(json.dumps(recorded))
     again = flame(tmp, "experiment", "--preset", "smoke", "--tasks", "close_box", "--strategies", "fedavg",
                   "fedavgm", "--rounds", "1", "2", "--out", str(tmp / "grid"), "--bags", str(tmp / "bags"))
