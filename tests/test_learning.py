@@ -122,6 +122,11 @@ def test_a_checkpoint_says_which_image_encoder_and_state_input_it_holds(tmp_path
         make_policy(32, "batch")
     with pytest.raises(ValueError, match="gripper_input must be one of flag, none, got 'copy'"):
         make_policy(32, gripper_input="copy")
+    misshapen = make_policy(32).state_dict()
+    misshapen["state_encoder.0.weight"] = torch.zeros(256, 5)
+    torch.save(misshapen, tmp_path / "misshapen.pt")
+    with pytest.raises(ValueError, match="(?s)its arrays do not fit the BC policy: .*state_encoder.0.weight"):
+        load_policy(tmp_path / "misshapen.pt")
 
 
 def test_a_policy_without_the_gripper_input_ignores_the_gripper_flag():

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import torch
 
-from .policy import (GRIPPER_INPUTS, IMAGE_NORMS, STATE_ENCODER_KEY, BCPolicy, PolicyConfig, dense_weight_key,
-                     make_policy)
+from .policy import (GRIPPER_INPUTS, IMAGE_NORMS, PAPER_GRIPPER_INPUT, STATE_ENCODER_KEY, BCPolicy, PolicyConfig,
+                     dense_weight_key, make_policy)
 
 EVALUATION_FILE = "evaluation.json"  # the run's final evaluation; its best_round is the round to deploy
 _FIRST_DENSE = {dense_weight_key(image_norm): image_norm for image_norm in IMAGE_NORMS}
@@ -49,11 +49,9 @@ def policy_config_of(state_dict: dict) -> PolicyConfig:
         raise CheckpointError(f"{key} has {weight.shape[1]} inputs: not 128 × a square")
     state_weight = state_dict.get(STATE_ENCODER_KEY)
     state_dim = state_weight.shape[1] if isinstance(state_weight, torch.Tensor) and state_weight.dim() == 2 else None
-    if state_dim not in _GRIPPER_INPUT_OF_STATE_DIM:
-        raise CheckpointError(f"not a BC policy's weights: {STATE_ENCODER_KEY} is not of shape (256, "
-                              f"{' or '.join(map(str, _GRIPPER_INPUT_OF_STATE_DIM))})")
+    # A missing or misshapen state layer is named when the arrays are loaded (load_policy).
     return PolicyConfig(image_size=8 * side, image_norm=image_norm,
-                        gripper_input=_GRIPPER_INPUT_OF_STATE_DIM[state_dim])
+                        gripper_input=_GRIPPER_INPUT_OF_STATE_DIM.get(state_dim, PAPER_GRIPPER_INPUT))
 
 
 def load_policy(path: Path, image_size: int = 0) -> BCPolicy:
