@@ -7,6 +7,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from flame_sim import panda
+
 
 # How the image encoder normalises its activations. "none" is the paper's encoder. "group" puts a
 # GroupNorm (8 groups) after each convolution and a LayerNorm on the 256 image features, each before
@@ -25,7 +27,7 @@ GROUPS = 8
 # "none" leaves it out, and the gripper is then told from the image and the joint positions.
 PAPER_GRIPPER_INPUT = "flag"
 GRIPPER_INPUTS = (PAPER_GRIPPER_INPUT, "none")
-JOINTS = 7  # the state's first numbers: the arm's joint positions
+JOINTS = len(panda.JOINT_LIMITS)  # the state's first numbers: the arm's joint positions
 
 
 @dataclass(frozen=True)
