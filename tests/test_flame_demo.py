@@ -149,7 +149,7 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     # Cells of an older commit, before a preset field existed, are those cells when the field keeps its default.
     for cell in (tmp / "grid").glob("close_box-*/preset.json"):
         recorded = json.loads(cell.read_text())
-        del recorded["image_norm"], recorded["gripper_input"]
+        del recorded["image_norm"], recorded["gripper_input"], recorded["image_pool"]
         cell.write_text(json.dumps(recorded))
     again = flame(tmp, "experiment", "--preset", "smoke", "--tasks", "close_box", "--strategies", "fedavg",
                   "fedavgm", "--rounds", "1", "2", "--out", str(tmp / "grid"), "--bags", str(tmp / "bags"))
@@ -157,15 +157,18 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
 
 
 @pytest.mark.timeout(600)  # a whole smoke run: the flame call's own timeout governs
-def test_a_run_with_a_normalised_encoder_and_no_gripper_flag_federates_that_policy(smoke_run):
+def test_a_run_with_a_normalised_encoder_keypoints_and_no_gripper_flag_federates_that_policy(smoke_run):
     from flame_learning.checkpoints import load_policy
+    from flame_learning.policy import SpatialSoftmax
 
-    tmp = _one_round_after_the_smoke_run(smoke_run, "grouped", "--image-norm", "group", "--gripper-input", "none")
-    assert ("make_policy(image_size=64, image_norm='group', gripper_input='none')"
+    tmp = _one_round_after_the_smoke_run(smoke_run, "grouped", "--image-norm", "group", "--gripper-input", "none",
+                                         "--image-pool", "spatial_softmax")
+    assert ("make_policy(image_size=64, image_norm='group', gripper_input='none', image_pool='spatial_softmax')"
             in (tmp / "grouped" / "report.md").read_text())
     trained, initial = (load_policy(tmp / "grouped" / f"round_00{k}.pt") for k in (1, 0))
     assert trained.config.image_norm == "group" and isinstance(trained.image_encoder[1], torch.nn.GroupNorm)
     assert trained.config.gripper_input == "none" and trained.state_encoder[0].in_features == 7
+    assert trained.config.image_pool == "spatial_softmax" and isinstance(trained.image_encoder[9], SpatialSoftmax)
     assert any(not torch.equal(a, b) for a, b in zip(trained.state_dict().values(), initial.state_dict().values()))
 
 
@@ -200,6 +203,7 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
     (["demo", "--preset", "smoke", "--strategy-args", "[1]"], "bad value for strategy_args (a JSON object)"),
     (["demo", "--preset", "smoke", "--image-norm", "batch"], "bad value for image_norm (one of none, group)"),
     (["demo", "--preset", "smoke", "--gripper-input", "copy"], "bad value for gripper_input (one of flag, none)"),
+    (["demo", "--preset", "smoke", "--image-pool", "max"], "bad value for image_pool (one of flatten, spatial_softmax)"),
     (["experiment", "--tasks", "fly_to_moon"], "unknown task(s) fly_to_moon"),
 ])
 def test_bad_demo_arguments_are_named(tmp_path, args, message):

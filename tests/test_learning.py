@@ -16,7 +16,7 @@ from flame_learning.controller import PolicyController
 from flame_learning.dataset import load_client_data, load_episodes, samples_from
 from flame_learning.evaluation import CentralEvaluator, EvaluationConfig, EvaluationReport, SplitResult, best_round
 from flame_learning.checkpoints import load_policy
-from flame_learning.policy import GRIPPER_INPUTS, IMAGE_NORMS, make_policy
+from flame_learning.policy import GRIPPER_INPUTS, IMAGE_NORMS, IMAGE_POOLS, SpatialSoftmax, make_policy
 from flame_learning.rollout import SimRobot, run_episode
 from flame_learning.training import TrainConfig, action_rmse, train
 from flame_sim import panda
@@ -100,8 +100,8 @@ def test_the_client_app_trains_and_evaluates_on_the_robots_bags(bag_root):
 
 def test_the_client_app_trains_the_policy_its_node_config_names(bag_root):
     node_config = {"bag-dir": str(bags.env_dir(bag_root, TASK, ENV)), "image-size": 32, "image-norm": "group",
-                   "gripper-input": "none"}
-    model = make_policy(32, "group", "none")
+                   "gripper-input": "none", "image-pool": "spatial_softmax"}
+    model = make_policy(32, "group", "none", "spatial_softmax")
     reply = bc_app(_message(MessageType.TRAIN, model, {"server-round": 1, "local-epochs": 1}), _context(node_config))
     assert not reply.has_error(), reply.error
     assert reply.content["arrays"].to_torch_state_dict().keys() == model.state_dict().keys()
@@ -112,21 +112,41 @@ def test_the_client_app_trains_the_policy_its_node_config_names(bag_root):
 
 def test_a_checkpoint_says_which_image_encoder_and_state_input_it_holds(tmp_path):
     image, state = torch.rand(1, 3, 32, 32) * 2 - 1, torch.zeros(1, 8)
-    for image_norm, gripper_input in itertools.product(IMAGE_NORMS, GRIPPER_INPUTS):
-        model = make_policy(32, image_norm, gripper_input)
-        torch.save(model.state_dict(), tmp_path / f"{image_norm}-{gripper_input}.pt")
-        loaded = load_policy(tmp_path / f"{image_norm}-{gripper_input}.pt")
+    for image_norm, gripper_input, image_pool in itertools.product(IMAGE_NORMS, GRIPPER_INPUTS, IMAGE_POOLS):
+        model = make_policy(32, image_norm, gripper_input, image_pool)
+        path = tmp_path / f"{image_norm}-{gripper_input}-{image_pool}.pt"
+        torch.save(model.state_dict(), path)
+        loaded = load_policy(path)
         assert loaded.config == model.config
         assert torch.equal(loaded(image, state), model.eval()(image, state))
     with pytest.raises(ValueError, match="image_norm must be one of none, group, got 'batch'"):
         make_policy(32, "batch")
     with pytest.raises(ValueError, match="gripper_input must be one of flag, none, got 'copy'"):
         make_policy(32, gripper_input="copy")
+    with pytest.raises(ValueError, match="image_pool must be one of flatten, spatial_softmax, got 'max'"):
+        make_policy(32, image_pool="max")
     misshapen = make_policy(32).state_dict()
     misshapen["state_encoder.0.weight"] = torch.zeros(256, 5)
     torch.save(misshapen, tmp_path / "misshapen.pt")
     with pytest.raises(ValueError, match="(?s)its arrays do not fit the BC policy: .*state_encoder.0.weight"):
         load_policy(tmp_path / "misshapen.pt")
+
+
+def test_the_spatial_softmax_gives_where_each_feature_map_fires():
+    pool = SpatialSoftmax(side=5)
+    maps = torch.zeros(2, 3, 5, 5)
+    maps[0, 0, 0, 4] = maps[0, 1, 4, 0] = maps[1, 2, 2, 2] = 50.0  # one sharp peak per map; the rest flat
+    keypoints = pool(maps).view(2, 3, 2)
+    assert torch.allclose(keypoints[0, 0], torch.tensor([1.0, -1.0]), atol=1e-3)  # (x, y): right, top row
+    assert torch.allclose(keypoints[0, 1], torch.tensor([-1.0, 1.0]), atol=1e-3)
+    assert torch.allclose(keypoints[1, 2], torch.tensor([0.0, 0.0]), atol=1e-3)
+    assert torch.allclose(keypoints[0, 2], torch.tensor([0.0, 0.0]), atol=1e-6)  # a flat map: its centre
+    # The policy's image features follow the object: the same blob shifted gives different actions.
+    policy = make_policy(32, image_pool="spatial_softmax").eval()
+    left, right = torch.full((1, 3, 32, 32), -1.0), torch.full((1, 3, 32, 32), -1.0)
+    left[..., 12:20, 2:10], right[..., 12:20, 22:30] = 1.0, 1.0
+    state = torch.zeros(1, 8)
+    assert not torch.allclose(policy(left, state), policy(right, state))
 
 
 def test_a_policy_without_the_gripper_input_ignores_the_gripper_flag():

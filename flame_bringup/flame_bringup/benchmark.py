@@ -174,7 +174,8 @@ def _robot_rows(preset: Preset, bag_root: Path, keys: Path, seed: int) -> list[d
                      "num_samples": _num_samples(bag_dir, preset.demos_per_client),
                      "node_config": f"bag-dir='{bag_dir}' demos={preset.demos_per_client} "
                                     f"image-size={preset.image_size} image-norm='{preset.image_norm}' "
-                                    f"gripper-input='{preset.gripper_input}' seed={seed + e} "
+                                    f"gripper-input='{preset.gripper_input}' image-pool='{preset.image_pool}' "
+                                    f"seed={seed + e} "
                                     f"torch-threads=1 "
                                     f"{attack_config}".rstrip(),
                      "private_key": robot_parameters(keys, client_id)["private_key"]})

@@ -216,6 +216,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--gripper-input", default=None,
                       help="whether the policy sees the gripper flag, beyond the paper: none leaves it out of the "
                            "state (the gripper is told from the image and joints), flag keeps it (the paper's)")
+    demo.add_argument("--image-pool", default=None,
+                      help="how the image encoder pools its feature maps, beyond the paper: spatial_softmax (one "
+                           "keypoint per channel) or flatten (the paper's, the preset's)")
     demo.add_argument("--robots-per-host", type=int, default=None,
                       help="robots per fleet-host process (0: a process per robot; default: the preset's)")
     demo.set_defaults(func=cmd_demo)
@@ -242,6 +245,9 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--gripper-input", nargs="+", default=None,
                             help="whether the policy sees the gripper flag, beyond the paper (flag: the paper's; "
                                  "none); several values make an axis")
+    experiment.add_argument("--image-pool", nargs="+", default=None,
+                            help="how the image encoder pools its feature maps, beyond the paper (flatten: the "
+                                 "paper's; spatial_softmax); several values make an axis")
     experiment.add_argument("--attacks", nargs="+", default=None,
                             help=f"an axis of attacks, e.g. none sign_flip noise: {ATTACK_HELP}")
     experiment.add_argument("--attackers", type=int, default=None,

@@ -33,7 +33,7 @@ from flame_sim.tasks import TASKS  # noqa: E402
 
 ABLATIONS = {"clients": "clients", "demos": "demos_per_client", "epochs": "local_epochs", "rounds": "rounds",
              "image_size": "image_size", "augment": "augment", "image_norm": "image_norm",
-             "gripper_input": "gripper_input"}
+             "gripper_input": "gripper_input", "image_pool": "image_pool"}
 ATTACK_AXIS = "attack"
 
 

@@ -8,7 +8,8 @@ from dataclasses import asdict, dataclass, replace
 from flame_client.attacks import ATTACKS, NO_ATTACK, Attack
 from flame_learning.augmentation import AUGMENTATIONS, COMBINE, NO_AUGMENTATION, is_augmentation
 from flame_learning.evaluation import BEST_ROUND_TIE_BREAKS
-from flame_learning.policy import GRIPPER_INPUTS, IMAGE_NORMS, PAPER_GRIPPER_INPUT, PAPER_IMAGE_NORM
+from flame_learning.policy import (GRIPPER_INPUTS, IMAGE_NORMS, IMAGE_POOLS, PAPER_GRIPPER_INPUT, PAPER_IMAGE_NORM,
+                                   PAPER_IMAGE_POOL)
 from flame_sim.envs import FLAME_ENVS_PER_TASK, HELD_OUT
 
 VALIDATION_START = FLAME_ENVS_PER_TASK - 2 * HELD_OUT  # env 400: FLAME's first validation environment
@@ -61,6 +62,8 @@ class Preset:
     image_norm: str = PAPER_IMAGE_NORM
     # Beyond the paper: whether the policy sees the gripper flag (flame_learning.policy); "flag" is the paper's.
     gripper_input: str = PAPER_GRIPPER_INPUT
+    # Beyond the paper: how the image encoder pools its feature maps (flame_learning.policy); "flatten" is the paper's.
+    image_pool: str = PAPER_IMAGE_POOL
 
     def __post_init__(self):
         checks = {
@@ -76,6 +79,7 @@ class Preset:
                 is_augmentation(self.augment),
             f"image_norm (one of {', '.join(IMAGE_NORMS)})": self.image_norm in IMAGE_NORMS,
             f"gripper_input (one of {', '.join(GRIPPER_INPUTS)})": self.gripper_input in GRIPPER_INPUTS,
+            f"image_pool (one of {', '.join(IMAGE_POOLS)})": self.image_pool in IMAGE_POOLS,
             "eval_mode": self.eval_mode in ("inprocess", "ros"),
             "strategy_args (a JSON object)": _is_json_object(self.strategy_args),
             f"attack (one of {NO_ATTACK}, {', '.join(ATTACKS)})": self.attack in (NO_ATTACK, *ATTACKS),
@@ -109,7 +113,8 @@ class Preset:
     def policy_args(self) -> dict:
         """The keyword arguments of flame_learning.policy.make_policy: the aggregator and every robot
         build the same policy from them."""
-        return {"image_size": self.image_size, "image_norm": self.image_norm, "gripper_input": self.gripper_input}
+        return {"image_size": self.image_size, "image_norm": self.image_norm, "gripper_input": self.gripper_input,
+                "image_pool": self.image_pool}
 
     @property
     def policy_call(self) -> str:

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import torch
 
-from .policy import (GRIPPER_INPUTS, IMAGE_NORMS, PAPER_GRIPPER_INPUT, STATE_ENCODER_KEY, BCPolicy, PolicyConfig,
-                     dense_weight_key, make_policy)
+from .policy import (CHANNELS, GRIPPER_INPUTS, IMAGE_NORMS, PAPER_GRIPPER_INPUT, PAPER_IMAGE_POOL, STATE_ENCODER_KEY,
+                     BCPolicy, PolicyConfig, dense_weight_key, make_policy, pool_cells_key)
 
 EVALUATION_FILE = "evaluation.json"  # the run's final evaluation; its best_round is the round to deploy
 _FIRST_DENSE = {dense_weight_key(image_norm): image_norm for image_norm in IMAGE_NORMS}
@@ -37,21 +37,31 @@ def best_round(run_dir: Path) -> int:
 def policy_config_of(state_dict: dict) -> PolicyConfig:
     """The image size, image encoder and state input a BC policy's weights were built for."""
     # Only the dense layer's weight is a matrix (the grouped encoder's image_encoder.7 is a GroupNorm's).
-    found = [(key, norm) for key, norm in _FIRST_DENSE.items()
-             if isinstance(state_dict.get(key), torch.Tensor) and state_dict[key].dim() == 2]
-    weight = state_dict[found[0][0]] if len(found) == 1 else None
-    if weight is None or weight.shape[1] % 128:
+    found = [(key, norm) for key, norm in _FIRST_DENSE.items() if _matrix(state_dict, key) is not None]
+    if len(found) != 1:
         raise CheckpointError(f"not a BC policy's weights: not one of {' or '.join(_FIRST_DENSE)} "
-                              "of shape (256, 128·k²)")
+                              "of shape (256, k)")
     key, image_norm = found[0]
-    side = math.isqrt(weight.shape[1] // 128)
-    if side * side * 128 != weight.shape[1]:
-        raise CheckpointError(f"{key} has {weight.shape[1]} inputs: not 128 × a square")
-    state_weight = state_dict.get(STATE_ENCODER_KEY)
-    state_dim = state_weight.shape[1] if isinstance(state_weight, torch.Tensor) and state_weight.dim() == 2 else None
-    # A missing or misshapen state layer is named when the arrays are loaded (load_policy).
-    return PolicyConfig(image_size=8 * side, image_norm=image_norm,
+    cells = _matrix(state_dict, pool_cells_key(image_norm))
+    if cells is not None:  # a spatial softmax: its cells are the last feature maps' (side², 2)
+        side, image_pool = math.isqrt(cells.shape[0]), "spatial_softmax"
+        if not side or side * side != cells.shape[0] or cells.shape[1] != 2:
+            raise CheckpointError(f"{pool_cells_key(image_norm)} is {tuple(cells.shape)}: not (side², 2)")
+    else:
+        inputs, image_pool = state_dict[key].shape[1], PAPER_IMAGE_POOL
+        side = math.isqrt(inputs // CHANNELS[-1])
+        if not side or side * side * CHANNELS[-1] != inputs:
+            raise CheckpointError(f"{key} has {inputs} inputs: not {CHANNELS[-1]} × a square")
+    state_weight = _matrix(state_dict, STATE_ENCODER_KEY)
+    state_dim = None if state_weight is None else state_weight.shape[1]
+    # A missing or misshapen array is named when the arrays are loaded (load_policy).
+    return PolicyConfig(image_size=8 * side, image_norm=image_norm, image_pool=image_pool,
                         gripper_input=_GRIPPER_INPUT_OF_STATE_DIM.get(state_dim, PAPER_GRIPPER_INPUT))
+
+
+def _matrix(state_dict: dict, key: str) -> torch.Tensor | None:
+    value = state_dict.get(key)
+    return value if isinstance(value, torch.Tensor) and value.dim() == 2 else None
 
 
 def load_policy(path: Path, image_size: int = 0) -> BCPolicy:
@@ -70,7 +80,7 @@ def load_policy(path: Path, image_size: int = 0) -> BCPolicy:
     size = config.image_size
     if image_size and size != image_size:
         raise CheckpointError(f"{path} is a policy for {size}x{size} images, not {image_size}x{image_size}")
-    model = make_policy(size, config.image_norm, config.gripper_input)
+    model = make_policy(size, config.image_norm, config.gripper_input, config.image_pool)
     try:
         model.load_state_dict(state)
     except RuntimeError as err:

@@ -29,6 +29,16 @@ PAPER_GRIPPER_INPUT = "flag"
 GRIPPER_INPUTS = (PAPER_GRIPPER_INPUT, "none")
 JOINTS = len(panda.JOINT_LIMITS)  # the state's first numbers: the arm's joint positions
 
+# How the last convolution's feature maps become the encoder's 256 image features. "flatten" is the
+# paper's: every feature map's every cell into one dense layer, which must learn where things are from
+# 128 * (size/8)^2 weights per feature. "spatial_softmax" takes a softmax over each map's cells and
+# keeps its expected image coordinates (x, y), one keypoint per channel, into the dense layer: the
+# image features are then where each feature fires (Levine et al. 2016, robomimic's default for
+# image BC), the thing a grasp needs.
+PAPER_IMAGE_POOL = "flatten"
+IMAGE_POOLS = (PAPER_IMAGE_POOL, "spatial_softmax")
+CHANNELS = (32, 64, 128)
+
 
 @dataclass(frozen=True)
 class PolicyConfig:
@@ -36,6 +46,7 @@ class PolicyConfig:
     action_dim: int = 8
     image_norm: str = PAPER_IMAGE_NORM
     gripper_input: str = PAPER_GRIPPER_INPUT
+    image_pool: str = PAPER_IMAGE_POOL
 
     def __post_init__(self):
         if self.image_size < 8 or self.image_size % 8:
@@ -45,6 +56,8 @@ class PolicyConfig:
         if self.gripper_input not in GRIPPER_INPUTS:
             raise ValueError(f"gripper_input must be one of {', '.join(GRIPPER_INPUTS)}, "
                              f"got {self.gripper_input!r}")
+        if self.image_pool not in IMAGE_POOLS:
+            raise ValueError(f"image_pool must be one of {', '.join(IMAGE_POOLS)}, got {self.image_pool!r}")
 
     @property
     def state_dim(self) -> int:
@@ -57,7 +70,9 @@ class BCPolicy(nn.Module):
     concatenated (384) -> FC 512 -> action with Tanh (actions are normalised to [-1, 1]).
     About 8.7 M parameters at 128x128. `config.image_norm` adds norms to the image encoder
     (beyond the paper; the paper's encoder keeps its layer indices, so its checkpoints load), and
-    `config.gripper_input` "none" leaves the gripper flag out of the state it reads (beyond the paper)."""
+    `config.gripper_input` "none" leaves the gripper flag out of the state it reads, and
+    `config.image_pool` "spatial_softmax" feeds keypoints instead of flattened maps to the dense
+    layer (both beyond the paper)."""
 
     def __init__(self, config: PolicyConfig = PolicyConfig()):
         super().__init__()
@@ -78,14 +93,34 @@ class BCPolicy(nn.Module):
 def _image_encoder(config: PolicyConfig) -> nn.Sequential:
     grouped = config.image_norm == "group"
     layers: list[nn.Module] = []
-    for channels_in, channels_out in ((3, 32), (32, 64), (64, 128)):
+    for channels_in, channels_out in zip((3, *CHANNELS), CHANNELS):
         layers.append(nn.Conv2d(channels_in, channels_out, 3, stride=2, padding=1))
         layers += [nn.GroupNorm(GROUPS, channels_out)] if grouped else []
         layers.append(nn.ReLU())
-    feature = config.image_size // 8
-    layers += [nn.Flatten(), nn.Linear(128 * feature * feature, 256)]
+    side = config.image_size // 8
+    if config.image_pool == "spatial_softmax":
+        layers += [SpatialSoftmax(side), nn.Linear(2 * CHANNELS[-1], 256)]
+    else:  # the pool layer sits at the same index either way, so the dense layer's key is the same
+        layers += [nn.Flatten(), nn.Linear(CHANNELS[-1] * side * side, 256)]
     layers += [nn.LayerNorm(256)] if grouped else []
     return nn.Sequential(*layers, nn.ReLU())
+
+
+class SpatialSoftmax(nn.Module):
+    """(B, C, side, side) feature maps -> (B, 2C): each channel's expected (x, y) in [-1, 1] under a
+    softmax over its cells, with a learnt temperature. The cells' coordinates are a buffer in the
+    state_dict (constant, so any aggregation keeps them), which is how a checkpoint tells its size."""
+
+    def __init__(self, side: int):
+        super().__init__()
+        ticks = torch.linspace(-1.0, 1.0, side)
+        y, x = torch.meshgrid(ticks, ticks, indexing="ij")
+        self.register_buffer("cells", torch.stack([x.flatten(), y.flatten()], dim=1))  # (side², 2)
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+        weights = torch.softmax(maps.flatten(2) / self.log_temperature.exp(), dim=2)  # (B, C, side²)
+        return (weights @ self.cells).flatten(1)  # (B, C, 2) -> (B, 2C)
 
 
 def dense_weight_key(image_norm: str) -> str:
@@ -103,9 +138,18 @@ def num_parameters(model: nn.Module) -> int:
 STATE_ENCODER_KEY = "state_encoder.0.weight"  # (256, state_dim): its shape tells a checkpoint's gripper_input
 
 
+def pool_cells_key(image_norm: str) -> str:
+    """The state_dict key of the spatial softmax's cell coordinates, (side², 2), in the encoder with
+    `image_norm`: only a spatial-softmax policy has it, and its shape tells the image size."""
+    layers = _image_encoder(PolicyConfig(image_size=8, image_norm=image_norm, image_pool="spatial_softmax"))
+    index = next(i for i, layer in enumerate(layers) if isinstance(layer, SpatialSoftmax))
+    return f"image_encoder.{index}.cells"
+
+
 def make_policy(image_size: int = 128, image_norm: str = PAPER_IMAGE_NORM,
-                gripper_input: str = PAPER_GRIPPER_INPUT) -> BCPolicy:
+                gripper_input: str = PAPER_GRIPPER_INPUT, image_pool: str = PAPER_IMAGE_POOL) -> BCPolicy:
     """The policy at `image_size`, seeded so every process builds the same initial weights."""
-    config = PolicyConfig(image_size=image_size, image_norm=image_norm, gripper_input=gripper_input)
+    config = PolicyConfig(image_size=image_size, image_norm=image_norm, gripper_input=gripper_input,
+                          image_pool=image_pool)
     torch.manual_seed(0)
     return BCPolicy(config)

@@ -10,6 +10,9 @@ Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
   image-size      policy input size (default 128; bags are resampled to it)
   image-norm      norms in the policy's image encoder: 'none' (the paper's, default) or 'group'
                   (flame_learning.policy); the aggregator's model must be built the same
+  gripper-input   whether the policy reads the gripper flag: 'flag' (the paper's, default) or 'none'
+  image-pool      how the image encoder pools its maps: 'flatten' (the paper's, default) or
+                  'spatial_softmax'; like image-norm, the aggregator's model must match
   train-fraction  share of episodes trained on, the rest is the local validation split (0.9)
   seed            split and shuffling seed (0)
   torch-threads   threads torch may use in this process (0: torch's default)
@@ -30,7 +33,7 @@ from flwr.clientapp import ClientApp
 
 from flame_client.progress import report
 from flame_learning.dataset import BagTopics, ClientData, Samples, load_client_data
-from flame_learning.policy import PAPER_GRIPPER_INPUT, PAPER_IMAGE_NORM, BCPolicy, make_policy
+from flame_learning.policy import PAPER_GRIPPER_INPUT, PAPER_IMAGE_NORM, PAPER_IMAGE_POOL, BCPolicy, make_policy
 from flame_learning.training import TrainConfig, action_rmse, train
 
 app = ClientApp()
@@ -56,7 +59,8 @@ def robot_setup(msg: Message, context: Context) -> tuple[BCPolicy, ClientData, i
     data = _client_data(str(config["bag-dir"]), image_size, float(config.get("train-fraction", 0.9)), seed, demos,
                         BagTopics.from_node_config(config))
     model = make_policy(image_size, str(config.get("image-norm", PAPER_IMAGE_NORM)),
-                        str(config.get("gripper-input", PAPER_GRIPPER_INPUT)))
+                        str(config.get("gripper-input", PAPER_GRIPPER_INPUT)),
+                        str(config.get("image-pool", PAPER_IMAGE_POOL)))
     model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
     return model, data, seed
 
