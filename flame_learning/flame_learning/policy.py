@@ -124,8 +124,9 @@ class SpatialSoftmax(nn.Module):
 
 
 def dense_weight_key(image_norm: str) -> str:
-    """The state_dict key of the image encoder's dense layer, (256, 128 * (size/8)^2), in the encoder
-    with `image_norm`: where it sits tells a checkpoint's encoder, and its shape the image size."""
+    """The state_dict key of the image encoder's dense layer in the encoder with `image_norm` (either
+    pool): where it sits tells a checkpoint's encoder; its shape, (256, 128 * (size/8)^2), the image
+    size of a flattening one (a spatial softmax's size is in its cells, pool_cells_key)."""
     layers = _image_encoder(PolicyConfig(image_size=8, image_norm=image_norm))
     index = next(i for i, layer in enumerate(layers) if isinstance(layer, nn.Linear))
     return f"image_encoder.{index}.weight"
