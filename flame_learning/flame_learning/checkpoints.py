@@ -9,11 +9,12 @@ from pathlib import Path
 
 import torch
 
-from .policy import (CHANNELS, GRIPPER_INPUTS, IMAGE_NORMS, PAPER_GRIPPER_INPUT, PAPER_IMAGE_POOL, STATE_ENCODER_KEY,
-                     BCPolicy, PolicyConfig, dense_weight_key, make_policy, pool_cells_key)
+from .policy import (CHANNELS, GRIPPER_INPUTS, IMAGE_NORMS, PAPER_GRIPPER_INPUT, PAPER_IMAGE_POOL, SPATIAL_SOFTMAX,
+                     STATE_ENCODER_KEY, BCPolicy, PolicyConfig, dense_weight_key, make_policy, pool_cells_key)
 
 EVALUATION_FILE = "evaluation.json"  # the run's final evaluation; its best_round is the round to deploy
 _FIRST_DENSE = {dense_weight_key(image_norm): image_norm for image_norm in IMAGE_NORMS}
+_POOL_CELLS = {image_norm: pool_cells_key(image_norm) for image_norm in IMAGE_NORMS}
 _GRIPPER_INPUT_OF_STATE_DIM = {PolicyConfig(gripper_input=g).state_dim: g for g in GRIPPER_INPUTS}
 
 
@@ -42,11 +43,11 @@ def policy_config_of(state_dict: dict) -> PolicyConfig:
         raise CheckpointError(f"not a BC policy's weights: not one of {' or '.join(_FIRST_DENSE)} "
                               "of shape (256, k)")
     key, image_norm = found[0]
-    cells = _matrix(state_dict, pool_cells_key(image_norm))
+    cells = _matrix(state_dict, _POOL_CELLS[image_norm])
     if cells is not None:  # a spatial softmax: its cells are the last feature maps' (side², 2)
-        side, image_pool = math.isqrt(cells.shape[0]), "spatial_softmax"
+        side, image_pool = math.isqrt(cells.shape[0]), SPATIAL_SOFTMAX
         if not side or side * side != cells.shape[0] or cells.shape[1] != 2:
-            raise CheckpointError(f"{pool_cells_key(image_norm)} is {tuple(cells.shape)}: not (side², 2)")
+            raise CheckpointError(f"{_POOL_CELLS[image_norm]} is {tuple(cells.shape)}: not (side², 2)")
     else:
         inputs, image_pool = state_dict[key].shape[1], PAPER_IMAGE_POOL
         side = math.isqrt(inputs // CHANNELS[-1])

@@ -36,7 +36,8 @@ JOINTS = len(panda.JOINT_LIMITS)  # the state's first numbers: the arm's joint p
 # image features are then where each feature fires (Levine et al. 2016, robomimic's default for
 # image BC), the thing a grasp needs.
 PAPER_IMAGE_POOL = "flatten"
-IMAGE_POOLS = (PAPER_IMAGE_POOL, "spatial_softmax")
+SPATIAL_SOFTMAX = "spatial_softmax"
+IMAGE_POOLS = (PAPER_IMAGE_POOL, SPATIAL_SOFTMAX)
 CHANNELS = (32, 64, 128)
 
 
@@ -71,7 +72,7 @@ class BCPolicy(nn.Module):
     About 8.7 M parameters at 128x128. `config.image_norm` adds norms to the image encoder
     (beyond the paper; the paper's encoder keeps its layer indices, so its checkpoints load), and
     `config.gripper_input` "none" leaves the gripper flag out of the state it reads, and
-    `config.image_pool` "spatial_softmax" feeds keypoints instead of flattened maps to the dense
+    `config.image_pool` SPATIAL_SOFTMAX feeds keypoints instead of flattened maps to the dense
     layer (both beyond the paper)."""
 
     def __init__(self, config: PolicyConfig = PolicyConfig()):
@@ -98,7 +99,7 @@ def _image_encoder(config: PolicyConfig) -> nn.Sequential:
         layers += [nn.GroupNorm(GROUPS, channels_out)] if grouped else []
         layers.append(nn.ReLU())
     side = config.image_size // 8
-    if config.image_pool == "spatial_softmax":
+    if config.image_pool == SPATIAL_SOFTMAX:
         layers += [SpatialSoftmax(side), nn.Linear(2 * CHANNELS[-1], 256)]
     else:  # the pool layer sits at the same index either way, so the dense layer's key is the same
         layers += [nn.Flatten(), nn.Linear(CHANNELS[-1] * side * side, 256)]
@@ -127,9 +128,7 @@ def dense_weight_key(image_norm: str) -> str:
     """The state_dict key of the image encoder's dense layer in the encoder with `image_norm` (either
     pool): where it sits tells a checkpoint's encoder; its shape, (256, 128 * (size/8)^2), the image
     size of a flattening one (a spatial softmax's size is in its cells, pool_cells_key)."""
-    layers = _image_encoder(PolicyConfig(image_size=8, image_norm=image_norm))
-    index = next(i for i, layer in enumerate(layers) if isinstance(layer, nn.Linear))
-    return f"image_encoder.{index}.weight"
+    return _layer_key(PolicyConfig(image_size=8, image_norm=image_norm), nn.Linear, "weight")
 
 
 def num_parameters(model: nn.Module) -> int:
@@ -142,9 +141,14 @@ STATE_ENCODER_KEY = "state_encoder.0.weight"  # (256, state_dim): its shape tell
 def pool_cells_key(image_norm: str) -> str:
     """The state_dict key of the spatial softmax's cell coordinates, (side², 2), in the encoder with
     `image_norm`: only a spatial-softmax policy has it, and its shape tells the image size."""
-    layers = _image_encoder(PolicyConfig(image_size=8, image_norm=image_norm, image_pool="spatial_softmax"))
-    index = next(i for i, layer in enumerate(layers) if isinstance(layer, SpatialSoftmax))
-    return f"image_encoder.{index}.cells"
+    return _layer_key(PolicyConfig(image_size=8, image_norm=image_norm, image_pool=SPATIAL_SOFTMAX),
+                      SpatialSoftmax, "cells")
+
+
+def _layer_key(config: PolicyConfig, kind: type, name: str) -> str:
+    """The state_dict key of array `name` of the image encoder's first `kind` layer."""
+    index = next(i for i, layer in enumerate(_image_encoder(config)) if isinstance(layer, kind))
+    return f"image_encoder.{index}.{name}"
 
 
 def make_policy(image_size: int = 128, image_norm: str = PAPER_IMAGE_NORM,
