@@ -205,6 +205,11 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
     (["demo", "--preset", "smoke", "--gripper-input", "copy"], "bad value for gripper_input (one of flag, none)"),
     (["demo", "--preset", "smoke", "--image-pool", "max"], "bad value for image_pool (one of flatten, spatial_softmax)"),
     (["experiment", "--tasks", "fly_to_moon"], "unknown task(s) fly_to_moon"),
+    (["demo", "--preset", "smoke", "--learning-rate", "nan"], "bad value for learning_rate (a finite number above 0)"),
+    (["experiment", "--preset", "smoke", "--tasks", "close_box", "--learning-rate", "1e-4", "0"],
+     "close_box-fedavg-learning_rate0.0: preset 'smoke': bad value for learning_rate"),
+    (["experiment", "--preset", "smoke", "--tasks", "close_box", "--weight-decay=-1e-5"],
+     "bad value for weight_decay (a finite number, 0 or above)"),
 ])
 def test_bad_demo_arguments_are_named(tmp_path, args, message):
     done = flame(tmp_path, *args, timeout=120)

@@ -219,6 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--image-pool", default=None,
                       help="how the image encoder pools its feature maps, beyond the paper: spatial_softmax (one "
                            "keypoint per channel) or flatten (the paper's, the preset's)")
+    demo.add_argument("--learning-rate", type=float, default=None,
+                      help="the robots' Adam learning rate (the paper's: 1e-4; the smaller presets': 1e-3)")
+    demo.add_argument("--weight-decay", type=float, default=None, help="the robots' Adam weight decay")
     demo.add_argument("--robots-per-host", type=int, default=None,
                       help="robots per fleet-host process (0: a process per robot; default: the preset's)")
     demo.set_defaults(func=cmd_demo)
@@ -235,6 +238,10 @@ def build_parser() -> argparse.ArgumentParser:
                        ("image-size", "the policy's image sizes in pixels (the paper's: 128)")):
         experiment.add_argument(f"--{flag}", nargs="+", type=int, default=None,
                                 help=f"{what}; several values make an ablation curve")
+    for flag, what in (("learning-rate", "the robots' Adam learning rates (the paper's: 1e-4)"),
+                       ("weight-decay", "the robots' Adam weight decays")):
+        experiment.add_argument(f"--{flag}", nargs="+", type=float, default=None,
+                                help=f"{what}; several values make an axis")
     experiment.add_argument("--augment", nargs="+", default=None,
                             help="image augmentation in local training, beyond the paper (none, random_shift, "
                                  "colour_jitter, or joined by '+': random_shift+colour_jitter); several values "

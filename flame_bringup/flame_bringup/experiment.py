@@ -33,8 +33,11 @@ from flame_sim.tasks import TASKS  # noqa: E402
 
 ABLATIONS = {"clients": "clients", "demos": "demos_per_client", "epochs": "local_epochs", "rounds": "rounds",
              "image_size": "image_size", "augment": "augment", "image_norm": "image_norm",
-             "gripper_input": "gripper_input", "image_pool": "image_pool"}
+             "gripper_input": "gripper_input", "image_pool": "image_pool", "learning_rate": "learning_rate",
+             "weight_decay": "weight_decay"}
 ATTACK_AXIS = "attack"
+# Knobs whose values span decades: their curves read on a log axis.
+LOG_AXES = ("learning_rate", "weight_decay")
 
 
 def _cell_name(task: str, strategy: str, knobs: dict) -> str:
@@ -323,6 +326,8 @@ def plot_ablation(out: Path, results: list[dict], axis: str) -> Path:
     for ax in (left, right):
         ax.set_xlabel(axis)
         ax.grid(alpha=0.3)
+        if axis in LOG_AXES and all(r["knobs"][axis] > 0 for r in results):
+            ax.set_xscale("log")
     left.legend(fontsize=7)
     fig.suptitle(f"Ablation: {axis}")
     fig.tight_layout()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, replace
 
 from flame_client.attacks import ATTACKS, NO_ATTACK, Attack
@@ -74,6 +75,8 @@ class Preset:
             "validation_envs": 1 <= self.validation_envs <= HELD_OUT, "test_envs": 1 <= self.test_envs <= HELD_OUT,
             "rollouts_per_env": self.rollouts_per_env >= 1, "image_size": self.image_size % 8 == 0,
             "robots_per_host": self.robots_per_host >= 0, "eval_max_steps": self.eval_max_steps >= 1,
+            "learning_rate (a finite number above 0)": math.isfinite(self.learning_rate) and self.learning_rate > 0,
+            "weight_decay (a finite number, 0 or above)": math.isfinite(self.weight_decay) and self.weight_decay >= 0,
             f"tie_break (one of {', '.join(BEST_ROUND_TIE_BREAKS)})": self.tie_break in BEST_ROUND_TIE_BREAKS,
             f"augment (one of {', '.join(AUGMENTATIONS)}, or several joined by '{COMBINE}')":
                 is_augmentation(self.augment),
