@@ -149,7 +149,7 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     # Cells of an older commit, before a preset field existed, are those cells when the field keeps its default.
     for cell in (tmp / "grid").glob("close_box-*/preset.json"):
         recorded = json.loads(cell.read_text())
-        del recorded["image_norm"], recorded["gripper_input"], recorded["image_pool"]
+        del recorded["image_norm"], recorded["gripper_input"], recorded["image_pool"], recorded["state_dropout"]
         cell.write_text(json.dumps(recorded))
     again = flame(tmp, "experiment", "--preset", "smoke", "--tasks", "close_box", "--strategies", "fedavg",
                   "fedavgm", "--rounds", "1", "2", "--out", str(tmp / "grid"), "--bags", str(tmp / "bags"))
@@ -157,14 +157,15 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
 
 
 @pytest.mark.timeout(600)  # a whole smoke run: the flame call's own timeout governs
-def test_a_run_with_a_normalised_encoder_keypoints_and_no_gripper_flag_federates_that_policy(smoke_run):
+def test_a_run_with_a_normalised_encoder_keypoints_no_gripper_flag_and_state_dropout_federates_that_policy(smoke_run):
     from flame_learning.checkpoints import load_policy
     from flame_learning.policy import SpatialSoftmax
 
     tmp = _one_round_after_the_smoke_run(smoke_run, "grouped", "--image-norm", "group", "--gripper-input", "none",
-                                         "--image-pool", "spatial_softmax")
-    assert ("make_policy(image_size=64, image_norm='group', gripper_input='none', image_pool='spatial_softmax')"
-            in (tmp / "grouped" / "report.md").read_text())
+                                         "--image-pool", "spatial_softmax", "--state-dropout", "0.5")
+    report = (tmp / "grouped" / "report.md").read_text()
+    assert "make_policy(image_size=64, image_norm='group', gripper_input='none', image_pool='spatial_softmax')" in report
+    assert "augmentation none, state dropout 0.5." in report
     trained, initial = (load_policy(tmp / "grouped" / f"round_00{k}.pt") for k in (1, 0))
     assert trained.config.image_norm == "group" and isinstance(trained.image_encoder[1], torch.nn.GroupNorm)
     assert trained.config.gripper_input == "none" and trained.state_encoder[0].in_features == 7
@@ -205,6 +206,7 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
     (["demo", "--preset", "smoke", "--gripper-input", "copy"], "bad value for gripper_input (one of flag, none)"),
     (["demo", "--preset", "smoke", "--image-pool", "max"], "bad value for image_pool (one of flatten, spatial_softmax)"),
     (["experiment", "--tasks", "fly_to_moon"], "unknown task(s) fly_to_moon"),
+    (["demo", "--preset", "smoke", "--state-dropout", "1"], "bad value for state_dropout (at least 0, below 1)"),
     (["demo", "--preset", "smoke", "--learning-rate", "nan"], "bad value for learning_rate (a finite number above 0)"),
     (["experiment", "--preset", "smoke", "--tasks", "close_box", "--learning-rate", "1e-4", "0"],
      "close_box-fedavg-learning_rate0.0: preset 'smoke': bad value for learning_rate"),

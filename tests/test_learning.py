@@ -279,6 +279,37 @@ def test_random_shift_moves_whole_frames_and_only_in_training():
         TrainConfig(augment="flip")
 
 
+class _StatesSeen(torch.nn.Module):
+    """A linear policy that keeps every state batch it is given."""
+
+    def __init__(self):
+        super().__init__()
+        self.linear = torch.nn.Linear(8, 8)
+        self.states: list[torch.Tensor] = []
+
+    def forward(self, image, state):
+        self.states.append(state.detach().clone())
+        return self.linear(state)
+
+
+def test_state_dropout_blanks_that_fraction_of_training_states_and_none_by_default():
+    from flame_learning.dataset import Samples
+
+    data = Samples(torch.zeros(2000, 3, 8, 8, dtype=torch.uint8), torch.rand(2000, 8) + 0.5, torch.zeros(2000, 8))
+    for fraction in (0.0, 0.3):
+        model = _StatesSeen()
+        train(model, data, TrainConfig(local_epochs=2, batch_size=100, state_dropout=fraction))
+        seen = torch.cat(model.states)
+        blank = (seen == 0).all(dim=1)
+        assert len(seen) == 4000 and bool(((seen == 0).any(dim=1) == blank).all())  # whole rows or nothing
+        assert abs(blank.float().mean().item() - fraction) < 0.03, (fraction, blank.float().mean())
+    config = TrainConfig.from_flower(ConfigRecord({"state-dropout": 0.25, "augment": "random_shift"}), seed=0)
+    assert config.state_dropout == 0.25 and TrainConfig().state_dropout == 0.0
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match=f"state_dropout must be in \\[0, 1\\), got {bad}"):
+            TrainConfig(state_dropout=bad)
+
+
 def test_colour_jitter_changes_each_frames_colours_within_range_and_composes():
     from flame_learning.normalization import pixels
     images = pixels(torch.randint(0, 256, (8, 3, 32, 32), dtype=torch.uint8))

@@ -210,7 +210,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
                   "max_steps": preset.eval_max_steps, "tie_break": preset.tie_break}
     train_config = {"local-epochs": preset.local_epochs, "batch-size": preset.batch_size,
                     "learning-rate": preset.learning_rate, "weight-decay": preset.weight_decay,
-                    "augment": preset.augment}
+                    "augment": preset.augment, "state-dropout": preset.state_dropout}
     fraction = preset.clients_per_round / preset.clients
     # An authenticated fleet, the default path: keys for this run in its folder.
     keys = out / "keys"

@@ -222,6 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--learning-rate", type=float, default=None,
                       help="the robots' Adam learning rate (the paper's: 1e-4; the smaller presets': 1e-3)")
     demo.add_argument("--weight-decay", type=float, default=None, help="the robots' Adam weight decay")
+    demo.add_argument("--state-dropout", type=float, default=None,
+                      help="beyond the paper: the fraction of training frames whose state is blanked, so the "
+                           "policy has to read the action from the image on them (0: the paper's, the preset's)")
     demo.add_argument("--robots-per-host", type=int, default=None,
                       help="robots per fleet-host process (0: a process per robot; default: the preset's)")
     demo.set_defaults(func=cmd_demo)
@@ -239,7 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
         experiment.add_argument(f"--{flag}", nargs="+", type=int, default=None,
                                 help=f"{what}; several values make an ablation curve")
     for flag, what in (("learning-rate", "the robots' Adam learning rates (the paper's: 1e-4)"),
-                       ("weight-decay", "the robots' Adam weight decays")):
+                       ("weight-decay", "the robots' Adam weight decays"),
+                       ("state-dropout", "fractions of training frames whose state is blanked, beyond the paper "
+                                         "(0: the paper's)")):
         experiment.add_argument(f"--{flag}", nargs="+", type=float, default=None,
                                 help=f"{what}; several values make an axis")
     experiment.add_argument("--augment", nargs="+", default=None,

@@ -18,7 +18,7 @@ def preset_from_args(args) -> Preset:
             strategy_args=args.strategy_args, attack=args.attack, attackers=args.attackers,
             attack_scale=args.attack_scale, robots_per_host=args.robots_per_host, augment=args.augment,
             image_norm=args.image_norm, gripper_input=args.gripper_input, image_pool=args.image_pool,
-            learning_rate=args.learning_rate, weight_decay=args.weight_decay,
+            learning_rate=args.learning_rate, weight_decay=args.weight_decay, state_dropout=args.state_dropout,
             tie_break=args.tie_break, eval_max_steps=args.eval_max_steps)
     except ValueError as err:
         raise SystemExit(f"flame: {err}")

@@ -34,7 +34,7 @@ from flame_sim.tasks import TASKS  # noqa: E402
 ABLATIONS = {"clients": "clients", "demos": "demos_per_client", "epochs": "local_epochs", "rounds": "rounds",
              "image_size": "image_size", "augment": "augment", "image_norm": "image_norm",
              "gripper_input": "gripper_input", "image_pool": "image_pool", "learning_rate": "learning_rate",
-             "weight_decay": "weight_decay"}
+             "weight_decay": "weight_decay", "state_dropout": "state_dropout"}
 ATTACK_AXIS = "attack"
 # Knobs whose values span decades: their curves read on a log axis.
 LOG_AXES = ("learning_rate", "weight_decay")

@@ -65,6 +65,8 @@ class Preset:
     gripper_input: str = PAPER_GRIPPER_INPUT
     # Beyond the paper: how the image encoder pools its feature maps (flame_learning.policy); "flatten" is the paper's.
     image_pool: str = PAPER_IMAGE_POOL
+    # Beyond the paper: the fraction of training frames whose state is blanked (flame_learning.training); 0 is the paper's.
+    state_dropout: float = 0.0
 
     def __post_init__(self):
         checks = {
@@ -77,6 +79,7 @@ class Preset:
             "robots_per_host": self.robots_per_host >= 0, "eval_max_steps": self.eval_max_steps >= 1,
             "learning_rate (a finite number above 0)": math.isfinite(self.learning_rate) and self.learning_rate > 0,
             "weight_decay (a finite number, 0 or above)": math.isfinite(self.weight_decay) and self.weight_decay >= 0,
+            "state_dropout (at least 0, below 1)": 0 <= self.state_dropout < 1,
             f"tie_break (one of {', '.join(BEST_ROUND_TIE_BREAKS)})": self.tie_break in BEST_ROUND_TIE_BREAKS,
             f"augment (one of {', '.join(AUGMENTATIONS)}, or several joined by '{COMBINE}')":
                 is_augmentation(self.augment),

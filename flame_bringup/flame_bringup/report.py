@@ -138,7 +138,8 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         f"{timings['federate_s']:.0f} s, total **{timings['total_s'] / 60:.1f} min**.", "",
         f"{preset.clients} robots ({preset.clients_per_round} per round) × {preset.demos_per_client} demonstrations, "
         f"{preset.rounds} rounds × {preset.local_epochs} local epochs, {preset.image_size}×{preset.image_size} images, "
-        f"lr {preset.learning_rate:g}, weight decay {preset.weight_decay:g}. Validation envs "
+        f"lr {preset.learning_rate:g}, weight decay {preset.weight_decay:g}, augmentation {preset.augment}, "
+        f"state dropout {preset.state_dropout:g}. Validation envs "
         f"{preset.validation_env_ids[0]}–{preset.validation_env_ids[-1]}, test envs {preset.test_env_ids[0]}–"
         f"{preset.test_env_ids[-1]}, {preset.rollouts_per_env} rollout(s) per environment "
         f"({evaluation.mode}).", "",

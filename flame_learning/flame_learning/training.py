@@ -22,6 +22,9 @@ class TrainConfig:
     weight_decay: float = 0.0
     seed: int = 0
     augment: str = NO_AUGMENTATION  # flame_learning.augmentation; the paper trains without
+    # Beyond the paper: the fraction of training frames whose state is blanked (all zeros, the middle of
+    # the normalised range), so the image has to tell the action on them; the paper blanks none.
+    state_dropout: float = 0.0
 
     def __post_init__(self):
         if self.local_epochs < 1 or self.batch_size < 1:
@@ -31,16 +34,20 @@ class TrainConfig:
             raise ValueError(f"learning_rate must be positive and weight_decay non-negative, got "
                              f"{self.learning_rate}, {self.weight_decay}")
         check_augmentation(self.augment)
+        if not 0 <= self.state_dropout < 1:
+            raise ValueError(f"state_dropout must be in [0, 1), got {self.state_dropout}")
 
     @classmethod
     def from_flower(cls, config, seed: int) -> "TrainConfig":
-        """From a Flower ConfigRecord (keys local-epochs, batch-size, learning-rate, weight-decay, augment)."""
+        """From a Flower ConfigRecord (keys local-epochs, batch-size, learning-rate, weight-decay, augment,
+        state-dropout)."""
         get = lambda key, default: config[key] if key in config else default  # noqa: E731
         return cls(local_epochs=int(get("local-epochs", cls.local_epochs)),
                    batch_size=int(get("batch-size", cls.batch_size)),
                    learning_rate=float(get("learning-rate", cls.learning_rate)),
                    weight_decay=float(get("weight-decay", cls.weight_decay)),
-                   augment=str(get("augment", cls.augment)), seed=seed)
+                   augment=str(get("augment", cls.augment)),
+                   state_dropout=float(get("state-dropout", cls.state_dropout)), seed=seed)
 
 
 def train(model: nn.Module, data: Samples, config: TrainConfig,
@@ -59,7 +66,7 @@ def train(model: nn.Module, data: Samples, config: TrainConfig,
         for start in range(0, len(data), config.batch_size):
             batch = order[start:start + config.batch_size]
             images = augment(pixels(data.images[batch]), config.augment, generator)
-            prediction = model(images, data.states[batch])
+            prediction = model(images, blank_states(data.states[batch], config.state_dropout, generator))
             loss = loss_fn(prediction, data.actions[batch])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -70,6 +77,14 @@ def train(model: nn.Module, data: Samples, config: TrainConfig,
         if on_epoch is not None:
             on_epoch(epoch + 1, epoch_loss)
     return epoch_loss
+
+
+def blank_states(states: torch.Tensor, fraction: float, generator: torch.Generator) -> torch.Tensor:
+    """The states with each row zeroed with probability `fraction` (drawn from `generator`)."""
+    if fraction == 0:
+        return states
+    kept = torch.rand(len(states), 1, generator=generator) >= fraction
+    return states * kept
 
 
 # ELSA's validation loader (dataset_config.yaml: batch_size 32, not shuffled); its metric is a mean of batch means.

@@ -16,7 +16,8 @@ Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
   train-fraction  share of episodes trained on, the rest is the local validation split (0.9)
   seed            split and shuffling seed (0)
   torch-threads   threads torch may use in this process (0: torch's default)
-Train config from the strategy: local-epochs, batch-size, learning-rate, weight-decay.
+Train config from the strategy: local-epochs, batch-size, learning-rate, weight-decay, augment,
+state-dropout (flame_learning.training.TrainConfig).
 
 `flame_client.apps.byzantine` wraps `train_reply` and `robot_setup` for its attacks; the training
 itself lives only here.
