@@ -308,6 +308,9 @@ def test_state_dropout_blanks_that_fraction_of_training_states_and_none_by_defau
     for bad in (1.0, -0.1):
         with pytest.raises(ValueError, match=f"state_dropout must be in \\[0, 1\\), got {bad}"):
             TrainConfig(state_dropout=bad)
+    for bad in ({"learning_rate": float("inf")}, {"weight_decay": float("nan")}, {"learning_rate": 0.0}):
+        with pytest.raises(ValueError, match="learning_rate must be positive and finite"):
+            TrainConfig(**bad)
 
 
 def test_colour_jitter_changes_each_frames_colours_within_range_and_composes():

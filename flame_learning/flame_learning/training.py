@@ -3,6 +3,7 @@ our action RMSE on scaled actions, and ELSA's validation MSE on the robot's unit
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -30,8 +31,10 @@ class TrainConfig:
         if self.local_epochs < 1 or self.batch_size < 1:
             raise ValueError(f"local_epochs and batch_size must be at least 1, got {self.local_epochs}, "
                              f"{self.batch_size}")
-        if not self.learning_rate > 0 or self.weight_decay < 0:
-            raise ValueError(f"learning_rate must be positive and weight_decay non-negative, got "
+        # Checked on the robot too: the train config comes from an aggregator that may lie (NaN, inf).
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0) or \
+                not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"learning_rate must be positive and finite, and weight_decay non-negative and finite, got "
                              f"{self.learning_rate}, {self.weight_decay}")
         check_augmentation(self.augment)
         if not 0 <= self.state_dropout < 1:
