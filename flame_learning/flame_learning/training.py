@@ -34,8 +34,8 @@ class TrainConfig:
         # Checked on the robot too: the train config comes from an aggregator that may lie (NaN, inf).
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0) or \
                 not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise ValueError(f"learning_rate must be positive and finite, and weight_decay non-negative and finite, got "
-                             f"{self.learning_rate}, {self.weight_decay}")
+            raise ValueError(f"learning_rate must be positive and finite, and weight_decay non-negative and "
+                             f"finite, got {self.learning_rate}, {self.weight_decay}")
         check_augmentation(self.augment)
         if not 0 <= self.state_dropout < 1:
             raise ValueError(f"state_dropout must be in [0, 1), got {self.state_dropout}")
