@@ -217,16 +217,25 @@ def goals(node, robot: str, run_id: str, aggregator_key: str) -> None:
 
 
 def heartbeats(node, robot: str) -> None:
-    """Keeps `robot` alive with unsigned heartbeats that count up, and replays its genuine ones."""
-    captured: list[Heartbeat] = []
-    node.create_subscription(Heartbeat, names.heartbeat_topic(AGGREGATOR),
-                             lambda m: captured.append(m) if m.client_id == robot and len(m.signature) else None,
-                             names.HEARTBEAT_QOS)
+    """Keeps `robot` alive with unsigned heartbeats that count up, and replays its genuine ones.
+
+    Paced (three forgeries every 10 ms, hundreds of times the robot's own rate): what is tested is
+    that no forgery is believed. Drowning the domain in traffic is denial of service, which
+    signatures do not cover (docs/ARCHITECTURE.md, "Trust")."""
+    forged_from = 10**6
+    captured: list[Heartbeat] = []  # the robot's last genuine heartbeat; ours count from forged_from
+
+    def capture(msg: Heartbeat) -> None:
+        if msg.client_id == robot and len(msg.signature) and msg.sequence < forged_from:
+            captured[:] = [msg]
+
+    node.create_subscription(Heartbeat, names.heartbeat_topic(AGGREGATOR), capture, names.HEARTBEAT_QOS)
     publisher = node.create_publisher(Heartbeat, names.heartbeat_topic(AGGREGATOR), names.HEARTBEAT_QOS)
-    sequence, replays = 10**6, 0
+    sequence, replays = forged_from, 0
     print(f"forging heartbeats for {robot}", flush=True)
     while True:
-        rclpy.spin_once(node, timeout_sec=0.05)
+        rclpy.spin_once(node, timeout_sec=0.01)
+        time.sleep(0.01)
         sequence += 1
         publisher.publish(Heartbeat(client_id=robot, sequence=sequence,
                                     session=captured[-1].session if captured else ""))
