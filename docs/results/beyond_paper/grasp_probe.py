@@ -42,23 +42,31 @@ def probe(sim: FlameSim, act) -> dict:
             "nearest to handle cm": round(100 * nearest, 1), "cube height cm": round(100 * cube_top, 1)}
 
 
+def drive(env_id: int, episode: int, controller: PolicyController | None) -> dict:
+    """`probe` of an evaluation episode of the environment, driven by the policy's controller or, with
+    None, by the expert."""
+    spec = make_env(TASK, env_id)
+    sim = FlameSim(make_task(TASK), spec.factors)
+    sim.reset(rollout_seed(spec.seed, episode))
+    if controller is not None:
+        controller.reset()
+        act = lambda: controller.act(sim.render(), sim.arm_positions())  # noqa: E731
+    else:
+        expert = WaypointExpert(sim, sim.task.expert_waypoints(sim))
+        act = lambda: (None, None) if expert.finished else expert.act()  # noqa: E731
+    try:
+        return probe(sim, act)
+    finally:
+        sim.close()
+
+
 def main(checkpoint: str, envs: list[int]) -> None:
     controller = PolicyController(load_policy(checkpoint))
     print("| env | driver | success | steps | first close | attached at | nearest to handle (cm) | cube height (cm) |")
     print("|---|---|---|---|---|---|---|---|")
     for env_id in envs:
-        spec = make_env(TASK, env_id)
-        for driver in ("policy", "expert"):
-            sim = FlameSim(make_task(TASK), spec.factors)
-            sim.reset(rollout_seed(spec.seed, 0))
-            if driver == "policy":
-                controller.reset()
-                act = lambda: controller.act(sim.render(), sim.arm_positions())  # noqa: E731
-            else:
-                expert = WaypointExpert(sim, sim.task.expert_waypoints(sim))
-                act = lambda: (None, None) if expert.finished else expert.act()  # noqa: E731
-            row = probe(sim, act)
-            sim.close()
+        for driver, chosen in (("policy", controller), ("expert", None)):
+            row = drive(env_id, 0, chosen)
             print(f"| {env_id} | {driver} | " + " | ".join(str(v) for v in row.values()) + " |", flush=True)
 
 

@@ -1,15 +1,16 @@
-"""How many scenes does the policy's image encoder need to find the spatula? A regression probe.
+"""How many scenes does the policy's image encoder need to find the objects a grasp needs? A regression probe.
 
 In one environment (fixed textures, lights and camera), or spread evenly over several, scenes are drawn as
 the recorder draws them (demonstration seeds) and the first front-camera frame of each is rendered. The policy's image encoder
 (the architecture of a run's initial model, freshly initialised; with --image-size, at that size) with a
-linear head learns to tell where the handle's and the blade's centres lie on the table (x, y in metres,
-world frame) from that frame alone, on N scenes for each N asked, with the run's augmentation. Held-out
+linear head learns to tell where the task's two objects lie on the table (x, y in metres, world frame;
+scoop_with_spatula: the handle's and the blade's centres, insert_onto_square_peg: the ring's and the target
+peg's) from that frame alone, on N scenes for each N asked, with the run's augmentation. Held-out
 scenes (evaluation seeds, which no demonstration shows) of the test environment (by default the first
 training one; another one has looks and a camera pose no training scene shows) measure the error in cm. A scoop grasp needs
 about a centimetre; the federated runs hold 30 scenes per robot, 240 in all.
 
-    ./flame exec python docs/results/beyond_paper/localisation_probe.py RUN_DIR [--envs 0 | 0-7] [--test-env E]
+    ./flame exec python docs/results/beyond_paper/localisation_probe.py RUN_DIR [--task T] [--envs 0 | 0-7] [--test-env E]
         [--scenes 30 240 2000] [--held-out 200] [--epochs 60] [--image-size N]
 """
 
@@ -32,22 +33,27 @@ from flame_sim.envs import demo_seed, make_env, rollout_seed
 from flame_sim.sim import FlameSim
 from flame_sim.tasks import make_task
 
-TASK = "scoop_with_spatula"
 AUGMENT = "random_shift+colour_jitter"
-TARGETS = ("handle", "blade")
+# What a grasp has to find, per task: (name, where it lies on the table in a reset sim).
+TARGETS = {
+    "scoop_with_spatula": (("handle", lambda sim: sim.data.geom("handle").xpos[:2]),
+                           ("blade", lambda sim: sim.data.geom("blade").xpos[:2])),
+    "insert_onto_square_peg": (("ring", lambda sim: sim.body_pos("ring")[:2]),
+                               ("target peg", lambda sim: sim.data.geom(f"peg_{sim.task.target_peg}").xpos[:2])),
+}
 BATCH = 32
 
 
-def scenes(env_id: int, seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """First frames (N, 128, 128, 3) and where the targets lie, (N, 2 * len(TARGETS)) metres."""
-    spec = make_env(TASK, env_id)
-    sim = FlameSim(make_task(TASK), spec.factors)
+def scenes(task: str, env_id: int, seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """First frames (N, 128, 128, 3) and where the task's targets lie, (N, 4) metres."""
+    spec = make_env(task, env_id)
+    sim = FlameSim(make_task(task), spec.factors)
     frames, where = [], []
     try:
         for seed in seeds:
             sim.reset(seed)
             frames.append(sim.render())
-            where.append(np.concatenate([sim.data.geom(name).xpos[:2] for name in TARGETS]))
+            where.append(np.concatenate([where_is(sim) for _, where_is in TARGETS[task]]))
     finally:
         sim.close()
     return np.stack(frames), np.stack(where).astype(np.float32)
@@ -60,7 +66,7 @@ class Locator(nn.Module):
     def __init__(self, config, mean: torch.Tensor, scale: torch.Tensor):
         super().__init__()
         self.encoder = BCPolicy(config).image_encoder
-        self.head = nn.Linear(256, 2 * len(TARGETS))
+        self.head = nn.Linear(256, len(mean))
         self.register_buffer("mean", mean)
         self.register_buffer("scale", scale)
 
@@ -88,19 +94,19 @@ def fit(config, images: torch.Tensor, where: torch.Tensor, epochs: int, seed: in
 def error_cm(model: Locator, images: torch.Tensor, where: torch.Tensor) -> np.ndarray:
     with torch.no_grad():
         guess = model(pixels(images))
-    return 100 * (guess - where).reshape(len(where), len(TARGETS), 2).norm(dim=2).numpy()  # (N, targets)
+    return 100 * (guess - where).reshape(len(where), -1, 2).norm(dim=2).numpy()  # (N, targets)
 
 
-def spread_over(envs: list[int], count: int) -> tuple[np.ndarray, np.ndarray]:
+def spread_over(task: str, envs: list[int], count: int) -> tuple[np.ndarray, np.ndarray]:
     """`count` demonstration scenes, taken from the environments in turn (the first N of them spread
     evenly for every N)."""
-    per_env = [scenes(env, [demo_seed(make_env(TASK, env).seed, k) for k in range(-(-count // len(envs)))])
+    per_env = [scenes(task, env, [demo_seed(make_env(task, env).seed, k) for k in range(-(-count // len(envs)))])
                for env in envs]
     order = [(k, i) for k in range(-(-count // len(envs))) for i in range(len(envs))][:count]
     return (np.stack([per_env[i][0][k] for k, i in order]), np.stack([per_env[i][1][k] for k, i in order]))
 
 
-def main(run_dir: str, envs: str, test_env: int | None, scene_counts: list[int], held_out: int, epochs: int,
+def main(run_dir: str, task: str, envs: str, test_env: int | None, scene_counts: list[int], held_out: int, epochs: int,
          image_size: int) -> None:
     config = load_policy(Path(run_dir) / "round_000.pt").config
     config = dataclasses.replace(config, image_size=image_size or config.image_size)
@@ -108,16 +114,18 @@ def main(run_dir: str, envs: str, test_env: int | None, scene_counts: list[int],
     train_envs = list(range(int(first), int(last or first) + 1))
     test_env = train_envs[0] if test_env is None else test_env
     started = time.monotonic()
-    train_frames, train_where = spread_over(train_envs, max(scene_counts))
-    test_frames, test_where = scenes(test_env, [rollout_seed(make_env(TASK, test_env).seed, k)
+    train_frames, train_where = spread_over(task, train_envs, max(scene_counts))
+    test_frames, test_where = scenes(task, test_env, [rollout_seed(make_env(task, test_env).seed, k)
                                                 for k in range(held_out)])
-    print(f"trained on envs {envs}, tested on env {test_env}, {config.image_size} px: rendered "
+    print(f"{task}: trained on envs {envs}, tested on env {test_env}, {config.image_size} px: rendered "
           f"{len(train_frames)} + {held_out} scenes in {time.monotonic() - started:.0f} s", flush=True)
     images = prepare_images(train_frames, config.image_size)
     test_images = prepare_images(test_frames, config.image_size)
     where, test = torch.from_numpy(train_where), torch.from_numpy(test_where)
     spread = error_cm(_Constant(where.mean(0)), test_images, test)
-    print("\n| training scenes | handle: median error (cm) | 90th percentile | blade: median | 90th percentile |")
+    names = [name for name, _ in TARGETS[task]]
+    print(f"\n| training scenes | {names[0]}: median error (cm) | 90th percentile | {names[1]}: median | "
+          "90th percentile |")
     print("|---|---|---|---|---|")
     print(f"| 0 (guess the mean place) | {np.median(spread[:, 0]):.1f} | {np.percentile(spread[:, 0], 90):.1f} | "
           f"{np.median(spread[:, 1]):.1f} | {np.percentile(spread[:, 1], 90):.1f} |", flush=True)
@@ -141,6 +149,7 @@ class _Constant(nn.Module):
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dir")
+    parser.add_argument("--task", choices=sorted(TARGETS), default="scoop_with_spatula")
     parser.add_argument("--envs", default="0", help="training environments: one id or a range, e.g. 0-7")
     parser.add_argument("--test-env", type=int, default=None)
     parser.add_argument("--scenes", type=int, nargs="+", default=[30, 240, 2000], dest="scene_counts")

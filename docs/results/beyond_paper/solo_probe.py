@@ -36,13 +36,9 @@ from flame_learning.controller import PolicyController
 from flame_learning.dataset import Samples, load_client_data
 from flame_learning.policy import BCPolicy
 from flame_learning.training import TrainConfig, action_rmse, train
-from flame_sim.envs import make_env, rollout_seed
-from flame_sim.expert import WaypointExpert
-from flame_sim.sim import FlameSim
-from flame_sim.tasks import make_task
 
 sys.path.insert(0, str(Path(__file__).parent))
-from grasp_probe import TASK, probe  # noqa: E402
+from grasp_probe import drive  # noqa: E402
 
 AUGMENT = "random_shift+colour_jitter"
 DEMOS = 30
@@ -75,22 +71,6 @@ def trained_alone(run_dir: Path, task_dir: Path, robots: list[int], epochs: int,
         print(f"  epoch {done}: held-out RMSE {action_rmse(model, held_out):.4f} "
               f"({time.monotonic() - started:.0f} s)", flush=True)
     return model.eval()
-
-
-def drive(env_id: int, episode: int, controller: PolicyController | None) -> dict:
-    spec = make_env(TASK, env_id)
-    sim = FlameSim(make_task(TASK), spec.factors)
-    sim.reset(rollout_seed(spec.seed, episode))
-    if controller is not None:
-        controller.reset()
-        act = lambda: controller.act(sim.render(), sim.arm_positions())  # noqa: E731
-    else:
-        expert = WaypointExpert(sim, sim.task.expert_waypoints(sim))
-        act = lambda: (None, None) if expert.finished else expert.act()  # noqa: E731
-    try:
-        return probe(sim, act)
-    finally:
-        sim.close()
 
 
 def robot_list(text: str) -> list[int]:
