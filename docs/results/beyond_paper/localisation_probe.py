@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import time
 from pathlib import Path
 
@@ -32,6 +33,9 @@ from flame_learning.policy import BCPolicy
 from flame_sim.envs import demo_seed, make_env, rollout_seed
 from flame_sim.sim import FlameSim
 from flame_sim.tasks import make_task
+
+sys.path.insert(0, str(Path(__file__).parent))
+from solo_probe import id_range  # noqa: E402
 
 AUGMENT = "random_shift+colour_jitter"
 # What a grasp has to find, per task: (name, where it lies on the table in a reset sim).
@@ -100,9 +104,9 @@ def error_cm(model: Locator, images: torch.Tensor, where: torch.Tensor) -> np.nd
 def spread_over(task: str, envs: list[int], count: int) -> tuple[np.ndarray, np.ndarray]:
     """`count` demonstration scenes, taken from the environments in turn (the first N of them spread
     evenly for every N)."""
-    per_env = [scenes(task, env, [demo_seed(make_env(task, env).seed, k) for k in range(-(-count // len(envs)))])
-               for env in envs]
-    order = [(k, i) for k in range(-(-count // len(envs))) for i in range(len(envs))][:count]
+    each = -(-count // len(envs))  # ceiling
+    per_env = [scenes(task, env, [demo_seed(make_env(task, env).seed, k) for k in range(each)]) for env in envs]
+    order = [(k, i) for k in range(each) for i in range(len(envs))][:count]
     return (np.stack([per_env[i][0][k] for k, i in order]), np.stack([per_env[i][1][k] for k, i in order]))
 
 
@@ -110,8 +114,7 @@ def main(run_dir: str, task: str, envs: str, test_env: int | None, scene_counts:
          image_size: int) -> None:
     config = load_policy(Path(run_dir) / "round_000.pt").config
     config = dataclasses.replace(config, image_size=image_size or config.image_size)
-    first, _, last = envs.partition("-")
-    train_envs = list(range(int(first), int(last or first) + 1))
+    train_envs = id_range(envs)
     test_env = train_envs[0] if test_env is None else test_env
     started = time.monotonic()
     train_frames, train_where = spread_over(task, train_envs, max(scene_counts))

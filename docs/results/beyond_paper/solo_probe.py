@@ -73,14 +73,15 @@ def trained_alone(run_dir: Path, task_dir: Path, robots: list[int], epochs: int,
     return model.eval()
 
 
-def robot_list(text: str) -> list[int]:
+def id_range(text: str) -> list[int]:
+    """"3" -> [3], "0-7" -> [0, ..., 7] (robots or environments)."""
     first, _, last = text.partition("-")
     return list(range(int(first), int(last or first) + 1))
 
 
 def main(run_dir: str, task_dir: str, robots: str, epochs: int, learning_rate: float, weight_decay: float,
          state_dropout: float, episodes: int = 5, image_size: int = 0) -> None:
-    chosen = robot_list(robots)
+    chosen = id_range(robots)
     model = trained_alone(Path(run_dir), Path(task_dir), chosen, epochs, image_size, learning_rate=learning_rate,
                           weight_decay=weight_decay, state_dropout=state_dropout)
     saved = Path(run_dir) / f"solo_robots{robots}_{model.config.image_size}px.pt"
