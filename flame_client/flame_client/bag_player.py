@@ -40,6 +40,10 @@ from flame_transport.parameters import AUTO_DECLARE, ParameterSpec, declare_para
 MODES = ("timed", "lockstep")
 PLAYBACK_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
 SUBSCRIBER_WAIT_S = 30.0
+# Discovery is two-sided: the player sees a subscriber before that subscriber has always seen the player, and a
+# reliable message sent in between reaches it only on a later resend (~0.3 s late measured on 2 cores) — the first
+# message's timing lost. A moment after the match lets the other side catch up.
+DISCOVERY_SETTLE_S = 0.5
 
 PARAMETERS = [
     ParameterSpec("bag", "", "the bag folder to play (holding metadata.yaml), MCAP or sqlite3 (required)"),
@@ -52,7 +56,8 @@ PARAMETERS = [
     ParameterSpec("remap", [""], "timed: renames, each '/recorded:=/played'"),
     ParameterSpec("namespace", "", "timed: a namespace put in front of every played topic, e.g. /robot_9"),
     ParameterSpec("wait_for_subscribers", 0, "timed: before playing, wait (up to 30 s) until every played topic "
-                  "has this many subscribers, so that the first messages are not lost to discovery", low=0),
+                  "has this many subscribers (then 0.5 s more, for their side of discovery), so that the first messages "
+                  "are neither lost nor late", low=0),
     ParameterSpec("delay", 0.0, "timed: seconds to wait before playing (for discovery)", low=0.0),
     ParameterSpec("clock", True, "timed: publish /clock with the bag's time (for use_sim_time nodes)"),
     ParameterSpec("clock_rate", 40.0, "timed: /clock messages per second of wall time between messages", low=1.0),
@@ -162,6 +167,8 @@ class BagPlayer(Node):
                                           f"subscriber(s) after {SUBSCRIBER_WAIT_S:g} s")
                 return
             time.sleep(0.05)
+        if wanted:
+            time.sleep(DISCOVERY_SETTLE_S)
 
     def _play_once(self, reader: Reader, publishers: dict, first: int) -> int:
         wall_start, rate, played = time.monotonic(), self.p["rate"], 0
