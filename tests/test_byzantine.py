@@ -184,7 +184,7 @@ def test_a_preset_refuses_bad_attack_settings_by_name(overrides, reason):
 
 def test_the_last_k_robots_attack_and_get_the_byzantine_app_with_their_attack():
     preset = PRESETS["byzantine"].with_overrides(attack="noise", attackers=2, attack_scale=5.0)
-    assert preset.clients == preset.clients_per_round == 8 and preset.attacker_envs == [6, 7]
+    assert preset.fleet.clients == preset.fleet.clients_per_round == 8 and preset.attacker_envs == [6, 7]
     apps = {e: _robot_app(preset, e) for e in preset.train_envs}
     assert all(apps[e] == (HONEST_APP, "") for e in range(6))
     for e in (6, 7):

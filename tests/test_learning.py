@@ -167,7 +167,7 @@ def test_the_client_app_names_what_is_missing(tmp_path):
         bc_app(_message(MessageType.TRAIN, model, {}), _context({"image-size": 32}))
     with pytest.raises(bags.BagError, match="holds no complete demonstration bag"):
         bc_app(_message(MessageType.TRAIN, model, {}), _context({"bag-dir": str(tmp_path), "image-size": 32}))
-    with pytest.raises(ValueError, match="learning_rate must be positive"):
+    with pytest.raises(ValueError, match="learning_rate must be a finite number above 0"):
         TrainConfig.from_flower({"learning-rate": 0.0}, seed=0)
 
 
@@ -306,10 +306,12 @@ def test_state_dropout_blanks_that_fraction_of_training_states_and_none_by_defau
     config = TrainConfig.from_flower(ConfigRecord({"state-dropout": 0.25, "augment": "random_shift"}), seed=0)
     assert config.state_dropout == 0.25 and TrainConfig().state_dropout == 0.0
     for bad in (1.0, -0.1):
-        with pytest.raises(ValueError, match=f"state_dropout must be in \\[0, 1\\), got {bad}"):
+        with pytest.raises(ValueError, match=f"state_dropout must be at least 0, below 1, got {bad}"):
             TrainConfig(state_dropout=bad)
-    for bad in ({"learning_rate": float("inf")}, {"weight_decay": float("nan")}, {"learning_rate": 0.0}):
-        with pytest.raises(ValueError, match="learning_rate must be positive and finite"):
+    for bad, message in (({"learning_rate": float("inf")}, "learning_rate must be a finite number above 0, got inf"),
+                         ({"weight_decay": float("nan")}, "weight_decay must be a finite number, 0 or above, got nan"),
+                         ({"learning_rate": 0.0}, "learning_rate must be a finite number above 0, got 0.0")):
+        with pytest.raises(ValueError, match=message):
             TrainConfig(**bad)
 
 

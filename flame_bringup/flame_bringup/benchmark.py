@@ -62,8 +62,8 @@ def _complete(bag_root: Path, task: str, env_id: int) -> int:
 
 def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float:
     """Make sure every environment has its demonstrations; returns the seconds spent."""
-    wanted = {e: preset.demos_per_client for e in preset.train_envs}
-    wanted.update({e: preset.eval_demos for e in preset.validation_env_ids + preset.test_env_ids})
+    wanted = {e: preset.fleet.demos_per_client for e in preset.train_envs}
+    wanted.update({e: preset.evaluation.eval_demos for e in preset.evaluation.validation_env_ids + preset.evaluation.test_env_ids})
     task = make_task(preset.task)
     for env_id in wanted:
         try:
@@ -80,11 +80,11 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
     # per robot for a fleet of hundreds); one more records the held-out environments.
     train = [e for e in preset.train_envs if e in missing]
     share = max(1, min(ENVS_PER_RECORDER, math.ceil(len(train) / RECORDERS_AT_ONCE)))
-    jobs = [(f"/recorder_{k // share}", train[k:k + share], preset.demos_per_client)
+    jobs = [(f"/recorder_{k // share}", train[k:k + share], preset.fleet.demos_per_client)
             for k in range(0, len(train), share)]
-    held_out = [e for e in preset.validation_env_ids + preset.test_env_ids if e in missing]
+    held_out = [e for e in preset.evaluation.validation_env_ids + preset.evaluation.test_env_ids if e in missing]
     if held_out:
-        jobs.append((EVAL_ROBOT, held_out, preset.eval_demos))
+        jobs.append((EVAL_ROBOT, held_out, preset.evaluation.eval_demos))
     print(f"[{_now()}] recording {sum(n - _complete(bag_root, preset.task, e) for e, n in missing.items())} "
           f"expert demonstrations through {len(jobs)} recorder(s), {RECORDERS_AT_ONCE} at a time -> {bag_root}")
     started, running, status = time.monotonic(), [], StatusLine()
@@ -141,12 +141,12 @@ def _robots_line(out: Path, preset: Preset, server_round: int) -> str:
     clients = progress.clients if progress is not None and progress.round == server_round else {}
     training = [c for c in clients.values() if c.stage == "training"]
     # Evaluations follow the round's training, by other sampled robots: count no further than the round's.
-    done = min(sum(c.stage == "replying" for c in clients.values()), preset.clients_per_round)
-    line = f"{done}/{preset.clients_per_round} robots trained"
+    done = min(sum(c.stage == "replying" for c in clients.values()), preset.fleet.clients_per_round)
+    line = f"{done}/{preset.fleet.clients_per_round} robots trained"
     if training:
         slowest = min(training, key=lambda c: c.epoch)
         line += f", slowest at epoch {slowest.epoch}/{slowest.total_epochs} (loss {slowest.loss:.4f})"
-    elif done >= preset.clients_per_round:
+    elif done >= preset.fleet.clients_per_round:
         line += ", aggregating and evaluating"
     return line
 
@@ -160,7 +160,7 @@ def _robot_app(preset: Preset, env_id: int) -> tuple[str, str]:
     decides which robots are Byzantine (`Preset.attacker_envs`)."""
     if env_id not in preset.attacker_envs:
         return HONEST_APP, ""
-    return BYZANTINE_APP, preset.attack_spec.node_config()
+    return BYZANTINE_APP, preset.byzantine.spec.node_config()
 
 
 def _robot_rows(preset: Preset, bag_root: Path, keys: Path, seed: int) -> list[dict]:
@@ -171,13 +171,10 @@ def _robot_rows(preset: Preset, bag_root: Path, keys: Path, seed: int) -> list[d
         client_app, attack_config = _robot_app(preset, e)
         client_id = f"robot_{e}"
         rows.append({"client_id": client_id, "client_app": client_app, "task": preset.task, "env_id": e,
-                     "num_samples": _num_samples(bag_dir, preset.demos_per_client),
-                     "node_config": f"bag-dir='{bag_dir}' demos={preset.demos_per_client} "
-                                    f"image-size={preset.image_size} image-norm='{preset.image_norm}' "
-                                    f"gripper-input='{preset.gripper_input}' image-pool='{preset.image_pool}' "
-                                    f"seed={seed + e} "
-                                    f"torch-threads=1 "
-                                    f"{attack_config}".rstrip(),
+                     "num_samples": _num_samples(bag_dir, preset.fleet.demos_per_client),
+                     # The policy's shape comes with every instruction (the FLAME ServerApp's model-args).
+                     "node_config": f"bag-dir='{bag_dir}' demos={preset.fleet.demos_per_client} seed={seed + e} "
+                                    f"torch-threads=1 {attack_config}".rstrip(),
                      "private_key": robot_parameters(keys, client_id)["private_key"]})
     return rows
 
@@ -189,53 +186,48 @@ def start_robots(preset: Preset, bag_root: Path, keys: Path, logs: Path, env: di
     Robots share the cores: one torch thread each keeps them from fighting over them."""
     rows = _robot_rows(preset, bag_root, keys, seed)
     aggregator_key = robot_parameters(keys, "")["aggregator_key"]
-    if not preset.robots_per_host:
+    if not preset.fleet.robots_per_host:
         for row in rows:
             processes.append(start_robot_client(row.pop("client_id"), row.pop("client_app"), logs, env=env,
                                                 aggregator_key=aggregator_key, **row))
         return
-    for host, k in enumerate(range(0, len(rows), preset.robots_per_host)):
+    for host, k in enumerate(range(0, len(rows), preset.fleet.robots_per_host)):
         robots_file = logs.parent / "fleet" / f"fleet_{host}.yaml"
         robots_file.parent.mkdir(parents=True, exist_ok=True)
-        robots_file.write_text(yaml.safe_dump({"robots": rows[k:k + preset.robots_per_host]}, sort_keys=False))
+        robots_file.write_text(yaml.safe_dump({"robots": rows[k:k + preset.fleet.robots_per_host]}, sort_keys=False))
         processes.append(start_node("flame_client", "fleet", logs / f"fleet_{host}.log", env=env,
                                     node_name=f"fleet_{host}", robots_file=str(robots_file),
                                     aggregator_key=aggregator_key, torch_threads=1))
 
 
 def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, seed: int = 0) -> float:
-    evaluation = {"task": preset.task, "validation_envs": preset.validation_env_ids,
-                  "test_envs": preset.test_env_ids, "bag_root": str(bag_root), "episodes": preset.rollouts_per_env,
-                  "demos_per_env": preset.eval_demos, "mode": preset.eval_mode,
-                  "max_steps": preset.eval_max_steps, "tie_break": preset.tie_break}
-    train_config = {"local-epochs": preset.local_epochs, "batch-size": preset.batch_size,
-                    "learning-rate": preset.learning_rate, "weight-decay": preset.weight_decay,
-                    "augment": preset.augment, "state-dropout": preset.state_dropout}
-    fraction = preset.clients_per_round / preset.clients
+    fraction = preset.fleet.clients_per_round / preset.fleet.clients
     # An authenticated fleet, the default path: keys for this run in its folder.
     keys = out / "keys"
     ensure_keys(keys, [f"robot_{e}" for e in preset.train_envs])
     processes = []  # every process started, so a signal between two starts leaves none behind
     try:
-        if preset.eval_mode == "ros":
+        if preset.evaluation.eval_mode == "ros":
             processes.append(start_node("flame_sim", "sim_node", logs / "evaluator_sim.log", env=env,
                                         namespace="/evaluator", task=preset.task,
-                                        env_id=preset.validation_env_ids[0]))
+                                        env_id=preset.evaluation.validation_env_ids[0]))
         aggregator = start_node(
             "flame_server", "aggregator", logs / "aggregator.log", env=env, strategy=preset.strategy,
-            num_rounds=preset.rounds, min_clients=preset.clients, fraction_train=fraction,
+            num_rounds=preset.fleet.rounds, min_clients=preset.fleet.clients, fraction_train=fraction,
             fraction_evaluate=fraction,
-            strategy_args=json.dumps({"min_train_nodes": preset.clients_per_round,
-                                      "min_evaluate_nodes": preset.clients_per_round,
+            strategy_args=json.dumps({"min_train_nodes": preset.fleet.clients_per_round,
+                                      "min_evaluate_nodes": preset.fleet.clients_per_round,
                                       **json.loads(preset.strategy_args)}),
-            round_timeout=preset.round_timeout, run_dir=str(out), seed=seed,
-            model="flame_learning.policy:make_policy", model_args=json.dumps(preset.policy_args),
-            train_config=json.dumps(train_config), evaluation=json.dumps(evaluation), **aggregator_parameters(keys))
+            round_timeout=preset.fleet.round_timeout, run_dir=str(out), seed=seed,
+            model="flame_learning.policy:make_policy", model_args=json.dumps(preset.policy.to_json()),
+            train_config=json.dumps(preset.train.to_flower()),
+            evaluation=json.dumps(preset.evaluation.config(preset.task, str(bag_root))), **aggregator_parameters(keys))
         processes.append(aggregator)
         start_robots(preset, bag_root, keys, logs, env, seed, processes)
-        print(f"[{_now()}] federation: {preset.strategy}, {preset.rounds} rounds, {preset.clients_per_round} of "
-              f"{preset.clients} robots per round, {preset.local_epochs} local epochs; logs in {logs}")
-        if preset.attackers:
+        fleet = preset.fleet
+        print(f"[{_now()}] federation: {preset.strategy}, {fleet.rounds} rounds, {fleet.clients_per_round} of "
+              f"{fleet.clients} robots per round, {preset.train.local_epochs} local epochs; logs in {logs}")
+        if preset.byzantine.attackers:
             print(f"[{_now()}] Byzantine robots: {byzantine_line(preset)}")
         print(_row(ROUND_COLUMNS), flush=True)
         started, shown, status = time.monotonic(), 0, StatusLine()
@@ -248,7 +240,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
             if aggregator.poll() is not None:
                 break
             stage = ("evaluating the initial model" if shown == 0 else f"round {shown}: {_robots_line(out, preset, shown)}"
-                     if shown <= preset.rounds else "rolling the best round out on the test environments")
+                     if shown <= preset.fleet.rounds else "rolling the best round out on the test environments")
             status.update(f"  {stage}… {time.monotonic() - started:.0f} s")
             time.sleep(0.5)
     finally:
@@ -268,7 +260,7 @@ def run_flame(preset: Preset, out: Path, bag_root: Path, seed: int = 0) -> Final
     out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    (out / "preset.json").write_text(json.dumps(asdict(preset), indent=1) + "\n")
+    (out / "preset.json").write_text(json.dumps(preset.settings(), indent=1) + "\n")
     (out / BYZANTINE_FILE).write_text(json.dumps(byzantine_record(preset), indent=1) + "\n")
     print(f"[{_now()}] FLAME {preset.name}: {preset.task}, {preset.strategy}; run folder {out}")
     started = time.monotonic()

@@ -140,7 +140,7 @@ def cmd_views(args: argparse.Namespace) -> int:
         if args.preset not in PRESETS:
             raise SystemExit(f"flame views: no preset {args.preset!r}; presets: {', '.join(PRESETS)}")
         preset = PRESETS[args.preset]
-        args.envs = preset.train_envs + preset.validation_env_ids + preset.test_env_ids
+        args.envs = preset.train_envs + preset.evaluation.validation_env_ids + preset.evaluation.test_env_ids
     views = []
     for task in args.tasks or list(TASKS):
         try:
@@ -158,8 +158,10 @@ def cmd_check_robot(args: argparse.Namespace) -> int:
     return print_checks(args.namespace, check_robot(args.namespace, move=args.move, timeout=args.timeout))
 
 
-def add_run_options(parser: argparse.ArgumentParser) -> None:
-    from flame_bringup.presets import PRESETS, WALL_TIMES
+def add_run_options(parser: argparse.ArgumentParser, sweep: bool = False) -> None:
+    """What `demo` and `experiment` share: the preset, the demonstrations, and a flag per knob
+    (flame_bringup.presets; in `experiment`, an axis knob takes several values)."""
+    from flame_bringup.presets import PRESETS, WALL_TIMES, add_knob_options
 
     parser.add_argument("--preset", choices=list(PRESETS), default="default",
                         help="; ".join(f"{name}: {WALL_TIMES[name]}" for name in PRESETS))
@@ -167,107 +169,37 @@ def add_run_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-over-ros", action="store_true",
                         help="online evaluation through a sim node over ROS 2 instead of in the aggregator's process")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--tie-break", default=None,
-                        help="the best round among rounds of equal validation success: the lowest validation RMSE "
-                             "(lowest_rmse, the presets') or the earliest (first, as ELSA)")
-    parser.add_argument("--eval-max-steps", type=int, default=None,
-                        help="step limit of every evaluation rollout (default: the preset's, 300 as ELSA)")
+    add_knob_options(parser.add_argument_group("knobs (default: the preset's)"), sweep=sweep)
 
 
-ATTACK_HELP = ("none; sign_flip (trains, sends global - scale x update); noise (trains, sends global + "
-               "Gaussian noise scale x the update's std); free_rider (sends the global model back untrained); "
-               "label_shuffle (trains on its demonstrations with the actions permuted)")
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="flame", description="FLAME-ROS: federated imitation learning on a ROS 2 fleet.")
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    run = sub.add_parser("run", help="start an executable the way `ros2 run` does")
-    run.add_argument("package")
-    run.add_argument("executable")
-    run.add_argument("args", nargs=argparse.REMAINDER, help="passed on, --ros-args included")
-    run.set_defaults(func=cmd_run)
-
-    test = sub.add_parser("test", help="run the test suite (extra arguments go to pytest)")
-    test.add_argument("pytest_args", nargs=argparse.REMAINDER)
-    test.set_defaults(func=cmd_test)
-
+def _add_demo(sub) -> None:
     demo = sub.add_parser("demo", help="the FLAME benchmark end to end: record demos, federate, evaluate, report")
-    add_run_options(demo)
     demo.add_argument("--out", type=Path, default=None, help="run folder (default runs/<timestamp>)")
     demo.add_argument("--task", default=None, help="one of the four FLAME tasks (default: the preset's)")
     demo.add_argument("--strategy", default=None, help="a Flower strategy name (default: the preset's)")
-    demo.add_argument("--strategy-args", default=None, help="""JSON arguments of the strategy, e.g. '{"server_momentum": 0.9}'""")
-    demo.add_argument("--clients", type=int, default=None, help="number of robots")
-    demo.add_argument("--demos", type=int, default=None, help="demonstrations per robot")
-    demo.add_argument("--epochs", type=int, default=None, help="local epochs per round")
-    demo.add_argument("--rounds", type=int, default=None, help="aggregation rounds")
-    demo.add_argument("--attack", default=None, help=f"what the attacking robots do: {ATTACK_HELP}")
-    demo.add_argument("--attackers", type=int, default=None, help="how many robots attack (the last ones)")
-    demo.add_argument("--attack-scale", type=float, default=None,
-                      help="the attack's scale, for sign_flip (default 4) and noise (default 10)")
-    demo.add_argument("--augment", default=None,
-                      help="image augmentation in local training, beyond the paper: random_shift, colour_jitter, "
-                           "both joined by '+', or none (the preset's); flame_learning.augmentation")
-    demo.add_argument("--image-norm", default=None,
-                      help="norms in the policy's image encoder, beyond the paper: group (GroupNorm after each "
-                           "convolution, LayerNorm on the image features) or none (the paper's, the preset's)")
-    demo.add_argument("--gripper-input", default=None,
-                      help="whether the policy sees the gripper flag, beyond the paper: none leaves it out of the "
-                           "state (the gripper is told from the image and joints), flag keeps it (the paper's)")
-    demo.add_argument("--image-pool", default=None,
-                      help="how the image encoder pools its feature maps, beyond the paper: spatial_softmax (one "
-                           "keypoint per channel) or flatten (the paper's, the preset's)")
-    demo.add_argument("--learning-rate", type=float, default=None,
-                      help="the robots' Adam learning rate (the paper's: 1e-4; the smaller presets': 1e-3)")
-    demo.add_argument("--weight-decay", type=float, default=None, help="the robots' Adam weight decay")
-    demo.add_argument("--state-dropout", type=float, default=None,
-                      help="beyond the paper: the fraction of training frames whose state is blanked, so the "
-                           "policy has to read the action from the image on them (0: the paper's, the preset's)")
-    demo.add_argument("--robots-per-host", type=int, default=None,
-                      help="robots per fleet-host process (0: a process per robot; default: the preset's)")
+    demo.add_argument("--strategy-args", default=None,
+                      help="""JSON arguments of the strategy, e.g. '{"server_momentum": 0.9}'""")
+    add_run_options(demo)
     demo.set_defaults(func=cmd_demo)
 
+
+def _add_experiment(sub) -> None:
+    from flame_bringup.presets import ATTACK_HELP
+
     experiment = sub.add_parser("experiment", help="the grid methods x tasks (Table II) and ablation curves (Fig. 5)")
-    add_run_options(experiment)
     experiment.add_argument("--tasks", nargs="+", required=True)
     experiment.add_argument("--strategies", nargs="+", default=["fedavg"])
     experiment.add_argument("--strategy-args", type=json.loads, default={},
-                            help="""JSON object: strategy name -> its arguments, e.g. '{"fedavgm": {"server_momentum": 0.9}}'""")
+                            help="""JSON object: strategy name -> its arguments, """
+                                 """e.g. '{"fedavgm": {"server_momentum": 0.9}}'""")
     experiment.add_argument("--out", type=Path, default=None, help="experiment folder (default runs/experiment-<ts>)")
-    for flag, what in (("clients", "numbers of robots"), ("demos", "demonstrations per robot"),
-                       ("epochs", "local epochs"), ("rounds", "aggregation rounds"),
-                       ("image-size", "the policy's image sizes in pixels (the paper's: 128)")):
-        experiment.add_argument(f"--{flag}", nargs="+", type=int, default=None,
-                                help=f"{what}; several values make an ablation curve")
-    for flag, what in (("learning-rate", "the robots' Adam learning rates (the paper's: 1e-4)"),
-                       ("weight-decay", "the robots' Adam weight decays"),
-                       ("state-dropout", "fractions of training frames whose state is blanked, beyond the paper "
-                                         "(0: the paper's)")):
-        experiment.add_argument(f"--{flag}", nargs="+", type=float, default=None,
-                                help=f"{what}; several values make an axis")
-    experiment.add_argument("--augment", nargs="+", default=None,
-                            help="image augmentation in local training, beyond the paper (none, random_shift, "
-                                 "colour_jitter, or joined by '+': random_shift+colour_jitter); several values "
-                                 "make an axis")
-    experiment.add_argument("--image-norm", nargs="+", default=None,
-                            help="norms in the policy's image encoder, beyond the paper (none: the paper's; "
-                                 "group); several values make an axis")
-    experiment.add_argument("--gripper-input", nargs="+", default=None,
-                            help="whether the policy sees the gripper flag, beyond the paper (flag: the paper's; "
-                                 "none); several values make an axis")
-    experiment.add_argument("--image-pool", nargs="+", default=None,
-                            help="how the image encoder pools its feature maps, beyond the paper (flatten: the "
-                                 "paper's; spatial_softmax); several values make an axis")
     experiment.add_argument("--attacks", nargs="+", default=None,
                             help=f"an axis of attacks, e.g. none sign_flip noise: {ATTACK_HELP}")
-    experiment.add_argument("--attackers", type=int, default=None,
-                            help="how many robots attack (the last ones) in the cells with an attack")
-    experiment.add_argument("--attack-scale", type=float, default=None,
-                            help="the scale of the attacks that take one (sign_flip, noise)")
+    add_run_options(experiment, sweep=True)
     experiment.set_defaults(func=cmd_experiment)
 
+
+def _add_robot_tools(sub) -> None:
     check = sub.add_parser("check-robot", help="check a running robot driver against the robot contract")
     check.add_argument("--namespace", required=True, help="the robot's namespace, e.g. /robot_1")
     check.add_argument("--move", action="store_true",
@@ -275,6 +207,17 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the robot's first state")
     check.set_defaults(func=cmd_check_robot)
 
+    keys = sub.add_parser("keys", help="Ed25519 keys for an authenticated fleet")
+    keys_sub = keys.add_subparsers(dest="keys_command", required=True)
+    generate = keys_sub.add_parser("generate", help="a key pair per robot and for the aggregator, and the allow-list")
+    generate.add_argument("--out", type=Path, required=True, help="folder for the key files (created)")
+    who = generate.add_mutually_exclusive_group(required=True)
+    who.add_argument("--robots", nargs="+", help="robot client ids")
+    who.add_argument("--count", type=int, help="N robots named robot_0 … robot_{N-1}")
+    generate.set_defaults(func=cmd_keys)
+
+
+def _add_scene_tools(sub) -> None:
     envs = sub.add_parser("envs", help="write the environment index (JSON) of a task")
     envs.add_argument("--task", required=True)
     envs.add_argument("--count", type=int, default=420)
@@ -304,15 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
     pictures.add_argument("--out", type=Path, default=None, help="PNG file (grid) or folder (episode)")
     pictures.set_defaults(func=cmd_pictures)
 
-    keys = sub.add_parser("keys", help="Ed25519 keys for an authenticated fleet")
-    keys_sub = keys.add_subparsers(dest="keys_command", required=True)
-    generate = keys_sub.add_parser("generate", help="a key pair per robot and for the aggregator, and the allow-list")
-    generate.add_argument("--out", type=Path, required=True, help="folder for the key files (created)")
-    who = generate.add_mutually_exclusive_group(required=True)
-    who.add_argument("--robots", nargs="+", help="robot client ids")
-    who.add_argument("--count", type=int, help="N robots named robot_0 … robot_{N-1}")
-    generate.set_defaults(func=cmd_keys)
 
+def _add_bench(sub) -> None:
     bench = sub.add_parser("bench", help="speed benchmarks")
     bench.add_argument("suite", choices=["transport", "fleet", "sim", "train", "rollout"])
     bench.add_argument("--clients", type=int, default=20, help="clients in the FedAvg round benchmark")
@@ -322,6 +258,27 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--rounds", type=int, default=2, help="rounds per fleet size (fleet)")
     bench.add_argument("--image-size", type=int, default=64, help="the policy whose weights travel (fleet)")
     bench.set_defaults(func=cmd_bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="flame", description="FLAME-ROS: federated imitation learning on a ROS 2 fleet.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="start an executable the way `ros2 run` does")
+    run.add_argument("package")
+    run.add_argument("executable")
+    run.add_argument("args", nargs=argparse.REMAINDER, help="passed on, --ros-args included")
+    run.set_defaults(func=cmd_run)
+
+    test = sub.add_parser("test", help="the fast test tier; --all runs every test (other arguments go to pytest)")
+    test.add_argument("pytest_args", nargs=argparse.REMAINDER)
+    test.set_defaults(func=cmd_test)
+
+    _add_demo(sub)
+    _add_experiment(sub)
+    _add_robot_tools(sub)
+    _add_scene_tools(sub)
+    _add_bench(sub)
     return parser
 
 

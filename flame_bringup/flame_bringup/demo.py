@@ -6,20 +6,15 @@ import sys
 import time
 from pathlib import Path
 
-from flame_bringup.presets import PRESETS, Preset
+from flame_bringup.presets import PRESETS, Preset, knob_overrides
 
 
 def preset_from_args(args) -> Preset:
-    """The named preset with the command line's overrides (the ablation knobs among them)."""
+    """The named preset with the command line's overrides (a flag per knob, presets.add_knob_options)."""
     try:
         return PRESETS[args.preset].with_overrides(
-            task=args.task, strategy=args.strategy, clients=args.clients, demos_per_client=args.demos,
-            local_epochs=args.epochs, rounds=args.rounds, eval_mode="ros" if args.eval_over_ros else None,
-            strategy_args=args.strategy_args, attack=args.attack, attackers=args.attackers,
-            attack_scale=args.attack_scale, robots_per_host=args.robots_per_host, augment=args.augment,
-            image_norm=args.image_norm, gripper_input=args.gripper_input, image_pool=args.image_pool,
-            learning_rate=args.learning_rate, weight_decay=args.weight_decay, state_dropout=args.state_dropout,
-            tie_break=args.tie_break, eval_max_steps=args.eval_max_steps)
+            task=args.task, strategy=args.strategy, strategy_args=args.strategy_args,
+            eval_mode="ros" if args.eval_over_ros else None, **knob_overrides(args))
     except ValueError as err:
         raise SystemExit(f"flame: {err}")
 

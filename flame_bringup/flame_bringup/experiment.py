@@ -16,7 +16,6 @@ import itertools
 import json
 import sys
 import time
-from dataclasses import MISSING, asdict, fields
 from pathlib import Path
 
 import matplotlib
@@ -25,16 +24,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from flame_bringup.paper import TASK_ORDER, method_name, paper_cell, paper_figures  # noqa: E402
-from flame_bringup.presets import PRESETS  # noqa: E402
+from flame_bringup.presets import PRESETS, all_knobs, axis_knobs, knob_overrides  # noqa: E402
 from flame_bringup.report import METRIC_DEFINITIONS, byzantine_record, fmt_pair, test_cells  # noqa: E402
 from flame_client.attacks import NO_ATTACK, SCALED_ATTACKS  # noqa: E402
 from flame_server.run_records import FinalEvaluation  # noqa: E402
 from flame_sim.tasks import TASKS  # noqa: E402
 
-ABLATIONS = {"clients": "clients", "demos": "demos_per_client", "epochs": "local_epochs", "rounds": "rounds",
-             "image_size": "image_size", "augment": "augment", "image_norm": "image_norm",
-             "gripper_input": "gripper_input", "image_pool": "image_pool", "learning_rate": "learning_rate",
-             "weight_decay": "weight_decay", "state_dropout": "state_dropout"}
+ABLATIONS = {axis: k.name for axis, k in axis_knobs().items()}  # axis name -> the preset setting it sweeps
 ATTACK_AXIS = "attack"
 # Knobs whose values span decades: their curves read on a log axis.
 LOG_AXES = ("learning_rate", "weight_decay")
@@ -65,7 +61,7 @@ def run_experiment(args) -> int:
         raise SystemExit("flame experiment: --attackers and --attack-scale need --attacks "
                          "(e.g. --attacks none sign_flip)")
     axes = {ATTACK_AXIS: args.attacks} if args.attacks else {}
-    axes.update({name: values for name in ABLATIONS if (values := getattr(args, name))})
+    axes.update({axis: values for axis, name in ABLATIONS.items() if (values := getattr(args, name, None))})
     grid = list(itertools.product(args.tasks, args.strategies, *axes.values()))
     # Every cell's preset first: a bad combination stops the experiment before its first run, not hours in.
     cells = []
@@ -74,9 +70,9 @@ def run_experiment(args) -> int:
         attack = _attack_overrides(args, knobs[ATTACK_AXIS]) if ATTACK_AXIS in knobs else {}
         try:
             preset = base.with_overrides(task=task, strategy=strategy, eval_mode="ros" if args.eval_over_ros else None,
-                                         tie_break=args.tie_break, eval_max_steps=args.eval_max_steps,
                                          strategy_args=json.dumps(args.strategy_args.get(strategy, {})),
-                                         **{ABLATIONS[k]: v for k, v in knobs.items() if k in ABLATIONS}, **attack)
+                                         **{**knob_overrides(args, sweep=True),
+                                            **{ABLATIONS[k]: v for k, v in knobs.items() if k in ABLATIONS}, **attack})
         except ValueError as err:
             raise SystemExit(f"flame experiment: {_cell_name(task, strategy, knobs)}: {err}")
         cells.append((task, strategy, knobs, preset))
@@ -102,7 +98,7 @@ def run_experiment(args) -> int:
                 print(f"flame experiment: {name} failed: {err}", file=sys.stderr)
                 return 1
         results.append({"task": task, "strategy": strategy, "knobs": knobs, "run": name,
-                        "clients": preset.clients, "byzantine": byzantine_record(preset), **test_cells(evaluation)})
+                        "clients": preset.fleet.clients, "byzantine": byzantine_record(preset), **test_cells(evaluation)})
         # Written after every cell, so an experiment cut short still has the table of what it ran.
         every_cell = _merged(earlier, results)
         (out / "results.json").write_text(json.dumps(every_cell, indent=1) + "\n")
@@ -134,14 +130,17 @@ def _merged(earlier: list[dict], results: list[dict]) -> list[dict]:
     return [latest.pop(r["run"], r) for r in earlier] + list(latest.values())
 
 
+# Every knob at its declared default: what a run recorded before the knob existed had.
+DEFAULT_SETTINGS = {k.name: k.default for k in all_knobs()}
+
+
 def _finished_run(run_dir: Path, preset) -> FinalEvaluation | None:
     """The evaluation of a run of this very preset that finished in `run_dir` before (an experiment
     started again on its folder goes on where it stopped), or None."""
     try:
         recorded = json.loads((run_dir / "preset.json").read_text())
-        # A field newer than the run is the setting the run had when it is at its default.
-        defaults = {f.name: f.default for f in fields(preset) if f.default is not MISSING}
-        same = {**json.loads(json.dumps(defaults)), **recorded} == json.loads(json.dumps(asdict(preset)))
+        # A knob newer than the run is the setting the run had when it is at its default.
+        same = {**json.loads(json.dumps(DEFAULT_SETTINGS)), **recorded} == json.loads(json.dumps(preset.settings()))
         return FinalEvaluation.load(run_dir) if same and (run_dir / "report.md").exists() else None
     except (OSError, ValueError, TypeError):
         return None

@@ -1,20 +1,22 @@
-"""Benchmark presets: how big a FLAME run is (docs/ARCHITECTURE.md, "Evaluation", for the paper's own setup)."""
+"""Benchmark presets: how big a FLAME run is (docs/ARCHITECTURE.md, "Presets and knobs"; "Evaluation" for
+the paper's own setup).
+
+A preset is composed of typed parts, each declaring its knobs once (flame_learning.knobs): the fleet
+and the attack here, the policy, local training and the evaluation protocol beside the code they set.
+Its flat view (`settings`, the run folder's preset.json) names every knob once, and `with_overrides`
+takes those names: the command line's flags and an experiment's axes come from the same declarations.
+"""
 
 from __future__ import annotations
 
 import json
-import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, field
 
 from flame_client.attacks import ATTACKS, NO_ATTACK, Attack
-from flame_learning.augmentation import AUGMENTATIONS, COMBINE, NO_AUGMENTATION, is_augmentation
-from flame_learning.evaluation import BEST_ROUND_TIE_BREAKS
-from flame_learning.policy import (GRIPPER_INPUTS, IMAGE_NORMS, IMAGE_POOLS, PAPER_GRIPPER_INPUT, PAPER_IMAGE_NORM,
-                                   PAPER_IMAGE_POOL)
-from flame_sim.envs import FLAME_ENVS_PER_TASK, HELD_OUT
-
-VALIDATION_START = FLAME_ENVS_PER_TASK - 2 * HELD_OUT  # env 400: FLAME's first validation environment
-TEST_START = FLAME_ENVS_PER_TASK - HELD_OUT            # env 410: the first test environment
+from flame_learning.evaluation import VALIDATION_START, EvaluationProtocol
+from flame_learning.knobs import Knob, at_least, check_knobs, knob, knob_values, knobs
+from flame_learning.policy import PolicyConfig
+from flame_learning.training import TrainConfig
 
 # The methods as the paper describes them, where Flower's defaults would run another method: a strategy
 # picked by name gets these arguments unless the run gives its own (docs/ARCHITECTURE.md, "Methods").
@@ -29,117 +31,112 @@ METHOD_ARGS = {
 
 
 @dataclass(frozen=True)
+class FleetConfig:
+    """Who federates, and for how long."""
+
+    clients: int = knob(400, f"number of robots, one training environment each (env ids 0..N-1; at most the "
+                        f"{VALIDATION_START} training environments)", **at_least(1), axis=True)
+    clients_per_round: int = knob(20, "robots sampled for training (and local evaluation) every round",
+                                  **at_least(1))
+    demos_per_client: int = knob(100, "demonstrations per robot (one is held out for local validation)",
+                                 flag="demos", **at_least(2), axis=True)
+    rounds: int = knob(30, "aggregation rounds", **at_least(1), axis=True)
+    round_timeout: float = knob(3600.0, "seconds the aggregator waits for a round's replies",
+                                valid=lambda v: v > 0, expect="above 0")
+    # 0: every robot its own process; N: robots hosted N to a fleet-host process (flame_client fleet)
+    robots_per_host: int = knob(0, "robots per fleet-host process (0: a process per robot)", **at_least(0))
+
+    def __post_init__(self):
+        check_knobs(self)  # what ties knobs of several parts together, Preset checks
+
+
+ATTACK_HELP = ("none; sign_flip (trains, sends global - scale x update); noise (trains, sends global + "
+               "Gaussian noise scale x the update's std); free_rider (sends the global model back untrained); "
+               "label_shuffle (trains on its demonstrations with the actions permuted)")
+
+
+@dataclass(frozen=True)
+class ByzantineConfig:
+    """Byzantine robots (flame_client.attacks): `attackers` of the robots, the last ones, carry out `attack`."""
+
+    attack: str = knob(NO_ATTACK, f"what the attacking robots do: {ATTACK_HELP}", choices=(NO_ATTACK, *ATTACKS))
+    attackers: int = knob(0, "how many robots attack (the last ones)", **at_least(0))
+    # Where the attack takes a scale; None: the attack's default.
+    attack_scale: float | None = knob(None, "the attack's scale, for sign_flip (default 4) and noise (default 10)",
+                                      kind=float)
+
+    def __post_init__(self):
+        check_knobs(self)  # what ties knobs of several parts together, Preset checks
+
+    @property
+    def spec(self) -> Attack | None:
+        return None if self.attack == NO_ATTACK else Attack(self.attack, self.attack_scale)
+
+
+# The parts of a preset, by attribute; every knob of every part has a name of its own.
+PARTS = {"fleet": FleetConfig, "policy": PolicyConfig, "train": TrainConfig, "evaluation": EvaluationProtocol,
+         "byzantine": ByzantineConfig}
+PART_OF = {k.name: part for part, config_type in PARTS.items() for k in knobs(config_type)}
+RUN_FIELDS = ("name", "task", "strategy", "strategy_args")  # the preset's own settings, beside its parts' knobs
+# Knobs `./flame experiment` sweeps with a flag of its own (--attacks: an axis that pairs each attacked cell
+# with its clean one).
+SWEPT_BY_HAND = ("attack",)
+
+
+def all_knobs() -> list[Knob]:
+    return [k for config_type in PARTS.values() for k in knobs(config_type)]
+
+
+@dataclass(frozen=True)
 class Preset:
     name: str
     task: str
     strategy: str
-    clients: int              # robots, one training environment each (env ids 0..clients-1)
-    clients_per_round: int    # sampled for training (and local evaluation) every round
-    demos_per_client: int
-    eval_demos: int           # demonstrations per validation/test environment (offline RMSE)
-    rounds: int
-    local_epochs: int
-    batch_size: int
-    learning_rate: float
-    weight_decay: float
-    image_size: int
-    validation_envs: int      # from env 400
-    test_envs: int            # from env 410
-    rollouts_per_env: int     # online episodes per validation/test environment
-    eval_mode: str = "inprocess"
-    round_timeout: float = 3600.0
+    fleet: FleetConfig
+    policy: PolicyConfig
+    train: TrainConfig
+    evaluation: EvaluationProtocol
+    byzantine: ByzantineConfig = field(default_factory=ByzantineConfig)
     strategy_args: str = "{}"  # JSON: the strategy's own arguments (e.g. FedAvgM's server_momentum)
-    # Byzantine robots (flame_client.attacks): `attackers` of the robots, the last ones, carry out `attack`.
-    attack: str = NO_ATTACK
-    attackers: int = 0
-    attack_scale: float | None = None  # where the attack takes a scale; None: the attack's default
-    # 0: every robot its own process; N: robots hosted N to a fleet-host process (flame_client fleet)
-    robots_per_host: int = 0
-    eval_max_steps: int = 300    # per rollout, every task (ELSA's online evaluation)
-    tie_break: str = "lowest_rmse"  # best round among equal validation success (lowest_rmse; first: ELSA's)
-    # Beyond the paper: image augmentation in local training (flame_learning.augmentation); "none" is the paper's.
-    augment: str = NO_AUGMENTATION
-    # Beyond the paper: norms in the policy's image encoder (flame_learning.policy); "none" is the paper's.
-    image_norm: str = PAPER_IMAGE_NORM
-    # Beyond the paper: whether the policy sees the gripper flag (flame_learning.policy); "flag" is the paper's.
-    gripper_input: str = PAPER_GRIPPER_INPUT
-    # Beyond the paper: how the image encoder pools its feature maps (flame_learning.policy); "flatten" is the paper's.
-    image_pool: str = PAPER_IMAGE_POOL
-    # Beyond the paper: the fraction of training frames whose state is blanked (flame_learning.training); 0 is the paper's.
-    state_dropout: float = 0.0
 
-    def __post_init__(self):
-        checks = {
-            "clients": self.clients >= 1, "clients_per_round": 1 <= self.clients_per_round <= self.clients,
-            "demos_per_client": self.demos_per_client >= 2,  # one held out for local validation
-            "eval_demos": self.eval_demos >= 1, "rounds": self.rounds >= 1, "local_epochs": self.local_epochs >= 1,
-            "clients (at most the 400 training environments)": self.clients <= VALIDATION_START,
-            "validation_envs": 1 <= self.validation_envs <= HELD_OUT, "test_envs": 1 <= self.test_envs <= HELD_OUT,
-            "rollouts_per_env": self.rollouts_per_env >= 1, "image_size": self.image_size % 8 == 0,
-            "robots_per_host": self.robots_per_host >= 0, "eval_max_steps": self.eval_max_steps >= 1,
-            "learning_rate (a finite number above 0)": math.isfinite(self.learning_rate) and self.learning_rate > 0,
-            "weight_decay (a finite number, 0 or above)": math.isfinite(self.weight_decay) and self.weight_decay >= 0,
-            "state_dropout (at least 0, below 1)": 0 <= self.state_dropout < 1,
-            f"tie_break (one of {', '.join(BEST_ROUND_TIE_BREAKS)})": self.tie_break in BEST_ROUND_TIE_BREAKS,
-            f"augment (one of {', '.join(AUGMENTATIONS)}, or several joined by '{COMBINE}')":
-                is_augmentation(self.augment),
-            f"image_norm (one of {', '.join(IMAGE_NORMS)})": self.image_norm in IMAGE_NORMS,
-            f"gripper_input (one of {', '.join(GRIPPER_INPUTS)})": self.gripper_input in GRIPPER_INPUTS,
-            f"image_pool (one of {', '.join(IMAGE_POOLS)})": self.image_pool in IMAGE_POOLS,
-            "eval_mode": self.eval_mode in ("inprocess", "ros"),
-            "strategy_args (a JSON object)": _is_json_object(self.strategy_args),
-            f"attack (one of {NO_ATTACK}, {', '.join(ATTACKS)})": self.attack in (NO_ATTACK, *ATTACKS),
-            "attackers (0 without an attack, 1..clients with one)":
-                self.attackers == 0 if self.attack == NO_ATTACK else 1 <= self.attackers <= self.clients,
-        }
-        bad = [name for name, ok in checks.items() if not ok]
-        if self.attack in ATTACKS:
-            try:
-                Attack(self.attack, self.attack_scale)
-            except ValueError as err:
-                bad.append(f"attack_scale ({err})")
-        elif self.attack_scale is not None:
-            bad.append("attack_scale (given without an attack)")
+    def settings(self) -> dict:
+        """The flat view: the run's own fields and every part's knobs, by name (a run folder's preset.json)."""
+        flat = {name: getattr(self, name) for name in RUN_FIELDS}
+        for part in PARTS:
+            flat.update(knob_values(getattr(self, part)))
+        return flat
+
+    @classmethod
+    def from_settings(cls, settings: dict) -> "Preset":
+        """From `settings`' flat dict; a ValueError names every bad value, in the preset's words."""
+        unknown = sorted(set(settings) - set(RUN_FIELDS) - set(PART_OF))
+        if unknown:
+            raise ValueError(f"unknown preset setting(s) {', '.join(unknown)}")
+        defaults = {k.name: k.default for k in all_knobs()}
+        bad = _bad_settings({**defaults, **settings})
         if bad:
-            raise ValueError(f"preset '{self.name}': bad value for {', '.join(bad)}: {asdict(self)}")
+            raise ValueError(f"preset '{settings.get('name')}': bad value for {', '.join(bad)}: {settings}")
+        parts = {part: config_type(**{k: v for k, v in settings.items() if PART_OF.get(k) == part})
+                 for part, config_type in PARTS.items()}
+        return cls(**{k: settings[k] for k in RUN_FIELDS if k in settings}, **parts)
 
     @property
     def train_envs(self) -> list[int]:
-        return list(range(self.clients))
-
-    @property
-    def validation_env_ids(self) -> list[int]:
-        return list(range(VALIDATION_START, VALIDATION_START + self.validation_envs))
-
-    @property
-    def test_env_ids(self) -> list[int]:
-        return list(range(TEST_START, TEST_START + self.test_envs))
-
-    @property
-    def policy_args(self) -> dict:
-        """The keyword arguments of flame_learning.policy.make_policy: the aggregator and every robot
-        build the same policy from them."""
-        return {"image_size": self.image_size, "image_norm": self.image_norm, "gripper_input": self.gripper_input,
-                "image_pool": self.image_pool}
-
-    @property
-    def policy_call(self) -> str:
-        return ", ".join(f"{key}={value!r}" for key, value in self.policy_args.items())
-
-    @property
-    def attack_spec(self) -> Attack | None:
-        return None if self.attack == NO_ATTACK else Attack(self.attack, self.attack_scale)
+        return list(range(self.fleet.clients))
 
     @property
     def attacker_envs(self) -> list[int]:
         """The robots (by env id) that attack: the last `attackers` ones, so a run's honest robots are
         the same whatever the attack."""
-        return self.train_envs[len(self.train_envs) - self.attackers:]
+        return self.train_envs[len(self.train_envs) - self.byzantine.attackers:]
 
     def with_overrides(self, **overrides) -> "Preset":
-        """This preset with some fields changed. A strategy named here gets METHOD_ARGS for it, under
-        the strategy_args given (which win key by key)."""
+        """This preset with some settings changed, by their flat names (None: unchanged). A strategy
+        named here gets METHOD_ARGS for it, under the strategy_args given (which win key by key)."""
         given = {k: v for k, v in overrides.items() if v is not None}
+        unknown = sorted(set(given) - set(RUN_FIELDS) - set(PART_OF))
+        if unknown:
+            raise ValueError(f"unknown preset setting(s) {', '.join(unknown)}")
         if "strategy" in given or "strategy_args" in given:
             strategy = given.get("strategy", self.strategy)
             own = given.get("strategy_args", self.strategy_args if "strategy" not in given else "{}")
@@ -147,44 +144,96 @@ class Preset:
                 own = json.dumps({**METHOD_ARGS.get(strategy.lower(), {}), **json.loads(own)})
             given["strategy_args"] = own
         if "clients" in given and "clients_per_round" not in given:
-            given["clients_per_round"] = min(self.clients_per_round, given["clients"]) \
-                if self.clients_per_round < self.clients else given["clients"]
-        return replace(self, **given)
+            fleet = self.fleet
+            given["clients_per_round"] = min(fleet.clients_per_round, given["clients"]) \
+                if fleet.clients_per_round < fleet.clients else given["clients"]
+        return Preset.from_settings({**self.settings(), **given})
+
+
+def add_knob_options(parser, sweep: bool = False) -> None:
+    """A --flag for every knob the command line offers, with its help, type and choices; with `sweep`
+    (`./flame experiment`) an axis knob takes several values, which make an ablation axis. A flag left
+    out keeps the preset's value (None)."""
+    for k in all_knobs():
+        if not k.cli or (sweep and k.name in SWEPT_BY_HAND):
+            continue
+        several = sweep and k.axis
+        # Choices are the preset's to check, so a bad one is named as every other bad value is.
+        parser.add_argument(k.option, dest=k.name, type=k.kind, default=None, nargs="+" if several else None,
+                            metavar="{" + ",".join(k.choices) + "}" if k.choices else k.kind.__name__.upper(),
+                            help=k.help + ("; several values make an axis" if several else ""))
+
+
+def knob_overrides(args, sweep: bool = False) -> dict:
+    """The single-valued knobs the command line set (add_knob_options' flags), for with_overrides."""
+    return {k.name: getattr(args, k.name) for k in all_knobs()
+            if k.cli and not (sweep and (k.axis or k.name in SWEPT_BY_HAND)) and hasattr(args, k.name)}
+
+
+def axis_knobs() -> dict[str, Knob]:
+    """The knobs an experiment may sweep, by axis name (`demos`, `image_size`, ...)."""
+    return {k.axis_name: k for k in all_knobs() if k.axis and k.cli}
+
+
+def _bad_settings(settings: dict) -> list[str]:
+    """The settings (flat, every one given) that are bad, each with what it should be: each knob's own
+    declaration, then what ties several together."""
+    bad = [f"{k.name} ({k.expectation})" for k in all_knobs() if not k.accepts(settings[k.name])]
+    if not _is_json_object(settings.get("strategy_args", "{}")):
+        bad.append("strategy_args (a JSON object)")
+    clients, attack = settings["clients"], settings["attack"]
+    if isinstance(clients, int) and clients > VALIDATION_START:
+        bad.append(f"clients (at most the {VALIDATION_START} training environments)")
+    if isinstance(clients, int) and settings["clients_per_round"] > clients:
+        bad.append("clients_per_round (at most clients)")
+    if settings["attackers"] != 0 if attack == NO_ATTACK else not 1 <= settings["attackers"] <= clients:
+        bad.append("attackers (0 without an attack, 1..clients with one)")
+    if attack in ATTACKS:
+        try:
+            Attack(attack, settings["attack_scale"])
+        except ValueError as err:
+            bad.append(f"attack_scale ({err})")
+    elif settings["attack_scale"] is not None:
+        bad.append("attack_scale (given without an attack)")
+    return bad
 
 
 def _is_json_object(text: str) -> bool:
     try:
         return isinstance(json.loads(text), dict)
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, TypeError):
         return False
+
+
+def _preset(name: str, **settings) -> Preset:
+    return Preset.from_settings({"name": name, **settings})
 
 
 PRESETS = {
     # CI: every stage runs once, on the smallest data that still has a validation split.
-    "smoke": Preset(name="smoke", task="close_box", strategy="fedavg", clients=2, clients_per_round=2,
-                    demos_per_client=2, eval_demos=1, rounds=2, local_epochs=1, batch_size=32, learning_rate=1e-3,
-                    weight_decay=1e-5, image_size=64, validation_envs=1, test_envs=1, rollouts_per_env=1),
+    "smoke": _preset("smoke", task="close_box", strategy="fedavg", clients=2, clients_per_round=2, demos_per_client=2,
+                     eval_demos=1, rounds=2, local_epochs=1, batch_size=32, learning_rate=1e-3, weight_decay=1e-5,
+                     image_size=64, validation_envs=1, test_envs=1, rollouts_per_env=1),
     # `./flame demo`: long enough to show learning on 2 CPU cores.
-    "default": Preset(name="default", task="close_box", strategy="fedavg", clients=8, clients_per_round=8,
-                      demos_per_client=10, eval_demos=2, rounds=8, local_epochs=5, batch_size=32,
-                      learning_rate=1e-3, weight_decay=1e-5, image_size=64, validation_envs=5, test_envs=10,
-                      rollouts_per_env=2),
+    "default": _preset("default", task="close_box", strategy="fedavg", clients=8, clients_per_round=8,
+                       demos_per_client=10, eval_demos=2, rounds=8, local_epochs=5, batch_size=32, learning_rate=1e-3,
+                       weight_decay=1e-5, image_size=64, validation_envs=5, test_envs=10, rollouts_per_env=2),
     # Byzantine robots measured (docs/results/byzantine.md): 8 robots, all sampled every round, so a
     # robust strategy sees every attacker; run with --attack/--attacks and --attackers.
-    "byzantine": Preset(name="byzantine", task="close_box", strategy="fedavg", clients=8, clients_per_round=8,
-                        demos_per_client=5, eval_demos=2, rounds=5, local_epochs=2, batch_size=32,
-                        learning_rate=1e-3, weight_decay=1e-5, image_size=64, validation_envs=3, test_envs=10,
-                        rollouts_per_env=1),
+    "byzantine": _preset("byzantine", task="close_box", strategy="fedavg", clients=8, clients_per_round=8,
+                         demos_per_client=5, eval_demos=2, rounds=5, local_epochs=2, batch_size=32,
+                         learning_rate=1e-3, weight_decay=1e-5, image_size=64, validation_envs=3, test_envs=10,
+                         rollouts_per_env=1),
     # The paper's fleet shape (400 robots, 20 per round) with little work per robot: fleet hosts of 100.
-    "fleet": Preset(name="fleet", task="close_box", strategy="fedavg", clients=400, clients_per_round=20,
-                    demos_per_client=2, eval_demos=1, rounds=5, local_epochs=2, batch_size=32, learning_rate=1e-3,
-                    weight_decay=1e-5, image_size=64, validation_envs=2, test_envs=5, rollouts_per_env=1,
-                    robots_per_host=100),
+    "fleet": _preset("fleet", task="close_box", strategy="fedavg", clients=400, clients_per_round=20,
+                     demos_per_client=2, eval_demos=1, rounds=5, local_epochs=2, batch_size=32, learning_rate=1e-3,
+                     weight_decay=1e-5, image_size=64, validation_envs=2, test_envs=5, rollouts_per_env=1,
+                     robots_per_host=100),
     # The paper's setup, for a machine with a GPU (the fleet preset's machinery).
-    "paper": Preset(name="paper", task="close_box", strategy="fedavg", clients=400, clients_per_round=20,
-                    demos_per_client=100, eval_demos=10, rounds=30, local_epochs=50, batch_size=32,
-                    learning_rate=1e-4, weight_decay=0.0, image_size=128, validation_envs=10, test_envs=10,
-                    rollouts_per_env=5, round_timeout=86400.0, robots_per_host=100),
+    "paper": _preset("paper", task="close_box", strategy="fedavg", clients=400, clients_per_round=20,
+                     demos_per_client=100, eval_demos=10, rounds=30, local_epochs=50, batch_size=32,
+                     learning_rate=1e-4, weight_decay=0.0, image_size=128, validation_envs=10, test_envs=10,
+                     rollouts_per_env=5, round_timeout=86400.0, robots_per_host=100),
 }
 
 # What a run of each preset costs, recording included (measured on the project's 2-core machines);

@@ -27,17 +27,17 @@ TIE_BREAKS = {"lowest_rmse": "ties broken by the lowest validation RMSE",
 
 def byzantine_record(preset) -> dict:
     """Which robots of a run carried out which attack (flame_client.attacks); none for a clean run."""
-    spec = preset.attack_spec
-    return {"attack": preset.attack, "scale": None if spec is None else spec.scale, "attackers": preset.attackers,
+    spec = preset.byzantine.spec
+    return {"attack": preset.byzantine.attack, "scale": None if spec is None else spec.scale, "attackers": preset.byzantine.attackers,
             "robots": [f"robot_{e}" for e in preset.attacker_envs]}
 
 
 def byzantine_line(preset) -> str:
-    spec = preset.attack_spec
+    spec = preset.byzantine.spec
     if spec is None:
         return "none: every robot trains honestly."
     robots = ", ".join(f"robot_{e}" for e in preset.attacker_envs)
-    return (f"{preset.attackers} of {preset.clients} ({robots}) carry out {spec.describe()} "
+    return (f"{preset.byzantine.attackers} of {preset.fleet.clients} ({robots}) carry out {spec.describe()} "
             "(flame_client.attacks); the others train honestly.")
 
 
@@ -136,17 +136,17 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         f"# FLAME on ROS 2 — {title} ({preset.name} preset)", "",
         f"{time.strftime('%Y-%m-%d %H:%M')}; record {timings['record_s']:.0f} s, federation and evaluation "
         f"{timings['federate_s']:.0f} s, total **{timings['total_s'] / 60:.1f} min**.", "",
-        f"{preset.clients} robots ({preset.clients_per_round} per round) × {preset.demos_per_client} demonstrations, "
-        f"{preset.rounds} rounds × {preset.local_epochs} local epochs, {preset.image_size}×{preset.image_size} images, "
-        f"lr {preset.learning_rate:g}, weight decay {preset.weight_decay:g}, augmentation {preset.augment}, "
-        f"state dropout {preset.state_dropout:g}. Validation envs "
-        f"{preset.validation_env_ids[0]}–{preset.validation_env_ids[-1]}, test envs {preset.test_env_ids[0]}–"
-        f"{preset.test_env_ids[-1]}, {preset.rollouts_per_env} rollout(s) per environment "
+        f"{preset.fleet.clients} robots ({preset.fleet.clients_per_round} per round) × {preset.fleet.demos_per_client} demonstrations, "
+        f"{preset.fleet.rounds} rounds × {preset.train.local_epochs} local epochs, {preset.policy.image_size}×{preset.policy.image_size} images, "
+        f"lr {preset.train.learning_rate:g}, weight decay {preset.train.weight_decay:g}, augmentation {preset.train.augment}, "
+        f"state dropout {preset.train.state_dropout:g}. Validation envs "
+        f"{preset.evaluation.validation_env_ids[0]}–{preset.evaluation.validation_env_ids[-1]}, test envs {preset.evaluation.test_env_ids[0]}–"
+        f"{preset.evaluation.test_env_ids[-1]}, {preset.evaluation.rollouts_per_env} rollout(s) per environment "
         f"({evaluation.mode}).", "",
         f"Byzantine robots: {byzantine_line(preset)}", "",
         "## Result (Table II layout)", "",
-        f"Best round on validation ({TIE_BREAKS[preset.tie_break]}): **{best}**, reported on test "
-        f"({cells['envs']} environments, {cells['episodes']} episodes of at most {preset.eval_max_steps} steps).", "",
+        f"Best round on validation ({TIE_BREAKS[preset.evaluation.tie_break]}): **{best}**, reported on test "
+        f"({cells['envs']} environments, {cells['episodes']} episodes of at most {preset.evaluation.eval_max_steps} steps).", "",
         "| method | MSE ×1e−2 (ELSA) | paper \"RMSE\" ×1e−2 | success ± episodes | paper success | "
         "RMSE ×1e−2 (scaled) | success ± envs |",
         "|---|---|---|---|---|---|---|",
@@ -172,9 +172,9 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
               f"({'success' if evaluation.gif_episode.success else 'failure'} after "
               f"{evaluation.gif_episode.steps} steps): ![rollout]({evaluation.gif})", "",
               f"Checkpoints: `round_000.pt` … `round_{len(rounds) - 1:03d}.pt` (torch state_dicts of "
-              f"`flame_learning.policy.make_policy({preset.policy_call})`); metrics per round in "
+              f"`flame_learning.policy.policy_from({preset.policy})`); metrics per round in "
               "`round_*.json`, the evaluation in `evaluation.json`, the preset in `preset.json`.", "",
-              "```", json.dumps(asdict(preset)), "```", ""]
+              "```", json.dumps(preset.settings()), "```", ""]
     out = run_dir / "report.md"
     out.write_text("\n".join(lines))
     return out

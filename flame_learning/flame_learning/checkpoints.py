@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 
 from .policy import (CHANNELS, GRIPPER_INPUTS, IMAGE_NORMS, PAPER_GRIPPER_INPUT, PAPER_IMAGE_POOL, SPATIAL_SOFTMAX,
-                     STATE_ENCODER_KEY, BCPolicy, PolicyConfig, dense_weight_key, make_policy, pool_cells_key)
+                     STATE_ENCODER_KEY, BCPolicy, PolicyConfig, dense_weight_key, policy_from, pool_cells_key)
 
 EVALUATION_FILE = "evaluation.json"  # the run's final evaluation; its best_round is the round to deploy
 _FIRST_DENSE = {dense_weight_key(image_norm): image_norm for image_norm in IMAGE_NORMS}
@@ -22,8 +22,37 @@ class CheckpointError(ValueError):
     """A checkpoint that cannot be used, with the reason."""
 
 
+POLICY_FACTORY = "flame_learning.policy:make_policy"  # the aggregator's `model` that builds the BC policy
+# The key of an instruction's ConfigRecord that carries the model's arguments (a JSON object) to robots.
+MODEL_ARGS_KEY = "model-args"
+
+
 def model_path(run_dir: Path, server_round: int) -> Path:
     return Path(run_dir) / f"round_{server_round:03d}.pt"
+
+
+def model_spec_path(checkpoint: Path) -> Path:
+    """Beside round_NNN.pt, round_NNN.model.json: the factory and arguments that build its network."""
+    return Path(checkpoint).with_suffix(".model.json")
+
+
+def model_spec(model: str, model_args: dict) -> dict:
+    return {"model": model, "model_args": model_args}
+
+
+def read_policy_config(checkpoint: Path) -> PolicyConfig | None:
+    """The policy config written beside a checkpoint, or None where there is none (runs before it was
+    written, or a model that is not the BC policy)."""
+    path = model_spec_path(checkpoint)
+    if not path.is_file():
+        return None
+    try:
+        spec = json.loads(path.read_text())
+        if spec.get("model") != POLICY_FACTORY:
+            return None
+        return PolicyConfig.from_json(spec["model_args"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+        raise CheckpointError(f"{path}: not a model spec ({type(err).__name__}: {err})") from None
 
 
 def best_round(run_dir: Path) -> int:
@@ -77,11 +106,12 @@ def load_policy(path: Path, image_size: int = 0) -> BCPolicy:
         raise CheckpointError(f"cannot read checkpoint {path}: {type(err).__name__}: {err}") from None
     if not isinstance(state, dict):
         raise CheckpointError(f"{path} holds a {type(state).__name__}, not a state_dict")
-    config = policy_config_of(state)
+    # Older runs wrote no spec: their weights' shapes tell the network.
+    config = read_policy_config(path) or policy_config_of(state)
     size = config.image_size
     if image_size and size != image_size:
         raise CheckpointError(f"{path} is a policy for {size}x{size} images, not {image_size}x{image_size}")
-    model = make_policy(size, config.image_norm, config.gripper_input, config.image_pool)
+    model = policy_from(config)
     try:
         model.load_state_dict(state)
     except RuntimeError as err:

@@ -16,18 +16,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flame_sim.envs import make_env, rollout_seed
+from flame_sim.envs import FLAME_ENVS_PER_TASK, HELD_OUT, make_env, rollout_seed
 from flame_sim.tasks import TASKS
 
 from . import bags
 from .controller import PolicyController
 from .dataset import Samples, load_episodes, samples_from
+from .knobs import at_least, between, check_knobs, knob
 from .rollout import RosRobot, SimRobot, run_episode
 from .training import offline_metrics
 
 # Among rounds of equal validation success: the lowest validation RMSE (ours), or the earliest (ELSA
 # keeps the first checkpoint that reaches its best reward).
 BEST_ROUND_TIE_BREAKS = ("lowest_rmse", "first")
+VALIDATION_START = FLAME_ENVS_PER_TASK - 2 * HELD_OUT  # env 400: FLAME's first validation environment
+TEST_START = FLAME_ENVS_PER_TASK - HELD_OUT            # env 410: the first test environment
 
 
 @dataclass(frozen=True)
@@ -37,6 +40,7 @@ class EvaluationConfig:
     test_envs: tuple[int, ...]
     bag_root: str = "bags"
     episodes: int = 1              # online rollouts per environment
+    validation_episodes: int | None = None  # per validation environment, where not `episodes`
     demos_per_env: int = 0         # demonstrations used for offline RMSE, the first ones (0: all)
     mode: str = "inprocess"        # or "ros": through the sim node in `sim_namespace`
     sim_namespace: str = "/evaluator"
@@ -66,6 +70,10 @@ class EvaluationConfig:
             raise ValueError(f"evaluation: mode must be 'inprocess' or 'ros', got {values['mode']!r}")
         if not isinstance(values.get("episodes", 1), int) or values.get("episodes", 1) < 1:
             raise ValueError(f"evaluation: episodes must be a positive integer, got {values['episodes']!r}")
+        validation_episodes = values.get("validation_episodes")
+        if validation_episodes is not None and (not isinstance(validation_episodes, int) or validation_episodes < 1):
+            raise ValueError(f"evaluation: validation_episodes must be a positive integer or null (as episodes), "
+                             f"got {validation_episodes!r}")
         steps = values.get("max_steps", 300)
         if not isinstance(steps, int) or steps < 1:
             raise ValueError(f"evaluation: max_steps must be a positive integer, got {steps!r}")
@@ -79,6 +87,52 @@ class EvaluationConfig:
 
     def envs(self, split: str) -> tuple[int, ...]:
         return self.validation_envs if split == "validation" else self.test_envs
+
+    def episodes_per_env(self, split: str) -> int:
+        if split == "validation" and self.validation_episodes is not None:
+            return self.validation_episodes
+        return self.episodes
+
+
+@dataclass(frozen=True)
+class EvaluationProtocol:
+    """How a run judges its global policy, in numbers of environments, demonstrations and episodes: the
+    evaluation part of a preset. `config` makes the aggregator's EvaluationConfig of it."""
+
+    eval_demos: int = knob(10, "held-out demonstrations per validation and test environment, for the offline "
+                           "metrics (the paper's: 10)", **at_least(1))
+    validation_envs: int = knob(HELD_OUT, f"validation environments, from env {VALIDATION_START} (the paper's: "
+                                f"{HELD_OUT})", **between(1, HELD_OUT))
+    test_envs: int = knob(HELD_OUT, f"test environments, from env {TEST_START} (the paper's: {HELD_OUT})",
+                          **between(1, HELD_OUT))
+    rollouts_per_env: int = knob(5, "online episodes per test environment, and per validation environment "
+                                 "unless --validation-rollouts says (the paper's: 5)", **at_least(1))
+    validation_rollouts: int | None = knob(None, "online episodes per validation environment every round "
+                                           "(default: --rollouts-per-env)", kind=int, **at_least(1))
+    eval_mode: str = knob("inprocess", "where rollouts run: in the aggregator's process, or through a sim node "
+                          "over ROS 2", choices=("inprocess", "ros"), cli=False)
+    eval_max_steps: int = knob(300, "step limit of every evaluation rollout (300, as ELSA)", **at_least(1))
+    tie_break: str = knob("lowest_rmse", "the best round among rounds of equal validation success: the lowest "
+                          "validation RMSE (lowest_rmse) or the earliest (first, as ELSA)",
+                          choices=BEST_ROUND_TIE_BREAKS)
+
+    def __post_init__(self):
+        check_knobs(self)
+
+    @property
+    def validation_env_ids(self) -> list[int]:
+        return list(range(VALIDATION_START, VALIDATION_START + self.validation_envs))
+
+    @property
+    def test_env_ids(self) -> list[int]:
+        return list(range(TEST_START, TEST_START + self.test_envs))
+
+    def config(self, task: str, bag_root: str) -> dict:
+        """The aggregator's `evaluation` parameter (EvaluationConfig's JSON) for this protocol."""
+        return {"task": task, "validation_envs": self.validation_env_ids, "test_envs": self.test_env_ids,
+                "bag_root": bag_root, "episodes": self.rollouts_per_env,
+                "validation_episodes": self.validation_rollouts, "demos_per_env": self.eval_demos,
+                "mode": self.eval_mode, "max_steps": self.eval_max_steps, "tie_break": self.tie_break}
 
 
 def mean_std(values) -> tuple[float, float]:
@@ -176,7 +230,8 @@ class CentralEvaluator:
     def online(self, model: torch.nn.Module, split: str) -> dict[int, list[bool]]:
         """Success of each rollout, per environment."""
         controller = PolicyController(model)
-        return {env: [self._rollout(controller, env, episode)[0] for episode in range(self.config.episodes)]
+        return {env: [self._rollout(controller, env, episode)[0]
+                      for episode in range(self.config.episodes_per_env(split))]
                 for env in self.config.envs(split)}
 
     def _rollout(self, controller: PolicyController, env: int, episode: int, frames: list | None = None):

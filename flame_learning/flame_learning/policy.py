@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
 from flame_sim import panda
+
+from .knobs import check_knobs, knob
 
 
 # How the image encoder normalises its activations. "none" is the paper's encoder. "group" puts a
@@ -43,22 +46,42 @@ CHANNELS = (32, 64, 128)
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    image_size: int = 128
+    """The policy's shape. It travels with the model: the aggregator sends it to the robots with every
+    instruction and writes it beside every checkpoint (checkpoints.py), so both build the same network."""
+
+    image_size: int = knob(128, "the policy's input image size in pixels (the paper's: 128); bags are resampled",
+                           valid=lambda v: v >= 8 and v % 8 == 0, expect="a positive multiple of 8", axis=True)
     action_dim: int = 8
-    image_norm: str = PAPER_IMAGE_NORM
-    gripper_input: str = PAPER_GRIPPER_INPUT
-    image_pool: str = PAPER_IMAGE_POOL
+    image_norm: str = knob(PAPER_IMAGE_NORM, "norms in the policy's image encoder, beyond the paper: group "
+                           "(GroupNorm after each convolution, LayerNorm on the image features) or none (the "
+                           "paper's)", choices=IMAGE_NORMS, axis=True)
+    gripper_input: str = knob(PAPER_GRIPPER_INPUT, "whether the policy sees the gripper flag, beyond the paper: "
+                              "none leaves it out of the state (the gripper is told from the image and joints), "
+                              "flag keeps it (the paper's)", choices=GRIPPER_INPUTS, axis=True)
+    image_pool: str = knob(PAPER_IMAGE_POOL, "how the image encoder pools its feature maps, beyond the paper: "
+                           "spatial_softmax (one keypoint per channel) or flatten (the paper's)",
+                           choices=IMAGE_POOLS, axis=True)
 
     def __post_init__(self):
-        if self.image_size < 8 or self.image_size % 8:
-            raise ValueError(f"image_size must be a positive multiple of 8, got {self.image_size}")
-        if self.image_norm not in IMAGE_NORMS:
-            raise ValueError(f"image_norm must be one of {', '.join(IMAGE_NORMS)}, got {self.image_norm!r}")
-        if self.gripper_input not in GRIPPER_INPUTS:
-            raise ValueError(f"gripper_input must be one of {', '.join(GRIPPER_INPUTS)}, "
-                             f"got {self.gripper_input!r}")
-        if self.image_pool not in IMAGE_POOLS:
-            raise ValueError(f"image_pool must be one of {', '.join(IMAGE_POOLS)}, got {self.image_pool!r}")
+        check_knobs(self)
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data) -> "PolicyConfig":
+        """From `to_json`'s dict (as sent by an aggregator, which may lie): a ValueError names what is wrong."""
+        if not isinstance(data, dict):
+            raise ValueError(f"a policy config is a JSON object, got {type(data).__name__}")
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ValueError(f"policy config: unknown key(s) {', '.join(unknown)}; known: {', '.join(known)}")
+        for key, value in data.items():
+            if type(value) is not type(known[key].default):
+                raise ValueError(f"policy config: {key} must be a {type(known[key].default).__name__}, "
+                                 f"got {value!r}")
+        return cls(**data)
 
     @property
     def state_dim(self) -> int:
@@ -152,9 +175,15 @@ def _layer_key(config: PolicyConfig, kind: type, name: str) -> str:
 
 
 def make_policy(image_size: int = 128, image_norm: str = PAPER_IMAGE_NORM,
-                gripper_input: str = PAPER_GRIPPER_INPUT, image_pool: str = PAPER_IMAGE_POOL) -> BCPolicy:
-    """The policy at `image_size`, seeded so every process builds the same initial weights."""
-    config = PolicyConfig(image_size=image_size, image_norm=image_norm, gripper_input=gripper_input,
-                          image_pool=image_pool)
+                gripper_input: str = PAPER_GRIPPER_INPUT, image_pool: str = PAPER_IMAGE_POOL,
+                action_dim: int = 8) -> BCPolicy:
+    """The policy at `image_size`, seeded so every process builds the same initial weights; its
+    keyword arguments are PolicyConfig's fields (the aggregator's `model_args`)."""
+    return policy_from(PolicyConfig(image_size=image_size, image_norm=image_norm, gripper_input=gripper_input,
+                                    image_pool=image_pool, action_dim=action_dim))
+
+
+def policy_from(config: PolicyConfig) -> BCPolicy:
+    """The policy of `config`, seeded as make_policy's."""
     torch.manual_seed(0)
     return BCPolicy(config)

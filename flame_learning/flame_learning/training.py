@@ -3,54 +3,52 @@ our action RMSE on scaled actions, and ELSA's validation MSE on the robot's unit
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import nn
 
-from .augmentation import NO_AUGMENTATION, augment, check_augmentation
+from .augmentation import AUGMENTATIONS, COMBINE, NO_AUGMENTATION, augment, is_augmentation
 from .dataset import Samples
+from .knobs import at_least, check_knobs, knob, knobs, non_negative_finite, positive_finite
 from .normalization import pixels, raw_actions
 
 
 @dataclass(frozen=True)
 class TrainConfig:
-    local_epochs: int = 1
-    batch_size: int = 32
-    learning_rate: float = 1e-4   # the paper's; ELSA's config: 1e-3 with weight decay 1e-5
-    weight_decay: float = 0.0
+    local_epochs: int = knob(1, "local epochs per round", flag="epochs", **at_least(1), axis=True)
+    batch_size: int = knob(32, "local training's batch size", **at_least(1))
+    # The paper's; ELSA's config: 1e-3 with weight decay 1e-5.
+    learning_rate: float = knob(1e-4, "the robots' Adam learning rate (the paper's: 1e-4)", **positive_finite(),
+                                axis=True)
+    weight_decay: float = knob(0.0, "the robots' Adam weight decay (the paper's: 0)", **non_negative_finite(),
+                               axis=True)
     seed: int = 0
-    augment: str = NO_AUGMENTATION  # flame_learning.augmentation; the paper trains without
-    # Beyond the paper: the fraction of training frames whose state is blanked (all zeros, the middle of
-    # the normalised range), so the image has to tell the action on them; the paper blanks none.
-    state_dropout: float = 0.0
+    augment: str = knob(NO_AUGMENTATION, "image augmentation in local training, beyond the paper: random_shift, "
+                        "colour_jitter, both joined by '+', or none (the paper's); flame_learning.augmentation",
+                        valid=is_augmentation, expect=f"one of {', '.join(AUGMENTATIONS)}, or several joined by "
+                        f"'{COMBINE}'", axis=True)
+    # Beyond the paper: blanked (all zeros, the middle of the normalised range), the state cannot tell the
+    # action, so the image has to; the paper blanks none.
+    state_dropout: float = knob(0.0, "beyond the paper: the fraction of training frames whose state is blanked, "
+                                "so the policy has to read the action from the image on them (0: the paper's)",
+                                valid=lambda v: 0 <= v < 1, expect="at least 0, below 1", axis=True)
 
     def __post_init__(self):
-        if self.local_epochs < 1 or self.batch_size < 1:
-            raise ValueError(f"local_epochs and batch_size must be at least 1, got {self.local_epochs}, "
-                             f"{self.batch_size}")
         # Checked on the robot too: the train config comes from an aggregator that may lie (NaN, inf).
-        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0) or \
-                not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise ValueError(f"learning_rate must be positive and finite, and weight_decay non-negative and "
-                             f"finite, got {self.learning_rate}, {self.weight_decay}")
-        check_augmentation(self.augment)
-        if not 0 <= self.state_dropout < 1:
-            raise ValueError(f"state_dropout must be in [0, 1), got {self.state_dropout}")
+        check_knobs(self)
+
+    def to_flower(self) -> dict:
+        """The knobs as a Flower ConfigRecord's entries (local-epochs, batch-size, learning-rate, ...): what
+        the aggregator sends every robot it instructs."""
+        return {k.name.replace("_", "-"): getattr(self, k.name) for k in knobs(self)}
 
     @classmethod
     def from_flower(cls, config, seed: int) -> "TrainConfig":
-        """From a Flower ConfigRecord (keys local-epochs, batch-size, learning-rate, weight-decay, augment,
-        state-dropout)."""
-        get = lambda key, default: config[key] if key in config else default  # noqa: E731
-        return cls(local_epochs=int(get("local-epochs", cls.local_epochs)),
-                   batch_size=int(get("batch-size", cls.batch_size)),
-                   learning_rate=float(get("learning-rate", cls.learning_rate)),
-                   weight_decay=float(get("weight-decay", cls.weight_decay)),
-                   augment=str(get("augment", cls.augment)),
-                   state_dropout=float(get("state-dropout", cls.state_dropout)), seed=seed)
+        """From a Flower ConfigRecord (to_flower's keys; a key not there is at its default)."""
+        values = {k.name: k.kind(config[key]) for k in knobs(cls) if (key := k.name.replace("_", "-")) in config}
+        return cls(**values, seed=seed)
 
 
 def train(model: nn.Module, data: Samples, config: TrainConfig,

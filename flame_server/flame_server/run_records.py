@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from flwr.app import ArrayRecord
 
-from flame_learning.checkpoints import EVALUATION_FILE, model_path
+from flame_learning.checkpoints import EVALUATION_FILE, model_path, model_spec_path
 from flame_learning.evaluation import EvaluationReport, SplitResult
 from flame_transport.errors import short
 
@@ -137,9 +137,13 @@ def load_rounds(run_dir: Path) -> list[RoundRecord]:
     return [RoundRecord.load(p) for p in sorted(Path(run_dir).glob("round_[0-9][0-9][0-9].json"))]
 
 
-def save_model(run_dir: Path, server_round: int, arrays: ArrayRecord) -> Path:
+def save_model(run_dir: Path, server_round: int, arrays: ArrayRecord, spec: dict | None = None) -> Path:
+    """round_NNN.pt, and beside it (with `spec`, checkpoints.model_spec) round_NNN.model.json: what builds it."""
     state_dict = arrays.to_torch_state_dict()
     path = model_path(run_dir, server_round)
+    if spec is not None:
+        text = json.dumps(spec, indent=1) + "\n"
+        atomic_write(model_spec_path(path), lambda f: f.write(text.encode()))
     atomic_write(path, lambda f: torch.save(state_dict, f))
     return path
 

@@ -19,12 +19,13 @@ class RunWriter:
     At the end: the round best on validation rolled out on test, and the run's summary."""
 
     def __init__(self, run_dir: Path, run_id: int, strategy: str, num_rounds: int, grid,
-                 aggregation: AggregationLog, evaluator: CentralEvaluator | None, logger):
+                 aggregation: AggregationLog, evaluator: CentralEvaluator | None, logger, model_spec: dict | None = None):
         self.run_dir, self.run_id, self.strategy, self.num_rounds = Path(run_dir), run_id, strategy, num_rounds
         self.run_dir.mkdir(parents=True, exist_ok=True)
         # A RosGrid keeps a ledger of replies and pushes; Flower's own grids do not.
         self.ledger = getattr(grid, "ledger", None)
         self.aggregation, self.evaluator, self.logger = aggregation, evaluator, logger
+        self.model_spec = model_spec  # written beside every checkpoint (checkpoints.model_spec)
         self.central: dict[int, EvaluationReport] = {}
         self.on_round_recorded = lambda server_round: None  # after each round's files are written
         self.explain_unchanged = lambda updates: ""  # why a strategy could not aggregate that many updates
@@ -47,7 +48,7 @@ class RunWriter:
         """Flower's `evaluate_fn`: called with the initial model (round 0) and after every round."""
         replies, pushes = self.ledger.drain() if self.ledger is not None else ([], [])
         wall = time.monotonic() - self._round_started
-        save_model(self.run_dir, server_round, arrays)
+        save_model(self.run_dir, server_round, arrays, self.model_spec)
         if self.evaluator is not None:
             self.central[server_round] = self.evaluator.evaluate_round(arrays, server_round)
         record = RoundRecord(

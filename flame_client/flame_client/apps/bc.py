@@ -7,12 +7,11 @@ Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
                   where a stock bag holds the robot contract's streams (default: the contract's
                   names under any namespace)
   demos           how many of them to use, the first ones (default: all)
-  image-size      policy input size (default 128; bags are resampled to it)
-  image-norm      norms in the policy's image encoder: 'none' (the paper's, default) or 'group'
-                  (flame_learning.policy); the aggregator's model must be built the same
-  gripper-input   whether the policy reads the gripper flag: 'flag' (the paper's, default) or 'none'
-  image-pool      how the image encoder pools its maps: 'flatten' (the paper's, default) or
-                  'spatial_softmax'; like image-norm, the aggregator's model must match
+  image-size, image-norm, gripper-input, image-pool
+                  the policy's shape (flame_learning.policy.PolicyConfig), only for instructions that do
+                  not carry it: the FLAME ServerApp sends its model's arguments with every instruction
+                  (config key `model-args`, a JSON object), and those win; bags are resampled to the
+                  policy's image size
   train-fraction  share of episodes trained on, the rest is the local validation split (0.9)
   seed            split and shuffling seed (0)
   torch-threads   threads torch may use in this process (0: torch's default)
@@ -26,6 +25,7 @@ itself lives only here.
 from __future__ import annotations
 
 import functools
+import json
 from collections.abc import Callable
 
 import torch
@@ -34,7 +34,9 @@ from flwr.clientapp import ClientApp
 
 from flame_client.progress import report
 from flame_learning.dataset import BagTopics, ClientData, Samples, load_client_data
-from flame_learning.policy import PAPER_GRIPPER_INPUT, PAPER_IMAGE_NORM, PAPER_IMAGE_POOL, BCPolicy, make_policy
+from flame_learning.checkpoints import MODEL_ARGS_KEY
+from flame_learning.policy import (PAPER_GRIPPER_INPUT, PAPER_IMAGE_NORM, PAPER_IMAGE_POOL, BCPolicy, PolicyConfig,
+                                   policy_from)
 from flame_learning.training import TrainConfig, action_rmse, train
 
 app = ClientApp()
@@ -54,16 +56,28 @@ def robot_setup(msg: Message, context: Context) -> tuple[BCPolicy, ClientData, i
     threads = int(config.get("torch-threads", 0))
     if threads:
         torch.set_num_threads(threads)
-    image_size = int(config.get("image-size", 128))
+    policy = _policy_config(msg, config)
     seed = int(config.get("seed", 0))
     demos = int(config["demos"]) if "demos" in config else None
-    data = _client_data(str(config["bag-dir"]), image_size, float(config.get("train-fraction", 0.9)), seed, demos,
-                        BagTopics.from_node_config(config))
-    model = make_policy(image_size, str(config.get("image-norm", PAPER_IMAGE_NORM)),
-                        str(config.get("gripper-input", PAPER_GRIPPER_INPUT)),
-                        str(config.get("image-pool", PAPER_IMAGE_POOL)))
+    data = _client_data(str(config["bag-dir"]), policy.image_size, float(config.get("train-fraction", 0.9)), seed,
+                        demos, BagTopics.from_node_config(config))
+    model = policy_from(policy)
     model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
     return model, data, seed
+
+
+def _policy_config(msg: Message, node_config) -> PolicyConfig:
+    """The policy the instruction's weights are for: its `model-args`, else the node config's keys."""
+    flower_config = msg.content["config"] if "config" in msg.content else {}
+    if MODEL_ARGS_KEY in flower_config:
+        try:
+            return PolicyConfig.from_json(json.loads(str(flower_config[MODEL_ARGS_KEY])))
+        except ValueError as err:  # json's errors are ValueErrors too
+            raise ValueError(f"the instruction's {MODEL_ARGS_KEY} is not a BC policy's config: {err}") from None
+    return PolicyConfig(image_size=int(node_config.get("image-size", 128)),
+                        image_norm=str(node_config.get("image-norm", PAPER_IMAGE_NORM)),
+                        gripper_input=str(node_config.get("gripper-input", PAPER_GRIPPER_INPUT)),
+                        image_pool=str(node_config.get("image-pool", PAPER_IMAGE_POOL)))
 
 
 def train_reply(msg: Message, context: Context,

@@ -22,6 +22,7 @@ from flwr.app import ArrayRecord, ConfigRecord, Context
 from flwr.serverapp import Grid, ServerApp
 from rclpy.logging import get_logger
 
+from flame_learning.checkpoints import MODEL_ARGS_KEY, model_spec
 from flame_learning.evaluation import CentralEvaluator
 from flame_server.flame_config import FlameConfig
 from flame_server.run_records import ResumeState, RunIdentity, RunSummary, load_model
@@ -87,10 +88,13 @@ def main(grid: Grid, context: Context) -> None:
         raise StartupError(str(err)) from None
     evaluator = CentralEvaluator(config.evaluation, make_model, log=logger.info) if config.evaluation else None
     writer = RunWriter(config.run_dir, context.run_id, config.strategy, config.num_rounds, grid, aggregation,
-                       evaluator, logger)
+                       evaluator, logger, model_spec(config.model, config.model_args))
     writer.on_round_recorded = lambda r: ResumeState.capture(r, strategy_state(watched)).save(config.run_dir)
     writer.explain_unchanged = functools.partial(infeasibility, strategy)
-    train_config, evaluate_config = ConfigRecord(config.train_config), ConfigRecord(config.evaluate_config)
+    # The model's arguments travel with it, so a robot builds the network the weights are for.
+    shape = {MODEL_ARGS_KEY: json.dumps(config.model_args)}
+    train_config = ConfigRecord({**config.train_config, **shape})
+    evaluate_config = ConfigRecord({**config.evaluate_config, **shape})
     if resume is None:
         logger.info(f"run {context.run_id}: {type(strategy).__name__} {config.strategy_args}, "
                     f"{config.num_rounds} round(s), "
