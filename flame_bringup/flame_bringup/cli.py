@@ -3,6 +3,7 @@
 import argparse
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -283,7 +284,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from flame_transport.provenance import COMMAND_ENV
+
     argv = sys.argv[1:] if argv is None else argv
+    # Every process this command starts inherits it: a run folder names the command that made it.
+    os.environ.setdefault(COMMAND_ENV, shlex.join(["./flame", *argv]))
     # Everything after `test` goes to pytest and after `run PKG EXE` to the node, verbatim.
     if argv[:1] == ["test"]:
         return cmd_test(argparse.Namespace(pytest_args=argv[1:]))

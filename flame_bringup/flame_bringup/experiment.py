@@ -25,9 +25,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from flame_bringup.paper import TASK_ORDER, method_name, paper_cell, paper_figures  # noqa: E402
 from flame_bringup.presets import PRESETS, all_knobs, axis_knobs, knob_overrides  # noqa: E402
-from flame_bringup.report import METRIC_DEFINITIONS, byzantine_record, fmt_pair, test_cells  # noqa: E402
+from flame_bringup.report import METRIC_DEFINITIONS, byzantine_record, fmt_pair, run_code, test_cells  # noqa: E402
 from flame_client.attacks import NO_ATTACK, SCALED_ATTACKS  # noqa: E402
 from flame_server.run_records import FinalEvaluation  # noqa: E402
+from flame_transport.provenance import describe_code  # noqa: E402
 from flame_sim.tasks import TASKS  # noqa: E402
 
 ABLATIONS = {axis: k.name for axis, k in axis_knobs().items()}  # axis name -> the preset setting it sweeps
@@ -98,7 +99,8 @@ def run_experiment(args) -> int:
                 print(f"flame experiment: {name} failed: {err}", file=sys.stderr)
                 return 1
         results.append({"task": task, "strategy": strategy, "knobs": knobs, "run": name,
-                        "clients": preset.fleet.clients, "byzantine": byzantine_record(preset), **test_cells(evaluation)})
+                        "clients": preset.fleet.clients, "byzantine": byzantine_record(preset),
+                        "code": run_code(out / name), **test_cells(evaluation)})
         # Written after every cell, so an experiment cut short still has the table of what it ran.
         every_cell = _merged(earlier, results)
         (out / "results.json").write_text(json.dumps(every_cell, indent=1) + "\n")
@@ -146,6 +148,16 @@ def _finished_run(run_dir: Path, preset) -> FinalEvaluation | None:
         return None
 
 
+def _code_lines(results: list[dict]) -> list[str]:
+    """Which revision made which cells (from each run's run.json; cells run before it was kept: unknown)."""
+    by_code: dict[str, list[str]] = {}
+    for r in results:
+        code = r.get("code") or {}
+        by_code.setdefault(describe_code(code) if code else "not recorded (a run before revisions were kept)",
+                           []).append(r["run"])
+    return [f"- {code}: {', '.join(runs)}" for code, runs in by_code.items()]
+
+
 def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path:
     """table.md: Table II twice, in the paper's metrics beside the paper's rows, then in ours; and
     the plots of the grid's axes."""
@@ -170,6 +182,7 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
         if len(values) > 1:
             plot = plot_attacks(out, results) if axis == ATTACK_AXIS else plot_ablation(out, results, axis)
             lines += ["", f"![{axis}]({plot.name})"]
+    lines += ["", "## Code", "", *_code_lines(results)]
     path = out / "table.md"
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import matplotlib
@@ -17,7 +16,9 @@ from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from flame_bringup.paper import method_name, paper_cell  # noqa: E402
 from flame_learning.evaluation import mean_std  # noqa: E402
-from flame_server.run_records import FinalEvaluation, RoundRecord, load_rounds  # noqa: E402
+from flame_learning.knobs import knob_values  # noqa: E402
+from flame_server.run_records import FinalEvaluation, RoundRecord, RunIdentity, load_rounds  # noqa: E402
+from flame_transport.provenance import describe_code  # noqa: E402
 
 
 BYZANTINE_FILE = "byzantine.json"  # who attacked in a run, and how
@@ -118,6 +119,16 @@ def _plot(rounds: list[RoundRecord], out: Path, series: dict[str, tuple[str, str
     return out
 
 
+def _call(kwargs: dict) -> str:
+    return ", ".join(f"{key}={value!r}" for key, value in kwargs.items())
+
+
+def run_code(run_dir: Path) -> dict:
+    """What made the run in `run_dir` (its run.json's provenance; empty for runs before it was kept)."""
+    identity = RunIdentity.load(run_dir)
+    return identity.code if identity is not None else {}
+
+
 def write_report(run_dir: Path, preset, timings: dict) -> Path:
     rounds = load_rounds(run_dir)
     evaluation = FinalEvaluation.load(run_dir)
@@ -144,6 +155,7 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         f"{preset.evaluation.test_env_ids[-1]}, {preset.evaluation.rollouts_per_env} rollout(s) per environment "
         f"({evaluation.mode}).", "",
         f"Byzantine robots: {byzantine_line(preset)}", "",
+        f"Code: {describe_code(run_code(run_dir))}.", "",
         "## Result (Table II layout)", "",
         f"Best round on validation ({TIE_BREAKS[preset.evaluation.tie_break]}): **{best}**, reported on test "
         f"({cells['envs']} environments, {cells['episodes']} episodes of at most {preset.evaluation.eval_max_steps} steps).", "",
@@ -172,7 +184,8 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
               f"({'success' if evaluation.gif_episode.success else 'failure'} after "
               f"{evaluation.gif_episode.steps} steps): ![rollout]({evaluation.gif})", "",
               f"Checkpoints: `round_000.pt` … `round_{len(rounds) - 1:03d}.pt` (torch state_dicts of "
-              f"`flame_learning.policy.policy_from({preset.policy})`); metrics per round in "
+              f"`flame_learning.policy.make_policy({_call(knob_values(preset.policy))})`, as `round_NNN.model.json` "
+              "beside each says); metrics per round in "
               "`round_*.json`, the evaluation in `evaluation.json`, the preset in `preset.json`.", "",
               "```", json.dumps(preset.settings()), "```", ""]
     out = run_dir / "report.md"

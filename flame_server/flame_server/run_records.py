@@ -266,10 +266,12 @@ class RunSummary:
 
 @dataclass
 class RunIdentity:
-    """Which run a folder holds: a restarted aggregator resumes it only under the same configuration."""
+    """Which run a folder holds: a restarted aggregator resumes it only under the same configuration.
+    `code` (provenance) says what made the run; it is not part of the identity."""
 
     server_app: str
     config: dict
+    code: dict = field(default_factory=dict)
 
     FILE = "run.json"
 

@@ -31,6 +31,7 @@ from flame_server.strategies import build_strategy, infeasibility
 from flame_transport.flower_compat import continue_rounds, observe_aggregation, restore_strategy, strategy_state
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError
+from flame_transport.provenance import provenance
 
 app = ServerApp()
 logger = get_logger("flame_server_app")
@@ -53,7 +54,7 @@ def _run_to_resume(config: FlameConfig) -> ResumeState | None:
     """What the run folder holds: nothing to resume, a run to go on with, or one to leave alone."""
     run_dir = Path(config.run_dir)
     settings = json.loads(json.dumps({k: v for k, v in asdict(config).items() if k != "run_dir"}))
-    identity = RunIdentity(APP, settings)
+    identity = RunIdentity(APP, settings, provenance())
     found = RunIdentity.load(run_dir)
     if found is None:
         identity.save(run_dir)
