@@ -19,8 +19,8 @@ from flame_learning.checkpoints import load_policy
 from flame_learning.policy import GRIPPER_INPUTS, IMAGE_NORMS, IMAGE_POOLS, SpatialSoftmax, make_policy
 from flame_learning.rollout import SimRobot, run_episode
 from flame_learning.training import TrainConfig, action_rmse, train
-from flame_sim import panda
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
+from flame_transport.panda_spec import VELOCITY_LIMITS
 
 TASK = "slide_block_to_target"
 ENV = 4
@@ -185,7 +185,7 @@ def test_central_offline_evaluation_reads_the_held_out_bags(bag_root):
     # the MSE of each batch of 32.
     with torch.no_grad():
         predicted = model(held_out.images.float() / 127.5 - 1.0, held_out.states).numpy()
-    limits = np.append(panda.VELOCITY_LIMITS, 0.5)
+    limits = np.append(VELOCITY_LIMITS, 0.5)
     offset = np.append(np.zeros(7), 0.5)
     raw_predicted, raw_expert = predicted * limits + offset, held_out.actions.numpy() * limits + offset
     batches = [((raw_predicted[i:i + 32] - raw_expert[i:i + 32]) ** 2).mean() for i in range(0, len(held_out), 32)]

@@ -18,8 +18,8 @@ from flame_bringup.processes import resolve_executable, ros_params
 from flame_learning.controller import PolicyController
 from flame_learning.policy import make_policy
 from flame_learning.rollout import SimRobot, run_episode
-from flame_sim.panda import VELOCITY_LIMITS
 from flame_transport import robot_contract as contract
+from flame_transport.panda_spec import VELOCITY_LIMITS
 
 TASK, ENV, SEED, STEPS, CAMERA = "close_box", 410, 11, 25, 64
 

@@ -17,6 +17,7 @@ from flame_sim.scene import ROBOT_BASE
 from flame_sim.sim import CommandError, FlameSim
 from flame_sim.tasks import TASKS, make_task
 from flame_sim.textures import CATALOGUE_SIZE, texture
+from flame_transport.panda_spec import CONTROL_DT, JOINT_LIMITS, VELOCITY_LIMITS, PandaJoints
 
 TASK = "slide_block_to_target"
 
@@ -31,7 +32,7 @@ def sim():
 def test_the_arm_has_the_real_pandas_kinematics(sim):
     rng = np.random.default_rng(0)
     for _ in range(20):
-        q = rng.uniform(panda.JOINT_LIMITS[:, 0], panda.JOINT_LIMITS[:, 1])
+        q = rng.uniform(JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
         sim.data.qpos[sim._arm_qpos] = q
         mujoco.mj_forward(sim.model, sim.data)
         pos, rot = sim.tcp_pose()
@@ -41,12 +42,16 @@ def test_the_arm_has_the_real_pandas_kinematics(sim):
 
 
 def test_joint_names_limits_and_prefix():
+    """The sim's Panda is the robot flame_transport.panda_spec describes: names, limits, control period."""
     fr3 = FlameSim(make_task(TASK), NEUTRAL, prefix="fr3_")
     names = [fr3.model.joint(i).name for i in range(fr3.model.njnt)]
     assert [f"fr3_joint{i}" for i in range(1, 8)] + ["fr3_finger_joint1", "fr3_finger_joint2"] == \
-        [n for n in names if n.startswith("fr3_")]
+        [n for n in names if n.startswith("fr3_")] == PandaJoints("fr3_").joint_states
     np.testing.assert_allclose(fr3.model.jnt_range[[fr3.model.joint(f"fr3_joint{i}").id for i in range(1, 8)]],
-                               panda.JOINT_LIMITS)
+                               JOINT_LIMITS)
+    np.testing.assert_allclose(fr3.model.actuator_ctrlrange[fr3._arm_act],
+                               np.stack([-VELOCITY_LIMITS, VELOCITY_LIMITS], axis=1))
+    assert fr3.substeps * fr3.model.opt.timestep == pytest.approx(CONTROL_DT)
 
 
 def test_the_arm_holds_still_at_zero_velocity(sim):

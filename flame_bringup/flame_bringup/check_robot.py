@@ -17,8 +17,8 @@ import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
 from flame_transport import robot_contract as contract
+from flame_transport.panda_spec import PREFIXES, VELOCITY_LIMITS, PandaJoints
 
-ARM_PREFIXES = ("panda_", "fr3_")
 MIN_JOINT_STATES_HZ = 10.0
 MIN_CAMERA_HZ = 5.0
 LISTEN_S = 2.0
@@ -84,12 +84,12 @@ def _joint_names(msg) -> Check:
     if msg is None:
         return Check("joint names", False, "no joint_states received")
     names = list(msg.name)
-    for prefix in ARM_PREFIXES:
-        wanted = [f"{prefix}joint{k}" for k in range(1, 8)]
+    for prefix in PREFIXES:
+        wanted = PandaJoints(prefix).arm_joints
         if all(n in names for n in wanted):
             return Check("joint names", True, f"{prefix}joint1 … {prefix}joint7" +
                          (f" (+ {len(names) - 7} more)" if len(names) > 7 else ""))
-    return Check("joint names", False, f"{names[:9]}: panda_joint1 … 7 or fr3_joint1 … 7 wanted")
+    return Check("joint names", False, f"{names[:9]}: " + " or ".join(f"{p}joint1 … 7" for p in PREFIXES) + " wanted")
 
 
 def _image(image, info) -> list[Check]:
@@ -143,8 +143,6 @@ def _zero_velocity(listener, publisher) -> Check:
 
 
 def _move(listener, publisher) -> Check:
-    from flame_sim.panda import VELOCITY_LIMITS
-
     start, _ = _arm(listener.get(contract.JOINT_STATES))
     speed = MOVE_SPEED * VELOCITY_LIMITS[MOVE_JOINT]
     command = np.zeros(7)

@@ -27,10 +27,9 @@ from std_srvs.srv import SetBool
 
 from flame_learning.checkpoints import CheckpointError, best_round, load_policy, model_path
 from flame_learning.controller import PolicyController
-from flame_sim.panda import VELOCITY_LIMITS
-from flame_sim.sim import CONTROL_DT
 from flame_transport import robot_contract as contract
 from flame_transport.node_runner import StartupError, run_node
+from flame_transport.panda_spec import CONTROL_DT, VELOCITY_LIMITS
 from flame_transport.parameters import AUTO_DECLARE, ParameterSpec, declare_parameters
 from flame_transport.throttled_log import ThrottledLog
 

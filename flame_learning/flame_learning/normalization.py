@@ -12,10 +12,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from flame_sim import panda
+from flame_transport.panda_spec import JOINT_LIMITS, VELOCITY_LIMITS
 
-_JOINT_MID = panda.JOINT_LIMITS.mean(axis=1)
-_JOINT_HALF_RANGE = (panda.JOINT_LIMITS[:, 1] - panda.JOINT_LIMITS[:, 0]) / 2
+_JOINT_MID = JOINT_LIMITS.mean(axis=1)
+_JOINT_HALF_RANGE = (JOINT_LIMITS[:, 1] - JOINT_LIMITS[:, 0]) / 2
 
 
 def normalize_state(arm_positions: np.ndarray, gripper: np.ndarray) -> np.ndarray:
@@ -27,7 +27,7 @@ def normalize_state(arm_positions: np.ndarray, gripper: np.ndarray) -> np.ndarra
 
 def normalize_action(velocities: np.ndarray, gripper: np.ndarray) -> np.ndarray:
     """(N, 7) joint velocities (rad/s) and (N,) gripper commands -> (N, 8) in [-1, 1]."""
-    joints = np.asarray(velocities, dtype=np.float64) / panda.VELOCITY_LIMITS
+    joints = np.asarray(velocities, dtype=np.float64) / VELOCITY_LIMITS
     return np.concatenate([joints, (2.0 * np.asarray(gripper, dtype=np.float64) - 1.0)[..., None]], axis=-1) \
         .astype(np.float32)
 
@@ -35,13 +35,13 @@ def normalize_action(velocities: np.ndarray, gripper: np.ndarray) -> np.ndarray:
 def action_to_command(action: np.ndarray) -> tuple[np.ndarray, float]:
     """A policy output (8,) in [-1, 1] -> joint velocities (rad/s) and a gripper command (0 or 1)."""
     action = np.asarray(action, dtype=np.float64)
-    return action[:7] * panda.VELOCITY_LIMITS, 1.0 if action[7] >= 0.0 else 0.0
+    return action[:7] * VELOCITY_LIMITS, 1.0 if action[7] >= 0.0 else 0.0
 
 
 def raw_actions(actions: torch.Tensor) -> torch.Tensor:
     """Scaled actions (N, 8) -> the robot's units as ELSA stores them: joint velocities in rad/s and
     the gripper in [0, 1] (1 open). A policy output maps to a gripper value between the two commands."""
-    limits = torch.as_tensor(panda.VELOCITY_LIMITS, dtype=actions.dtype)
+    limits = torch.as_tensor(VELOCITY_LIMITS, dtype=actions.dtype)
     return torch.cat([actions[:, :7] * limits, (actions[:, 7:] + 1.0) / 2.0], dim=1)
 
 

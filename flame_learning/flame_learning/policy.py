@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from flame_sim import panda
+from flame_transport.panda_spec import ARM_JOINTS
 
 
 # How the image encoder normalises its activations. "none" is the paper's encoder. "group" puts a
@@ -27,7 +27,6 @@ GROUPS = 8
 # "none" leaves it out, and the gripper is then told from the image and the joint positions.
 PAPER_GRIPPER_INPUT = "flag"
 GRIPPER_INPUTS = (PAPER_GRIPPER_INPUT, "none")
-JOINTS = len(panda.JOINT_LIMITS)  # the state's first numbers: the arm's joint positions
 
 # How the last convolution's feature maps become the encoder's 256 image features. "flatten" is the
 # paper's: every feature map's every cell into one dense layer, which must learn where things are from
@@ -63,7 +62,7 @@ class PolicyConfig:
     @property
     def state_dim(self) -> int:
         """How many of the robot's state numbers (normalization.normalize_state) the policy reads."""
-        return JOINTS + (self.gripper_input == PAPER_GRIPPER_INPUT)
+        return ARM_JOINTS + (self.gripper_input == PAPER_GRIPPER_INPUT)
 
 
 class BCPolicy(nn.Module):

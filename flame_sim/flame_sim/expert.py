@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 
+from flame_transport.panda_spec import JOINT_LIMITS, VELOCITY_LIMITS
+
 from . import panda
 
 POSITION_GAIN = 4.0
@@ -35,7 +37,7 @@ def _closest_yaw(yaw: float, current: np.ndarray, q7: float, holding: bool) -> f
     current_yaw = math.atan2(current[1, 0], current[0, 0])
     options = sorted((current_yaw + _wrap(y - current_yaw) for y in (yaw, yaw + math.pi)),
                      key=lambda y: abs(y - current_yaw))
-    low, high = panda.JOINT_LIMITS[6] + np.array([WRIST_MARGIN, -WRIST_MARGIN])
+    low, high = JOINT_LIMITS[6] + np.array([WRIST_MARGIN, -WRIST_MARGIN])
     fits = [y for y in options if holding or low <= q7 - (y - current_yaw) <= high]
     return (fits or options)[0]
 
@@ -101,4 +103,4 @@ class WaypointExpert:
         pinv = jac.T @ np.linalg.solve(jjt, np.eye(6))
         q = self.sim.arm_positions()
         qdot += (np.eye(7) - pinv @ jac) @ (NULLSPACE_GAIN * (panda.HOME - q))
-        return np.clip(qdot, -panda.VELOCITY_LIMITS, panda.VELOCITY_LIMITS), wp.gripper
+        return np.clip(qdot, -VELOCITY_LIMITS, VELOCITY_LIMITS), wp.gripper

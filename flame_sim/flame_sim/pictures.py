@@ -8,9 +8,11 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
+from flame_transport.panda_spec import CONTROL_DT
+
 from .envs import make_env
 from .expert import WaypointExpert
-from .sim import CONTROL_DT, FlameSim
+from .sim import FlameSim
 from .tasks import make_task
 
 LABEL_HEIGHT = 14

@@ -16,12 +16,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; must 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from flame_transport.panda_spec import CONTROL_DT, FINGER_OPEN, VELOCITY_LIMITS  # noqa: E402
+
 from . import panda  # noqa: E402
 from .factors import Factors  # noqa: E402
 from .scene import build_mjcf  # noqa: E402
 from .tasks.base import Task, yaw_quat  # noqa: E402
-
-CONTROL_DT = 0.05  # seconds per action (20 Hz)
 
 
 class CommandError(ValueError):
@@ -68,9 +68,9 @@ class FlameSim:
         self.data.eq_active[[eq for eq, _ in self._attachments]] = 0
         self.data.qpos[self._arm_qpos] = panda.HOME
         self.data.act[self.model.actuator_actadr[self._arm_act]] = panda.HOME
-        self.data.qpos[self._finger_qpos] = panda.FINGER_OPEN
+        self.data.qpos[self._finger_qpos] = FINGER_OPEN
         self.gripper_command = 1.0
-        self.data.ctrl[self._gripper_act] = panda.FINGER_OPEN
+        self.data.ctrl[self._gripper_act] = FINGER_OPEN
         for _ in range(100):  # the seed decides: the same seed, the same draw
             self.base_pos = np.array([rng.uniform(*self.task.workspace_x), rng.uniform(*self.task.workspace_y), 0.0])
             self.base_yaw = float(rng.uniform(*self.task.yaw_range))
@@ -94,9 +94,9 @@ class FlameSim:
             raise CommandError(f"expected 7 joint velocities, got shape {qdot.shape}")
         if not np.all(np.isfinite(qdot)) or not math.isfinite(gripper):
             raise CommandError("command holds NaN or Inf")
-        self.data.ctrl[self._arm_act] = np.clip(qdot, -panda.VELOCITY_LIMITS, panda.VELOCITY_LIMITS)
+        self.data.ctrl[self._arm_act] = np.clip(qdot, -VELOCITY_LIMITS, VELOCITY_LIMITS)
         self.gripper_command = 1.0 if gripper >= 0.5 else 0.0
-        self.data.ctrl[self._gripper_act] = panda.FINGER_OPEN * self.gripper_command
+        self.data.ctrl[self._gripper_act] = FINGER_OPEN * self.gripper_command
         mujoco.mj_step(self.model, self.data, nstep=self.substeps)
         self._update_attachments()
         self.steps += 1

@@ -28,10 +28,11 @@ from std_msgs.msg import Bool, Float64, Float64MultiArray, String
 from flame_transport import robot_contract as contract
 from flame_transport.errors import short
 from flame_transport.node_runner import StartupError, run_node
+from flame_transport.panda_spec import CONTROL_DT
 from flame_transport.parameters import AUTO_DECLARE, ParameterSpec, declare_parameters
 
 from .envs import EnvSpec, load_index, make_env
-from .sim import CONTROL_DT, CommandError, FlameSim
+from .sim import CommandError, FlameSim
 from .tasks import TASKS, make_task
 
 STALE_COMMAND_S = 0.2  # realtime mode: a velocity command older than this counts as zero
@@ -179,7 +180,7 @@ class SimNode(Node):
             self.clock_pub.publish(Clock(clock=stamp))
         joints = JointState()
         joints.header.stamp = stamp
-        joints.name = self.sim.names.arm_joints + self.sim.names.finger_joints
+        joints.name = self.sim.names.joint_states
         joints.position, joints.velocity = obs.joint_positions.tolist(), obs.joint_velocities.tolist()
         self.joint_pub.publish(joints)
         image = Image(height=obs.image.shape[0], width=obs.image.shape[1], encoding="rgb8",

@@ -2,7 +2,9 @@
 
 Names are relative to the robot's namespace (`/robot_3/joint_states`), modelled on ros2_control
 and franka_ros2. Everything that drives, records or replays a robot takes its names, types and
-QoS from here, so a driver that speaks this contract can stand in for the sim node.
+QoS from here, so a driver that speaks this contract can stand in for the sim node. What the
+numbers on these topics mean on the arm (joint names and limits, the control period) is in
+`panda_spec.py`.
 
 A **lockstep** robot (the sim node's default mode) publishes exactly one message on each state
 topic after its reset and after each velocity command, so the k-th message of each topic since

@@ -6,8 +6,9 @@ import math
 
 import numpy as np
 
+from flame_transport.panda_spec import JOINT_LIMITS
+
 from ..factors import Factors
-from ..panda import JOINT_LIMITS
 from .base import Task, Waypoint, base_to_world, rotate_z, within_reach, world_to_base_xy
 
 BASE = np.array([0.4, 0.1, 0.02])
