@@ -56,6 +56,17 @@ def imports(package: str, path: Path):
                 yield f"{target}.{alias.name}", node.lineno
 
 
+def test_the_probes_are_code_the_graph_sees():
+    """The probes behind docs/results/ live in flame_bringup/probes/, where these checks scan them;
+    docs/results/ keeps outputs, READMEs and plots, no code."""
+    from flame_bringup.probes import PROBES
+
+    scanned = {module_name("flame_bringup", path) for path in python_files("flame_bringup")}
+    assert {f"flame_bringup.probes.{module}" for module, _ in PROBES.values()} <= scanned
+    code = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs" / "results").rglob("*.py"))
+    assert not code, f"code under docs/results/ (probes go in flame_bringup/probes/): {code}"
+
+
 def test_every_package_is_in_a_layer():
     assert set(PYTHON_PACKAGES) | {"flame_msgs"} == set(LAYER_OF)
 

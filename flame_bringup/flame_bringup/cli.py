@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from flame_bringup.probes import add_probe_parser
+
 REPO_ROOT = Path(os.environ.get("FLAME_ROOT", Path.cwd()))
 
 
@@ -322,6 +324,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--rounds", type=int, default=2, help="rounds per fleet size (fleet)")
     bench.add_argument("--image-size", type=int, default=64, help="the policy whose weights travel (fleet)")
     bench.set_defaults(func=cmd_bench)
+
+    add_probe_parser(sub)  # ./flame probe NAME …: flame_bringup/probes/
     return parser
 
 

@@ -1,0 +1,139 @@
+"""The probes behind docs/results/beyond_paper/ (`./flame probe NAME …`), each run once on tiny data:
+scoop_with_spatula demonstrations recorded over ROS 2 (two robots, two each) and an untrained policy at
+16 px with the probed runs' encoder (group norms, spatial softmax, no gripper flag)."""
+
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from flame_bringup import probes
+from flame_bringup.cli import build_parser
+from flame_bringup.processes import resolve_executable, ros_params
+from flame_learning.checkpoints import model_path
+from flame_learning.policy import make_policy
+
+TASK = "scoop_with_spatula"
+SIZE = 16
+
+
+@pytest.fixture(scope="module")
+def task_dir(tmp_path_factory):
+    """Two demonstrations each of envs 0 and 1, recorded over ROS 2: BAGS/scoop_with_spatula."""
+    from fleet import Fleet
+
+    root = tmp_path_factory.mktemp("bags")
+    fleet = Fleet(root.parent / "logs")
+    try:
+        fleet.start("sim", [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r", "__ns:=/r",
+                            *ros_params(task=TASK, env_id=0)])
+        recorder = fleet.start("recorder", [str(resolve_executable("flame_client", "demo_recorder")), "--ros-args",
+                                            "-r", "__ns:=/r", *ros_params(task=TASK, env_ids=[0, 1], demos=2,
+                                                                          bag_root=str(root))])
+        assert recorder.wait(180) == 0, recorder.log
+    finally:
+        fleet.close()
+    return root / TASK
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A run's folder as the aggregator leaves it: an initial model and (the same again) round 1."""
+    run = tmp_path_factory.mktemp("run")
+    for server_round in (0, 1):
+        torch.save(make_policy(SIZE, "group", "none", "spatial_softmax").state_dict(), model_path(run, server_round))
+    return run
+
+
+def table_rows(text: str) -> list[list[str]]:
+    """The cells of a markdown table's body rows (below its head and the |---| line)."""
+    rows = [[cell.strip() for cell in line.strip("|").split(" | ")] for line in text.splitlines()
+            if line.startswith("| ")]
+    return rows[1:]
+
+
+LEAST_ARGUMENTS = {"grasp": ["x.pt"], "image-reliance": ["run", "bags"], "local-round": ["run", "bags"],
+                   "solo": ["run", "bags"], "localisation": ["run"], "localisation-plot": ["folder"]}
+
+
+def test_the_command_line_has_a_subcommand_per_probe():
+    assert set(LEAST_ARGUMENTS) == set(probes.PROBES)
+    parser = build_parser()
+    for name, (module, _) in probes.PROBES.items():
+        args = parser.parse_args(["probe", name, *LEAST_ARGUMENTS[name]])
+        assert args.func.__module__ == f"flame_bringup.probes.{module}"
+
+
+def test_the_command_line_imports_a_probe_only_when_it_is_asked_for():
+    code = """if True:
+        import sys
+        from flame_bringup.cli import build_parser
+        parser = build_parser()
+        parser.parse_args(["envs", "--task", "close_box"])
+        loaded = sorted(m for m in sys.modules if m.startswith("flame_bringup.probes.") or m == "matplotlib")
+        assert not loaded, loaded
+        parser.parse_args(["probe", "grasp", "x.pt"])
+        assert "flame_bringup.probes.grasp" in sys.modules and "flame_bringup.probes.solo" not in sys.modules
+    """
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_a_bad_id_range_is_named(capsys):
+    with pytest.raises(SystemExit):
+        probes.main(["localisation", "run", "--envs", "7-3"])
+    assert "'7-3' is not an id or a rising range" in capsys.readouterr().err
+
+
+def test_grasp_probe_drives_the_policy_and_the_expert(task_dir, run_dir, capsys):
+    assert probes.main(["grasp", str(model_path(run_dir, 0)), "--envs", "0"]) == 0
+    rows = table_rows(capsys.readouterr().out)
+    assert [row[:2] for row in rows] == [["0", "policy"], ["0", "expert"]]
+    assert rows[1][2] == "True", "the expert scoops in its own episode"
+
+
+def test_image_reliance_probe_measures_every_round(task_dir, run_dir, capsys):
+    assert probes.main(["image-reliance", str(run_dir), str(task_dir / "env_0"), "--demos", "2"]) == 0
+    rows = table_rows(capsys.readouterr().out)
+    assert [row[0] for row in rows] == ["0", "1"]
+    assert all(float(row[2]) > 0 for row in rows), "the actions move when the states are swapped"
+
+
+def test_local_round_probe_trains_each_robot_and_averages(task_dir, run_dir, capsys):
+    assert probes.main(["local-round", str(run_dir), str(task_dir), "--robots", "2", "--epochs", "1", "--demos", "2",
+                        "--reliance-demos", "2", "--state-dropout", "0.5"]) == 0
+    out = capsys.readouterr().out
+    assert "state dropout 0.5" in out
+    rows = table_rows(out)
+    assert [row[0] for row in rows] == ["robot 0", "robot 1", "average of robots 0–1"]
+    assert float(rows[0][4]) > 0 and rows[2][4] == "—"
+
+
+def test_solo_probe_trains_saves_and_grasp_probes(task_dir, run_dir, capsys):
+    assert probes.main(["solo", str(run_dir), str(task_dir), "--robots", "0", "--epochs", "1", "--demos", "2",
+                        "--episodes", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "epoch 1: held-out RMSE" in out
+    assert (run_dir / f"solo_robots0_{SIZE}px.pt").is_file()
+    assert [row[:3] for row in table_rows(out)] == [["0", "0", "policy"], ["0", "0", "expert"]]
+
+
+@pytest.mark.slow
+def test_solo_probe_pools_robots_and_probes_the_validation_environments(task_dir, run_dir, capsys):
+    assert probes.main(["solo", str(run_dir), str(task_dir), "--robots", "0-1", "--epochs", "2", "--demos", "2",
+                        "--episodes", "1", "--image-size", "24"]) == 0
+    out = capsys.readouterr().out
+    assert "epoch 2: held-out RMSE" in out
+    assert (run_dir / "solo_robots0-1_24px.pt").is_file()
+    assert [row[0] for row in table_rows(out)][::2] == ["0", "400", "401", "402", "403", "404"]
+
+
+def test_localisation_probe_and_its_plot(run_dir, tmp_path, capsys):
+    assert probes.main(["localisation", str(run_dir), "--envs", "0-1", "--test-env", "2", "--scenes", "2", "4",
+                        "--held-out", "3", "--epochs", "1"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"{TASK}: trained on envs 0-1, tested on env 2, {SIZE} px: rendered 4 + 3 scenes")
+    assert [row[0] for row in table_rows(out)] == ["0 (guess the mean place)", "2", "4"]
+    (tmp_path / "locate_envs0-1_on_env2.txt").write_text(out)
+    assert probes.main(["localisation-plot", str(tmp_path)]) == 0
+    assert (tmp_path / "localisation.png").stat().st_size > 0
