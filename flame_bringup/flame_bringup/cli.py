@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from flame_bringup.probes import add_probe_parser
+
 REPO_ROOT = Path(os.environ.get("FLAME_ROOT", Path.cwd()))
 
 
@@ -280,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_robot_tools(sub)
     _add_scene_tools(sub)
     _add_bench(sub)
+    add_probe_parser(sub)  # ./flame probe NAME …: flame_bringup/probes/
     return parser
 
 
