@@ -1,5 +1,5 @@
 import pytest
-
+from demo_bags import DemoBags
 from fleet import Fleet
 
 
@@ -10,3 +10,7 @@ def fleet(tmp_path):
     fleet.close()
 
 
+@pytest.fixture(scope="session")
+def demo_bags(tmp_path_factory) -> DemoBags:
+    """Expert demonstrations recorded once per test run, shared by the tests (tests/demo_bags.py)."""
+    return DemoBags(tmp_path_factory.mktemp("demo_bags") / "bags")

@@ -11,7 +11,6 @@ from flwr.app.message_type import MessageType
 
 from flame_bringup.benchmark import BYZANTINE_APP, HONEST_APP, _robot_app
 from flame_bringup.presets import PRESETS
-from flame_bringup.processes import resolve_executable, ros_params
 from flame_client.apps.bc import app as bc_app
 from flame_client.apps.byzantine import app as byzantine_app
 from flame_client.apps.byzantine import shuffled_actions
@@ -30,22 +29,9 @@ TRAIN_CONFIG = {"server-round": ROUND, "local-epochs": 1, "learning-rate": 1e-3}
 
 
 @pytest.fixture(scope="module")
-def bag_dir(tmp_path_factory):
+def bag_dir(demo_bags):
     """Two demonstrations of one environment (one to train on, one held out), recorded over ROS 2."""
-    from fleet import Fleet
-
-    root = tmp_path_factory.mktemp("bags")
-    fleet = Fleet(root.parent / "logs")
-    try:
-        fleet.start("sim", [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r", "__ns:=/byz",
-                            *ros_params(task=TASK, env_id=ENV)])
-        recorder = fleet.start("recorder", [str(resolve_executable("flame_client", "demo_recorder")), "--ros-args",
-                                            "-r", "__ns:=/byz", *ros_params(task=TASK, env_ids=[ENV], demos=2,
-                                                                            bag_root=str(root))])
-        assert recorder.wait(120) == 0, recorder.log
-    finally:
-        fleet.close()
-    return str(bags.env_dir(root, TASK, ENV))
+    return str(demo_bags.env_dir(TASK, ENV, demos=2))
 
 
 @pytest.fixture(scope="module")

@@ -27,26 +27,10 @@ ENV = 4
 
 
 @pytest.fixture(scope="module")
-def bag_root(tmp_path_factory):
+def bag_root(demo_bags):
     """Three demonstrations of env 4 and one of a held-out env, recorded over ROS 2."""
-    from fleet import Fleet
-
-    root = tmp_path_factory.mktemp("bags")
-    fleet = Fleet(root.parent / "logs")
-    try:
-        fleet.start("sim", [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r", "__ns:=/r",
-                            *ros_params(task=TASK, env_id=ENV)])
-        recorder = fleet.start("recorder", [str(resolve_executable("flame_client", "demo_recorder")), "--ros-args",
-                                            "-r", "__ns:=/r", *ros_params(task=TASK, env_ids=[ENV], demos=3,
-                                                                          bag_root=str(root))])
-        assert recorder.wait(120) == 0, recorder.log
-        recorder = fleet.start("recorder_held_out", [
-            str(resolve_executable("flame_client", "demo_recorder")), "--ros-args", "-r", "__ns:=/r",
-            *ros_params(task=TASK, env_ids=[410], demos=1, bag_root=str(root))])
-        assert recorder.wait(120) == 0, recorder.log
-    finally:
-        fleet.close()
-    return root
+    demo_bags.root_with(TASK, [ENV], demos=3)
+    return demo_bags.root_with(TASK, [410], demos=1)
 
 
 def test_local_training_fits_the_demonstrations(bag_root):

@@ -10,7 +10,6 @@ import torch
 
 from flame_bringup import probes
 from flame_bringup.cli import build_parser
-from flame_bringup.processes import resolve_executable, ros_params
 from flame_learning.checkpoints import model_path
 from flame_learning.policy import make_policy
 
@@ -19,22 +18,9 @@ SIZE = 16
 
 
 @pytest.fixture(scope="module")
-def task_dir(tmp_path_factory):
+def task_dir(demo_bags):
     """Two demonstrations each of envs 0 and 1, recorded over ROS 2: BAGS/scoop_with_spatula."""
-    from fleet import Fleet
-
-    root = tmp_path_factory.mktemp("bags")
-    fleet = Fleet(root.parent / "logs")
-    try:
-        fleet.start("sim", [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r", "__ns:=/r",
-                            *ros_params(task=TASK, env_id=0)])
-        recorder = fleet.start("recorder", [str(resolve_executable("flame_client", "demo_recorder")), "--ros-args",
-                                            "-r", "__ns:=/r", *ros_params(task=TASK, env_ids=[0, 1], demos=2,
-                                                                          bag_root=str(root))])
-        assert recorder.wait(180) == 0, recorder.log
-    finally:
-        fleet.close()
-    return root / TASK
+    return demo_bags.root_with(TASK, [0, 1], demos=2) / TASK
 
 
 @pytest.fixture(scope="module")

@@ -24,8 +24,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     os.execv(str(path), [str(path), *args.args])
 
 
+FAST_TIER = ["-m", "not slow"]  # tests marked slow run only with --all (pytest.ini)
+
+
+def pytest_command(pytest_args: list[str]) -> list[str]:
+    """pytest's arguments for `./flame test ARGS`: the fast tier, or with --all every test; a run that
+    picks its own tests (a path, a node id, -m or -k) gets just those."""
+    args = list(pytest_args)
+    if "--all" in args:
+        args.remove("--all")
+        return args
+    picks_its_own = any(a in ("-m", "-k") or a.startswith(("tests", "-m=", "-k=")) for a in args)
+    return args if picks_its_own else [*FAST_TIER, *args]
+
+
 def cmd_test(args: argparse.Namespace) -> int:
-    command = [sys.executable, "-m", "pytest", *args.pytest_args]  # pytest.ini names tests/
+    command = [sys.executable, "-m", "pytest", *pytest_command(args.pytest_args)]  # pytest.ini names tests/
     code = subprocess.call(command, cwd=REPO_ROOT)
     if code == 5:
         print("flame test: pytest collected no tests; that is a failure", file=sys.stderr)
