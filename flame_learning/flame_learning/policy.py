@@ -78,7 +78,7 @@ class PolicyConfig:
             raise ValueError(f"policy config: unknown key(s) {', '.join(unknown)}; known: {', '.join(known)}")
         for key, value in data.items():
             if type(value) is not type(known[key].default):
-                raise ValueError(f"policy config: {key} must be a {type(known[key].default).__name__}, "
+                raise ValueError(f"policy config: {key} must be of type {type(known[key].default).__name__}, "
                                  f"got {value!r}")
         return cls(**data)
 
