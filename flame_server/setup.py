@@ -14,7 +14,8 @@ setup(
     zip_safe=True,
     maintainer="FLAME-ROS maintainers",
     maintainer_email="maintainers@flame-ros.dev",
-    description="FLAME aggregator node hosting a Flower ServerApp over a ROS 2 grid; the FLAME protocol as its default ServerApp.",
+    description=("FLAME aggregator node hosting a Flower ServerApp over a ROS 2 grid; "
+                 "the FLAME protocol as its default ServerApp."),
     license="Apache-2.0",
     entry_points={"console_scripts": ["aggregator = flame_server.aggregator:main"]},
 )

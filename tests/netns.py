@@ -121,7 +121,7 @@ class Topology:
         self._made: list[str] = []
 
     # -- building and tearing down -----------------------------------------------------
-    def build(self) -> "Topology":
+    def build(self) -> Topology:
         reason = unavailable_reason()
         if reason:
             raise NetnsUnavailable(reason)
@@ -169,7 +169,7 @@ class Topology:
             _ip("netns", "del", name, check=False)
         self._made = []
 
-    def __enter__(self) -> "Topology":
+    def __enter__(self) -> Topology:
         return self.build()
 
     def __exit__(self, *exc) -> None:

@@ -101,9 +101,11 @@ def main(grid: Grid, context: Context) -> None:
     result = strategy.start(
         grid=grid, initial_arrays=ArrayRecord(make_net().state_dict()),
         num_rounds=int(config.get("num-server-rounds", 3)),
-        train_config=ConfigRecord({"local-epochs": int(config.get("local-epochs", 2)), "lr": float(config.get("lr", 0.1))}),
+        train_config=ConfigRecord({"local-epochs": int(config.get("local-epochs", 2)),
+                                   "lr": float(config.get("lr", 0.1))}),
         evaluate_fn=central_evaluate)
     out = str(config.get("out", "")) or os.environ["QUICKSTART_OUT"]
     torch.save(result.arrays.to_torch_state_dict(), out)
     with open(out + ".json", "w") as f:
-        json.dump({"central_loss": central, "train_metrics": {r: dict(m) for r, m in result.train_metrics_clientapp.items()}}, f)
+        json.dump({"central_loss": central,
+                   "train_metrics": {r: dict(m) for r, m in result.train_metrics_clientapp.items()}}, f)

@@ -35,8 +35,15 @@ from flame_msgs.srv import RegisterClient
 from flame_transport import names
 from flame_transport.codec import decode_array_record, encode_message, seal, tensors_digest
 from flame_transport.flower_compat import set_task_identity
-from flame_transport.trust import (Signer, generate_keys, load_private_key, sign_instruction, sign_registration,
-                                   sign_reply)
+from flame_transport.trust import (
+    Signer,
+    generate_keys,
+    load_private_key,
+    sign_instruction,
+    sign_registration,
+    sign_reply,
+)
+
 
 def registrations(node) -> None:
     client = node.create_client(RegisterClient, names.register_service(names.AGGREGATOR_NODE))
@@ -49,7 +56,8 @@ def registrations(node) -> None:
         "empty id": RegisterClient.Request(client_id="", instruction_action="/rogue_d/instruction"),
     }
     # The same id again and again (a robot restarting in a loop), then under another action name.
-    requests.update({f"repeat {i}": RegisterClient.Request(client_id="rogue_e", instruction_action="/rogue_e/instruction")
+    requests.update({f"repeat {i}": RegisterClient.Request(client_id="rogue_e",
+                                                           instruction_action="/rogue_e/instruction")
                      for i in range(30)})
     requests["moved"] = RegisterClient.Request(client_id="rogue_e", instruction_action="/elsewhere/instruction")
     for what, request in requests.items():

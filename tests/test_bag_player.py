@@ -6,15 +6,14 @@ from __future__ import annotations
 
 import json
 import time
-from pathlib import Path
 
 import pytest
 import rclpy
+from fleet import Fleet
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
-from fleet import Fleet
 from flame_bringup.processes import resolve_executable, ros_params
 from flame_learning import bags
 from flame_learning.dataset import decode_bag

@@ -15,7 +15,6 @@ from flame_client.apps.bc import app as bc_app
 from flame_client.apps.byzantine import app as byzantine_app
 from flame_client.apps.byzantine import shuffled_actions
 from flame_client.attacks import Attack
-from flame_learning import bags
 from flame_learning.dataset import load_client_data
 from flame_learning.policy import make_policy
 from flame_learning.training import TrainConfig, action_rmse, train
@@ -235,7 +234,8 @@ def test_an_experiment_folder_accumulates_the_cells_run_in_it(tmp_path):
     (tmp_path / "results.json").write_text(json.dumps(earlier))
     kept = _earlier_results(tmp_path)
     assert [r["run"] for r in kept] == ["fedavg-none", "krum-none", "fedavg-rounds2"]  # the finished ones
-    merged = _merged(kept, [cell("fedavg-none", {"attack": "none"}, 10.5), cell("fedavg-noise", {"attack": "noise"}, 20)])
+    merged = _merged(kept, [cell("fedavg-none", {"attack": "none"}, 10.5),
+                            cell("fedavg-noise", {"attack": "noise"}, 20)])
     # results.json keeps the cell of other axes; the table holds the cells with the same axes.
     assert [(r["run"], r["rmse"][0]) for r in merged] == [("fedavg-none", 10.5), ("krum-none", 12.0),
                                                           ("fedavg-rounds2", 9.0), ("fedavg-noise", 20)]

@@ -95,4 +95,5 @@ def test_views_command_prints_the_table():
 def test_every_tasks_objects_begin_their_episodes_in_the_frame(task):
     views = view_coverage(task, [0, 1, 2, 400, 410, 411], episodes=2)
     partly = [(v.env_id, v.seed, {g: round(f, 2) for g, f in v.fractions.items()}) for v in views if not v.all_fully]
-    assert len(partly) <= 1, f"{task}: episodes beginning with an object partly out of the front camera's frame: {partly}"
+    assert len(partly) <= 1, (f"{task}: episodes beginning with an object partly "
+                              f"out of the front camera's frame: {partly}")

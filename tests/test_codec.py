@@ -8,9 +8,21 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from flame_msgs import msg as ros
 from flame_msgs.msg import GlobalModel
-from flame_transport.codec import (Route, WireRecords, array_specs, decode_global_model_cdr, decode_message,
-                                   encode_array_record, encode_message, error_reply, global_model_cdr,
-                                   read_global_model_cdr, reference_to, seal, wire_record)
+from flame_transport.codec import (
+    Route,
+    WireRecords,
+    array_specs,
+    decode_global_model_cdr,
+    decode_message,
+    encode_array_record,
+    encode_message,
+    error_reply,
+    global_model_cdr,
+    read_global_model_cdr,
+    reference_to,
+    seal,
+    wire_record,
+)
 from flame_transport.errors import PayloadError
 from flame_transport.flower_compat import assign_message_id, set_task_identity
 from flame_transport.trust import Signer, model_refusal, sign_model
@@ -104,7 +116,8 @@ def test_data_length_must_match_dtype_and_shape():
     from flame_transport.codec import tensors_digest
     record.sha256 = tensors_digest(record.tensors)
     seal(msg)
-    with pytest.raises(PayloadError, match=r"array 'conv.weight': 432 bytes of data, but dtype float32 and shape \(4, 3, 3, 4\) need 576"):
+    with pytest.raises(PayloadError, match=r"array 'conv.weight': 432 bytes of data, but dtype float32 and shape "
+                                           r"\(4, 3, 3, 4\) need 576"):
         decode_message(msg, ROUTE)
 
 
@@ -183,9 +196,11 @@ def test_a_positional_array_record_is_refused_with_how_to_fix_it():
 
 
 @pytest.mark.parametrize("kwargs, reason", [
-    (dict(sender="robot_9", reply_to="m-1", server_round=3, registered=False), "'robot_9', which is not a registered client"),
+    (dict(sender="robot_9", reply_to="m-1", server_round=3, registered=False),
+     "'robot_9', which is not a registered client"),
     (dict(sender="robot_2", reply_to="m-1", server_round=3, registered=True), "claims to come from 'robot_2'"),
-    (dict(sender="robot_1", reply_to="m-1", server_round=2, registered=True), "stale round: reply is for round 2, current round is 3"),
+    (dict(sender="robot_1", reply_to="m-1", server_round=2, registered=True),
+     "stale round: reply is for round 2, current round is 3"),
     (dict(sender="robot_1", reply_to="m-0", server_round=3, registered=True), "answers instruction 'm-0'"),
 ])
 def test_misrouted_replies_are_rejected(kwargs, reason):

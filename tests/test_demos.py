@@ -3,9 +3,9 @@
 import dataclasses
 import json
 import shutil
+import signal
 import subprocess
 import sys
-import signal
 import time
 import warnings
 from pathlib import Path
@@ -22,8 +22,8 @@ from flame_learning import bags
 from flame_learning.dataset import decode_bag, load_client_data, load_episodes, split_episodes
 from flame_learning.normalization import normalize_action, normalize_state
 from flame_sim.envs import demo_seed, make_env
-from flame_sim.factors import Factors
 from flame_sim.expert import WaypointExpert
+from flame_sim.factors import Factors
 from flame_sim.scene import scene_digest
 from flame_sim.sim import FlameSim
 from flame_sim.tasks import make_task
@@ -64,7 +64,7 @@ def test_a_recorded_episode_is_a_rosbag2_mcap_bag_with_the_environment_in_its_me
     assert [p.name for p in listing.complete] == ["episode_000", "episode_001"] and not listing.half_written
     assert not (directory / bags.PARTIAL_DIR).exists()
     spec = make_env(TASK, 3)
-    for k, bag in enumerate(listing.complete):
+    for bag in listing.complete:
         description = bags.read_description(bag)
         assert Factors.from_json(description["factors"]) == spec.factors
         assert (description["env_id"], description["seed"], description["split"]) == (3, spec.seed, "train")

@@ -9,9 +9,10 @@ import time
 
 import numpy as np
 import pytest
+from fleet import train_replies
 
 from flame_server.run_records import RoundRecord, RunSummary, load_model, load_rounds
-from fleet import TESTS_DIR, train_replies
+
 
 @pytest.mark.parametrize("authenticated", [False, True], ids=["open", "authenticated"])
 def test_a_robot_restarting_mid_instruction_is_replaced_and_the_run_goes_on(fleet, tmp_path, authenticated):
@@ -34,7 +35,8 @@ def test_a_robot_restarting_mid_instruction_is_replaced_and_the_run_goes_on(flee
     assert time.monotonic() - restarted < 60, "the round waited for the lost instruction"
     ledgers = [train_replies(tmp_path / "run", r) for r in range(1, rounds + 1)]
     lost = [r for r, replies in enumerate(ledgers, 1) if not replies["robot_2"].accepted]
-    assert lost and "restarted (registered again) while serving the instruction" in ledgers[lost[0] - 1]["robot_2"].reason
+    assert lost and ("restarted (registered again) while serving the instruction"
+                     in ledgers[lost[0] - 1]["robot_2"].reason)
     assert all(replies["robot_0"].accepted and replies["robot_1"].accepted for replies in ledgers)
     assert ledgers[-1]["robot_2"].accepted, "the restarted robot never took part again"
     assert "re-registered 'robot_2' (restarted)" in aggregator.log

@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
-from flame_server.run_records import RoundRecord, RunSummary, load_model
 from fleet import TESTS_DIR, Fleet, train_replies
 from quickstart_app import make_net
+
+from flame_server.run_records import RoundRecord, RunSummary, load_model
+
 
 def start_federation(fleet: Fleet, run_dir, *, rounds=2, min_clients=3, **params):
     return fleet.toy_aggregator(run_dir, num_rounds=rounds, min_clients=min_clients, **params)
@@ -112,7 +113,8 @@ def test_a_client_killed_mid_round_leaves_the_round_to_the_others(fleet, tmp_pat
     assert aggregator.wait(timeout=60) == 0, aggregator.log[-3000:]
     assert time.monotonic() - started < 30, "the round waited for the dead client until the timeout"
     ledgers = [train_replies(tmp_path / "run", r) for r in range(1, rounds + 1)]
-    killed_in = next(r for r, replies in enumerate(ledgers, 1) if "robot_2" in replies and not replies["robot_2"].accepted)
+    killed_in = next(r for r, replies in enumerate(ledgers, 1)
+                     if "robot_2" in replies and not replies["robot_2"].accepted)
     assert killed_in < rounds, "robot_2 was killed in the last round; no round left to check"
     assert "went silent" in ledgers[killed_in - 1]["robot_2"].reason
     assert ledgers[killed_in - 1]["robot_0"].accepted and ledgers[killed_in - 1]["robot_1"].accepted
@@ -127,14 +129,20 @@ BAD_CLIENTS = {
     "robot_inf": (dict(client_app="faulty_apps:inf_app"), "NaN/Inf value(s)"),
     "robot_shape": (dict(client_app="faulty_apps:wrong_shape_app"), "shape (11,), global model has (3, 4)"),
     "robot_dtype": (dict(client_app="faulty_apps:wrong_dtype_app"), "dtype float64, global model has float32"),
-    "robot_corrupt": (dict(script=TESTS_DIR / "adversary_client.py", tamper="checksum"), "checksum mismatch in array record 'arrays'"),
-    "robot_stale": (dict(script=TESTS_DIR / "adversary_client.py", tamper="stale_round"), "stale round: reply is for round"),
-    "robot_spoof": (dict(script=TESTS_DIR / "adversary_client.py", tamper="sender"), "reply from 'intruder', which is not a registered client"),
+    "robot_corrupt": (dict(script=TESTS_DIR / "adversary_client.py", tamper="checksum"),
+                      "checksum mismatch in array record 'arrays'"),
+    "robot_stale": (dict(script=TESTS_DIR / "adversary_client.py", tamper="stale_round"),
+                    "stale round: reply is for round"),
+    "robot_spoof": (dict(script=TESTS_DIR / "adversary_client.py", tamper="sender"),
+                    "reply from 'intruder', which is not a registered client"),
     "robot_longname": (dict(script=TESTS_DIR / "adversary_client.py", tamper="long_sender"),
                        "reply header 'sender' holds 100000 characters (at most 256)"),
-    "robot_greedy": (dict(client_app="faulty_apps:huge_weight_app"), "'num-examples' is 1000000000; it must be an integer in 1..1000"),
-    "robot_negative": (dict(client_app="faulty_apps:negative_weight_app"), "'num-examples' is -30; it must be an integer"),
-    "robot_nanloss": (dict(client_app="faulty_apps:nan_loss_app"), "metric 'train_loss' in record 'metrics' is NaN or infinite"),
+    "robot_greedy": (dict(client_app="faulty_apps:huge_weight_app"),
+                     "'num-examples' is 1000000000; it must be an integer in 1..1000"),
+    "robot_negative": (dict(client_app="faulty_apps:negative_weight_app"),
+                       "'num-examples' is -30; it must be an integer"),
+    "robot_nanloss": (dict(client_app="faulty_apps:nan_loss_app"),
+                      "metric 'train_loss' in record 'metrics' is NaN or infinite"),
     "robot_extrakey": (dict(client_app="faulty_apps:extra_metric_app"), "differ from the round's"),
 }
 

@@ -7,13 +7,13 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
 import torch
+import yaml
+from fleet import Fleet
 from PIL import Image
 
 from flame_learning.policy import make_policy
 from flame_server.run_records import FinalEvaluation, RoundRecord, load_model
-from fleet import Fleet
 
 ROOT = Path(os.environ.get("FLAME_ROOT", Path(__file__).resolve().parents[1]))
 
@@ -164,7 +164,8 @@ def test_a_run_with_a_normalised_encoder_keypoints_no_gripper_flag_and_state_dro
     tmp = _one_round_after_the_smoke_run(smoke_run, "grouped", "--image-norm", "group", "--gripper-input", "none",
                                          "--image-pool", "spatial_softmax", "--state-dropout", "0.5")
     report = (tmp / "grouped" / "report.md").read_text()
-    assert "make_policy(image_size=64, image_norm='group', gripper_input='none', image_pool='spatial_softmax')" in report
+    assert ("make_policy(image_size=64, image_norm='group', gripper_input='none', "
+            "image_pool='spatial_softmax')") in report
     assert "augmentation none, state dropout 0.5." in report
     trained, initial = (load_policy(tmp / "grouped" / f"round_00{k}.pt") for k in (1, 0))
     assert trained.config.image_norm == "group" and isinstance(trained.image_encoder[1], torch.nn.GroupNorm)
@@ -204,7 +205,8 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
     (["demo", "--preset", "smoke", "--strategy-args", "[1]"], "bad value for strategy_args (a JSON object)"),
     (["demo", "--preset", "smoke", "--image-norm", "batch"], "bad value for image_norm (one of none, group)"),
     (["demo", "--preset", "smoke", "--gripper-input", "copy"], "bad value for gripper_input (one of flag, none)"),
-    (["demo", "--preset", "smoke", "--image-pool", "max"], "bad value for image_pool (one of flatten, spatial_softmax)"),
+    (["demo", "--preset", "smoke", "--image-pool", "max"],
+     "bad value for image_pool (one of flatten, spatial_softmax)"),
     (["experiment", "--tasks", "fly_to_moon"], "unknown task(s) fly_to_moon"),
     (["demo", "--preset", "smoke", "--state-dropout", "1"], "bad value for state_dropout (at least 0, below 1)"),
     (["demo", "--preset", "smoke", "--learning-rate", "nan"], "bad value for learning_rate (a finite number above 0)"),

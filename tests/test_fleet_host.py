@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from fleet import Fleet, train_replies
 
 from flame_server.run_records import load_model
-from fleet import Fleet, train_replies
 
 ROUNDS = 2
 HOSTED, STANDALONE = 5, 2  # robot_0…robot_4 in one fleet host, robot_5 and robot_6 on their own

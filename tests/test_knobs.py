@@ -9,8 +9,15 @@ import torch
 
 from flame_bringup.cli import build_parser
 from flame_bringup.presets import PARTS, PRESETS, Preset, all_knobs, axis_knobs
-from flame_learning.checkpoints import (MODEL_ARGS_KEY, POLICY_FACTORY, CheckpointError, load_policy, model_path,
-                                        model_spec, model_spec_path)
+from flame_learning.checkpoints import (
+    MODEL_ARGS_KEY,
+    POLICY_FACTORY,
+    CheckpointError,
+    load_policy,
+    model_path,
+    model_spec,
+    model_spec_path,
+)
 from flame_learning.evaluation import EvaluationConfig, EvaluationProtocol
 from flame_learning.knobs import knobs
 from flame_learning.policy import PolicyConfig, make_policy

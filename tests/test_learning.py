@@ -12,10 +12,10 @@ from flame_bringup.processes import resolve_executable, ros_params
 from flame_client.apps.bc import app as bc_app
 from flame_learning import bags
 from flame_learning.augmentation import augment, colour_jitter, random_shift
+from flame_learning.checkpoints import load_policy
 from flame_learning.controller import PolicyController
 from flame_learning.dataset import load_client_data, load_episodes, samples_from
 from flame_learning.evaluation import CentralEvaluator, EvaluationConfig, EvaluationReport, SplitResult, best_round
-from flame_learning.checkpoints import load_policy
 from flame_learning.policy import GRIPPER_INPUTS, IMAGE_NORMS, IMAGE_POOLS, SpatialSoftmax, make_policy
 from flame_learning.rollout import SimRobot, run_episode
 from flame_learning.training import TrainConfig, action_rmse, train

@@ -13,10 +13,10 @@ import time
 from dataclasses import dataclass
 
 import pytest
-
-from flame_server.run_records import RoundRecord, RunSummary
 from fleet import TESTS_DIR, Fleet, Process, train_replies
 from netns import Topology, shared_memory_segments, unavailable_reason
+
+from flame_server.run_records import RoundRecord, RunSummary
 
 HOSTS = {"a": {"robot_a0": 0, "robot_a1": 1}, "b": {"robot_b0": 2, "robot_b1": 3}}
 TRAIN_DELAY_S = 2.0   # every robot "trains" this long, so a round is in progress when the link drops

@@ -5,8 +5,17 @@ import json
 import pytest
 
 from flame_learning.evaluation import EvaluationReport, SplitResult
-from flame_server.run_records import (ClientProgress, FinalEvaluation, Progress, PushStats, ReplyRecord, RolloutShown,
-                                      RoundRecord, RunSummary, load_rounds)
+from flame_server.run_records import (
+    ClientProgress,
+    FinalEvaluation,
+    Progress,
+    PushStats,
+    ReplyRecord,
+    RolloutShown,
+    RoundRecord,
+    RunSummary,
+    load_rounds,
+)
 
 
 def central() -> EvaluationReport:

@@ -208,7 +208,8 @@ def test_object_size_scales_whole_objects():
     np.testing.assert_allclose(extent("insert_onto_square_peg", 1.5, "ring_0"),
                                1.5 * extent("insert_onto_square_peg", 1.0, "ring_0"))  # the ring's height too
     for geom in ("handle", "riser"):  # the spatula's handle: radius and length
-        np.testing.assert_allclose(extent("scoop_with_spatula", 1.2, geom), 1.2 * extent("scoop_with_spatula", 1.0, geom))
+        np.testing.assert_allclose(extent("scoop_with_spatula", 1.2, geom),
+                                   1.2 * extent("scoop_with_spatula", 1.0, geom))
     np.testing.assert_allclose(extent("close_box", 0.8, "lid"), 0.8 * extent("close_box", 1.0, "lid"))
 
 
@@ -304,10 +305,12 @@ def test_the_panda_wears_frankas_meshes_and_its_collision_boxes_are_not_drawn(si
     # simplified: a frame costs about what the old capsules cost (the full meshes have 134k)
     assert 3000 < m.mesh_facenum.sum() < 8000
     # what collides is the simple geometry as before (the hand's box, two pads per finger), hidden
-    colliding = [g for g in range(m.ngeom) if body(g).startswith("panda_") and (m.geom_contype[g] or m.geom_conaffinity[g])]
+    colliding = [g for g in range(m.ngeom) if body(g).startswith("panda_")
+                 and (m.geom_contype[g] or m.geom_conaffinity[g])]
     assert len(colliding) == 5 and all(m.geom_group[g] == 3 for g in colliding)
     assert not mujoco.MjvOption().geomgroup[3], "MuJoCo's default options would draw group 3"
-    assert {body(g) for g in range(m.ngeom) if body(g).startswith("panda_") and m.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH
+    assert {body(g) for g in range(m.ngeom) if body(g).startswith("panda_")
+            and m.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH
             and m.geom_group[g] != 3} == set(), "capsules left in the mesh look"
 
 

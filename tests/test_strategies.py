@@ -32,7 +32,8 @@ def test_fedopt_is_flowers_fedopt_which_aggregates_like_fedavg():
 
 def test_strategy_arguments_are_passed_and_checked():
     assert build("krum", num_malicious_nodes=1).num_malicious_nodes == 1
-    with pytest.raises(ValueError, match="strategy 'krum' takes no argument\\(s\\) momentum; it takes: .*num_malicious_nodes"):
+    with pytest.raises(ValueError, match="strategy 'krum' takes no argument\\(s\\) momentum; it takes: "
+                                         ".*num_malicious_nodes"):
         build("krum", momentum=0.9)
 
 

@@ -13,12 +13,21 @@ import time
 
 import numpy as np
 import pytest
-
-from flame_server.run_records import load_model
-from flame_transport.trust import (AggregatorKeys, Challenges, Signer, TrustError, generate_keys,
-                                   load_authorized_keys, load_private_key, sign_heartbeat, verify)
-from flame_msgs.msg import Heartbeat
 from fleet import Fleet, train_replies
+
+from flame_msgs.msg import Heartbeat
+from flame_server.run_records import load_model
+from flame_transport.trust import (
+    AggregatorKeys,
+    Challenges,
+    Signer,
+    TrustError,
+    generate_keys,
+    load_authorized_keys,
+    load_private_key,
+    sign_heartbeat,
+    verify,
+)
 
 ROBOTS = ["robot_0", "robot_1", "robot_2"]
 ROUNDS = 2

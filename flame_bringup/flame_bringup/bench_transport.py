@@ -30,15 +30,25 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 
 from flame_bringup.processes import start_robot_client, stop_all
+from flame_learning.policy import BCPolicy, num_parameters
 from flame_msgs.msg import Heartbeat
+from flame_server.aggregator import AggregatorNode
 from flame_transport.codec import encode_message, message_checksum, tensors_digest
+from flame_transport.flower_compat import SUPERLINK_NODE_ID, observe_aggregation, set_task_identity
 from flame_transport.memory import keep_large_buffers
 from flame_transport.node_runner import SPINNER_STOP_S, spin_serving
-from flame_transport.trust import (Signer, aggregator_parameters, generate_keys, heartbeat_refusal, instruction_refusal, load_private_key,
-                                   reply_refusal, sign_heartbeat, sign_instruction, sign_reply)
-from flame_learning.policy import BCPolicy, num_parameters
-from flame_server.aggregator import AggregatorNode
-from flame_transport.flower_compat import SUPERLINK_NODE_ID, observe_aggregation, set_task_identity
+from flame_transport.trust import (
+    Signer,
+    aggregator_parameters,
+    generate_keys,
+    heartbeat_refusal,
+    instruction_refusal,
+    load_private_key,
+    reply_refusal,
+    sign_heartbeat,
+    sign_instruction,
+    sign_reply,
+)
 
 ECHO_SERVER = r"""
 import socket, sys
@@ -131,7 +141,7 @@ class ProcessUsage:
     peak_mb: float = 0.0
 
     @classmethod
-    def of(cls, pids: list[int]) -> "ProcessUsage":
+    def of(cls, pids: list[int]) -> ProcessUsage:
         usage, tick = cls(), os.sysconf("SC_CLK_TCK")
         for pid in pids:
             try:
@@ -147,7 +157,7 @@ class ProcessUsage:
             usage.peak_mb += kib.get("VmHWM", 0) / 1024
         return usage
 
-    def __sub__(self, earlier: "ProcessUsage") -> "ProcessUsage":
+    def __sub__(self, earlier: ProcessUsage) -> ProcessUsage:
         return ProcessUsage(self.cpu_s - earlier.cpu_s, self.faults - earlier.faults, self.rss_mb, self.peak_mb)
 
 
@@ -215,7 +225,8 @@ def bench_round(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload
     return dict(wall_s=wall, accepted=accepted, server_encode_s=server_encode, server_decode_s=server_decode,
                 slowest_client_s=slowest_client, compute_s=compute, aggregate_s=aggregation.aggregate_s.get(1, 0.0),
                 overhead_s=overhead, tcp_s=tcp_s, server_usage=server_usage, robot_usage=robot_usage,
-                referenced=sum(p.referenced_records for p in pushes), published_mb=sum(p.bytes_published for p in pushes) / 1e6)
+                referenced=sum(p.referenced_records for p in pushes),
+                published_mb=sum(p.bytes_published for p in pushes) / 1e6)
 
 
 def _best_of(repeats: int, work) -> float:
@@ -246,7 +257,8 @@ def bench_signing(arrays: ArrayRecord, work: Path, repeats: int) -> dict:
         sign_s=_best_of(repeats, lambda: [sign_reply(signer, message) for _ in range(n)]) / n,
         verify_s=_best_of(repeats, lambda: [reply_refusal(signer.public_key, message, "bench_0")
                                             for _ in range(n)]) / n,
-        heartbeat_s=_best_of(repeats, lambda: [(sign_heartbeat(signer, beat), heartbeat_refusal(signer.public_key, beat))
+        heartbeat_s=_best_of(repeats, lambda: [(sign_heartbeat(signer, beat),
+                                                heartbeat_refusal(signer.public_key, beat))
                                                for _ in range(n)]) / n)
 
 
@@ -282,7 +294,8 @@ def run_transport_benchmark(args) -> int:
             ("ratio transport / TCP speed", f"{rt['tcp_s'] / rt['transport_s']:8.2f} x"),
             ("ratio end to end / TCP speed", f"{rt['tcp_s'] / rt['ros_s']:8.2f} x"),
         ]))
-        print(f"[2/3] one FedAvg round with {args.clients} clients (trivial training); starting clients ...", flush=True)
+        print(f"[2/3] one FedAvg round with {args.clients} clients (trivial training); "
+              "starting clients ...", flush=True)
         for i in range(1, args.clients):
             procs.append(start_robot_client(f"bench_{i}", "flame_client.apps.toy:app", work / "logs", env=env,
                                             node_config=f"partition-id={i}"))
@@ -292,8 +305,10 @@ def run_transport_benchmark(args) -> int:
         tcp.close()
         print(_table([
             ("round wall time", f"{rd['wall_s']:7.2f} s  ({rd['accepted']}/{args.clients} updates aggregated)"),
-            ("  global model published", f"{rd['referenced']} time(s), {rd['published_mb']:.1f} MB (not once per client)"),
-            ("  serialization, aggregator (encode + decode/verify all)", f"{rd['server_encode_s'] + rd['server_decode_s']:7.2f} s"),
+            ("  global model published", f"{rd['referenced']} time(s), {rd['published_mb']:.1f} MB "
+             "(not once per client)"),
+            ("  serialization, aggregator (encode + decode/verify all)",
+             f"{rd['server_encode_s'] + rd['server_decode_s']:7.2f} s"),
             ("  slowest client (decode + train + encode)", f"{rd['slowest_client_s']:7.2f} s"),
             ("  aggregation (FedAvg)", f"{rd['aggregate_s']:7.2f} s"),
             ("  overhead beyond training", f"{rd['overhead_s']:7.2f} s"),

@@ -13,20 +13,25 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import yaml
 
 from flame_bringup.presets import Preset
 from flame_bringup.processes import start_node, start_robot_client, stop_all
-from flame_bringup.report import (BYZANTINE_FILE, ROUND_COLUMNS, byzantine_line, byzantine_record, round_cells,
-                                  write_report)
+from flame_bringup.report import (
+    BYZANTINE_FILE,
+    ROUND_COLUMNS,
+    byzantine_line,
+    byzantine_record,
+    round_cells,
+    write_report,
+)
 from flame_learning.bags import BagError, env_dir, list_bags, read_description, refuse_another_scene
+from flame_server.run_records import FinalEvaluation, Progress, RoundRecord, RunSummary
 from flame_sim.envs import make_env
 from flame_sim.scene import scene_digest
 from flame_sim.tasks import make_task
-from flame_server.run_records import FinalEvaluation, Progress, RoundRecord, RunSummary
 from flame_transport.trust import aggregator_parameters, ensure_keys, robot_parameters
 
 RECORDERS_AT_ONCE = 2  # robots recording at the same time (one core each)
@@ -63,7 +68,8 @@ def _complete(bag_root: Path, task: str, env_id: int) -> int:
 def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float:
     """Make sure every environment has its demonstrations; returns the seconds spent."""
     wanted = {e: preset.fleet.demos_per_client for e in preset.train_envs}
-    wanted.update({e: preset.evaluation.eval_demos for e in preset.evaluation.validation_env_ids + preset.evaluation.test_env_ids})
+    protocol = preset.evaluation
+    wanted.update({e: protocol.eval_demos for e in protocol.validation_env_ids + protocol.test_env_ids})
     task = make_task(preset.task)
     for env_id in wanted:
         try:
@@ -239,8 +245,9 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
                 continue
             if aggregator.poll() is not None:
                 break
-            stage = ("evaluating the initial model" if shown == 0 else f"round {shown}: {_robots_line(out, preset, shown)}"
-                     if shown <= preset.fleet.rounds else "rolling the best round out on the test environments")
+            stage = ("evaluating the initial model" if shown == 0
+                     else f"round {shown}: {_robots_line(out, preset, shown)}" if shown <= preset.fleet.rounds
+                     else "rolling the best round out on the test environments")
             status.update(f"  {stage}… {time.monotonic() - started:.0f} s")
             time.sleep(0.5)
     finally:

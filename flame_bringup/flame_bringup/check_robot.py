@@ -104,7 +104,8 @@ def _image(image, info) -> list[Check]:
         return checks + [Check("camera_info", False, "no camera_info received")]
     fx, fy, cx, cy = info.k[0], info.k[4], info.k[2], info.k[5]
     problems = [p for p, bad in (
-        (f"size {info.width}x{info.height} is not the image's", (info.width, info.height) != (image.width, image.height)),
+        (f"size {info.width}x{info.height} is not the image's",
+         (info.width, info.height) != (image.width, image.height)),
         ("focal lengths not positive", not (fx > 0 and fy > 0)),
         ("principal point outside the image", not (0 <= cx <= image.width and 0 <= cy <= image.height)),
         (f"frame '{info.header.frame_id}' is not the image's '{image.header.frame_id}'",

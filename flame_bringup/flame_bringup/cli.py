@@ -20,7 +20,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         path = resolve_executable(args.package, args.executable)
     except ExecutableNotFound as err:
-        raise SystemExit(f"flame run: {err}")
+        raise SystemExit(f"flame run: {err}") from None
     os.execv(str(path), [str(path), *args.args])
 
 
@@ -104,7 +104,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
     try:
         written = generate_keys(args.out, robots)
     except TrustError as err:
-        raise SystemExit(f"flame keys: {err}")
+        raise SystemExit(f"flame keys: {err}") from None
     print(f"wrote {len(written)} files to {args.out}: keys of the aggregator and {len(robots)} robot(s), and the "
           f"allow-list {args.out / 'authorized_keys.yaml'}")
     return 0
@@ -132,7 +132,7 @@ def cmd_envs(args: argparse.Namespace) -> int:
     try:
         text = json.dumps(make_index(args.task, args.count, args.seed), indent=1)
     except ValueError as err:
-        raise SystemExit(f"flame envs: {err}")
+        raise SystemExit(f"flame envs: {err}") from None
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text + "\n")
@@ -163,7 +163,7 @@ def cmd_views(args: argparse.Namespace) -> int:
         try:
             views += view_coverage(task, args.envs, args.episodes)
         except (KeyError, ValueError) as err:
-            raise SystemExit(f"flame views: {err}")
+            raise SystemExit(f"flame views: {err}") from None
         print(f"{task}: {len(args.envs)} environments × {args.episodes} episode(s) measured", file=sys.stderr)
     print(coverage_table(views))
     return 0
@@ -278,7 +278,8 @@ def _add_bench(sub) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="flame", description="FLAME-ROS: federated imitation learning on a ROS 2 fleet.")
+    parser = argparse.ArgumentParser(prog="flame",
+                                     description="FLAME-ROS: federated imitation learning on a ROS 2 fleet.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="start an executable the way `ros2 run` does")

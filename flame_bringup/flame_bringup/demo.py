@@ -16,7 +16,7 @@ def preset_from_args(args) -> Preset:
             task=args.task, strategy=args.strategy, strategy_args=args.strategy_args,
             eval_mode="ros" if args.eval_over_ros else None, **knob_overrides(args))
     except ValueError as err:
-        raise SystemExit(f"flame: {err}")
+        raise SystemExit(f"flame: {err}") from None
 
 
 def run_demo(args) -> int:

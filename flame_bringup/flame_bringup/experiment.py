@@ -28,8 +28,8 @@ from flame_bringup.presets import PRESETS, all_knobs, axis_knobs, knob_overrides
 from flame_bringup.report import METRIC_DEFINITIONS, byzantine_record, fmt_pair, run_code, test_cells  # noqa: E402
 from flame_client.attacks import NO_ATTACK, SCALED_ATTACKS  # noqa: E402
 from flame_server.run_records import FinalEvaluation  # noqa: E402
-from flame_transport.provenance import describe_code  # noqa: E402
 from flame_sim.tasks import TASKS  # noqa: E402
+from flame_transport.provenance import describe_code  # noqa: E402
 
 ABLATIONS = {axis: k.name for axis, k in axis_knobs().items()}  # axis name -> the preset setting it sweeps
 ATTACK_AXIS = "attack"
@@ -75,7 +75,7 @@ def run_experiment(args) -> int:
                                          **{**knob_overrides(args, sweep=True),
                                             **{ABLATIONS[k]: v for k, v in knobs.items() if k in ABLATIONS}, **attack})
         except ValueError as err:
-            raise SystemExit(f"flame experiment: {_cell_name(task, strategy, knobs)}: {err}")
+            raise SystemExit(f"flame experiment: {_cell_name(task, strategy, knobs)}: {err}") from None
         cells.append((task, strategy, knobs, preset))
     out = Path(args.out or f"runs/experiment-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
     out.mkdir(parents=True, exist_ok=True)

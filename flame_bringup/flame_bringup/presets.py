@@ -107,7 +107,7 @@ class Preset:
         return flat
 
     @classmethod
-    def from_settings(cls, settings: dict) -> "Preset":
+    def from_settings(cls, settings: dict) -> Preset:
         """From `settings`' flat dict; a ValueError names every bad value, in the preset's words."""
         unknown = sorted(set(settings) - set(RUN_FIELDS) - set(PART_OF))
         if unknown:
@@ -130,7 +130,7 @@ class Preset:
         the same whatever the attack."""
         return self.train_envs[len(self.train_envs) - self.byzantine.attackers:]
 
-    def with_overrides(self, **overrides) -> "Preset":
+    def with_overrides(self, **overrides) -> Preset:
         """This preset with some settings changed, by their flat names (None: unchanged). A strategy
         named here gets METHOD_ARGS for it, under the strategy_args given (which win key by key)."""
         given = {k: v for k, v in overrides.items() if v is not None}

@@ -20,7 +20,6 @@ from flame_learning.knobs import knob_values  # noqa: E402
 from flame_server.run_records import FinalEvaluation, RoundRecord, RunIdentity, load_rounds  # noqa: E402
 from flame_transport.provenance import describe_code  # noqa: E402
 
-
 BYZANTINE_FILE = "byzantine.json"  # who attacked in a run, and how
 TIE_BREAKS = {"lowest_rmse": "ties broken by the lowest validation RMSE",
               "first": "ties broken by the earliest round, as ELSA"}
@@ -28,9 +27,9 @@ TIE_BREAKS = {"lowest_rmse": "ties broken by the lowest validation RMSE",
 
 def byzantine_record(preset) -> dict:
     """Which robots of a run carried out which attack (flame_client.attacks); none for a clean run."""
-    spec = preset.byzantine.spec
-    return {"attack": preset.byzantine.attack, "scale": None if spec is None else spec.scale, "attackers": preset.byzantine.attackers,
-            "robots": [f"robot_{e}" for e in preset.attacker_envs]}
+    byzantine = preset.byzantine
+    return {"attack": byzantine.attack, "scale": None if byzantine.spec is None else byzantine.spec.scale,
+            "attackers": byzantine.attackers, "robots": [f"robot_{e}" for e in preset.attacker_envs]}
 
 
 def byzantine_line(preset) -> str:
@@ -143,22 +142,23 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         "validation environments": ("central", "val_success")},
         "success rate", f"Online: {title}", best, cells["success"][0])
     paper_rmse, paper_success = paper_cell(preset.strategy, preset.task)
+    fleet, train, protocol, size = preset.fleet, preset.train, preset.evaluation, preset.policy.image_size
     lines = [
         f"# FLAME on ROS 2 — {title} ({preset.name} preset)", "",
         f"{time.strftime('%Y-%m-%d %H:%M')}; record {timings['record_s']:.0f} s, federation and evaluation "
         f"{timings['federate_s']:.0f} s, total **{timings['total_s'] / 60:.1f} min**.", "",
-        f"{preset.fleet.clients} robots ({preset.fleet.clients_per_round} per round) × {preset.fleet.demos_per_client} demonstrations, "
-        f"{preset.fleet.rounds} rounds × {preset.train.local_epochs} local epochs, {preset.policy.image_size}×{preset.policy.image_size} images, "
-        f"lr {preset.train.learning_rate:g}, weight decay {preset.train.weight_decay:g}, augmentation {preset.train.augment}, "
-        f"state dropout {preset.train.state_dropout:g}. Validation envs "
-        f"{preset.evaluation.validation_env_ids[0]}–{preset.evaluation.validation_env_ids[-1]}, test envs {preset.evaluation.test_env_ids[0]}–"
-        f"{preset.evaluation.test_env_ids[-1]}, {preset.evaluation.rollouts_per_env} rollout(s) per environment "
+        f"{fleet.clients} robots ({fleet.clients_per_round} per round) × {fleet.demos_per_client} demonstrations, "
+        f"{fleet.rounds} rounds × {train.local_epochs} local epochs, {size}×{size} images, "
+        f"lr {train.learning_rate:g}, weight decay {train.weight_decay:g}, augmentation {train.augment}, "
+        f"state dropout {train.state_dropout:g}. Validation envs "
+        f"{protocol.validation_env_ids[0]}–{protocol.validation_env_ids[-1]}, test envs {protocol.test_env_ids[0]}–"
+        f"{protocol.test_env_ids[-1]}, {protocol.rollouts_per_env} rollout(s) per environment "
         f"({evaluation.mode}).", "",
         f"Byzantine robots: {byzantine_line(preset)}", "",
         f"Code: {describe_code(run_code(run_dir))}.", "",
         "## Result (Table II layout)", "",
-        f"Best round on validation ({TIE_BREAKS[preset.evaluation.tie_break]}): **{best}**, reported on test "
-        f"({cells['envs']} environments, {cells['episodes']} episodes of at most {preset.evaluation.eval_max_steps} steps).", "",
+        f"Best round on validation ({TIE_BREAKS[protocol.tie_break]}): **{best}**, reported on test "
+        f"({cells['envs']} environments, {cells['episodes']} episodes of at most {protocol.eval_max_steps} steps).", "",
         "| method | MSE ×1e−2 (ELSA) | paper \"RMSE\" ×1e−2 | success ± episodes | paper success | "
         "RMSE ×1e−2 (scaled) | success ± envs |",
         "|---|---|---|---|---|---|---|",

@@ -63,7 +63,7 @@ class Attack:
         object.__setattr__(self, "scale", float(scale))
 
     @classmethod
-    def from_node_config(cls, config: Mapping) -> "Attack":
+    def from_node_config(cls, config: Mapping) -> Attack:
         """From a robot's node config: `attack` (required) and `attack-scale` (optional)."""
         if "attack" not in config:
             raise ValueError(f"node_config has no 'attack' (one of {', '.join(ATTACKS)})")
@@ -79,14 +79,14 @@ class Attack:
 
 def sign_flipped(global_arrays: list[np.ndarray], local_arrays: list[np.ndarray], scale: float) -> list[np.ndarray]:
     """g − scale·(l − g) per tensor, in the global model's dtypes."""
-    return [(g - scale * (l.astype(np.float64) - g)).astype(g.dtype) for g, l in zip(global_arrays, local_arrays)]
+    return [(g - scale * (loc.astype(np.float64) - g)).astype(g.dtype) for g, loc in zip(global_arrays, local_arrays)]
 
 
 def noised(global_arrays: list[np.ndarray], local_arrays: list[np.ndarray], scale: float,
            rng: np.random.Generator) -> list[np.ndarray]:
     """g + N(0, (scale·σ)²) per tensor, σ the standard deviation of that tensor's honest update l − g."""
     out = []
-    for g, l in zip(global_arrays, local_arrays):
-        sigma = float(np.std(l.astype(np.float64) - g))
+    for g, loc in zip(global_arrays, local_arrays):
+        sigma = float(np.std(loc.astype(np.float64) - g))
         out.append((g + rng.normal(0.0, scale * sigma, size=g.shape)).astype(g.dtype))
     return out

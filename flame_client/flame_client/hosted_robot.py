@@ -31,8 +31,16 @@ from flame_transport.codec import Route, decode_message, encode_message, error_r
 from flame_transport.errors import PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
 from flame_transport.throttled_log import ThrottledLog
-from flame_transport.trust import (RobotKeys, SeenIds, instruction_refusal, registration_answer_refusal,
-                                   sign_heartbeat, sign_registration, sign_reply, verdict_refusal)
+from flame_transport.trust import (
+    RobotKeys,
+    SeenIds,
+    instruction_refusal,
+    registration_answer_refusal,
+    sign_heartbeat,
+    sign_registration,
+    sign_reply,
+    verdict_refusal,
+)
 
 from .progress import Progress, reporting_to
 
@@ -321,7 +329,8 @@ class HostedRobot:
                     if goal_handle.is_cancel_requested:
                         raise InstructionCancelled(
                             f"instruction {short(header.message_id, 64)} was cancelled while the ClientApp ran "
-                            f"'{short(header.message_type, 40)}'; it is left behind and its result will be dropped")
+                            f"'{short(header.message_type, 40)}'; it is left behind and its result "
+                            "will be dropped") from None
                     if not goal_handle.is_active:
                         raise InstructionCancelled(f"instruction {short(header.message_id, 64)} ended while the "
                                                    "ClientApp ran; it is left behind") from None

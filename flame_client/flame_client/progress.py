@@ -22,7 +22,8 @@ class Progress:
     fraction: float = 0.0
 
 
-_sink: contextvars.ContextVar[Callable[[Progress], None] | None] = contextvars.ContextVar("flame_progress", default=None)
+_sink: contextvars.ContextVar[Callable[[Progress], None] | None] = contextvars.ContextVar("flame_progress",
+                                                                                         default=None)
 
 
 def report(**fields) -> None:

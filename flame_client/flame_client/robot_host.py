@@ -30,7 +30,6 @@ from flame_transport.trust import model_refusal
 from .hosted_robot import HostedRobot, ReplyHook, RobotSpec
 
 
-
 def host_parameters(heartbeat_period: float, reference_timeout: float) -> list[ParameterSpec]:
     """The parameters of any process hosting robots (a robot client, a fleet host), with its defaults."""
     return [

@@ -60,16 +60,19 @@ def _time(fn) -> float:
 
 
 def run_train_benchmark(repeats: int = 3, epochs: int = 2) -> int:
-    print(f"threads {torch.get_num_threads()}, {SAMPLES} samples × {epochs} epochs, batch {BATCH}, best of {repeats}")
-    print("| image | bare torch loop samples/s | flame train() | ratio | with weights in/out as Flower records | ratio |\n|---|---|---|---|---|---|")
+    print(f"threads {torch.get_num_threads()}, {SAMPLES} samples × {epochs} epochs, batch {BATCH}, "
+          f"best of {repeats}")
+    print("| image | bare torch loop samples/s | flame train() | ratio "
+          "| with weights in/out as Flower records | ratio |\n|---|---|---|---|---|---|")
     for size in (64, 128):
         data = synthetic_samples(size)
         bare, ours, app = [], [], []
         for _ in range(repeats):  # interleaved, so drifts in machine load hit all three alike
-            bare.append(_time(lambda: bare_loop(make_policy(size), data, epochs)))
-            ours.append(_time(lambda: train(make_policy(size), data, TrainConfig(local_epochs=epochs,
-                                                                                 learning_rate=1e-3))))
-            app.append(_time(lambda: round_with_records(data, size, epochs)))
+            # Each lambda runs at once, inside this iteration: the loop variables are the ones meant.
+            bare.append(_time(lambda: bare_loop(make_policy(size), data, epochs)))  # noqa: B023
+            ours.append(_time(lambda: train(make_policy(size), data,  # noqa: B023
+                                            TrainConfig(local_epochs=epochs, learning_rate=1e-3))))
+            app.append(_time(lambda: round_with_records(data, size, epochs)))  # noqa: B023
         rate = lambda times: SAMPLES * epochs / min(times)  # noqa: E731
         print(f"| {size}×{size} | {rate(bare):,.0f} | {rate(ours):,.0f} | {min(bare) / min(ours):.2f}× | "
               f"{rate(app):,.0f} | {min(bare) / min(app):.2f}× |", flush=True)

@@ -9,8 +9,20 @@ from pathlib import Path
 
 import torch
 
-from .policy import (CHANNELS, GRIPPER_INPUTS, IMAGE_NORMS, PAPER_GRIPPER_INPUT, PAPER_IMAGE_POOL, SPATIAL_SOFTMAX,
-                     STATE_ENCODER_KEY, BCPolicy, PolicyConfig, dense_weight_key, policy_from, pool_cells_key)
+from .policy import (
+    CHANNELS,
+    GRIPPER_INPUTS,
+    IMAGE_NORMS,
+    PAPER_GRIPPER_INPUT,
+    PAPER_IMAGE_POOL,
+    SPATIAL_SOFTMAX,
+    STATE_ENCODER_KEY,
+    BCPolicy,
+    PolicyConfig,
+    dense_weight_key,
+    policy_from,
+    pool_cells_key,
+)
 
 EVALUATION_FILE = "evaluation.json"  # the run's final evaluation; its best_round is the round to deploy
 _FIRST_DENSE = {dense_weight_key(image_norm): image_norm for image_norm in IMAGE_NORMS}

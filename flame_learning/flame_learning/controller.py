@@ -23,7 +23,8 @@ class PolicyController:
     @torch.no_grad()
     def act(self, image: np.ndarray, arm_positions: np.ndarray) -> tuple[np.ndarray, float]:
         image_input = pixels(prepare_images(image[None], self.image_size))
-        state = torch.from_numpy(normalize_state(np.asarray(arm_positions)[None, :7], np.array([self.gripper_in_force])))
+        state = torch.from_numpy(normalize_state(np.asarray(arm_positions)[None, :7],
+                                                 np.array([self.gripper_in_force])))
         velocity, gripper = action_to_command(self.model(image_input, state)[0].numpy())
         self.gripper_in_force = gripper
         return velocity, gripper

@@ -66,7 +66,7 @@ class BagTopics:
         return None
 
     @classmethod
-    def from_node_config(cls, config) -> "BagTopics":
+    def from_node_config(cls, config) -> BagTopics:
         """From a ClientApp's node config: topic-image, topic-joint-states, topic-velocity, topic-gripper."""
         get = lambda key: str(config[key]) if key in config else ""  # noqa: E731
         return cls(image=get("topic-image"), joint_states=get("topic-joint-states"),

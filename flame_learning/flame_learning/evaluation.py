@@ -1,9 +1,10 @@
 """Central evaluation of the global policy, as FLAME judges it (docs/ARCHITECTURE.md, "Evaluation").
 
 Offline, on the demonstration bags of the validation and test environments: our action RMSE on
-scaled actions, and ELSA's validation MSE on raw actions (the paper's "RMSE"; training.OfflineMetrics). Online: success over rollouts in those environments, the policy in the loop of
-the sim (in this process, or over ROS 2 through a sim node). Validation is measured every
-round; the best round on validation is then rolled out on test.
+scaled actions, and ELSA's validation MSE on raw actions (the paper's "RMSE"; training.OfflineMetrics).
+Online: success over rollouts in those environments, the policy in the loop of the sim (in this
+process, or over ROS 2 through a sim node). Validation is measured every round; the best round on
+validation is then rolled out on test.
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ class EvaluationConfig:
     tie_break: str = "lowest_rmse"  # among rounds of equal validation success (BEST_ROUND_TIE_BREAKS)
 
     @classmethod
-    def from_json(cls, data: dict) -> "EvaluationConfig":
+    def from_json(cls, data: dict) -> EvaluationConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
@@ -166,7 +167,7 @@ class SplitResult:
         return out
 
     @classmethod
-    def from_json(cls, data: dict) -> "SplitResult":
+    def from_json(cls, data: dict) -> SplitResult:
         success = data.get("success")
         return cls(rmse={int(env): float(v) for env, v in data["rmse"].items()},
                    mse_raw={int(env): float(v) for env, v in data.get("mse_raw", {}).items()},  # older runs: none
@@ -195,7 +196,7 @@ class EvaluationReport:
         return {"validation": self.validation.to_json(), "test": self.test.to_json()}
 
     @classmethod
-    def from_json(cls, data: dict) -> "EvaluationReport":
+    def from_json(cls, data: dict) -> EvaluationReport:
         return cls(SplitResult.from_json(data["validation"]), SplitResult.from_json(data["test"]))
 
 
@@ -252,7 +253,7 @@ class CentralEvaluator:
             f" ({time.perf_counter() - started:.1f} s)")
         return report
 
-    def evaluate_test(self, arrays) -> tuple[dict[int, list[bool]], "RolloutFrames"]:
+    def evaluate_test(self, arrays) -> tuple[dict[int, list[bool]], RolloutFrames]:
         """Test rollouts, and the camera frames of one of them to look at: the first success if
         there is one (rollouts are deterministic, so replaying it costs one episode)."""
         model = self._model(arrays)

@@ -12,7 +12,6 @@ from flame_transport.panda_spec import ARM_JOINTS
 
 from .knobs import check_knobs, knob
 
-
 # How the image encoder normalises its activations. "none" is the paper's encoder. "group" puts a
 # GroupNorm (8 groups) after each convolution and a LayerNorm on the 256 image features, each before
 # its ReLU: in the paper's encoder the image features' spread over frames starts 20-30x smaller than
@@ -68,7 +67,7 @@ class PolicyConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_json(cls, data) -> "PolicyConfig":
+    def from_json(cls, data) -> PolicyConfig:
         """From `to_json`'s dict (as sent by an aggregator, which may lie): a ValueError names what is wrong."""
         if not isinstance(data, dict):
             raise ValueError(f"a policy config is a JSON object, got {type(data).__name__}")

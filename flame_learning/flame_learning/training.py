@@ -45,7 +45,7 @@ class TrainConfig:
         return {k.name.replace("_", "-"): getattr(self, k.name) for k in knobs(self)}
 
     @classmethod
-    def from_flower(cls, config, seed: int) -> "TrainConfig":
+    def from_flower(cls, config, seed: int) -> TrainConfig:
         """From a Flower ConfigRecord (to_flower's keys; a key not there is at its default)."""
         values = {k.name: k.kind(config[key]) for k in knobs(cls) if (key := k.name.replace("_", "-")) in config}
         return cls(**values, seed=seed)

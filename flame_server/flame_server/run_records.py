@@ -124,7 +124,7 @@ class RoundRecord:
         return _save_json(self.path(run_dir, self.round), payload)
 
     @classmethod
-    def load(cls, path: Path) -> "RoundRecord":
+    def load(cls, path: Path) -> RoundRecord:
         data = _load_json(path)
         record = _plain(cls, data)
         record.replies = [_plain(ReplyRecord, r) for r in data.get("replies", [])]
@@ -177,7 +177,7 @@ class Progress:
         return _save_json(self.path(run_dir), asdict(self))
 
     @classmethod
-    def load(cls, run_dir: Path) -> "Progress | None":
+    def load(cls, run_dir: Path) -> Progress | None:
         """The latest progress, or None where none was written yet."""
         try:
             data = _load_json(cls.path(run_dir))
@@ -229,7 +229,7 @@ class FinalEvaluation:
         return _save_json(Path(run_dir) / self.FILE, payload)
 
     @classmethod
-    def load(cls, run_dir: Path) -> "FinalEvaluation":
+    def load(cls, run_dir: Path) -> FinalEvaluation:
         data = _load_json(Path(run_dir) / cls.FILE)
         evaluation = _plain(cls, data)
         evaluation.report = EvaluationReport.from_json(data["report"])
@@ -255,7 +255,7 @@ class RunSummary:
         return _save_json(Path(run_dir) / self.FILE, payload)
 
     @classmethod
-    def load(cls, run_dir: Path) -> "RunSummary":
+    def load(cls, run_dir: Path) -> RunSummary:
         summary = _plain(cls, _load_json(Path(run_dir) / cls.FILE))
         summary.train_metrics = {int(r): m for r, m in summary.train_metrics.items()}
         summary.evaluate_metrics = {int(r): m for r, m in summary.evaluate_metrics.items()}
@@ -279,11 +279,11 @@ class RunIdentity:
         return _save_json(Path(run_dir) / self.FILE, asdict(self))
 
     @classmethod
-    def load(cls, run_dir: Path) -> "RunIdentity | None":
+    def load(cls, run_dir: Path) -> RunIdentity | None:
         path = Path(run_dir) / cls.FILE
         return _plain(cls, _load_json(path)) if path.is_file() else None
 
-    def differences(self, other: "RunIdentity") -> list[str]:
+    def differences(self, other: RunIdentity) -> list[str]:
         keys = sorted(set(self.config) | set(other.config))
         found = [f"{k}: {short(repr(self.config.get(k)), 60)} there, {short(repr(other.config.get(k)), 60)} now"
                  for k in keys if self.config.get(k) != other.config.get(k)]
@@ -308,7 +308,7 @@ class ResumeState:
     FILE = "resume.pkl"
 
     @classmethod
-    def capture(cls, server_round: int, strategy: bytes) -> "ResumeState":
+    def capture(cls, server_round: int, strategy: bytes) -> ResumeState:
         return cls(round=server_round, strategy=strategy, python_random=random.getstate(),
                    numpy_random=np.random.get_state(), torch_random=torch.get_rng_state().numpy().tobytes())
 
@@ -323,7 +323,7 @@ class ResumeState:
         return path
 
     @classmethod
-    def load(cls, run_dir: Path) -> "ResumeState | None":
+    def load(cls, run_dir: Path) -> ResumeState | None:
         path = Path(run_dir) / cls.FILE
         if not path.is_file():
             return None

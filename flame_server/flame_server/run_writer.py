@@ -19,7 +19,8 @@ class RunWriter:
     At the end: the round best on validation rolled out on test, and the run's summary."""
 
     def __init__(self, run_dir: Path, run_id: int, strategy: str, num_rounds: int, grid,
-                 aggregation: AggregationLog, evaluator: CentralEvaluator | None, logger, model_spec: dict | None = None):
+                 aggregation: AggregationLog, evaluator: CentralEvaluator | None, logger,
+                 model_spec: dict | None = None):
         self.run_dir, self.run_id, self.strategy, self.num_rounds = Path(run_dir), run_id, strategy, num_rounds
         self.run_dir.mkdir(parents=True, exist_ok=True)
         # A RosGrid keeps a ledger of replies and pushes; Flower's own grids do not.

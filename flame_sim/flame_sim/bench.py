@@ -68,7 +68,8 @@ def _render(task: str) -> tuple[float, float]:
 
 def run_sim_benchmark(tasks: list[str] | None = None) -> int:
     tasks = tasks or list(TASKS)
-    print("| task | physics steps/s (FlameSim) | bare mj_step | ratio | frames/s 128x128 (FlameSim) | bare Renderer | ratio |")
+    print("| task | physics steps/s (FlameSim) | bare mj_step | ratio "
+          "| frames/s 128x128 (FlameSim) | bare Renderer | ratio |")
     print("|---|---|---|---|---|---|---|")
     for task in tasks:
         p_ours, p_bare = _physics(task)

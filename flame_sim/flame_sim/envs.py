@@ -33,7 +33,7 @@ class EnvSpec:
                 "factors": self.factors.to_json()}
 
     @classmethod
-    def from_json(cls, data: dict) -> "EnvSpec":
+    def from_json(cls, data: dict) -> EnvSpec:
         return cls(env_id=int(data["env_id"]), task=data["task"], seed=int(data["seed"]), split=data["split"],
                    factors=Factors.from_json(data["factors"]))
 

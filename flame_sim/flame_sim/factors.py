@@ -27,7 +27,7 @@ class Factors:
         return asdict(self)
 
     @classmethod
-    def from_json(cls, data: dict) -> "Factors":
+    def from_json(cls, data: dict) -> Factors:
         fields = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         return cls(**fields)
 

@@ -153,7 +153,8 @@ def mjcf(names: PandaNames = PandaNames(), base_pos=(0.0, 0.0, 0.0), appearance:
     kp = [600, 600, 500, 500, 250, 200, 150]
     actuators = "".join(
         f'<intvelocity name="{names.joint(i)}_velocity" joint="{names.joint(i)}" kp="{kp[i - 1]}" '
-        f'ctrlrange="{-VELOCITY_LIMITS[i - 1]} {VELOCITY_LIMITS[i - 1]}" actrange="{JOINT_LIMITS[i - 1][0]} {JOINT_LIMITS[i - 1][1]}"/>'
+        f'ctrlrange="{-VELOCITY_LIMITS[i - 1]} {VELOCITY_LIMITS[i - 1]}" '
+        f'actrange="{JOINT_LIMITS[i - 1][0]} {JOINT_LIMITS[i - 1][1]}"/>'
         for i in range(1, 8))
     actuators += (f'<position name="{names.prefix}gripper" joint="{names.finger(1)}" kp="300" '
                   f'ctrlrange="0 {FINGER_OPEN}" forcerange="-40 40"/>')
@@ -168,9 +169,10 @@ def mjcf_defaults(appearance: str | None = None) -> str:
         '<default class="finger_joint"><joint damping="10" armature="0.01"/></default>'
         '<default class="arm_visual"><geom contype="0" conaffinity="0" group="1"/></default>'
         '<default class="arm_mesh"><geom type="mesh" contype="0" conaffinity="0" group="1" mass="0"/></default>'
-        f'<default class="hand"><geom contype="2" conaffinity="1" group="{collision_group}" friction="1 0.05 0.001"/></default>'
-        f'<default class="pad"><geom contype="2" conaffinity="1" group="{collision_group}" friction="1.5 0.05 0.001" condim="4" '
-        'solref="0.005 1" solimp="0.95 0.99 0.001" priority="1"/></default>'
+        f'<default class="hand"><geom contype="2" conaffinity="1" group="{collision_group}" '
+        'friction="1 0.05 0.001"/></default>'
+        f'<default class="pad"><geom contype="2" conaffinity="1" group="{collision_group}" '
+        'friction="1.5 0.05 0.001" condim="4" solref="0.005 1" solimp="0.95 0.99 0.001" priority="1"/></default>'
     )
 
 
@@ -183,7 +185,8 @@ def dh_forward_kinematics(q: np.ndarray) -> np.ndarray:
     """4x4 pose of the tool centre point in the arm's base frame, from the DH table alone."""
     def link(a, d, alpha, theta):
         ca, sa, ct, st = math.cos(alpha), math.sin(alpha), math.cos(theta), math.sin(theta)
-        return np.array([[ct, -st, 0, a], [st * ca, ct * ca, -sa, -d * sa], [st * sa, ct * sa, ca, d * ca], [0, 0, 0, 1]])
+        return np.array([[ct, -st, 0, a], [st * ca, ct * ca, -sa, -d * sa], [st * sa, ct * sa, ca, d * ca],
+                         [0, 0, 0, 1]])
 
     pose = np.eye(4)
     for (a, d, alpha), theta in zip(DH, q):

@@ -28,7 +28,7 @@ import re
 import shutil
 import tempfile
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from importlib import metadata, resources
 from pathlib import Path
 
@@ -192,7 +192,7 @@ def mesh_parts(keep: float | dict[str, float] | None = None) -> tuple[MeshPart, 
     return _mesh_parts(tuple(float(keep[c]) if isinstance(keep, dict) else float(keep) for c in COLOURS))
 
 
-@lru_cache(maxsize=None)
+@cache
 def _mesh_parts(keep: tuple[float, ...]) -> tuple[MeshPart, ...]:
     source = _source_dir()
     key = hashlib.sha256()

@@ -45,7 +45,8 @@ def render_grid(tasks: list[str], env_ids: list[int], out: Path, image_size: int
     return out
 
 
-def render_episode(task: str, env_id: int, seed: int, out: Path, image_size: int = 256, every: int = 2) -> tuple[Path, bool]:
+def render_episode(task: str, env_id: int, seed: int, out: Path, image_size: int = 256,
+                   every: int = 2) -> tuple[Path, bool]:
     env = make_env(task, env_id)
     sim = FlameSim(make_task(task), env.factors, image_size=image_size)
     frames = [Image.fromarray(sim.reset(seed).image)]

@@ -65,6 +65,7 @@ def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames)
     light = _fmt(factors.light_color)
     lights = "".join(f'<light name="{name}" pos="{_fmt(pos)}" dir="{_fmt(direction)}" diffuse="{light}" '
                      f'specular="{light}" castshadow="false"/>' for name, pos, direction in LIGHTS)
+    table_rgba, object_rgba = f"{_fmt(factors.table_color)} 1", f"{_fmt(factors.object_color)} 1"
     return f"""
 <mujoco model="flame_{task.name}">
   <compiler angle="radian" autolimits="true"/>
@@ -84,8 +85,8 @@ def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames)
     {table_tex.mjcf("table_tex")}
     {object_tex.mjcf("object_tex")}
     <material name="background" texture="background_tex" texrepeat="{background.repeat * 2} {background.repeat * 2}"/>
-    <material name="table" texture="table_tex" texrepeat="{table_tex.repeat} {table_tex.repeat}" rgba="{_fmt(factors.table_color)} 1"/>
-    <material name="object" texture="object_tex" texrepeat="1 1" texuniform="true" rgba="{_fmt(factors.object_color)} 1"/>
+    <material name="table" texture="table_tex" texrepeat="{table_tex.repeat} {table_tex.repeat}" rgba="{table_rgba}"/>
+    <material name="object" texture="object_tex" texrepeat="1 1" texuniform="true" rgba="{object_rgba}"/>
     {task.assets_xml(factors)}
     {panda.mjcf_assets(appearance)}
   </asset>

@@ -356,7 +356,7 @@ class AggregatorKeys:
     allow_list: str  # where the allow-list came from, for messages
 
     @classmethod
-    def load(cls, private_key: str, authorized_keys: str) -> "AggregatorKeys | None":
+    def load(cls, private_key: str, authorized_keys: str) -> AggregatorKeys | None:
         """None for an open fleet (neither file given); TrustError for one without the other."""
         if not private_key and not authorized_keys:
             return None
@@ -374,7 +374,7 @@ class RobotKeys:
     aggregator: Ed25519PublicKey
 
     @classmethod
-    def load(cls, private_key: str, aggregator_key: str) -> "RobotKeys | None":
+    def load(cls, private_key: str, aggregator_key: str) -> RobotKeys | None:
         if not private_key and not aggregator_key:
             return None
         if not (private_key and aggregator_key):

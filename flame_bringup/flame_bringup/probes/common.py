@@ -8,6 +8,7 @@ import argparse
 import numpy as np
 import torch
 
+from flame_bringup.presets import PRESETS
 from flame_learning.controller import PolicyController
 from flame_learning.policy import SpatialSoftmax
 from flame_sim.envs import make_env, rollout_seed
@@ -19,7 +20,7 @@ from flame_sim.tasks import make_task
 AUGMENT = "random_shift+colour_jitter"
 DEMOS = 30
 SCOOP = "scoop_with_spatula"
-VALIDATION_ENVS = (400, 401, 402, 403, 404)  # the presets' validation environments
+VALIDATION_ENVS = tuple(PRESETS["default"].evaluation.validation_env_ids)  # the probed runs' (envs 400-404)
 GRASP_COLUMNS = ("success", "steps", "first close", "attached at", "nearest to handle (cm)", "cube height (cm)")
 
 

@@ -26,6 +26,7 @@ from flame_learning.training import TrainConfig, action_rmse, train
 
 from .common import AUGMENT, add_training_arguments, reliance_cells, table_head, table_row
 
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run_dir", type=Path, help="a run's folder, holding its initial model round_000.pt")
     parser.add_argument("task_dir", type=Path, help="one task's demonstrations, BAGS/TASK (env_0, env_1, …)")

@@ -36,8 +36,17 @@ from flame_learning.dataset import Samples, load_client_data
 from flame_learning.policy import BCPolicy
 from flame_learning.training import TrainConfig, action_rmse, train
 
-from .common import (AUGMENT, GRASP_COLUMNS, VALIDATION_ENVS, add_training_arguments, grasp_episode, id_range,
-                     range_label, table_head, table_row)
+from .common import (
+    AUGMENT,
+    GRASP_COLUMNS,
+    VALIDATION_ENVS,
+    add_training_arguments,
+    grasp_episode,
+    id_range,
+    range_label,
+    table_head,
+    table_row,
+)
 
 REPORT_EVERY = 5  # epochs between held-out RMSEs of one robot's policy (pooled: every epoch)
 

@@ -33,10 +33,16 @@ from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
 from flame_client.progress import report
-from flame_learning.dataset import BagTopics, ClientData, Samples, load_client_data
 from flame_learning.checkpoints import MODEL_ARGS_KEY
-from flame_learning.policy import (PAPER_GRIPPER_INPUT, PAPER_IMAGE_NORM, PAPER_IMAGE_POOL, BCPolicy, PolicyConfig,
-                                   policy_from)
+from flame_learning.dataset import BagTopics, ClientData, Samples, load_client_data
+from flame_learning.policy import (
+    PAPER_GRIPPER_INPUT,
+    PAPER_IMAGE_NORM,
+    PAPER_IMAGE_POOL,
+    BCPolicy,
+    PolicyConfig,
+    policy_from,
+)
 from flame_learning.training import TrainConfig, action_rmse, train
 
 app = ClientApp()

@@ -6,7 +6,8 @@ from .insert_onto_square_peg import InsertOntoSquarePeg
 from .scoop_with_spatula import ScoopWithSpatula
 from .slide_block_to_target import SlideBlockToTarget
 
-TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (SlideBlockToTarget, CloseBox, InsertOntoSquarePeg, ScoopWithSpatula)}
+TASKS: dict[str, type[Task]] = {cls.name: cls for cls in (SlideBlockToTarget, CloseBox, InsertOntoSquarePeg,
+                                                          ScoopWithSpatula)}
 
 
 def make_task(name: str) -> Task:

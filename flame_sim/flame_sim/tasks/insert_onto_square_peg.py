@@ -70,7 +70,8 @@ class InsertOntoSquarePeg(Task):
             f'<geom name="peg_{i}" type="box" pos="{x} 0 {BASE[2] + PEG_HEIGHT / 2}" '
             f'size="{PEG_HALF} {PEG_HALF} {PEG_HEIGHT / 2}" rgba="0.6 0.6 0.6 1" class="static"/>'
             for i, x in enumerate(PEG_X))
-        return (f'<geom name="peg_base" type="box" pos="0 0 {BASE[2] / 2}" size="{BASE[0] / 2} {BASE[1] / 2} {BASE[2] / 2}" '
+        return (f'<geom name="peg_base" type="box" pos="0 0 {BASE[2] / 2}" '
+                f'size="{BASE[0] / 2} {BASE[1] / 2} {BASE[2] / 2}" '
                 f'rgba="0.35 0.25 0.15 1" class="static"/>' + pegs)
 
     def objects_xml(self, factors: Factors) -> str:
@@ -139,8 +140,8 @@ class InsertOntoSquarePeg(Task):
             offset = rotate_z((sim.body_pos("ring") - tcp)[:2], place_yaw - hand_yaw)
             target = peg[:2] - offset
             return [Waypoint((*target, top + 0.09), place_yaw, 0.0, tolerance=0.01),
-                    Waypoint((*target, top + INSERT_DEPTH), place_yaw, 0.0, tolerance=0.003, max_speed=0.06, settle_steps=4,
-                             orientation_tolerance=0.08, give_up_after=60),
+                    Waypoint((*target, top + INSERT_DEPTH), place_yaw, 0.0, tolerance=0.003, max_speed=0.06,
+                             settle_steps=4, orientation_tolerance=0.08, give_up_after=60),
                     Waypoint((*target, top + INSERT_DEPTH), place_yaw, 1.0, tolerance=0.01, settle_steps=10),
                     Waypoint((*target, top + 0.12), place_yaw, 1.0, tolerance=0.02)]
 

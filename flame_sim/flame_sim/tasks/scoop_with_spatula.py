@@ -83,12 +83,13 @@ class ScoopWithSpatula(Task):
             f'contype="4" conaffinity="4" friction="0.05 0.01 0.001"/>'
             f'<geom name="riser" type="capsule" fromto="0 {hy} {riser_start[2]} 0 {riser_end[1]} {riser_end[2]}" '
             f'size="{radius}" mass="0.01" rgba="0.15 0.15 0.15 1" class="object"/>'
-            f'<geom name="handle" type="capsule" fromto="0 {riser_end[1]} {riser_end[2]} 0 {grip_end[1]} {grip_end[2]}" '
+            f'<geom name="handle" type="capsule" '
+            f'fromto="0 {riser_end[1]} {riser_end[2]} 0 {grip_end[1]} {grip_end[2]}" '
             f'size="{radius}" mass="0.015" rgba="0.15 0.15 0.15 1" class="object"/>'
             "</body>"
             f'<body name="cube" pos="0 0 {CUBE_HALF}"><freejoint name="cube_joint"/>'
-            f'<geom name="cube" type="box" size="{CUBE_HALF} {CUBE_HALF} {CUBE_HALF}" mass="0.02" rgba="0.9 0.75 0.1 1" '
-            f'class="object" conaffinity="7" friction="0.05 0.01 0.001"/></body>')
+            f'<geom name="cube" type="box" size="{CUBE_HALF} {CUBE_HALF} {CUBE_HALF}" mass="0.02" '
+            f'rgba="0.9 0.75 0.1 1" class="object" conaffinity="7" friction="0.05 0.01 0.001"/></body>')
 
     def contact_xml(self, factors: Factors) -> str:
         # A smooth blade on the table: the held spatula slides rather than dragging and tipping.
