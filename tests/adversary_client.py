@@ -37,4 +37,4 @@ class TamperingClient(RobotClientNode):
 
 
 if __name__ == "__main__":
-    sys.exit(run_node("robot_client", TamperingClient))
+    sys.exit(run_node("robot_client", TamperingClient, parameters=TamperingClient.parameter_specs()))

@@ -1,7 +1,11 @@
 """Every declared executable resolves through the ament index (as `ros2 run` does) and starts;
-bad parameters stop it at start-up with a message naming the parameter."""
+bad parameters stop it at start-up with a message naming the parameter; `--help` prints its
+parameters and an unknown ROS argument is one line and exit 2; a JSON-object parameter takes its
+keys one by one (`-p strategy_args.beta:=0.9`)."""
 
+import functools
 import importlib.metadata
+import json
 import os
 import re
 import subprocess
@@ -131,3 +135,71 @@ def test_unknown_packages_and_executables_are_named(tmp_path):
     assert done.returncode != 0 and "no executable 'no_such_node' in package 'flame_server' (available: aggregator)" in done.stderr
     done = flame_run(tmp_path, "no_such_pkg", "x")
     assert done.returncode != 0 and "package 'no_such_pkg' not found" in done.stderr
+
+
+@functools.cache
+def help_of(package: str, executable: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(resolve_executable(package, executable)), *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+HELP_LINE = re.compile(r"^  (\w+) \((.+?), default (.*)\)$", re.M)  # "  name (type, default x[, range])"
+
+
+@pytest.mark.parametrize("package, executable", declared_executables())
+def test_help_prints_the_parameters_and_starts_nothing(package, executable):
+    for args in (["--help"], ["-h", "--ros-args", "-p", "no_such:=1"]):
+        done = help_of(package, executable, *args)
+        assert done.returncode == 0, done.stdout + done.stderr
+        assert done.stdout.startswith(f"usage: {executable} "), done.stdout
+        assert done.stderr == "", done.stderr  # no node was built: nothing of ROS logged
+        described = HELP_LINE.findall(done.stdout)
+        assert described, done.stdout
+        for name, _type, _default in described:  # each with its description on the next line
+            assert re.search(rf"^  {name} \(.*\n      \S", done.stdout, re.M), name
+
+
+@pytest.mark.parametrize("package, executable", declared_executables())
+def test_an_unknown_ros_argument_is_one_line_and_exit_2(package, executable):
+    done = help_of(package, executable, "--ros-args", "--help")
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert done.stderr.strip().splitlines() == [
+        f"{executable}: unknown --ros-args ['--help'] (ROS arguments only there; for this node's parameters: "
+        f"{executable} --help)"], done.stderr
+
+
+def json_object_parameters() -> set[tuple[str, str, str]]:
+    """(package, executable, parameter) of every JSON-object parameter, as the nodes declare them."""
+    return {(package, executable, name) for package, executable in declared_executables()
+            for name, type_, _ in HELP_LINE.findall(help_of(package, executable, "--help").stdout)
+            if type_ == "JSON object"}
+
+
+# For each JSON-object parameter: its keys given one by one, and what the run folder then records.
+NESTED_EXAMPLES = {
+    ("flame_server", "aggregator", "strategy_args"): (["strategy:=fedavgm", "strategy_args.server_momentum:=0.5"],
+                                                      {"server_momentum": 0.5}),
+    ("flame_server", "aggregator", "model_args"): (["model:=flame_learning.policy:make_policy",
+                                                    "model_args.image_size:=64"], {"image_size": 64}),
+    ("flame_server", "aggregator", "train_config"): (["train_config.lr:=0.01", "train_config.epochs:=2"],
+                                                     {"lr": 0.01, "epochs": 2}),
+    ("flame_server", "aggregator", "evaluate_config"): (["evaluate_config.batch_size:=8"], {"batch_size": 8}),
+    ("flame_server", "aggregator", "evaluation"): (
+        ["evaluation.task:=close_box", "evaluation.validation_envs:=[400]", "evaluation.test_envs:=[410]"],
+        {"task": "close_box", "validation_envs": [400], "test_envs": [410]}),
+}
+
+
+@pytest.mark.timeout(240)
+def test_every_json_object_parameter_takes_its_keys_as_parameters(fleet, tmp_path):
+    declared = json_object_parameters()
+    assert declared == set(NESTED_EXAMPLES), f"give each JSON-object parameter an example: {sorted(declared)}"
+    run_dir = tmp_path / "run"
+    params = [p for args, _ in NESTED_EXAMPLES.values() for p in args]
+    aggregator = fleet.start("aggregator", [str(resolve_executable("flame_server", "aggregator")), "--ros-args",
+                                            *[a for p in params + [f"run_dir:={run_dir}", "min_clients:=9"]
+                                              for a in ("-p", p)]])
+    aggregator.wait_for_log("waiting for 9 client(s)", timeout=180)
+    config = json.loads((run_dir / "run.json").read_text())["config"]
+    for (_, _, name), (_, expected) in NESTED_EXAMPLES.items():
+        assert {k: config[name][k] for k in expected} == expected, (name, config[name])

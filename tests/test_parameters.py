@@ -52,8 +52,8 @@ def test_the_shipped_params_files_start_every_node_and_parameters_are_read_only(
                         str(CONFIG / "aggregator.yaml"), "-p", f"run_dir:={tmp_path / 'run'}",
                         "-p", f"evaluation.bag_root:={bags}", "-p", "evaluation.validation_envs:=[3]",
                         "-p", "evaluation.test_envs:=[3]", "-p", "evaluation.demos_per_env:=1")  # recorded here
-    # strategy_args came as a YAML mapping, round_timeout as an integer.
-    aggregator.wait_for_log("FedAvgM {'server_momentum': 0.9}, 8 round(s), waiting for 8 client(s)", timeout=120)
+    # evaluation came as a YAML mapping and key by key from the command line, round_timeout as an integer.
+    aggregator.wait_for_log("FedAvg {}, 8 round(s), waiting for 8 client(s)", timeout=120)
     aggregator.wait_for_log("central evaluation, round 0", timeout=120)
     robot = _start(fleet, "robot_3", "flame_client", "robot_client", "-r", "__ns:=/robot_3", "--params-file",
                    str(CONFIG / "robot_client.yaml"), "-p",

@@ -1,5 +1,6 @@
 """Clean shutdown: the sim node (both modes), the demo recorder, the robot client and the aggregator
-exit 0 on SIGINT and SIGTERM at any moment of their work, and nothing in their logs looks like a crash.
+exit 0 on SIGINT and SIGTERM at any moment of their work, and nothing in their logs (stdout and
+stderr, where Python prints a traceback and rclpy an unretrieved task's exception) looks like a crash.
 Each is stopped mid-work STOPS times, at random moments, alternating the two signals."""
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ from flame_bringup.processes import resolve_executable, ros_params
 
 STOPS = 10
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
-CRASH_SIGNS = ("Traceback", "RCLError", "Segmentation fault", "terminate called", "Aborted", "a callback failed")
+CRASH_SIGNS = ("Traceback", "never retrieved", "Exception", "RCLError", "Segmentation fault", "terminate called",
+               "Aborted", "a callback failed")
 
 
 def _stopped_cleanly(process, signum) -> None:
@@ -29,6 +31,18 @@ def _stopped_cleanly(process, signum) -> None:
 def _sim(fleet, name: str, namespace: str, **params):
     return fleet.start(name, [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r",
                               f"__ns:={namespace}", *ros_params(task="close_box", image_size=64, **params)])
+
+
+@pytest.mark.timeout(300)
+def test_an_aggregator_waiting_for_robots_stops_cleanly(fleet, tmp_path):
+    # Its main thread waits in the ServerApp while the executor's threads serve timers: rclpy's
+    # executor shutdown used to leave a task failing on the destroyed node, printed as "never retrieved".
+    rng = random.Random(4)
+    for k, signum in enumerate(SIGNALS * 2):
+        aggregator = fleet.toy_aggregator(tmp_path / f"run_{k}", name=f"aggregator_{k}", min_clients=2)
+        aggregator.wait_for_log("waiting for 2 client(s)", timeout=120)
+        time.sleep(rng.uniform(0.0, 3.0))
+        _stopped_cleanly(aggregator, signum)
 
 
 @pytest.mark.slow

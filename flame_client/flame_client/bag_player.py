@@ -224,7 +224,7 @@ def _run(node: BagPlayer) -> None:
 
 
 def main() -> int:
-    return run_node("bag_player", BagPlayer, main_thread=_run)
+    return run_node("bag_player", BagPlayer, main_thread=_run, parameters=PARAMETERS, summary=__doc__)
 
 
 if __name__ == "__main__":

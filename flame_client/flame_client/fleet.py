@@ -52,21 +52,24 @@ def _filled(template: str, fields: dict, what: str) -> str:
                            "{{client_id}}; write {{{{ and }}}} for braces)") from None
 
 
+def fleet_parameters() -> list[ParameterSpec]:
+    return host_parameters(heartbeat_period=2.0, reference_timeout=60.0) + [
+        ParameterSpec("max_running", 2, "ClientApps running at once in this process (0: no bound)", low=0),
+        ParameterSpec("torch_threads", 1, "torch threads the hosted ClientApps share (0: torch's default)", low=0),
+        ParameterSpec("robots_file", "", "a YAML file listing the robots (and their defaults); or use the "
+                      "template parameters client_id, first and count"),
+        ParameterSpec("first", 0, "template: the first robot's index i (and env_id)", low=0),
+        ParameterSpec("count", 0, "template: how many robots, i = first .. first + count - 1", low=0),
+        ParameterSpec("namespace", "/{client_id}", "each robot's namespace, a template"),
+    ] + [replace(spec, description=f"every robot's {spec.name} unless its row gives one (templates: {{i}}, "
+                 f"{{env_id}}, {{client_id}}): {spec.description}") for spec in ROBOT_PARAMETERS
+         if spec.name != "env_id"]
+
+
 class FleetHostNode(Node):
     def __init__(self):
         super().__init__("fleet", **AUTO_DECLARE)
-        p = declare_parameters(self, host_parameters(heartbeat_period=2.0, reference_timeout=60.0) + [
-            ParameterSpec("max_running", 2, "ClientApps running at once in this process (0: no bound)", low=0),
-            ParameterSpec("torch_threads", 1, "torch threads the hosted ClientApps share (0: torch's default)",
-                          low=0),
-            ParameterSpec("robots_file", "", "a YAML file listing the robots (and their defaults); or use the "
-                          "template parameters client_id, first and count"),
-            ParameterSpec("first", 0, "template: the first robot's index i (and env_id)", low=0),
-            ParameterSpec("count", 0, "template: how many robots, i = first .. first + count - 1", low=0),
-            ParameterSpec("namespace", "/{client_id}", "each robot's namespace, a template"),
-        ] + [replace(spec, description=f"every robot's {spec.name} unless its row gives one (templates: {{i}}, "
-                     f"{{env_id}}, {{client_id}}): {spec.description}") for spec in ROBOT_PARAMETERS
-             if spec.name != "env_id"])
+        p = declare_parameters(self, fleet_parameters())
         if p["torch_threads"] > 0:
             import torch  # the robots' ClientApps share the process's torch threads
 
@@ -168,7 +171,8 @@ class FleetHostNode(Node):
 
 
 def main() -> int:
-    return run_node("fleet", FleetHostNode, threads=lambda node: node.executor_threads)
+    return run_node("fleet", FleetHostNode, threads=lambda node: node.executor_threads,
+                    parameters=fleet_parameters(), summary=__doc__)
 
 
 if __name__ == "__main__":

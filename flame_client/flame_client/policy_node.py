@@ -180,7 +180,7 @@ class PolicyNode(Node):
 
 
 def main() -> int:
-    return run_node("policy_node", PolicyNode)
+    return run_node("policy_node", PolicyNode, parameters=PARAMETERS, summary=__doc__)
 
 
 if __name__ == "__main__":

@@ -200,7 +200,8 @@ def _record(node: DemoRecorder) -> None:
 
 
 def main() -> int:
-    return run_node("demo_recorder", DemoRecorder, main_thread=_record, threads=1)
+    return run_node("demo_recorder", DemoRecorder, main_thread=_record, threads=1, parameters=PARAMETERS,
+                    summary=__doc__)
 
 
 if __name__ == "__main__":

@@ -40,8 +40,7 @@ class RobotClientNode(Node):
 
     def __init__(self):
         super().__init__("robot_client", **AUTO_DECLARE)
-        p = declare_parameters(self, host_parameters(heartbeat_period=0.5, reference_timeout=30.0)
-                               + ROBOT_PARAMETERS + self.EXTRA_PARAMETERS)
+        p = declare_parameters(self, self.parameter_specs())
         for name in ("client_id", "client_app"):
             if not p[name]:
                 raise StartupError(f"parameter '{name}' is required (e.g. -p {name}:=...)")
@@ -67,6 +66,10 @@ class RobotClientNode(Node):
         self.robot = self.host.add(spec, logger=self.get_logger(),
                                    finalize_reply=self.finalize_reply if edits_replies else None)
 
+    @classmethod
+    def parameter_specs(cls) -> list[ParameterSpec]:
+        return host_parameters(heartbeat_period=0.5, reference_timeout=30.0) + ROBOT_PARAMETERS + cls.EXTRA_PARAMETERS
+
     def prepare_shutdown(self) -> None:
         """Called by run_node before the node is destroyed."""
         self.host.close()
@@ -77,7 +80,8 @@ class RobotClientNode(Node):
 
 
 def main() -> int:
-    return run_node("robot_client", RobotClientNode)
+    return run_node("robot_client", RobotClientNode, parameters=RobotClientNode.parameter_specs(),
+                    summary=__doc__)
 
 
 if __name__ == "__main__":

@@ -44,6 +44,7 @@ from flame_transport.trust import (AggregatorKeys, Challenges, TrustError, heart
                                    registration_refusal, sign_registration_answer)
 from flame_transport.validation import ReplyLimits
 
+from .flame_config import FlameConfig
 from .registry import ClientEntry, ClientRegistry, node_id_for
 from .ros_grid import RosGrid
 from .run_records import ClientProgress, Progress
@@ -305,7 +306,11 @@ class AggregatorNode(Node):
 
 
 def main() -> int:
-    return run_node("aggregator", AggregatorNode, main_thread=AggregatorNode.run_server_app)
+    parameters = {"the node's parameters": NODE_PARAMETERS,
+                  f"the run config of the default ServerApp, {DEFAULT_SERVER_APP} (every other -p goes to the app)":
+                  FlameConfig.parameter_specs()}
+    return run_node("aggregator", AggregatorNode, main_thread=AggregatorNode.run_server_app, parameters=parameters,
+                    summary=__doc__)
 
 
 if __name__ == "__main__":

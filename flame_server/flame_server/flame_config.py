@@ -9,30 +9,49 @@ before it waits for any robot, with a message naming the parameter.
 from __future__ import annotations
 
 import difflib
+import json
 from dataclasses import MISSING, dataclass, field, fields
 
 from flame_learning.evaluation import EvaluationConfig
 from flame_transport.node_runner import StartupError
-from flame_transport.parameters import fold_mappings, parse_json_object, typed_value
+from flame_transport.parameters import ParameterSpec, fold_mappings, parse_json_object, typed_value
 
 JSON_OBJECTS = ("strategy_args", "model_args", "train_config", "evaluate_config", "evaluation")
 
 
+# What each field means: `aggregator --help` prints it.
+DESCRIPTIONS = {
+    "strategy": "a name of flame_server.strategies (fedavg, fedavgm, krum, ...), or 'module:Class'",
+    "strategy_args": "the strategy's own keyword arguments",
+    "num_rounds": "federated rounds to run",
+    "min_clients": "Flower's min_available_nodes, min_train_nodes and min_evaluate_nodes",
+    "fraction_train": "fraction of the clients sampled for training each round",
+    "fraction_evaluate": "fraction of the clients sampled for evaluation each round",
+    "round_timeout": "Flower's per-round reply timeout, seconds",
+    "model": "'module:factory' of the initial torch model",
+    "model_args": "the model factory's keyword arguments",
+    "train_config": "sent to the clients with each training instruction (a Flower ConfigRecord)",
+    "evaluate_config": "sent to the clients with each evaluation instruction (a Flower ConfigRecord)",
+    "evaluation": "the central evaluation (flame_learning.evaluation.EvaluationConfig); none if not given",
+    "run_dir": "checkpoints and records (the aggregator sets it from its own run_dir)",
+}
+
+
 @dataclass(frozen=True)
 class FlameConfig:
-    strategy: str = "fedavg"                    # a name of flame_server.strategies, or 'module:Class'
-    strategy_args: dict = field(default_factory=dict)  # the strategy's own keyword arguments
+    strategy: str = "fedavg"
+    strategy_args: dict = field(default_factory=dict)
     num_rounds: int = 3
-    min_clients: int = 2                        # Flower's min_available_nodes, min_train_nodes, min_evaluate_nodes
+    min_clients: int = 2
     fraction_train: float = 1.0
     fraction_evaluate: float = 1.0
-    round_timeout: float = 120.0                # Flower's per-round reply timeout, seconds
-    model: str = "flame_learning.policy:make_policy"  # 'module:factory' of the initial torch model
+    round_timeout: float = 120.0
+    model: str = "flame_learning.policy:make_policy"
     model_args: dict = field(default_factory=dict)
-    train_config: dict = field(default_factory=dict)    # sent to the clients as Flower ConfigRecords
+    train_config: dict = field(default_factory=dict)
     evaluate_config: dict = field(default_factory=dict)
-    evaluation: EvaluationConfig | None = None  # central evaluation (JSON object); none if not given
-    run_dir: str = "runs/flame"                 # checkpoints and records (the aggregator sets it)
+    evaluation: EvaluationConfig | None = None
+    run_dir: str = "runs/flame"
 
     def __post_init__(self):
         if self.num_rounds < 1:
@@ -44,6 +63,12 @@ class FlameConfig:
         for name in ("fraction_train", "fraction_evaluate"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise StartupError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
+
+    @classmethod
+    def parameter_specs(cls) -> list[ParameterSpec]:
+        """The fields as the aggregator's parameters (for its --help); a JSON object's default is {}."""
+        return [ParameterSpec(f.name, _spec_default(f), DESCRIPTIONS[f.name], json_object=f.name in JSON_OBJECTS)
+                for f in fields(cls)]
 
     @classmethod
     def from_run_config(cls, run_config: dict) -> "FlameConfig":
@@ -67,6 +92,12 @@ class FlameConfig:
             except ValueError as err:
                 raise StartupError(str(err)) from None
         return cls(**values)
+
+
+def _spec_default(f):
+    if f.name not in JSON_OBJECTS:
+        return f.default
+    return json.dumps(f.default_factory()) if f.default_factory is not MISSING else ""  # "": none given
 
 
 def _typed(name: str, value, default):

@@ -205,7 +205,7 @@ class SimNode(Node):
 
 def main() -> int:
     # One thread: the renderer's EGL context belongs to the thread that created it.
-    return run_node("sim_node", SimNode, threads=1)
+    return run_node("sim_node", SimNode, threads=1, parameters=PARAMETERS, summary=__doc__)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
 """How FLAME's nodes start, serve and stop: one place for `main()`'s plumbing.
 
-- Bad parameters and unparsable `--ros-args` end the process at start-up with exit code 2 and
-  a message naming the problem.
+- `-h`/`--help` (outside `--ros-args`) prints the node's parameters, from the same declarations the
+  node makes, and exits 0 before anything of ROS starts (flame_transport.node_help).
+- Bad parameters and unparsable or unknown `--ros-args` end the process at start-up with exit code 2
+  and one message naming the problem.
 - An exception that escapes a callback is logged with its traceback and the node goes on
   serving: one bad message or peer must not stop a node while its process lives.
 - SIGINT and SIGTERM stop the node in any state, a main thread that is waiting included, and the
@@ -18,15 +20,16 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 
 import rclpy
-from rclpy._rclpy_pybind11 import RCLError
-from rclpy.exceptions import InvalidParameterTypeException
+from rclpy._rclpy_pybind11 import RCLError, UnknownROSArgsError
+from rclpy.exceptions import InvalidHandle, InvalidParameterTypeException
 from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.node import Node
 
 from .memory import keep_large_buffers
+from .node_help import help_text, wants_help
 
 EXIT_FAILED = 1
 EXIT_BAD_PARAMETER = 2
@@ -80,24 +83,57 @@ def spin_serving(executor: Executor, node: Node, stopping: threading.Event) -> N
                                         + traceback.format_exc(limit=8)[-4000:])
 
 
+class ServingExecutor(MultiThreadedExecutor):
+    """rclpy's multi-threaded executor, with a shutdown that lets the callbacks already handed to its
+    threads finish first and takes their outcomes. rclpy's (Jazzy) does neither: a callback still
+    running when the executor's guard condition or the node is destroyed fails with InvalidHandle
+    ("destruction was requested") and, its task never looked at, is printed at exit as "The following
+    exception was never retrieved"."""
+
+    def __init__(self, node: Node, num_threads: int):
+        super().__init__(num_threads=num_threads)
+        self._node = node
+
+    def shutdown(self, timeout_sec: float | None = None) -> bool:
+        handed_out = list(self._futures)  # rclpy's list of the tasks its threads were given
+        deadline = time.monotonic() + SPINNER_STOP_S
+        while not all(task.done() for task in handed_out) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for task in handed_out:
+            error = task.exception() if task.done() else None  # taken: never "never retrieved"
+            if error is not None and not isinstance(error, InvalidHandle):  # InvalidHandle: the stop itself
+                self._node.get_logger().error(f"a callback failed while the node stopped: {error!r}")
+        return super().shutdown(timeout_sec)
+
+
 def _log_stopping(node: Node, why, had_a_job: bool) -> None:
     node.get_logger().info(f"{why}: stopping" + (" before its job finished" if had_a_job else ""))
 
 
 def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node], None] | None = None,
-             threads: int | Callable[[Node], int] = 4) -> int:
+             threads: int | Callable[[Node], int] = 4, *,
+             parameters: Sequence | Mapping[str, Sequence], summary: str = "") -> int:
     """Build the node and spin it on a multi-threaded executor until shutdown.
 
     With `main_thread`, the executor spins in the background while `main_thread(node)` runs
     (the aggregator's ServerApp); the process ends when it returns. `threads=1` runs every
     callback on the thread that built the node (needed where a GL context is bound to it);
     `threads` may be a function of the built node (a fleet host wants one per robot).
+    `parameters` are the ParameterSpecs the node declares (or titled sections of them), and `summary`
+    says what it does: both are what `-h`/`--help` prints.
     """
+    if wants_help(sys.argv):
+        print(help_text(name, summary, parameters))
+        return 0
     keep_large_buffers()  # before rclpy's and the executor's threads: models are tens of MB a message
     try:
         rclpy.init(args=sys.argv)
     except RCLError as err:
         print(f"{name}: bad --ros-args: {err}", file=sys.stderr)
+        return EXIT_BAD_PARAMETER
+    except UnknownROSArgsError as err:  # its text is the list of them
+        print(f"{name}: unknown --ros-args {err} (ROS arguments only there; for this node's parameters: "
+              f"{name} --help)", file=sys.stderr)
         return EXIT_BAD_PARAMETER
     # rclpy's own handlers shut the context down but leave a waiting main thread waiting.
     for signum in STOP_SIGNALS:
@@ -113,7 +149,7 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         return 0
     if callable(threads):
         threads = threads(node)
-    executor = SingleThreadedExecutor() if threads == 1 else MultiThreadedExecutor(num_threads=threads)
+    executor = SingleThreadedExecutor() if threads == 1 else ServingExecutor(node, num_threads=threads)
     executor.add_node(node)
     stopping = threading.Event()
     spinner = None
