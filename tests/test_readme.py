@@ -1,5 +1,5 @@
 """The README's examples run as printed: every ```bash block of README.md is run here, unless the
-line before it says why not (README, "Running the examples": the convention and its markers).
+line before it says why not (README, "The README's examples are tests": the convention, its markers).
 
 A block's commands start together, each in its own process group, in a scratch folder of the test
 (with the checkout's flame_bringup/ beside them, for its params files) and on a DDS domain of its
@@ -144,10 +144,9 @@ def test_a_readme_block_runs(block: Block, tmp_path):
 
 
 def _start(fleet: Fleet, k: int, command: str, cwd: Path) -> Process:
-    shell = command.replace("./flame ", f"{shlex.quote(str(ROOT / 'flame'))} ", 1) if command.startswith(
-        "./flame ") else command
-    process = fleet.start(f"command_{k}", ["bash", "-c", f"cd {shlex.quote(str(cwd))} && exec {shell}"])
-    return process
+    if command.startswith("./flame "):  # this checkout's, from the scratch folder
+        command = shlex.quote(str(ROOT / "flame")) + command[len("./flame"):]
+    return fleet.start(f"command_{k}", ["bash", "-c", f"cd {shlex.quote(str(cwd))} && exec {command}"])
 
 
 def _check(process: Process, command: str) -> None:
