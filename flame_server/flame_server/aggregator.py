@@ -44,6 +44,7 @@ from flame_transport.trust import (AggregatorKeys, Challenges, TrustError, heart
                                    registration_refusal, sign_registration_answer)
 from flame_transport.validation import ReplyLimits
 
+from .outbox import Outbox
 from .registry import ClientEntry, ClientRegistry, node_id_for
 from .ros_grid import RosGrid
 from .run_records import ClientProgress, Progress
@@ -282,8 +283,10 @@ class AggregatorNode(Node):
 
     # -- hosting the ServerApp -----------------------------------------------------------
     def make_grid(self) -> RosGrid:
-        grid = RosGrid(self, self.registry, self.run_id, self.model_publisher, self.verdict_publisher,
-                       self.actions_group, limits=self.limits, keys=self.keys)
+        outbox = Outbox(self.model_publisher, self.verdict_publisher,
+                        signer=None if self.keys is None else self.keys.signer)
+        grid = RosGrid(self, self.registry, self.run_id, outbox, self.actions_group, limits=self.limits,
+                       keys=self.keys)
         grid.on_progress = self._on_progress
         self._grid = grid
         return grid

@@ -7,7 +7,8 @@ count, records that disagree with the rest of the round's) reach the strategy as
 replies: Flower logs the reason and leaves them out of the aggregate. Each robot hears the
 verdict on its reply once the exchange is over.
 
-In an authenticated fleet (`keys`) every instruction, model and verdict is signed, and a reply
+What goes out (instructions, the global model they share, verdicts) is encoded, signed and
+published by the grid's `Outbox` (flame_server.outbox). In an authenticated fleet (`keys`) a reply
 counts only when signed by its robot's key, for the instruction it answers, in this run, once;
 anything else on the robot's action name is dropped before rclpy takes it for the answer
 (`VerifyingActionClient`), so the robot's own answer still gets through.
@@ -28,17 +29,14 @@ from rclpy.node import Node
 from unique_identifier_msgs.msg import UUID
 
 from flame_msgs.action import Instruction
-from flame_msgs.msg import ArrayRecord as ArrayRecordMsg
-from flame_msgs.msg import GlobalModel, Header, UpdateVerdict
-from flame_transport.codec import (Route, WireRecord, WireRecords, array_specs, decode_message, encode_array_record,
-                                   encode_message, global_model_cdr)
+from flame_transport.codec import Route, array_specs, decode_message
 from flame_transport.errors import NodeUnavailable, PayloadError, short
-from flame_transport.flower_compat import SUPERLINK_NODE_ID, Run, assign_message_id, empty_run
-from flame_transport.names import AGGREGATOR_SENDER
-from flame_transport.trust import AggregatorKeys, SeenIds, reply_refusal, sign_instruction, sign_model, sign_verdict
+from flame_transport.flower_compat import SUPERLINK_NODE_ID, Run, empty_run
+from flame_transport.trust import AggregatorKeys, SeenIds, reply_refusal
 from flame_transport.validation import (Expectation, ReplyLimits, check_arrays, check_metrics, check_routing,
                                         check_sizes, record_signature)
 
+from .outbox import Outbox
 from .registry import ClientEntry, ClientRegistry
 from .run_records import PushStats, ReplyRecord
 from .verifying_action_client import VerifyingActionClient
@@ -74,19 +72,11 @@ class GridLedger:
         return replies, pushes
 
 
-def _round_of(content: RecordDict) -> int:
-    for record in content.config_records.values():
-        value = record.get("server-round")
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    return 0
-
-
 class RosGrid(Grid):
-    def __init__(self, node: Node, registry: ClientRegistry, run_id: int,
-                 model_publisher, verdict_publisher, actions_group, poll_interval: float = 0.05,
-                 limits: ReplyLimits = ReplyLimits(), keys: AggregatorKeys | None = None):
+    def __init__(self, node: Node, registry: ClientRegistry, run_id: int, outbox: Outbox, actions_group,
+                 poll_interval: float = 0.05, limits: ReplyLimits = ReplyLimits(), keys: AggregatorKeys | None = None):
         self._node = node
+        self._outbox = outbox
         self._limits = limits
         self._keys = keys
         self._by_goal: dict[bytes, _Pending] = {}  # goal uuid -> its pending instruction, while pending
@@ -106,15 +96,11 @@ class RosGrid(Grid):
         node.create_timer(SERVER_POLL_S, self._retry_sends, callback_group=actions_group)
         self._registry = registry
         self._run = empty_run(run_id)
-        self._model_publisher = model_publisher
-        self._verdict_publisher = verdict_publisher
         self._poll_interval = poll_interval
         self._pending: dict[str, _Pending] = {}
         self._replies: dict[str, Message] = {}
         self._answered: dict[str, _Pending] = {}  # replies delivered whose verdict is still to come
         self._cond = threading.Condition()
-        self._latched_sha256 = ""  # the record now latched on the model topic
-        self._wire_records = WireRecords()  # the records last sent, hashed, for the next push
         self.ledger = GridLedger()
         # (client id, server round, feedback): the robots' progress as they report it.
         self.on_progress: Callable[[str, int, Instruction.Feedback], None] | None = None
@@ -141,36 +127,23 @@ class RosGrid(Grid):
 
     def push_messages(self, messages: Iterable[Message]) -> Iterable[str]:
         messages = list(messages)
-        stats = PushStats()
-        t0 = time.perf_counter()
-        encoders = self._array_encoders(messages, stats)
-        ids = []
-        for message in messages:
-            client = self._registry.by_node_id(message.metadata.dst_node_id)
-            if client is None:
-                raise ValueError(f"no registered client has node id {message.metadata.dst_node_id}")
-            assign_message_id(message)
-            server_round = _round_of(message.content) if message.has_content() else 0
-            goal = Instruction.Goal()
-            goal.message = encode_message(message, sender=AGGREGATOR_SENDER, server_round=server_round,
-                                          encode_arrays=encoders)
-            if self._keys is not None:
-                sign_instruction(self._keys.signer, goal.message, receiver=client.client_id)
+        clients = [self._client_of(message) for message in messages]
+        instructions, stats = self._outbox.instructions(messages, [c.client_id for c in clients],
+                                                        run_id=self._run.run_id)
+        self.ledger.pushes.append(stats)
+        for message, client, instruction in zip(messages, clients, instructions):
             pending = _Pending(
                 instruction=message, client=client, sent_at=time.monotonic(),
                 expectation=Expectation(
                     instruction_id=message.metadata.message_id, client_id=client.client_id,
-                    server_round=server_round, arrays=array_specs(message.content),
+                    server_round=instruction.header.round, arrays=array_specs(message.content),
                     expects_arrays=message.metadata.message_type.startswith("train"),
                     max_num_examples=client.num_samples or self._limits.max_num_examples),
             )
             with self._cond:
                 self._pending[message.metadata.message_id] = pending
-            self._send_goal(pending, goal)
-            ids.append(message.metadata.message_id)
-        stats.encode_s = time.perf_counter() - t0
-        self.ledger.pushes.append(stats)
-        return ids
+            self._send_goal(pending, Instruction.Goal(message=instruction))
+        return [message.metadata.message_id for message in messages]
 
     def pull_messages(self, message_ids: Iterable[str]) -> Iterable[Message]:
         with self._cond:
@@ -231,46 +204,11 @@ class RosGrid(Grid):
         return settled
 
     # -- internals -------------------------------------------------------------------
-    def _array_encoders(self, messages: list[Message], stats: PushStats):
-        """Records shared by several messages go once on the latched model topic. Each record is hashed
-        once (and not again while it is sent again: `WireRecords`), its tensors never copied here."""
-        users: dict[int, int] = {}
-        server_round = max((_round_of(m.content) for m in messages if m.has_content()), default=0)
-        for m in messages:
-            if m.has_content():
-                for record in m.content.array_records.values():
-                    users[id(record)] = users.get(id(record), 0) + 1
-        cache: dict[int, object] = {}
-
-        def encode(key, record):
-            if id(record) in cache:
-                return cache[id(record)]
-            wire = self._wire_records.get(record)
-            if users.get(id(record), 0) < 2:
-                stats.inline_records += 1
-                cache[id(record)] = encode_array_record(key, record, wire=wire, copy=False)
-                return cache[id(record)]
-            stats.bytes_published += self._publish_model(key, wire, server_round)
-            stats.referenced_records += 1
-            cache[id(record)] = ArrayRecordMsg(key=key, sha256=wire.sha256, by_reference=True)
-            return cache[id(record)]
-
-        return encode
-
-    def _publish_model(self, key: str, wire: WireRecord, server_round: int) -> int:
-        """Latch the record on the model topic unless it is latched already; the bytes sent. The message
-        goes out pre-serialized, built from the arrays' own bytes."""
-        if wire.sha256 == self._latched_sha256:
-            return 0
-        envelope = GlobalModel(header=Header(run_id=self._run.run_id, round=server_round, sender=AGGREGATOR_SENDER,
-                                             message_id=str(uuid.uuid4()), created_at=time.time(),
-                                             checksum=wire.sha256),
-                               arrays=ArrayRecordMsg(key=key, sha256=wire.sha256))
-        if self._keys is not None:
-            sign_model(self._keys.signer, envelope)
-        self._model_publisher.publish(global_model_cdr(envelope.header, key, wire))
-        self._latched_sha256 = wire.sha256
-        return wire.nbytes
+    def _client_of(self, message: Message) -> ClientEntry:
+        client = self._registry.by_node_id(message.metadata.dst_node_id)
+        if client is None:
+            raise ValueError(f"no registered client has node id {message.metadata.dst_node_id}")
+        return client
 
     def _dispatch(self, call) -> None:
         self._dispatch_queue.put(call)
@@ -441,14 +379,10 @@ class RosGrid(Grid):
         self._publish_verdict(pending, pending.reply_id, accepted=False, reason=err.reason)
 
     def _publish_verdict(self, pending: _Pending, reply_id: str, *, accepted: bool, reason: str) -> None:
-        verdict = UpdateVerdict(
-            header=Header(run_id=self._run.run_id, round=pending.expectation.server_round,
-                          sender=AGGREGATOR_SENDER, message_id=str(uuid.uuid4()), created_at=time.time()),
-            client_id=pending.client.client_id, reply_message_id=reply_id,
-            instruction_id=pending.expectation.instruction_id, accepted=accepted, reason=reason)
-        if self._keys is not None:
-            sign_verdict(self._keys.signer, verdict)
-        self._verdict_publisher.publish(verdict)
+        self._outbox.publish_verdict(run_id=self._run.run_id, server_round=pending.expectation.server_round,
+                                     client_id=pending.client.client_id, reply_id=reply_id,
+                                     instruction_id=pending.expectation.instruction_id, accepted=accepted,
+                                     reason=reason)
 
     def _deliver(self, pending: _Pending, reply: Message) -> None:
         with self._cond:

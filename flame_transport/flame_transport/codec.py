@@ -21,7 +21,7 @@ import struct
 import time
 import uuid
 from collections import OrderedDict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,7 +38,6 @@ SUPPORTED_DTYPES = frozenset(
      "uint8", "uint16", "uint32", "uint64", "bool"]
 )
 
-ArrayEncoder = Callable[[str, ArrayRecord], ros.ArrayRecord]
 ReferenceResolver = Callable[[str], ArrayRecord]
 
 
@@ -204,9 +203,14 @@ def encode_array_record(key: str, record: ArrayRecord, *, wire: WireRecord | Non
     return out
 
 
+def reference(key: str, sha256: str) -> ros.ArrayRecord:
+    """A record named by its sha256 instead of carried (the receiver has it from the model topic)."""
+    return ros.ArrayRecord(key=key, sha256=sha256, by_reference=True)
+
+
 def reference_to(record: ros.ArrayRecord) -> ros.ArrayRecord:
     """The same record, named by its sha256 instead of carried."""
-    return ros.ArrayRecord(key=record.key, sha256=record.sha256, by_reference=True)
+    return reference(record.key, record.sha256)
 
 
 def _to_ndarray(name: str, dtype_name: str, shape_in, data) -> np.ndarray:
@@ -323,13 +327,11 @@ class Route:
 
 
 def encode_message(message: Message, *, sender: str, server_round: int,
-                   encode_arrays: ArrayEncoder | None = None, copy: bool = True) -> ros.FlowerMessage:
-    """Typed form of a Flower Message; `encode_arrays` may send records by reference. Without it records
-    go inline, their tensors copied or, with `copy=False`, read-only views of the Arrays' bytes (for a
-    message that is sent as it is: nothing may edit its tensors' data in place)."""
-    if encode_arrays is None:
-        def encode_arrays(key, record):
-            return encode_array_record(key, record, copy=copy)
+                   array_records: Sequence[ros.ArrayRecord] | None = None, copy: bool = True) -> ros.FlowerMessage:
+    """Typed form of a Flower Message. `array_records` are its array records already in their wire form
+    (inline or by reference), in the content's order; without them records go inline, their tensors
+    copied or, with `copy=False`, read-only views of the Arrays' bytes (for a message that is sent as it
+    is: nothing may edit its tensors' data in place)."""
     md = message.metadata
     out = ros.FlowerMessage()
     out.header = ros.Header(
@@ -343,14 +345,24 @@ def encode_message(message: Message, *, sender: str, server_round: int,
         out.error = ros.Error(code=int(message.error.code), reason=message.error.reason or "")
     else:
         content = message.content
-        for key, record in content.array_records.items():
-            out.content.array_records.append(encode_arrays(key, record))
+        out.content.array_records = _wire_array_records(content, array_records, copy)
         for key, record in content.metric_records.items():
             out.content.metric_records.append(ros.MetricRecord(key=key, entries=_encode_entries(record)))
         for key, record in content.config_records.items():
             out.content.config_records.append(ros.ConfigRecord(key=key, entries=_encode_entries(record)))
     seal(out)
     return out
+
+
+def _wire_array_records(content: RecordDict, given: Sequence[ros.ArrayRecord] | None,
+                        copy: bool) -> list[ros.ArrayRecord]:
+    if given is None:
+        return [encode_array_record(key, record, copy=copy) for key, record in content.array_records.items()]
+    given = list(given)
+    if [r.key for r in given] != list(content.array_records.keys()):
+        raise ValueError(f"array records {[r.key for r in given]} given for a message whose content has "
+                         f"{list(content.array_records.keys())}")
+    return given
 
 
 def seal(message: ros.FlowerMessage) -> None:
@@ -569,6 +581,15 @@ def _read_header(r: _CdrReader) -> ros.Header:
     h.created_at, h.ttl, h.checksum = r.f64(), r.f64(), r.string()
     h.signature = array_module.array("B", bytes(r.octets()))
     return h
+
+
+def global_model_envelope(key: str, wire: WireRecord, *, run_id: int, server_round: int,
+                          sender: str) -> ros.GlobalModel:
+    """A GlobalModel announcing `wire` under `key`, without its tensors: what is signed
+    (`trust.sign_model`) before its header goes out with the tensors (`global_model_cdr`)."""
+    header = ros.Header(run_id=run_id, round=server_round, sender=sender, message_id=str(uuid.uuid4()),
+                        created_at=time.time(), checksum=wire.sha256)
+    return ros.GlobalModel(header=header, arrays=ros.ArrayRecord(key=key, sha256=wire.sha256))
 
 
 def global_model_cdr(header: ros.Header, key: str, wire: WireRecord) -> bytes:
