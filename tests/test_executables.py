@@ -12,9 +12,9 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from fleet import Fleet
 
 from flame_bringup.processes import resolve_executable
-from fleet import Fleet
 
 ROOT = Path(os.environ.get("FLAME_ROOT", Path(__file__).resolve().parents[1]))
 
@@ -37,7 +37,8 @@ STARTUP_CHECKS = {
     ("flame_client", "demo_recorder"): (["-p", "demos:=0"], "parameter 'demos' must be at least 1, got 0"),
     ("flame_client", "bag_player"): ([], "parameter 'bag' is required"),
     ("flame_client", "policy_node"): ([], "give checkpoint:=FILE, or run_dir:=RUN with round:=N|best"),
-    ("flame_client", "fleet"): (["-p", "count:=3"], "no robots: give robots_file:=FILE, or client_id:='robot_{i}' with count:=N"),
+    ("flame_client", "fleet"): (["-p", "count:=3"],
+                                "no robots: give robots_file:=FILE, or client_id:='robot_{i}' with count:=N"),
 }
 
 
@@ -132,7 +133,8 @@ def test_bad_recorder_parameters_fail_at_start_up(tmp_path, params, message):
 
 def test_unknown_packages_and_executables_are_named(tmp_path):
     done = flame_run(tmp_path, "flame_server", "no_such_node")
-    assert done.returncode != 0 and "no executable 'no_such_node' in package 'flame_server' (available: aggregator)" in done.stderr
+    assert done.returncode != 0
+    assert "no executable 'no_such_node' in package 'flame_server' (available: aggregator)" in done.stderr
     done = flame_run(tmp_path, "no_such_pkg", "x")
     assert done.returncode != 0 and "package 'no_such_pkg' not found" in done.stderr
 

@@ -6,9 +6,9 @@ import time
 import numpy as np
 import pytest
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from flwr.app import Array, ArrayRecord, ConfigRecord, Message, RecordDict
+from rclpy.executors import SingleThreadedExecutor
 
 from flame_msgs.msg import GlobalModel, UpdateVerdict
 from flame_server.outbox import Outbox

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 import rclpy
+from fleet import Fleet
 from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters
 from rclpy.parameter import Parameter
 
-from fleet import Fleet
 from flame_bringup.processes import resolve_executable
 from flame_transport.parameters import READ_ONLY_REASON
 

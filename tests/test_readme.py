@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-
 from fleet import Fleet, Process
 
 ROOT = Path(__file__).resolve().parents[1]

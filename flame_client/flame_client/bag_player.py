@@ -56,8 +56,8 @@ PARAMETERS = [
     ParameterSpec("remap", [""], "timed: renames, each '/recorded:=/played'"),
     ParameterSpec("namespace", "", "timed: a namespace put in front of every played topic, e.g. /robot_9"),
     ParameterSpec("wait_for_subscribers", 0, f"timed: before playing, wait (up to {SUBSCRIBER_WAIT_S:g} s) until "
-                  f"every played topic has this many subscribers (then {DISCOVERY_SETTLE_S:g} s more, for their side of "
-                  "discovery), so that the first messages are neither lost nor late", low=0),
+                  f"every played topic has this many subscribers (then {DISCOVERY_SETTLE_S:g} s more, for their "
+                  "side of discovery), so that the first messages are neither lost nor late", low=0),
     ParameterSpec("delay", 0.0, "timed: seconds to wait before playing (for discovery)", low=0.0),
     ParameterSpec("clock", True, "timed: publish /clock with the bag's time (for use_sim_time nodes)"),
     ParameterSpec("clock_rate", 40.0, "timed: /clock messages per second of wall time between messages", low=1.0),

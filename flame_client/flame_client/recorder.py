@@ -5,8 +5,8 @@ topics are recorded, as they travel, into one rosbag2 (MCAP) bag per successful 
         -p task:=close_box -p env_ids:=[3] -p demos:=10 -p bag_root:=bags
 
 It drives the robot of its namespace through the robot contract (the sim node, or a real
-robot's driver with the same contract). The expert plans in its own copy of the scene (a physics-only FlameSim of the same
-environment and seed): the scene is deterministic, so the copy tracks the robot exactly, and
+robot's driver with the same contract). The expert plans in its own copy of the scene (a physics-only
+FlameSim of the same environment and seed): the scene is deterministic, so the copy tracks the robot exactly, and
 the recorder checks that it does at every step — a robot that drifts from the copy (a lost or
 reordered command) ends the episode, which is then not kept. Failed episodes are not kept
 either; a fresh seed is tried instead.

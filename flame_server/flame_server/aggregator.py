@@ -20,10 +20,10 @@ import uuid
 from pathlib import Path
 
 import numpy as np
+import rclpy
 import torch
 from flwr.app import Context, RecordDict
 from flwr.serverapp import ServerApp
-import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -37,11 +37,16 @@ from flame_transport.errors import short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import SPINNER_STOP_S, StartupError, run_node, spin_serving
-from flame_transport.parameters import (AUTO_DECLARE, ROS_PARAMETERS, ParameterSpec, declare_parameters,
-                                        refuse_changes)
+from flame_transport.parameters import AUTO_DECLARE, ROS_PARAMETERS, ParameterSpec, declare_parameters, refuse_changes
 from flame_transport.throttled_log import ThrottledLog
-from flame_transport.trust import (AggregatorKeys, Challenges, TrustError, heartbeat_refusal,
-                                   registration_refusal, sign_registration_answer)
+from flame_transport.trust import (
+    AggregatorKeys,
+    Challenges,
+    TrustError,
+    heartbeat_refusal,
+    registration_refusal,
+    sign_registration_answer,
+)
 from flame_transport.validation import ReplyLimits
 
 from .flame_config import FlameConfig
@@ -54,7 +59,8 @@ DEFAULT_SERVER_APP = "flame_server.apps.flame:app"
 # The node's own parameters; all others go to the ServerApp's run config.
 NODE_PARAMETERS = [
     ParameterSpec("server_app", DEFAULT_SERVER_APP, "'module:attribute' of the flwr ServerApp this node hosts"),
-    ParameterSpec("run_config", "", "more run config for the ServerApp, Flower's syntax: \"num-server-rounds=3 lr=0.1\""),
+    ParameterSpec("run_config", "",
+                  "more run config for the ServerApp, Flower's syntax: \"num-server-rounds=3 lr=0.1\""),
     ParameterSpec("run_dir", "", "the run folder (default runs/<timestamp>); also in the run config"),
     ParameterSpec("run_id", 0, "the run id (0: a fresh random one)", low=0),
     ParameterSpec("seed", 0, "seeds random, numpy and torch before the app starts (Flower's sampling)"),

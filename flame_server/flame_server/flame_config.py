@@ -71,7 +71,7 @@ class FlameConfig:
                 for f in fields(cls)]
 
     @classmethod
-    def from_run_config(cls, run_config: dict) -> "FlameConfig":
+    def from_run_config(cls, run_config: dict) -> FlameConfig:
         """From the run config; a JSON-object entry may also come as a mapping, or flattened into one
         entry per key (`strategy_args.beta`: a YAML mapping in a ROS params file, a TOML table in Flower's)."""
         run_config = fold_mappings(run_config, JSON_OBJECTS)

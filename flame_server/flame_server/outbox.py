@@ -24,8 +24,15 @@ from collections.abc import Sequence
 from flwr.app import Message, RecordDict
 
 from flame_msgs import msg as ros
-from flame_transport.codec import (WireRecord, WireRecords, encode_array_record, encode_message, global_model_cdr,
-                                   global_model_envelope, reference)
+from flame_transport.codec import (
+    WireRecord,
+    WireRecords,
+    encode_array_record,
+    encode_message,
+    global_model_cdr,
+    global_model_envelope,
+    reference,
+)
 from flame_transport.flower_compat import assign_message_id
 from flame_transport.names import AGGREGATOR_SENDER
 from flame_transport.trust import Signer, sign_instruction, sign_model, sign_verdict

@@ -33,8 +33,15 @@ from flame_transport.codec import Route, array_specs, decode_message
 from flame_transport.errors import NodeUnavailable, PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, Run, empty_run
 from flame_transport.trust import AggregatorKeys, SeenIds, reply_refusal
-from flame_transport.validation import (Expectation, ReplyLimits, check_arrays, check_metrics, check_routing,
-                                        check_sizes, record_signature)
+from flame_transport.validation import (
+    Expectation,
+    ReplyLimits,
+    check_arrays,
+    check_metrics,
+    check_routing,
+    check_sizes,
+    record_signature,
+)
 
 from .outbox import Outbox
 from .registry import ClientEntry, ClientRegistry
@@ -411,7 +418,8 @@ class RosGrid(Grid):
             silent = [p for i, p in self._pending.items() if i in waiting and not self._registry.is_alive(p.client)]
         for p in silent:
             self._fail(p, NodeUnavailable.CODE,
-                       f"'{p.client.client_id}' went silent (no heartbeat for {self._registry.quiet_for(p.client):.1f} s)")
+                       f"'{p.client.client_id}' went silent "
+                       f"(no heartbeat for {self._registry.quiet_for(p.client):.1f} s)")
             self._cancel(p)
 
     def _give_up(self, waiting: set[str], reason: str) -> None:

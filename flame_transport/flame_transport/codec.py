@@ -43,7 +43,7 @@ ReferenceResolver = Callable[[str], ArrayRecord]
 
 # ----------------------------------------------------------------------------- hashing
 
-def _feed(h: "hashlib._Hash", data: bytes | memoryview) -> None:
+def _feed(h: hashlib._Hash, data: bytes | memoryview) -> None:
     """Length-prefixed update, so that field boundaries cannot be shifted."""
     h.update(len(data).to_bytes(8, "little"))
     h.update(data)
