@@ -18,6 +18,9 @@ from flame_bringup.processes import resolve_executable, ros_params
 from flame_learning import bags
 from flame_learning.dataset import decode_bag
 
+# The whole module is slow-tier: every test records or replays through sim nodes (~75 s).
+pytestmark = pytest.mark.slow
+
 TASK, ENV = "slide_block_to_target", 6
 
 

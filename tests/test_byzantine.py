@@ -211,6 +211,7 @@ def test_the_experiment_table_puts_each_attack_beside_the_clean_run(tmp_path):
     (["experiment", "--preset", "byzantine", "--tasks", "close_box", "--attacks", "none", "sybil", "--attackers", "2"],
      "close_box-fedavg-sybil: preset 'byzantine': bad value for attack (one of none"),
 ])
+@pytest.mark.slow
 def test_the_command_line_names_bad_attack_settings_before_any_robot_starts(tmp_path, args, message):
     from test_flame_demo import flame  # stops the fleet should a case start one after all
 

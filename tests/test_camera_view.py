@@ -80,6 +80,7 @@ def test_view_coverage_measures_every_named_geom_of_each_episode():
         view_coverage("close_box", [0], episodes=0)
 
 
+@pytest.mark.slow
 def test_views_command_prints_the_table():
     done = subprocess.run(["./flame", "views", "--tasks", "close_box", "--envs", "0", "410", "--episodes", "1"],
                           capture_output=True, text=True)

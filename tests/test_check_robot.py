@@ -7,7 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from flame_bringup.processes import resolve_executable, ros_params
+
+# Slow tier: drives a real sim node through the driver check (~27 s).
+pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = Path(__file__).resolve().parent

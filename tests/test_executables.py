@@ -100,6 +100,7 @@ def flame_run(tmp_path, *args, timeout=60):
      "needs at least 7 (4f + 3) replies per round, but rounds may sample only 4"),
     (["max_num_examples:=0"], "parameter 'max_num_examples' must be at least 1, got 0"),
 ])
+@pytest.mark.slow
 def test_bad_aggregator_parameters_fail_at_start_up(tmp_path, params, message):
     args = [a for p in params for a in ("-p", p)]
     done = flame_run(tmp_path, "flame_server", "aggregator", "--ros-args", *args)
@@ -112,6 +113,7 @@ def test_bad_aggregator_parameters_fail_at_start_up(tmp_path, params, message):
     (["client_id:=robot_1", "client_app:=no_such_app:app"], "cannot import module 'no_such_app'"),
     (["client_id:=robot_1", "client_app:=json:loads"], "is a function, not a flwr ClientApp"),
 ])
+@pytest.mark.slow
 def test_bad_client_parameters_fail_at_start_up(tmp_path, params, message):
     args = [a for p in params for a in ("-p", p)]
     done = flame_run(tmp_path, "flame_client", "robot_client", "--ros-args", *args)
@@ -192,6 +194,7 @@ NESTED_EXAMPLES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_every_json_object_parameter_takes_its_keys_as_parameters(fleet, tmp_path):
     declared = json_object_parameters()

@@ -14,6 +14,7 @@ from fleet import train_replies
 from flame_server.run_records import RoundRecord, RunSummary, load_model, load_rounds
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("authenticated", [False, True], ids=["open", "authenticated"])
 def test_a_robot_restarting_mid_instruction_is_replaced_and_the_run_goes_on(fleet, tmp_path, authenticated):
     # A long heartbeat timeout: the restart, not silence, must be what frees the round.
@@ -43,6 +44,7 @@ def test_a_robot_restarting_mid_instruction_is_replaced_and_the_run_goes_on(flee
     assert "a callback failed" not in aggregator.log
 
 
+@pytest.mark.slow
 def test_malformed_and_repeated_registrations_are_refused_and_the_aggregator_serves_on(fleet, tmp_path):
     aggregator = fleet.toy_aggregator(tmp_path / "run", max_num_examples=1000)
     peer = fleet.rogue("registrations")
@@ -64,6 +66,7 @@ def test_malformed_and_repeated_registrations_are_refused_and_the_aggregator_ser
     assert "a callback failed" not in aggregator.log
 
 
+@pytest.mark.slow
 def test_a_burst_of_registrations_is_answered_in_full_and_the_run_goes_on(fleet, tmp_path):
     """500 at once: each answered, none sampled (they run no instruction server), the honest run completes."""
     aggregator = fleet.toy_aggregator(tmp_path / "run")
@@ -76,6 +79,7 @@ def test_a_burst_of_registrations_is_answered_in_full_and_the_run_goes_on(fleet,
     assert sorted(train_replies(tmp_path / "run", 2)) == ["robot_0", "robot_1"]
 
 
+@pytest.mark.slow
 def test_poisoned_global_models_are_refused_and_the_robots_keep_serving(fleet, tmp_path):
     aggregator = fleet.toy_aggregator(tmp_path / "run", num_rounds=3)
     robots = [fleet.client(f"robot_{i}", partition=i, node_config="train-delay=0.5") for i in range(2)]
@@ -105,6 +109,7 @@ def test_robots_register_again_with_a_restarted_aggregator(fleet, tmp_path):
                                load_model(tmp_path / "first", 1)["0.weight"].numpy(), rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_sigterm_stops_an_aggregator_waiting_for_robots_and_a_robot(fleet, tmp_path):
     aggregator = fleet.toy_aggregator(tmp_path / "run", min_clients=3)
     robot = fleet.client("robot_0", partition=0)
@@ -118,6 +123,7 @@ def test_sigterm_stops_an_aggregator_waiting_for_robots_and_a_robot(fleet, tmp_p
     assert "SIGTERM: stopping before its job finished" in aggregator.log
 
 
+@pytest.mark.slow
 def test_a_sim_node_names_bad_input_without_echoing_it(fleet, tmp_path):
     from flame_bringup.processes import resolve_executable, ros_params
 
@@ -136,6 +142,7 @@ def test_a_sim_node_names_bad_input_without_echoing_it(fleet, tmp_path):
     assert len(sim.log) < 20_000 and sim.popen.poll() is None
 
 
+@pytest.mark.slow
 def test_an_aggregator_killed_between_and_within_rounds_resumes_to_the_same_weights(fleet, tmp_path):
     """FedAdam carries server-optimiser moments from round to round: a resume must restore them."""
     params = dict(strategy="fedadam", num_rounds=5, min_clients=3, round_timeout=60.0)
@@ -174,6 +181,7 @@ def test_an_aggregator_killed_between_and_within_rounds_resumes_to_the_same_weig
     assert other.wait(timeout=60) == 2 and "holds another run (num_rounds: 5 there, 6 now)" in other.log
 
 
+@pytest.mark.slow
 def test_a_hung_client_app_is_left_behind_and_its_robot_serves_the_next_round(fleet, tmp_path):
     aggregator = fleet.toy_aggregator(tmp_path / "run", num_rounds=3, min_clients=2, round_timeout=8.0,
                                 heartbeat_timeout=60.0)
@@ -189,6 +197,7 @@ def test_a_hung_client_app_is_left_behind_and_its_robot_serves_the_next_round(fl
     assert "left behind" in hung.log and hung.popen.poll() is None
 
 
+@pytest.mark.slow
 def test_a_run_in_which_no_round_aggregates_fails_loudly(fleet, tmp_path):
     """Bulyan needs 3 valid replies; with one robot's updates rejected every round aggregates nothing."""
     aggregator = fleet.toy_aggregator(tmp_path / "run", strategy="bulyan", num_rounds=2, min_clients=3)

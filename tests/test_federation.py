@@ -76,6 +76,7 @@ def test_the_global_model_is_the_weighted_average_of_the_updates(honest):
         np.testing.assert_allclose(got[k], w[k], rtol=1e-6)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("strategy", ["fedavg", "fedadam"])
 def test_ros_fleet_matches_flowers_own_engine(fleet, tmp_path, strategy):
     aggregator = start_federation(fleet, tmp_path / "run", rounds=3, strategy=strategy)
@@ -97,6 +98,7 @@ def test_ros_fleet_matches_flowers_own_engine(fleet, tmp_path, strategy):
     assert not np.allclose(got["0.weight"], final_weights(tmp_path / "run", 0)["0.weight"])
 
 
+@pytest.mark.slow
 def test_a_client_killed_mid_round_leaves_the_round_to_the_others(fleet, tmp_path):
     # Every round takes a second of "training", so a client that joins late misses one round at most.
     rounds = 6
@@ -147,6 +149,7 @@ BAD_CLIENTS = {
 }
 
 
+@pytest.mark.slow
 def test_bad_updates_are_rejected_logged_on_both_sides_and_never_aggregated(fleet, tmp_path, honest):
     honest_dir, _, _ = honest
     aggregator = start_federation(fleet, tmp_path / "run", rounds=2, min_clients=3 + len(BAD_CLIENTS),
@@ -170,6 +173,7 @@ def test_bad_updates_are_rejected_logged_on_both_sides_and_never_aggregated(flee
         np.testing.assert_allclose(got[name], expected[name], rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_the_aggregator_hosts_a_quickstart_style_server_app_like_flowers_own_engine(fleet, tmp_path):
     """A ServerApp + ClientApp pair that knows nothing of ROS (tests/quickstart_app.py): hosted by the
     aggregator and three robot clients, and under Flower's simulation engine, the same final weights."""

@@ -44,6 +44,7 @@ def _domain_processes(domain: str) -> list[str]:
     return found
 
 
+@pytest.mark.slow
 def test_sigterm_stops_the_whole_fleet(tmp_path):
     env = Fleet(tmp_path / "fleet").env
     process = subprocess.Popen([str(ROOT / "flame"), "demo", "--preset", "smoke", "--rounds", "5", "--out",
@@ -94,6 +95,7 @@ def test_the_smoke_demo_writes_a_report_plots_a_gif_and_checkpoints(smoke_run):
     assert any(not torch.equal(first[k], last[k]) for k in first)
 
 
+@pytest.mark.slow
 def test_a_second_run_reuses_the_demonstrations_and_can_evaluate_over_ros(smoke_run):
     tmp, first = smoke_run
     assert first.returncode == 0
@@ -118,6 +120,7 @@ def _one_round_after_the_smoke_run(smoke_run, out: str, *flags: str) -> Path:
     return tmp
 
 
+@pytest.mark.slow
 def test_robots_in_a_fleet_host_federate_as_robots_in_processes_of_their_own(smoke_run):
     tmp = _one_round_after_the_smoke_run(smoke_run, "hosted", "--robots-per-host", "2")
     robots = yaml.safe_load((tmp / "hosted" / "fleet" / "fleet_0.yaml").read_text())["robots"]
@@ -128,6 +131,7 @@ def test_robots_in_a_fleet_host_federate_as_robots_in_processes_of_their_own(smo
     assert all(torch.equal(standalone[k], hosted[k]) for k in standalone)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)  # four whole smoke runs: the flame call's own timeout governs
 def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     tmp, first = smoke_run
@@ -156,6 +160,7 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     assert again.returncode == 0 and again.stdout.count(", reused ===") == 4, again.stdout[-3000:]
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)  # a whole smoke run: the flame call's own timeout governs
 def test_a_run_with_a_normalised_encoder_keypoints_no_gripper_flag_and_state_dropout_federates_that_policy(smoke_run):
     from flame_learning.checkpoints import load_policy

@@ -6,6 +6,9 @@ from fleet import Fleet, train_replies
 
 from flame_server.run_records import load_model
 
+# Slow tier: fleet hosts of many robots (~130 s); the fast tier federates robots in processes.
+pytestmark = pytest.mark.slow
+
 ROUNDS = 2
 HOSTED, STANDALONE = 5, 2  # robot_0…robot_4 in one fleet host, robot_5 and robot_6 on their own
 ROBOTS = [f"robot_{i}" for i in range(HOSTED + STANDALONE)]

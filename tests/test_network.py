@@ -80,8 +80,9 @@ def heard(probe: Process, what: str, robot: str) -> list[tuple[float, str]]:
     return lines
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("cut", [WITHIN_LEASE, PAST_LEASE], ids=["within_lease", "past_lease"])
+# The fast tier's network case is the short cut; the one past the lease is slow.
+@pytest.mark.parametrize("cut", [WITHIN_LEASE, pytest.param(PAST_LEASE, marks=pytest.mark.slow)],
+                         ids=["within_lease", "past_lease"])
 def test_a_host_cut_off_mid_round_is_left_out_and_rejoins_by_itself_when_its_link_is_back(network, tmp_path, cut):
     fleet, net = network
     run = tmp_path / "run"

@@ -34,6 +34,7 @@ def _start(fleet: Fleet, name: str, package: str, executable: str, *args: str):
     return fleet.start(name, [str(resolve_executable(package, executable)), "--ros-args", *args])
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(420)
 def test_the_shipped_params_files_start_every_node_and_parameters_are_read_only(fleet, tmp_path, monkeypatch):
     installed = ROOT / "install" / "flame_bringup" / "share" / "flame_bringup" / "config"
@@ -103,6 +104,7 @@ def test_the_shipped_params_files_start_every_node_and_parameters_are_read_only(
                                                          "round_timeout?)"),
     ("flame_server", "aggregator", ["heartbeat_timeout:=3.0.1"], "parameter 'heartbeat_timeout' must be float"),
 ])
+@pytest.mark.slow
 def test_a_misspelt_or_mistyped_override_stops_the_node_naming_it(tmp_path, package, executable, params, message):
     args = [a for p in params for a in ("-p", p)]
     done = subprocess.run([str(resolve_executable(package, executable)), "--ros-args", *args],

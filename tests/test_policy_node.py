@@ -21,6 +21,9 @@ from flame_learning.rollout import SimRobot, run_episode
 from flame_transport import robot_contract as contract
 from flame_transport.panda_spec import VELOCITY_LIMITS
 
+# Slow tier: the policy node driving sim nodes (~56 s).
+pytestmark = pytest.mark.slow
+
 TASK, ENV, SEED, STEPS, CAMERA = "close_box", 410, 11, 25, 64
 
 

@@ -71,6 +71,7 @@ def test_a_bad_id_range_is_named(capsys):
     assert "'7-3' is not an id or a rising range" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_grasp_probe_drives_the_policy_and_the_expert(task_dir, run_dir, capsys):
     assert probes.main(["grasp", str(model_path(run_dir, 0)), "--envs", "0"]) == 0
     rows = table_rows(capsys.readouterr().out)
@@ -78,6 +79,7 @@ def test_grasp_probe_drives_the_policy_and_the_expert(task_dir, run_dir, capsys)
     assert rows[1][2] == "True", "the expert scoops in its own episode"
 
 
+@pytest.mark.slow
 def test_image_reliance_probe_measures_every_round(task_dir, run_dir, capsys):
     assert probes.main(["image-reliance", str(run_dir), str(task_dir / "env_0"), "--demos", "2"]) == 0
     rows = table_rows(capsys.readouterr().out)
@@ -85,6 +87,7 @@ def test_image_reliance_probe_measures_every_round(task_dir, run_dir, capsys):
     assert all(float(row[2]) > 0 for row in rows), "the actions move when the states are swapped"
 
 
+@pytest.mark.slow
 def test_local_round_probe_trains_each_robot_and_averages(task_dir, run_dir, capsys):
     assert probes.main(["local-round", str(run_dir), str(task_dir), "--robots", "2", "--epochs", "1", "--demos", "2",
                         "--reliance-demos", "2", "--state-dropout", "0.5"]) == 0
@@ -95,6 +98,7 @@ def test_local_round_probe_trains_each_robot_and_averages(task_dir, run_dir, cap
     assert float(rows[0][4]) > 0 and rows[2][4] == "—"
 
 
+@pytest.mark.slow
 def test_solo_probe_trains_saves_and_grasp_probes(task_dir, run_dir, capsys):
     assert probes.main(["solo", str(run_dir), str(task_dir), "--robots", "0", "--epochs", "1", "--demos", "2",
                         "--episodes", "1"]) == 0
@@ -114,6 +118,7 @@ def test_solo_probe_pools_robots_and_probes_the_validation_environments(task_dir
     assert [row[0] for row in table_rows(out)][::2] == ["0", "400", "401", "402", "403", "404"]
 
 
+@pytest.mark.slow
 def test_localisation_probe_and_its_plot(run_dir, tmp_path, capsys):
     assert probes.main(["localisation", str(run_dir), "--envs", "0-1", "--test-env", "2", "--scenes", "2", "4",
                         "--held-out", "3", "--epochs", "1"]) == 0

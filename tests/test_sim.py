@@ -154,6 +154,7 @@ def test_slide_block_succeeds_on_any_overlap_with_the_target(sim):
     assert sim.success()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", ["slide_block_to_target", "insert_onto_square_peg", "scoop_with_spatula"])
 def test_the_base_turns_a_full_turn_and_stays_in_reach(task):
     # RLBench's default base_rotation_bounds: any turn about z; unreachable draws are drawn again.

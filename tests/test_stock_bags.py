@@ -19,6 +19,9 @@ from flame_learning.policy import make_policy
 from flame_learning.training import TrainConfig, train
 from flame_transport import robot_contract as contract
 
+# Slow tier: records a realtime robot into stock bags (~25 s).
+pytestmark = pytest.mark.slow
+
 NAMESPACE = "/rt"
 RENAMED_IMAGE = "/camera/color/image_raw"
 

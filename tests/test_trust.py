@@ -149,6 +149,7 @@ def test_signatures_bind_their_kind_and_fields_and_challenges_are_good_once(tmp_
     assert "s old" in stale.redeem("robot_0", old)
 
 
+@pytest.mark.slow
 def test_an_open_fleet_says_so_and_half_a_key_set_stops_a_node(fleet, tmp_path):
     generate_keys(tmp_path / "k", ["robot_0"])
     half = fleet.toy_aggregator(tmp_path / "run_half", name="half", private_key=str(tmp_path / "k" / "aggregator.key"))
@@ -165,6 +166,7 @@ def test_an_open_fleet_says_so_and_half_a_key_set_stops_a_node(fleet, tmp_path):
 
 # -- attacks on identity --------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_an_impostor_without_the_key_is_refused_and_the_robot_keeps_its_place(secure_fleet, tmp_path, clean):
     fleet = secure_fleet
     aggregator = authenticated_aggregator(fleet, tmp_path / "run")
@@ -189,6 +191,7 @@ def test_an_impostor_without_the_key_is_refused_and_the_robot_keeps_its_place(se
     assert_same_weights(tmp_path / "run", clean)
 
 
+@pytest.mark.slow
 def test_sybils_without_keys_do_not_make_up_the_fleet(secure_fleet, tmp_path, clean):
     fleet = secure_fleet
     aggregator = authenticated_aggregator(fleet, tmp_path / "run")
@@ -206,6 +209,7 @@ def test_sybils_without_keys_do_not_make_up_the_fleet(secure_fleet, tmp_path, cl
     assert_same_weights(tmp_path / "run", clean)
 
 
+@pytest.mark.slow
 def test_a_rogue_action_server_for_a_robot_gets_no_update_in(secure_fleet, tmp_path, clean):
     fleet = secure_fleet
     rogue = fleet.rogue("action_server", "robot_1")
@@ -220,6 +224,7 @@ def test_a_rogue_action_server_for_a_robot_gets_no_update_in(secure_fleet, tmp_p
     assert_same_weights(tmp_path / "run", clean)
 
 
+@pytest.mark.slow
 def test_a_replayed_reply_signed_by_the_robot_is_dropped(secure_fleet, tmp_path, clean):
     # The attacker holds a reply robot_1 really signed, and offers it for another instruction and run.
     fleet = secure_fleet
@@ -235,6 +240,7 @@ def test_a_replayed_reply_signed_by_the_robot_is_dropped(secure_fleet, tmp_path,
     assert_same_weights(tmp_path / "run", clean)
 
 
+@pytest.mark.slow
 def test_forged_and_replayed_heartbeats_do_not_keep_a_dead_robot_alive(secure_fleet, tmp_path):
     fleet = secure_fleet
     rounds = 4
@@ -278,6 +284,7 @@ def test_forged_and_replayed_instructions_to_a_robot_are_refused(secure_fleet, t
         assert all(reply.accepted for reply in train_replies(tmp_path / "run", r).values())
 
 
+@pytest.mark.slow
 def test_forged_verdicts_are_not_believed(secure_fleet, tmp_path, clean):
     fleet = secure_fleet
     echo = fleet.rogue("verdicts")
@@ -296,6 +303,7 @@ def test_forged_verdicts_are_not_believed(secure_fleet, tmp_path, clean):
     assert_same_weights(tmp_path / "run", clean)
 
 
+@pytest.mark.slow
 def test_a_rogue_aggregator_gets_nothing_from_the_robots(secure_fleet, tmp_path, clean):
     # It lists the robots' public keys (they are public) but signs with a key of its own.
     fleet = secure_fleet
