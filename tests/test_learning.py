@@ -1,6 +1,7 @@
 """Local behaviour cloning in the ClientApp, and central evaluation (offline and online)."""
 
 import itertools
+import re
 
 import numpy as np
 import pytest
@@ -259,7 +260,8 @@ def test_random_shift_moves_whole_frames_and_only_in_training():
         assert windows, f"frame {k} is not a shifted copy of itself"
     assert not torch.equal(shifted, images)
     assert augment(images, "none", torch.Generator()) is images
-    with pytest.raises(ValueError, match="unknown augmentation 'flip'; known: none, random_shift, colour_jitter"):
+    with pytest.raises(ValueError, match="augment must be one of none, random_shift, colour_jitter, or several of "
+                                         "random_shift, colour_jitter joined by '\\+' \\(each once\\), got 'flip'"):
         TrainConfig(augment="flip")
 
 
@@ -317,5 +319,5 @@ def test_colour_jitter_changes_each_frames_colours_within_range_and_composes():
     generator = torch.Generator().manual_seed(5)
     assert torch.equal(both, colour_jitter(random_shift(images, generator), generator))
     for bad in ("random_shift+random_shift", "random_shift+", "none+colour_jitter"):
-        with pytest.raises(ValueError, match="unknown augmentation"):
+        with pytest.raises(ValueError, match=f"augment must be one of .*, got '{re.escape(bad)}'"):
             TrainConfig(augment=bad)

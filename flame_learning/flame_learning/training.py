@@ -27,8 +27,8 @@ class TrainConfig:
     seed: int = 0
     augment: str = knob(NO_AUGMENTATION, "image augmentation in local training, beyond the paper: random_shift, "
                         "colour_jitter, both joined by '+', or none (the paper's); flame_learning.augmentation",
-                        valid=is_augmentation, expect=f"one of {', '.join(AUGMENTATIONS)}, or several joined by "
-                        f"'{COMBINE}'", axis=True)
+                        valid=is_augmentation, expect=f"one of {', '.join(AUGMENTATIONS)}, or several of "
+                        f"{', '.join(AUGMENTATIONS[1:])} joined by '{COMBINE}' (each once)", axis=True)
     # Beyond the paper: blanked (all zeros, the middle of the normalised range), the state cannot tell the
     # action, so the image has to; the paper blanks none.
     state_dropout: float = knob(0.0, "beyond the paper: the fraction of training frames whose state is blanked, "
