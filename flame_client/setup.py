@@ -17,10 +17,10 @@ setup(
     description="FLAME robot-client node hosting a Flower ClientApp, the demo recorder, and the BC and toy ClientApps.",
     license="Apache-2.0",
     entry_points={"console_scripts": [
-        "robot_client = flame_client.robot_client:main",
-        "fleet = flame_client.fleet:main",
-        "demo_recorder = flame_client.recorder:main",
-        "bag_player = flame_client.bag_player:main",
-        "policy_node = flame_client.policy_node:main",
+        "robot_client = flame_client.executables:robot_client",
+        "fleet = flame_client.executables:fleet",
+        "demo_recorder = flame_client.executables:demo_recorder",
+        "bag_player = flame_client.executables:bag_player",
+        "policy_node = flame_client.executables:policy_node",
     ]},
 )

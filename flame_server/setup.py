@@ -17,5 +17,5 @@ setup(
     description=("FLAME aggregator node hosting a Flower ServerApp over a ROS 2 grid; "
                  "the FLAME protocol as its default ServerApp."),
     license="Apache-2.0",
-    entry_points={"console_scripts": ["aggregator = flame_server.aggregator:main"]},
+    entry_points={"console_scripts": ["aggregator = flame_server.executables:aggregator"]},
 )

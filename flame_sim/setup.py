@@ -16,5 +16,5 @@ setup(
     maintainer_email="maintainers@flame-ros.dev",
     description="FLAME simulated robot: MuJoCo Franka Panda, the four FLAME tasks, variation factors and the sim node.",
     license="Apache-2.0",
-    entry_points={"console_scripts": ["sim_node = flame_sim.sim_node:main"]},
+    entry_points={"console_scripts": ["sim_node = flame_sim.executables:sim_node"]},
 )

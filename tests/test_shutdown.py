@@ -33,6 +33,15 @@ def _sim(fleet, name: str, namespace: str, **params):
                               f"__ns:={namespace}", *ros_params(task="close_box", image_size=64, **params)])
 
 
+@pytest.mark.parametrize("package, executable", [("flame_server", "aggregator"), ("flame_sim", "sim_node")])
+def test_a_node_stopped_while_it_starts_exits_quietly(fleet, package, executable):
+    # Its modules take seconds to import; a stop then must not end in a KeyboardInterrupt traceback.
+    for k, (signum, delay) in enumerate(zip(SIGNALS * 2, (0.3, 0.6, 1.2, 2.0))):
+        node = fleet.start(f"{executable}_{k}", [str(resolve_executable(package, executable))])
+        time.sleep(delay)
+        _stopped_cleanly(node, signum)
+
+
 @pytest.mark.timeout(300)
 def test_an_aggregator_waiting_for_robots_stops_cleanly(fleet, tmp_path):
     # Its main thread waits in the ServerApp while the executor's threads serve timers: rclpy's
