@@ -24,7 +24,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from flame_bringup.paper import TASK_ORDER, method_name, paper_cell, paper_figures  # noqa: E402
-from flame_bringup.presets import PRESETS, all_knobs, axis_knobs, knob_overrides  # noqa: E402
+from flame_bringup.presets import PRESETS, axis_knobs, default_settings, knob_overrides  # noqa: E402
 from flame_bringup.report import METRIC_DEFINITIONS, byzantine_record, fmt_pair, run_code, test_cells  # noqa: E402
 from flame_client.attacks import NO_ATTACK, SCALED_ATTACKS  # noqa: E402
 from flame_server.run_records import FinalEvaluation  # noqa: E402
@@ -132,17 +132,13 @@ def _merged(earlier: list[dict], results: list[dict]) -> list[dict]:
     return [latest.pop(r["run"], r) for r in earlier] + list(latest.values())
 
 
-# Every knob at its declared default: what a run recorded before the knob existed had.
-DEFAULT_SETTINGS = {k.name: k.default for k in all_knobs()}
-
-
 def _finished_run(run_dir: Path, preset) -> FinalEvaluation | None:
     """The evaluation of a run of this very preset that finished in `run_dir` before (an experiment
     started again on its folder goes on where it stopped), or None."""
     try:
         recorded = json.loads((run_dir / "preset.json").read_text())
         # A knob newer than the run is the setting the run had when it is at its default.
-        same = {**json.loads(json.dumps(DEFAULT_SETTINGS)), **recorded} == json.loads(json.dumps(preset.settings()))
+        same = {**json.loads(json.dumps(default_settings())), **recorded} == json.loads(json.dumps(preset.settings()))
         return FinalEvaluation.load(run_dir) if same and (run_dir / "report.md").exists() else None
     except (OSError, ValueError, TypeError):
         return None

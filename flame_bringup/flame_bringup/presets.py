@@ -87,6 +87,11 @@ def all_knobs() -> list[Knob]:
     return [k for config_type in PARTS.values() for k in knobs(config_type)]
 
 
+def default_settings() -> dict:
+    """Every knob at its declared default (what a run recorded before a knob existed had)."""
+    return {k.name: k.default for k in all_knobs()}
+
+
 @dataclass(frozen=True)
 class Preset:
     name: str
@@ -112,8 +117,7 @@ class Preset:
         unknown = sorted(set(settings) - set(RUN_FIELDS) - set(PART_OF))
         if unknown:
             raise ValueError(f"unknown preset setting(s) {', '.join(unknown)}")
-        defaults = {k.name: k.default for k in all_knobs()}
-        bad = _bad_settings({**defaults, **settings})
+        bad = _bad_settings({**default_settings(), **settings})
         if bad:
             raise ValueError(f"preset '{settings.get('name')}': bad value for {', '.join(bad)}: {settings}")
         parts = {part: config_type(**{k: v for k, v in settings.items() if PART_OF.get(k) == part})
@@ -140,7 +144,7 @@ class Preset:
         if "strategy" in given or "strategy_args" in given:
             strategy = given.get("strategy", self.strategy)
             own = given.get("strategy_args", self.strategy_args if "strategy" not in given else "{}")
-            if _is_json_object(own):  # otherwise __post_init__ names it
+            if _is_json_object(own):  # otherwise from_settings names it
                 own = json.dumps({**METHOD_ARGS.get(strategy.lower(), {}), **json.loads(own)})
             given["strategy_args"] = own
         if "clients" in given and "clients_per_round" not in given:
