@@ -154,6 +154,11 @@ def test_the_client_app_names_what_is_missing(tmp_path):
         bc_app(_message(MessageType.TRAIN, model, {}), _context({"bag-dir": str(tmp_path), "image-size": 32}))
     with pytest.raises(ValueError, match="learning_rate must be a finite number above 0"):
         TrainConfig.from_flower({"learning-rate": 0.0}, seed=0)
+    for lie, reason in (('{"image_size": 8192}', "asks for 8192 px images; a robot trains at most 512 px"),
+                        ('{"image_pool": "max"}', "not a BC policy's config: image_pool must be one of"),
+                        ("[1", "not a BC policy's config")):
+        with pytest.raises(ValueError, match=re.escape(reason)):
+            bc_app(_message(MessageType.TRAIN, model, {"model-args": lie}), _context({"bag-dir": str(tmp_path)}))
 
 
 def test_central_offline_evaluation_reads_the_held_out_bags(bag_root):

@@ -44,8 +44,10 @@ from flame_learning.policy import (
     policy_from,
 )
 from flame_learning.training import TrainConfig, action_rmse, train
+from flame_transport.errors import short
 
 app = ClientApp()
+MAX_IMAGE_SIZE = 512  # 4x the paper's; its policy has ~135 M parameters
 
 
 @functools.lru_cache(maxsize=8)
@@ -77,9 +79,16 @@ def _policy_config(msg: Message, node_config) -> PolicyConfig:
     flower_config = msg.content["config"] if "config" in msg.content else {}
     if MODEL_ARGS_KEY in flower_config:
         try:
-            return PolicyConfig.from_json(json.loads(str(flower_config[MODEL_ARGS_KEY])))
+            policy = PolicyConfig.from_json(json.loads(str(flower_config[MODEL_ARGS_KEY])))
         except ValueError as err:  # json's errors are ValueErrors too
-            raise ValueError(f"the instruction's {MODEL_ARGS_KEY} is not a BC policy's config: {err}") from None
+            raise ValueError(f"the instruction's {MODEL_ARGS_KEY} is not a BC policy's config: "
+                             f"{short(str(err), 200)}") from None
+        # The network is built before the weights are checked against it: a lying aggregator must not
+        # make a robot allocate gigabytes (the dense layer grows with the square of the image size).
+        if policy.image_size > MAX_IMAGE_SIZE:
+            raise ValueError(f"the instruction's {MODEL_ARGS_KEY} asks for {policy.image_size} px images; "
+                             f"a robot trains at most {MAX_IMAGE_SIZE} px")
+        return policy
     return PolicyConfig(image_size=int(node_config.get("image-size", 128)),
                         image_norm=str(node_config.get("image-norm", PAPER_IMAGE_NORM)),
                         gripper_input=str(node_config.get("gripper-input", PAPER_GRIPPER_INPUT)),
