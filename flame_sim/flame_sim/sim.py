@@ -12,6 +12,10 @@ import os
 from dataclasses import dataclass
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; must precede `import mujoco`
+# Without a GPU, EGL is Mesa's llvmpipe. Its raster threads cost more to wake than a 64-128 px frame takes
+# to draw in the calling thread (1.4 against 2.1 ms at 64 px, the same pixels; ../shared/notes), and
+# robots and rollout workers already use every core. A GPU driver ignores it.
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
