@@ -227,7 +227,8 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
             round_timeout=preset.fleet.round_timeout, run_dir=str(out), seed=seed,
             model="flame_learning.policy:make_policy", model_args=json.dumps(preset.policy.to_json()),
             train_config=json.dumps(preset.train.to_flower()),
-            evaluation=json.dumps(preset.evaluation.config(preset.task, str(bag_root))), **aggregator_parameters(keys))
+            evaluation=json.dumps(preset.evaluation.config(preset.task, str(bag_root), preset.fleet.device)),
+            **aggregator_parameters(keys))
         processes.append(aggregator)
         start_robots(preset, bag_root, keys, logs, env, seed, processes)
         fleet = preset.fleet

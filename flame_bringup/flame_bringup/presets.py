@@ -13,6 +13,7 @@ import json
 from dataclasses import dataclass, field
 
 from flame_client.attacks import ATTACKS, NO_ATTACK, Attack
+from flame_learning.devices import DEVICES
 from flame_learning.evaluation import VALIDATION_START, EvaluationProtocol
 from flame_learning.knobs import Knob, at_least, check_knobs, knob, knob_values, knobs
 from flame_learning.policy import PolicyConfig
@@ -45,6 +46,8 @@ class FleetConfig:
                                 valid=lambda v: v > 0, expect="above 0")
     # 0: every robot its own process; N: robots hosted N to a fleet-host process (flame_client fleet)
     robots_per_host: int = knob(0, "robots per fleet-host process (0: a process per robot)", **at_least(0))
+    device: str = knob("auto", "where torch runs, for the robots' training and the central evaluation: auto (CUDA "
+                       "where torch sees a GPU, else the CPU), cpu or cuda", choices=DEVICES)
 
     def __post_init__(self):
         check_knobs(self)  # what ties knobs of several parts together, Preset checks

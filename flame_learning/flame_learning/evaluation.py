@@ -21,15 +21,19 @@ from flame_sim.envs import FLAME_ENVS_PER_TASK, HELD_OUT, make_env, rollout_seed
 from flame_sim.tasks import TASKS
 
 from . import bags
+from .batched_rollout import Episode, RolloutPool
 from .controller import PolicyController
 from .dataset import Samples, load_episodes, samples_from
+from .devices import DEVICES, resolve_device
 from .knobs import at_least, between, check_knobs, knob
-from .rollout import RosRobot, SimRobot, run_episode
+from .rollout import CAMERA_SIZE, RosRobot, SimRobot, run_episode
 from .training import offline_metrics
 
 # Among rounds of equal validation success: the lowest validation RMSE (ours), or the earliest (ELSA
 # keeps the first checkpoint that reaches its best reward).
 BEST_ROUND_TIE_BREAKS = ("lowest_rmse", "first")
+MAX_CAMERA_SIZE = 512
+GIF_SIZE = CAMERA_SIZE  # the one test rollout kept to look at renders at the sim node's camera size
 VALIDATION_START = FLAME_ENVS_PER_TASK - 2 * HELD_OUT  # env 400: FLAME's first validation environment
 TEST_START = FLAME_ENVS_PER_TASK - HELD_OUT            # env 410: the first test environment
 
@@ -49,6 +53,9 @@ class EvaluationConfig:
     online_validation: bool = True  # roll out on validation every round (else offline only)
     max_steps: int = 300           # per rollout: ELSA's online evaluation gives every task 300
     tie_break: str = "lowest_rmse"  # among rounds of equal validation success (BEST_ROUND_TIE_BREAKS)
+    camera_size: int | None = None  # in-process rollouts' camera, in pixels (None: the policy's input size)
+    workers: int = 0               # in-process rollout worker processes (0: one per core)
+    device: str = "cpu"            # where the policy runs (devices.DEVICES)
 
     @classmethod
     def from_json(cls, data: dict) -> EvaluationConfig:
@@ -81,6 +88,14 @@ class EvaluationConfig:
         if values.get("tie_break", "lowest_rmse") not in BEST_ROUND_TIE_BREAKS:
             raise ValueError(f"evaluation: tie_break must be one of {', '.join(BEST_ROUND_TIE_BREAKS)}, "
                              f"got {values['tie_break']!r}")
+        camera = values.get("camera_size")
+        if camera is not None and (not isinstance(camera, int) or not 8 <= camera <= MAX_CAMERA_SIZE):
+            raise ValueError(f"evaluation: camera_size must be null or 8..{MAX_CAMERA_SIZE} pixels, got {camera!r}")
+        workers = values.get("workers", 0)
+        if not isinstance(workers, int) or workers < 0:
+            raise ValueError(f"evaluation: workers must be a non-negative integer (0: one per core), got {workers!r}")
+        if values.get("device", "cpu") not in DEVICES:
+            raise ValueError(f"evaluation: device must be one of {', '.join(DEVICES)}, got {values['device']!r}")
         demos = values.get("demos_per_env", 0)
         if not isinstance(demos, int) or demos < 0:
             raise ValueError(f"evaluation: demos_per_env must be a non-negative integer (0: all), got {demos!r}")
@@ -116,6 +131,11 @@ class EvaluationProtocol:
     tie_break: str = knob("lowest_rmse", "the best round among rounds of equal validation success: the lowest "
                           "validation RMSE (lowest_rmse) or the earliest (first, as ELSA)",
                           choices=BEST_ROUND_TIE_BREAKS)
+    eval_camera: int | None = knob(None, f"camera size in pixels of the evaluation's in-process rollouts (default: "
+                                   f"the policy's input size; {CAMERA_SIZE} renders as the sim node and the bags do, "
+                                   f"and the policy resamples)", kind=int, **between(8, MAX_CAMERA_SIZE))
+    eval_workers: int = knob(0, "rollout worker processes of the central evaluation (0: one per core)",
+                             **at_least(0))
 
     def __post_init__(self):
         check_knobs(self)
@@ -128,12 +148,14 @@ class EvaluationProtocol:
     def test_env_ids(self) -> list[int]:
         return list(range(TEST_START, TEST_START + self.test_envs))
 
-    def config(self, task: str, bag_root: str) -> dict:
-        """The aggregator's `evaluation` parameter (EvaluationConfig's JSON) for this protocol."""
+    def config(self, task: str, bag_root: str, device: str = "cpu") -> dict:
+        """The aggregator's `evaluation` parameter (EvaluationConfig's JSON) for this protocol, the policy on
+        `device`."""
         return {"task": task, "validation_envs": self.validation_env_ids, "test_envs": self.test_env_ids,
                 "bag_root": bag_root, "episodes": self.rollouts_per_env,
                 "validation_episodes": self.validation_rollouts, "demos_per_env": self.eval_demos,
-                "mode": self.eval_mode, "max_steps": self.eval_max_steps, "tie_break": self.tie_break}
+                "mode": self.eval_mode, "max_steps": self.eval_max_steps, "tie_break": self.tie_break,
+                "camera_size": self.eval_camera, "workers": self.eval_workers, "device": device}
 
 
 def mean_std(values) -> tuple[float, float]:
@@ -201,17 +223,24 @@ class EvaluationReport:
 
 
 class CentralEvaluator:
+    """Offline metrics and rollouts of the global policy. In-process rollouts run in a RolloutPool (worker
+    processes stepping many episodes in lockstep); through ROS 2, one episode at a time on the sim node."""
+
     def __init__(self, config: EvaluationConfig, make_model, log=print):
         self.config, self.make_model, self.log = config, make_model, log
+        self.device = resolve_device(config.device)
         self._samples: dict[tuple[int, int], Samples] = {}
         self._robot = None
+        self._pools: dict[int, RolloutPool] = {}  # by camera size
 
     # -- offline ---------------------------------------------------------------------------
     def _held_out_samples(self, env_id: int, image_size: int) -> Samples:
         key = (env_id, image_size)
         if key not in self._samples:  # decoded once per run
             directory = bags.env_dir(Path(self.config.bag_root), self.config.task, env_id)
-            self._samples[key] = samples_from(load_episodes(directory, self.config.demos_per_env or None), image_size)
+            samples = samples_from(load_episodes(directory, self.config.demos_per_env or None), image_size)
+            self._samples[key] = Samples(*(tensor.to(self.device) for tensor in
+                                           (samples.images, samples.states, samples.actions)))
         return self._samples[key]
 
     def offline(self, model: torch.nn.Module, split: str) -> SplitResult:
@@ -221,24 +250,50 @@ class CentralEvaluator:
                            mse_raw={env: m.mse_raw for env, m in metrics.items()})
 
     # -- online ----------------------------------------------------------------------------
-    @property
-    def robot(self):
-        if self._robot is None:
-            self._robot = (RosRobot(self.config.sim_namespace) if self.config.mode == "ros"
-                           else SimRobot(self.config.task, self.config.index_seed))
-        return self._robot
+    def camera_size(self, model: torch.nn.Module) -> int:
+        return self.config.camera_size or model.config.image_size
 
     def online(self, model: torch.nn.Module, split: str) -> dict[int, list[bool]]:
         """Success of each rollout, per environment."""
-        controller = PolicyController(model)
-        return {env: [self._rollout(controller, env, episode)[0]
-                      for episode in range(self.config.episodes_per_env(split))]
-                for env in self.config.envs(split)}
+        envs, per_env = self.config.envs(split), self.config.episodes_per_env(split)
+        if self.config.mode == "ros":
+            controller = PolicyController(model)
+            return {env: [self._ros_rollout(controller, env, k) for k in range(per_env)] for env in envs}
+        episodes = [Episode(env, self._seed(env, k)) for env in envs for k in range(per_env)]
+        outcomes = iter(self._pool(self.camera_size(model)).run(model, episodes, self.config.max_steps))
+        return {env: [next(outcomes).success for _ in range(per_env)] for env in envs}
 
-    def _rollout(self, controller: PolicyController, env: int, episode: int, frames: list | None = None):
-        env_seed = make_env(self.config.task, env, self.config.index_seed).seed
-        return run_episode(self.robot, controller, env, rollout_seed(env_seed, episode), self.config.max_steps,
-                           frames)
+    def _seed(self, env: int, episode: int) -> int:
+        return rollout_seed(make_env(self.config.task, env, self.config.index_seed).seed, episode)
+
+    def _pool(self, camera_size: int) -> RolloutPool:
+        if camera_size not in self._pools:
+            self._pools[camera_size] = RolloutPool(self.config.task, self.config.index_seed, camera_size,
+                                                   self.config.workers, self.config.device)
+        return self._pools[camera_size]
+
+    def _ros_rollout(self, controller: PolicyController, env: int, episode: int) -> bool:
+        if self._robot is None:
+            self._robot = RosRobot(self.config.sim_namespace)
+        return run_episode(self._robot, controller, env, self._seed(env, episode), self.config.max_steps)[0]
+
+    def replay(self, model: torch.nn.Module, env: int, episode: int) -> RolloutFrames:
+        """One rollout again, with its frames to look at (rendered at GIF_SIZE). In process, it is the
+        rollout the pool ran, step for step (the same sim, policy and seed; BatchController's fixed-shape
+        forward); through ROS 2, the sim node's camera frames."""
+        frames: list = []
+        if self.config.mode == "ros":
+            robot = self._robot or RosRobot(self.config.sim_namespace)
+            self._robot = robot
+        else:
+            robot = SimRobot(self.config.task, self.config.index_seed, self.camera_size(model), display_size=GIF_SIZE)
+        try:
+            success, steps = run_episode(robot, PolicyController(model), env, self._seed(env, episode),
+                                         self.config.max_steps, frames)
+        finally:
+            if robot is not self._robot:
+                robot.close()
+        return RolloutFrames(env_id=env, episode=episode, success=success, steps=steps, images=frames)
 
     # -- per round and at the end ----------------------------------------------------------
     def evaluate_round(self, arrays, server_round: int) -> EvaluationReport:
@@ -260,19 +315,20 @@ class CentralEvaluator:
         results = self.online(model, "test")
         successes = [(env, k) for env, outcomes in results.items() for k, ok in enumerate(outcomes) if ok]
         env, episode = successes[0] if successes else (self.config.test_envs[0], 0)
-        frames: list = []
-        success, steps = self._rollout(PolicyController(model), env, episode, frames)
-        return results, RolloutFrames(env_id=env, episode=episode, success=success, steps=steps, images=frames)
+        return results, self.replay(model, env, episode)
 
     def _model(self, arrays) -> torch.nn.Module:
         model = self.make_model()
         model.load_state_dict(arrays.to_torch_state_dict() if hasattr(arrays, "to_torch_state_dict") else arrays)
-        return model.eval()
+        return model.to(self.device).eval()
 
     def close(self) -> None:
         if self._robot is not None:
             self._robot.close()
             self._robot = None
+        for pool in self._pools.values():
+            pool.close()
+        self._pools.clear()
 
 
 @dataclass

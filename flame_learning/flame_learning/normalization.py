@@ -41,7 +41,7 @@ def action_to_command(action: np.ndarray) -> tuple[np.ndarray, float]:
 def raw_actions(actions: torch.Tensor) -> torch.Tensor:
     """Scaled actions (N, 8) -> the robot's units as ELSA stores them: joint velocities in rad/s and
     the gripper in [0, 1] (1 open). A policy output maps to a gripper value between the two commands."""
-    limits = torch.as_tensor(VELOCITY_LIMITS, dtype=actions.dtype)
+    limits = torch.as_tensor(VELOCITY_LIMITS, dtype=actions.dtype, device=actions.device)
     return torch.cat([actions[:, :7] * limits, (actions[:, 7:] + 1.0) / 2.0], dim=1)
 
 

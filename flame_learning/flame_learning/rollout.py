@@ -27,16 +27,20 @@ CAMERA_SIZE = 128  # the sim node's default camera; the policy resamples to its 
 
 @dataclass
 class Frame:
-    image: np.ndarray        # (H, W, 3) uint8
+    image: np.ndarray        # (H, W, 3) uint8: what the policy is given
     arm_positions: np.ndarray  # (7,)
     success: bool
+    view: np.ndarray | None = None  # a larger frame of the same camera, to look at (SimRobot's display_size)
 
 
 class SimRobot:
-    """An in-process simulated robot; one FlameSim per environment, kept for reuse."""
+    """An in-process simulated robot; one FlameSim per environment, kept for reuse. Its camera renders at
+    `camera_size`; with `display_size`, every frame also carries a view of that size to look at."""
 
-    def __init__(self, task: str, index_seed: int = 0, camera_size: int = CAMERA_SIZE):
+    def __init__(self, task: str, index_seed: int = 0, camera_size: int = CAMERA_SIZE,
+                 display_size: int | None = None):
         self.task, self.index_seed, self.camera_size = task, index_seed, camera_size
+        self.display_size = display_size
         self._sims: dict[int, FlameSim] = {}
         self.sim: FlameSim | None = None
 
@@ -46,14 +50,16 @@ class SimRobot:
             self._sims[env_id] = FlameSim(make_task(self.task), spec.factors, self.camera_size)
         self.sim = self._sims[env_id]
         self.sim.reset(seed)
-        return self._frame()
+        return self.frame()
 
     def step(self, velocity: np.ndarray, gripper: float) -> Frame:
         self.sim.step(velocity, gripper)
-        return self._frame()
+        return self.frame()
 
-    def _frame(self) -> Frame:
-        return Frame(self.sim.render(), self.sim.arm_positions(), self.sim.success())
+    def frame(self) -> Frame:
+        """What the robot sees and knows now."""
+        view = None if self.display_size is None else self.sim.render(size=self.display_size)
+        return Frame(self.sim.render(), self.sim.arm_positions(), self.sim.success(), view)
 
     def close(self) -> None:
         for sim in self._sims.values():
@@ -94,15 +100,16 @@ class RosRobot:
 
 def run_episode(robot, controller: PolicyController, env_id: int, seed: int, max_steps: int,
                 frames: list | None = None) -> tuple[bool, int]:
-    """Roll the policy out until success or the task's step limit; (success, steps)."""
+    """Roll the policy out until success or the task's step limit; (success, steps). `frames` collects
+    what there is to look at: each frame's view where the robot gives one, else its image."""
     frame = robot.reset(env_id, seed)
     controller.reset()
     if frames is not None:
-        frames.append(frame.image)
+        frames.append(frame.image if frame.view is None else frame.view)
     steps = 0
     while not frame.success and steps < max_steps:
         frame = robot.step(*controller.act(frame.image, frame.arm_positions))
         steps += 1
         if frames is not None:
-            frames.append(frame.image)
+            frames.append(frame.image if frame.view is None else frame.view)
     return frame.success, steps

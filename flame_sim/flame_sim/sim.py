@@ -59,7 +59,7 @@ class FlameSim:
                              for b in task.attach_on_grasp]
         self._hand = self.model.body(f"{prefix}hand").id
         self._fingers = {self.model.body(f"{prefix}{side}finger").id for side in ("left", "right")}
-        self._renderer = None
+        self._renderers: dict[int, mujoco.Renderer] = {}
         self.gripper_command = 1.0
         self.steps = 0
         self.base_pos = np.zeros(3)
@@ -146,11 +146,17 @@ class FlameSim:
             joint_velocities=np.concatenate([self.data.qvel[self._arm_dof], self.data.qvel[self._finger_dof]]),
         )
 
-    def render(self, camera: str = "front") -> np.ndarray:
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
-        self._renderer.update_scene(self.data, camera)
-        return self._renderer.render()
+    def render(self, camera: str = "front", size: int | None = None) -> np.ndarray:
+        """The camera's frame at `size` pixels (None: the sim's image size, what the robot publishes)."""
+        size = size or self.image_size
+        if size not in self._renderers:
+            # The offscreen buffer is sized when a renderer's context is made: grow it for a larger view.
+            buffer = self.model.vis.global_
+            buffer.offwidth, buffer.offheight = max(buffer.offwidth, size), max(buffer.offheight, size)
+            self._renderers[size] = mujoco.Renderer(self.model, size, size)
+        renderer = self._renderers[size]
+        renderer.update_scene(self.data, camera)
+        return renderer.render()
 
     # -- helpers for tasks and experts -------------------------------------------------------
     def body_pos(self, name: str) -> np.ndarray:
@@ -176,6 +182,6 @@ class FlameSim:
         return self.data.qpos[self._arm_qpos].copy()
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
