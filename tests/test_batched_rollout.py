@@ -101,13 +101,15 @@ def test_lockstep_rollouts_give_the_sequential_episodes(moving_policy, commands,
     assert len({o.arm_positions for o in outcomes}) == len(EPISODES)
 
 
-def test_worker_processes_give_the_sequential_episodes_and_reuse_their_sims(moving_policy):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_pool_gives_the_sequential_episodes_and_reuses_its_sims(moving_policy, workers):
     sequential, _ = _sequential(moving_policy, EPISODES)
-    pool = RolloutPool(TASK, camera_size=SIZE, workers=2)
+    pool = RolloutPool(TASK, camera_size=SIZE, workers=workers)  # 1: in this process; 2: worker processes
     try:
-        for _ in range(2):  # a second round: the workers' kept sims, reset, give the same episodes
+        for _ in range(2):  # a second round: the kept sims, reset, give the same episodes
             outcomes = pool.run(moving_policy, EPISODES, STEPS)
             assert [(o.success, o.steps, o.arm_positions) for o in outcomes] == sequential
+        assert pool.times.steps == 2 * len(EPISODES) * STEPS
     finally:
         pool.close()
 

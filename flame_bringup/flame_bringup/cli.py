@@ -89,9 +89,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         return run_train_benchmark(args.repeats)
     if args.suite == "rollout":
-        from flame_learning.bench import run_rollout_benchmark
+        from flame_learning.bench_rollout import run_rollout_benchmark
 
-        return run_rollout_benchmark(args.repeats)
+        return run_rollout_benchmark(args.task, repeats=args.repeats)
     from flame_bringup.bench_sim import run_sim_node_benchmark
 
     return run_sim_node_benchmark()
@@ -274,6 +274,7 @@ def _add_bench(sub) -> None:
     bench.add_argument("--per-host", type=int, default=100, help="robots per fleet host process (fleet)")
     bench.add_argument("--rounds", type=int, default=2, help="rounds per fleet size (fleet)")
     bench.add_argument("--image-size", type=int, default=64, help="the policy whose weights travel (fleet)")
+    bench.add_argument("--task", default="close_box", help="the FLAME task rolled out (rollout)")
     bench.set_defaults(func=cmd_bench)
 
 

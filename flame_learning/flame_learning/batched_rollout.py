@@ -121,11 +121,8 @@ class RolloutPool:
     def run(self, model: torch.nn.Module, episodes: list[Episode], max_steps: int) -> list[Outcome]:
         """Every episode's outcome, in the order given."""
         if self._local is not None:
-            before = StepTimes(**vars(self._local.times))
             outcomes = self._local.run(model.to(resolve_device(self.device)), episodes, max_steps)
-            after = self._local.times
-            self.last_times.add(StepTimes(after.policy - before.policy, after.physics - before.physics,
-                                     after.render - before.render, after.steps - before.steps))
+            self.times.add(self._local.last_times)
             return outcomes
         self._start()
         policy = (model.config.to_json(), {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()})

@@ -1,6 +1,5 @@
 """`./flame bench train`: local training speed against a bare torch loop, same model, same data,
-same run (the machines are noisy, so only the ratios travel). `./flame bench rollout`: the central
-evaluation's policy in the loop with one torch thread against torch's default."""
+same run (the machines are noisy, so only the ratios travel). (`./flame bench rollout`: bench_rollout.)"""
 
 from __future__ import annotations
 
@@ -76,57 +75,4 @@ def run_train_benchmark(repeats: int = 3, epochs: int = 2) -> int:
         rate = lambda times: SAMPLES * epochs / min(times)  # noqa: E731
         print(f"| {size}×{size} | {rate(bare):,.0f} | {rate(ours):,.0f} | {min(bare) / min(ours):.2f}× | "
               f"{rate(app):,.0f} | {min(bare) / min(app):.2f}× |", flush=True)
-    return 0
-
-
-ROLLOUT_STEPS = 60
-
-
-def _busy_neighbour() -> None:
-    """What the robots do beside the evaluator: torch training with torch's default threads, until killed."""
-    data = synthetic_samples(64, 128)
-    while True:
-        bare_loop(make_policy(64), data, 1)
-
-
-def _rollout_steps_per_s(task: str, threads: int, repeats: int) -> float:
-    """The central evaluation's inner loop: a 64-pixel policy driving an in-process sim, frame by frame."""
-    from .controller import PolicyController
-    from .rollout import SimRobot, run_episode
-
-    torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    robot, controller = SimRobot(task), PolicyController(make_policy(64))
-    try:
-        run_episode(robot, controller, 0, 0, 5)  # the sim built and the renderer warm
-        best = min(_time(lambda: run_episode(robot, controller, 0, 0, ROLLOUT_STEPS)) for _ in range(repeats))
-    finally:
-        robot.close()
-    return ROLLOUT_STEPS / best
-
-
-def run_rollout_benchmark(repeats: int = 3, task: str = "slide_block_to_target") -> int:
-    """Policy-in-the-loop steps/s with one torch thread against torch's default, on an idle machine and
-    beside a busy neighbour (a process training with torch's default threads, as robots do)."""
-    import multiprocessing
-
-    default = torch.get_num_threads()
-    print(f"{task}, {ROLLOUT_STEPS} steps of a 64×64 policy in an in-process sim, best of {repeats}; "
-          f"torch's default: {default} threads")
-    print("| machine | default threads steps/s | 1 thread steps/s | ratio |\n|---|---|---|---|")
-    for label in ("as it is", "with a busy neighbour added"):
-        neighbour = None
-        if label != "as it is":
-            neighbour = multiprocessing.get_context("spawn").Process(target=_busy_neighbour, daemon=True)
-            neighbour.start()
-            time.sleep(5.0)  # the neighbour's torch up and training
-        try:
-            baseline = _rollout_steps_per_s(task, default, repeats)
-            one = _rollout_steps_per_s(task, 1, repeats)
-        finally:
-            if neighbour is not None:
-                neighbour.kill()
-                neighbour.join()
-        print(f"| {label} | {baseline:,.1f} | {one:,.1f} | {one / baseline:.2f}× |", flush=True)
-    torch.set_num_threads(default)
     return 0
