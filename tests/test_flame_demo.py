@@ -249,11 +249,12 @@ def test_methods_run_as_the_paper_describes_them_unless_told_otherwise():
 def test_a_stop_between_two_process_starts_leaves_none_behind(tmp_path, monkeypatch, stage):
     """A signal can land while the fleet is still starting: the sim up and its recorder not yet, or the
     aggregator up and the robots not yet. What was started is stopped all the same."""
-    from flame_bringup import benchmark
+    from flame_bringup import benchmark, recording
     from flame_bringup.presets import PRESETS
 
     env = Fleet(tmp_path / "fleet").env
-    started, real_start_node = [], benchmark.start_node
+    starts = recording if stage == "recording" else benchmark  # the module that starts the stage's processes
+    started, real_start_node = [], starts.start_node
     second = "demo_recorder" if stage == "recording" else None
 
     def start_node(package, executable, *args, **kwargs):
@@ -266,7 +267,7 @@ def test_a_stop_between_two_process_starts_leaves_none_behind(tmp_path, monkeypa
     def start_robot_client(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(benchmark, "start_node", start_node)
+    monkeypatch.setattr(starts, "start_node", start_node)
     monkeypatch.setattr(benchmark, "start_robot_client", start_robot_client)
     preset, run = PRESETS["smoke"], tmp_path / "run"
     with pytest.raises(KeyboardInterrupt):

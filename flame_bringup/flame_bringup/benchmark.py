@@ -9,7 +9,6 @@ ROS 2 only.
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -17,6 +16,7 @@ from pathlib import Path
 
 import yaml
 
+from flame_bringup import recording
 from flame_bringup.presets import Preset
 from flame_bringup.processes import start_node, start_robot_client, stop_all
 from flame_bringup.report import (
@@ -33,10 +33,6 @@ from flame_sim.envs import make_env
 from flame_sim.scene import scene_digest
 from flame_sim.tasks import make_task
 from flame_transport.trust import aggregator_parameters, ensure_keys, robot_parameters
-
-RECORDERS_AT_ONCE = 2  # robots recording at the same time (one core each)
-ENVS_PER_RECORDER = 25  # at most, so the status line moves and a failed recorder costs little
-EVAL_ROBOT = "/eval_recorder"
 
 
 def _now() -> str:
@@ -82,46 +78,25 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
     if not missing:
         print(f"[{_now()}] demonstrations: all {total} found under {bag_root}/{preset.task}, reused")
         return 0.0
-    # The training environments shared out among recorders (a pair of processes each, so not one
-    # per robot for a fleet of hundreds); one more records the held-out environments.
-    train = [e for e in preset.train_envs if e in missing]
-    share = max(1, min(ENVS_PER_RECORDER, math.ceil(len(train) / RECORDERS_AT_ONCE)))
-    jobs = [(f"/recorder_{k // share}", train[k:k + share], preset.fleet.demos_per_client)
-            for k in range(0, len(train), share)]
-    held_out = [e for e in preset.evaluation.validation_env_ids + preset.evaluation.test_env_ids if e in missing]
-    if held_out:
-        jobs.append((EVAL_ROBOT, held_out, preset.evaluation.eval_demos))
-    print(f"[{_now()}] recording {sum(n - _complete(bag_root, preset.task, e) for e, n in missing.items())} "
-          f"expert demonstrations through {len(jobs)} recorder(s), {RECORDERS_AT_ONCE} at a time -> {bag_root}")
-    started, running, status = time.monotonic(), [], StatusLine()
-    processes = []  # every process started here, so a signal between two starts leaves none behind
+    # Training and held-out environments alike, shared out among pairs of processes (not one per
+    # robot for a fleet of hundreds) by the demonstrations each still needs.
+    recorded = {e: _complete(bag_root, preset.task, e) for e in missing}
+    pairs = recording.default_pairs()
+    jobs = recording.share_out(missing, pairs, recorded)
+    to_record = sum(n - recorded[e] for e, n in missing.items())
+    print(f"[{_now()}] recording {to_record} expert demonstrations through {len(jobs)} recorder(s), "
+          f"{min(pairs, len(jobs))} at a time ({recording.usable_cores()} cores) -> {bag_root}")
+    started, status = time.monotonic(), StatusLine()
+
+    def progress(running: list[str]) -> None:
+        have = sum(min(_complete(bag_root, preset.task, e), n) for e, n in wanted.items())
+        status.update(f"[{_now()}] demonstrations {have}/{total} "
+                      f"({time.monotonic() - started:.0f} s; recording: {', '.join(running)})")
+
     try:
-        while jobs or running:
-            while jobs and len(running) < RECORDERS_AT_ONCE:
-                namespace, env_ids, demos = jobs.pop(0)
-                name = namespace.strip("/")
-                sim = start_node("flame_sim", "sim_node", logs / f"{name}_sim.log", env=env, namespace=namespace,
-                                 task=preset.task, env_id=env_ids[0])
-                processes.append(sim)
-                recorder = start_node("flame_client", "demo_recorder", logs / f"{name}_recorder.log", env=env,
-                                      namespace=namespace, task=preset.task, env_ids=env_ids, demos=demos,
-                                      bag_root=str(bag_root))
-                processes.append(recorder)
-                running.append((name, sim, recorder))
-            for job in list(running):
-                name, sim, recorder = job
-                if recorder.poll() is not None:
-                    stop_all([sim])
-                    running.remove(job)
-                    if recorder.returncode != 0:
-                        raise RuntimeError(f"the demo recorder of {name} failed (exit {recorder.returncode}); "
-                                           f"see {logs / (name + '_recorder.log')}")
-            have = sum(min(_complete(bag_root, preset.task, e), n) for e, n in wanted.items())
-            status.update(f"[{_now()}] demonstrations {have}/{total} "
-                            f"({time.monotonic() - started:.0f} s; recording: {', '.join(j[0] for j in running)})")
-            time.sleep(0.5)
-    finally:
-        stop_all(processes)
+        recording.run_pairs(preset.task, jobs, bag_root, logs, env, pairs, progress, poll_s=0.5)
+    except recording.RecordingFailed as err:
+        raise RuntimeError(str(err)) from None
     elapsed = time.monotonic() - started
     have = sum(min(_complete(bag_root, preset.task, e), n) for e, n in wanted.items())
     if have < total:  # a recorder stopped by a signal exits 0 with its job unfinished
@@ -180,7 +155,7 @@ def _robot_rows(preset: Preset, bag_root: Path, keys: Path, seed: int) -> list[d
                      "num_samples": _num_samples(bag_dir, preset.fleet.demos_per_client),
                      # The policy's shape comes with every instruction (the FLAME ServerApp's model-args).
                      "node_config": f"bag-dir='{bag_dir}' demos={preset.fleet.demos_per_client} seed={seed + e} "
-                                    f"torch-threads=1 {attack_config}".rstrip(),
+                                    f"torch-threads=1 device={preset.fleet.device} {attack_config}".rstrip(),
                      "private_key": robot_parameters(keys, client_id)["private_key"]})
     return rows
 

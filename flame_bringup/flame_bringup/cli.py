@@ -84,6 +84,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from flame_bringup.bench_fleet import run_fleet_benchmark
 
         return run_fleet_benchmark(args)
+    if args.suite == "record":
+        from flame_bringup.bench_record import run_record_benchmark
+
+        return _stopping_the_fleet_on_sigterm(run_record_benchmark, args)
     if args.suite == "train":
         from flame_learning.bench import run_train_benchmark
 
@@ -267,7 +271,7 @@ def _add_scene_tools(sub) -> None:
 
 def _add_bench(sub) -> None:
     bench = sub.add_parser("bench", help="speed benchmarks")
-    bench.add_argument("suite", choices=["transport", "fleet", "sim", "train", "rollout"])
+    bench.add_argument("suite", choices=["transport", "fleet", "sim", "train", "rollout", "record"])
     bench.add_argument("--clients", type=int, default=20, help="clients in the FedAvg round benchmark")
     bench.add_argument("--repeats", type=int, default=5)
     bench.add_argument("--robots", type=int, nargs="+", default=[20, 100, 400], help="fleet sizes (fleet)")
@@ -275,6 +279,13 @@ def _add_bench(sub) -> None:
     bench.add_argument("--rounds", type=int, default=2, help="rounds per fleet size (fleet)")
     bench.add_argument("--image-size", type=int, default=64, help="the policy whose weights travel (fleet)")
     bench.add_argument("--task", default="close_box", help="the FLAME task rolled out (rollout)")
+    bench.add_argument("--train-envs", type=int, default=4, help="training environments to record (record)")
+    bench.add_argument("--demos", type=int, default=4, help="demonstrations per training environment (record)")
+    bench.add_argument("--held-out-envs", type=int, default=6, help="held-out environments to record (record)")
+    bench.add_argument("--held-out-demos", type=int, default=1, help="demonstrations per held-out environment "
+                       "(record)")
+    bench.add_argument("--pairs", type=int, default=0, help="pairs recording at once the new way; 0: "
+                       "recording.PAIRS_PER_CORE per usable core (record)")
     bench.set_defaults(func=cmd_bench)
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -43,10 +44,21 @@ class DriftError(RecordingError):
     """The robot left the expert's copy of the scene; only this episode is lost."""
 
 
+@dataclass(frozen=True)
+class Expected:
+    """A step as the expert's copy of the scene has it: the arm's joints the robot must match, and
+    the expert's command for the step (None: the episode ends here)."""
+
+    arm: np.ndarray
+    command: tuple[np.ndarray, float] | None
+
+
 PARAMETERS = [
     ParameterSpec("task", "slide_block_to_target", "the FLAME task whose expert teleoperates the robot"),
     ParameterSpec("env_ids", [0], "the environments to record, one after the other (the robot is reset to each)"),
     ParameterSpec("demos", 10, "successful demonstrations wanted per environment", low=1),
+    ParameterSpec("env_demos", [], "successful demonstrations wanted of each of env_ids, in their order "
+                  "(a job of environments that want different numbers); empty: `demos` of each"),
     ParameterSpec("bag_root", "bags", "folder of the bags: <bag_root>/<task>/env_<id>/episode_<k>/"),
     ParameterSpec("index_seed", 0, "seed of the environment index, as the sim node's"),
     ParameterSpec("env_index", "", "a JSON environment index (./flame envs); empty: derived from task and index_seed"),
@@ -61,13 +73,14 @@ class DemoRecorder(Node):
     def __init__(self):
         super().__init__("demo_recorder", **AUTO_DECLARE)
         p = declare_parameters(self, PARAMETERS)
-        self.task, self.env_ids, self.demos = p["task"], p["env_ids"], p["demos"]
+        self.task, self.env_ids = p["task"], p["env_ids"]
         self.bag_root, self.index_seed, index_path = Path(p["bag_root"]), p["index_seed"], p["env_index"]
         self.max_attempts, self.step_timeout, self.max_steps = p["max_attempts"], p["step_timeout"], p["max_steps"]
         if self.task not in TASKS:
             raise StartupError(f"unknown task '{self.task}'; known: {', '.join(TASKS)}")
         if not self.env_ids or min(self.env_ids) < 0:
             raise StartupError(f"env_ids must list non-negative environment ids, got {self.env_ids}")
+        self.wanted = self._wanted(self.env_ids, p["demos"], p["env_demos"])
         try:
             self.index = load_index(Path(index_path)) if index_path else None
         except ValueError as err:
@@ -83,8 +96,19 @@ class DemoRecorder(Node):
             self.robot.wait_for_robot()
         except contract.RobotRefused as err:
             raise RecordingError(f"{err} (is a sim node running in namespace {self.namespace}?)") from None
-        for env_id in self.env_ids:
-            self._record_env(self._spec(env_id))
+        for env_id, demos in self.wanted.items():
+            self._record_env(self._spec(env_id), demos)
+
+    @staticmethod
+    def _wanted(env_ids: list[int], demos: int, env_demos: list[int]) -> dict[int, int]:
+        if len(set(env_ids)) != len(env_ids):
+            raise StartupError(f"env_ids names an environment twice: {env_ids}")
+        if not env_demos:
+            return {e: demos for e in env_ids}
+        if len(env_demos) != len(env_ids) or not all(isinstance(n, int) and n >= 1 for n in env_demos):
+            raise StartupError(f"env_demos must give a number of at least 1 for each of the {len(env_ids)} "
+                               f"env_ids, got {env_demos}")
+        return dict(zip(env_ids, env_demos))
 
     def _spec(self, env_id: int) -> EnvSpec:
         if self.index is not None:
@@ -93,7 +117,7 @@ class DemoRecorder(Node):
             return self.index[env_id]
         return make_env(self.task, env_id, self.index_seed)
 
-    def _record_env(self, spec: EnvSpec) -> None:
+    def _record_env(self, spec: EnvSpec, demos: int) -> None:
         directory = bags.env_dir(self.bag_root, spec.task, spec.env_id)
         listing = bags.list_bags(directory)
         for half in listing.half_written:
@@ -107,12 +131,12 @@ class DemoRecorder(Node):
         attempt = max((bags.read_description(b)["attempt"] + 1 for b in listing.complete), default=0)
         shadow = FlameSim(make_task(spec.task), spec.factors)  # physics only: never rendered
         failures = 0
-        if have < self.demos:
-            self.get_logger().info(f"{spec.task} env {spec.env_id}: recording {self.demos - have} demonstration(s)")
-        while have < self.demos:
-            if failures >= self.max_attempts * self.demos:
+        if have < demos:
+            self.get_logger().info(f"{spec.task} env {spec.env_id}: recording {demos - have} demonstration(s)")
+        while have < demos:
+            if failures >= self.max_attempts * demos:
                 raise RecordingError(f"env {spec.env_id}: {failures} failed expert episodes, only {have} of "
-                                     f"{self.demos} demonstrations recorded")
+                                     f"{demos} demonstrations recorded")
             seed = demo_seed(spec.seed, attempt)
             started = time.perf_counter()
             steps = self._record_episode(spec, shadow, directory, have, attempt, seed, scene)
@@ -121,7 +145,7 @@ class DemoRecorder(Node):
                 failures += 1
                 continue
             have += 1
-            print(f"{spec.task} env {spec.env_id}: demonstration {have}/{self.demos} recorded "
+            print(f"{spec.task} env {spec.env_id}: demonstration {have}/{demos} recorded "
                   f"({steps} steps, {time.perf_counter() - started:.1f} s)", flush=True)
         shadow.close()
 
@@ -132,7 +156,7 @@ class DemoRecorder(Node):
             first_state = self.robot.reset(spec.env_id, seed)
         except (TimeoutError, contract.RobotRefused) as err:
             raise RecordingError(str(err)) from None
-        shadow.reset(seed)
+        shadow.reset_scene(seed)
         expert = WaypointExpert(shadow, shadow.task.expert_waypoints(shadow))
         bag = bags.EpisodeBag(directory, episode, {
             **spec.to_json(), "index_seed": self.index_seed, "episode": episode, "attempt": attempt,
@@ -141,18 +165,20 @@ class DemoRecorder(Node):
             namespace=self.namespace)
         try:
             step, success, state = 0, False, first_state
+            expected = self._expect(shadow, expert, step)
             while True:
                 joints, success, stamp = self._record_state(bag, state)
-                drift = float(np.max(np.abs(joints[:7] - shadow.arm_positions())))
+                drift = float(np.max(np.abs(joints[:7] - expected.arm)))
                 if drift > DRIFT_TOLERANCE:
                     raise DriftError(f"env {spec.env_id} seed {seed} step {step}: the robot drifted "
                                          f"{drift:.2e} rad from the expert's copy of the scene")
-                if success or shadow.done or expert.finished or 0 < self.max_steps <= step:
+                if success or expected.command is None:
                     break
-                velocity, gripper = expert.act()
-                self._command(bag, stamp, velocity, gripper)
-                shadow.step(velocity, gripper)
+                self._command(bag, stamp, *expected.command)
+                # While the robot steps, the copy takes the same step and the expert plans the next.
+                shadow.step(*expected.command)
                 step += 1
+                expected = self._expect(shadow, expert, step)
                 state = self._next_state()
         except DriftError as err:
             bag.discard()
@@ -168,6 +194,12 @@ class DemoRecorder(Node):
             return None
         bag.commit(success=True, steps=step)
         return step
+
+    def _expect(self, shadow: FlameSim, expert: WaypointExpert, step: int) -> Expected:
+        """What the copy of the scene says of this step, before the robot's state for it arrives: the
+        expert plans only in the copy, so its next command does not wait for the robot."""
+        stop = shadow.done or expert.finished or 0 < self.max_steps <= step
+        return Expected(shadow.arm_positions(), None if stop else expert.act())
 
     def _next_state(self) -> dict:
         try:
@@ -186,9 +218,13 @@ class DemoRecorder(Node):
         return np.asarray(joints.position), success, stamp
 
     def _command(self, bag: bags.EpisodeBag, stamp: int, velocity: np.ndarray, gripper: float) -> None:
-        velocity_msg, gripper_msg = self.robot.command(velocity, gripper)
-        bag.write(contract.GRIPPER_COMMAND, stamp, serialize_message(gripper_msg))
-        bag.write(contract.VELOCITY_COMMAND, stamp, serialize_message(velocity_msg))
+        """Send one step's commands and record them, as the same bytes (padding zeroed)."""
+        velocity_msg, gripper_msg = contract.command_messages(velocity, gripper)
+        velocity_cdr = bags.canonical_cdr(contract.VELOCITY_COMMAND, serialize_message(velocity_msg))
+        gripper_cdr = bags.canonical_cdr(contract.GRIPPER_COMMAND, serialize_message(gripper_msg))
+        self.robot.send(velocity_cdr, gripper_cdr)
+        bag.write(contract.GRIPPER_COMMAND, stamp, gripper_cdr)
+        bag.write(contract.VELOCITY_COMMAND, stamp, velocity_cdr)
 
 
 def _record(node: DemoRecorder) -> None:
@@ -201,7 +237,7 @@ def _record(node: DemoRecorder) -> None:
 
 def main() -> int:
     return run_node("demo_recorder", DemoRecorder, main_thread=_record, threads=1, parameters=PARAMETERS,
-                    summary=__doc__)
+                    summary=__doc__, event_driven=True)
 
 
 if __name__ == "__main__":

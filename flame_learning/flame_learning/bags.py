@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
-from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from flame_transport import robot_contract as contract
@@ -83,6 +83,30 @@ def read_description(bag: Path) -> dict:
         raise BagError(f"{bag} has no metadata.yaml (a half-written bag?)") from None
     except (KeyError, TypeError, json.JSONDecodeError, yaml.YAMLError) as err:
         raise BagError(f"{bag}: metadata.yaml holds no FLAME description ({type(err).__name__}: {err})") from None
+
+
+def canonical_cdr(topic: contract.Topic, serialized: bytes) -> bytes:
+    """A message's CDR bytes with the alignment padding zeroed. rclpy leaves padding uninitialised
+    (the 4 bytes before a Float64MultiArray's data hold whatever the buffer held), so one message
+    serialized in two processes can differ there; a recorder that sends and records these bytes
+    records the same demonstration as the same bytes."""
+    return bytes(TYPESTORE.serialize_cdr(TYPESTORE.deserialize_cdr(serialized, topic.type_name), topic.type_name))
+
+
+@dataclass(frozen=True)
+class RecordedMessage:
+    topic: str       # relative to the recording robot's namespace, as the robot contract names it
+    log_time: int    # ns
+    data: bytes      # the CDR bytes
+
+
+def recorded_messages(bag: Path) -> list[RecordedMessage]:
+    """A FLAME bag's messages in the order the bag gives them (by log time), their topics without the
+    namespace the robot was recorded under: the same demonstration recorded by another recorder, in
+    another namespace, lists the same."""
+    prefix = read_description(bag)["namespace"].rstrip("/") + "/"
+    with Reader(bag) as reader:
+        return [RecordedMessage(c.topic.removeprefix(prefix), t, bytes(data)) for c, t, data in reader.messages()]
 
 
 class EpisodeBag:

@@ -67,6 +67,13 @@ class FlameSim:
 
     # -- episode ---------------------------------------------------------------------------
     def reset(self, seed: int) -> Observation:
+        """A new episode for the seed; its first observation (rendered)."""
+        self.reset_scene(seed)
+        return self.observation()
+
+    def reset_scene(self, seed: int) -> None:
+        """A new episode for the seed, not rendered: a physics-only copy of the scene (the recorder's
+        expert plans in one) never builds a renderer, which costs a GL context and a frame a reset."""
         rng = np.random.default_rng(seed)
         mujoco.mj_resetData(self.model, self.data)
         self.data.eq_active[[eq for eq, _ in self._attachments]] = 0
@@ -88,7 +95,6 @@ class FlameSim:
         for _ in range(10):  # let objects settle on the table
             mujoco.mj_step(self.model, self.data)
         self.steps = 0
-        return self.observation()
 
     def step(self, joint_velocities, gripper: float) -> None:
         """One control step. Rendering is left to `observation()`: experts and physics-only

@@ -206,7 +206,7 @@ class SimNode(Node):
 
 def main() -> int:
     # One thread: the renderer's EGL context belongs to the thread that created it.
-    return run_node("sim_node", SimNode, threads=1, parameters=PARAMETERS, summary=__doc__)
+    return run_node("sim_node", SimNode, threads=1, parameters=PARAMETERS, summary=__doc__, event_driven=True)
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import rclpy
 from rclpy._rclpy_pybind11 import RCLError, UnknownROSArgsError
 from rclpy.exceptions import InvalidHandle, InvalidParameterTypeException
 from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
 from .memory import keep_large_buffers
@@ -112,7 +113,7 @@ def _log_stopping(node: Node, why, had_a_job: bool) -> None:
 
 def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node], None] | None = None,
              threads: int | Callable[[Node], int] = 4, *,
-             parameters: Sequence | Mapping[str, Sequence], summary: str = "") -> int:
+             parameters: Sequence | Mapping[str, Sequence], summary: str = "", event_driven: bool = False) -> int:
     """Build the node and spin it on a multi-threaded executor until shutdown.
 
     With `main_thread`, the executor spins in the background while `main_thread(node)` runs
@@ -120,7 +121,8 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     callback on the thread that built the node (needed where a GL context is bound to it);
     `threads` may be a function of the built node (a fleet host wants one per robot).
     `parameters` are the ParameterSpecs the node declares (or titled sections of them), and `summary`
-    says what it does: both are what `-h`/`--help` prints.
+    says what it does: both are what `-h`/`--help` prints. `event_driven` (with `threads=1`) spins
+    rclpy's EventsExecutor instead, for nodes whose work is many small messages.
     """
     if wants_help(sys.argv):
         print(help_text(name, summary, parameters))
@@ -149,7 +151,14 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         return 0
     if callable(threads):
         threads = threads(node)
-    executor = SingleThreadedExecutor() if threads == 1 else ServingExecutor(node, num_threads=threads)
+    # rclpy's Python executors rebuild the wait set of every entity of the node (its parameter services
+    # too) at each wake-up, and a lockstep step (sim node, demo recorder) wakes them several times: the
+    # EventsExecutor (C++, rclpy.experimental since Jazzy) recorded the same demonstrations with 17 %
+    # less CPU. Exceptions escaping a callback still come out of spin_once, to spin_serving.
+    if event_driven and threads != 1:
+        raise ValueError("an event-driven node runs its callbacks on one thread (threads=1)")
+    executor = (EventsExecutor() if event_driven else SingleThreadedExecutor() if threads == 1
+                else ServingExecutor(node, num_threads=threads))
     executor.add_node(node)
     stopping = threading.Event()
     spinner = None

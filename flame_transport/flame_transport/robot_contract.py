@@ -80,8 +80,12 @@ class StepInbox:
 
     def _on_message(self, topic: Topic, msg) -> None:
         with self._arrived:
-            self._received[topic].append(msg)
-            self._arrived.notify_all()
+            queue = self._received[topic]
+            queue.append(msg)
+            # A waiter wants whole steps: wake it only when this message completes one (the last of
+            # the step's topics to arrive), not once per topic.
+            if all(len(q) >= len(queue) for q in self._received.values()):
+                self._arrived.notify_all()
 
     def clear(self) -> None:
         """Call before a reset: what follows is the new episode's."""
@@ -97,6 +101,11 @@ class StepInbox:
                 raise TimeoutError(f"the robot published no {', '.join(missing)} for step {step} "
                                    f"within {timeout:g} s")
             return {topic: queue[step] for topic, queue in self._received.items()}
+
+
+def command_messages(velocity, gripper: float) -> tuple[Float64MultiArray, Float64]:
+    """One step's commands: 7 joint velocities (rad/s) and the gripper's (1 open, 0 closed)."""
+    return Float64MultiArray(data=[float(v) for v in velocity]), Float64(data=float(gripper))
 
 
 def call_service(client, request, timeout: float):
@@ -144,12 +153,16 @@ class LockstepDriver:
     def command(self, velocity, gripper: float) -> tuple[Float64MultiArray, Float64]:
         """Send one step's commands (the gripper first: a lockstep robot steps on the velocity
         command, with the gripper command in force); returns the two messages sent."""
-        gripper_msg = Float64(data=float(gripper))
-        velocity_msg = Float64MultiArray(data=[float(v) for v in velocity])
-        self._gripper.publish(gripper_msg)
-        self._velocity.publish(velocity_msg)
-        self.step += 1
+        velocity_msg, gripper_msg = command_messages(velocity, gripper)
+        self.send(velocity_msg, gripper_msg)
         return velocity_msg, gripper_msg
+
+    def send(self, velocity: Float64MultiArray | bytes, gripper: Float64 | bytes) -> None:
+        """Send one step's commands, as messages or as their CDR bytes (a recorder sends the very
+        bytes it records); the gripper first, as in `command`."""
+        self._gripper.publish(gripper)
+        self._velocity.publish(velocity)
+        self.step += 1
 
     def state(self) -> dict[Topic, object]:
         """The state after the commands sent so far (TimeoutError if the robot stays silent)."""
