@@ -55,6 +55,22 @@ def test_training_is_deterministic_for_a_seed(bag_root):
         assert torch.equal(pa, pb), name
 
 
+def test_the_fused_adam_follows_the_per_parameter_adams_loss_curve(bag_root):
+    """The fused kernel train() uses is torch's Adam rounded differently: over five epochs its losses stay
+    within 1e-3 (relative) of the reference implementation's, and the weights within 1e-3."""
+    data = load_client_data(bags.env_dir(bag_root, TASK, ENV), image_size=32)
+    curves, models = {}, {}
+    for fused in (False, True):
+        torch.manual_seed(3)
+        models[fused], curves[fused] = make_policy(32), []
+        train(models[fused], data.train, TrainConfig(local_epochs=5, learning_rate=1e-3, seed=3),
+              on_epoch=lambda _epoch, loss, curve=curves[fused]: curve.append(loss), fused_adam=fused)
+    assert curves[True][-1] < curves[True][0]
+    np.testing.assert_allclose(curves[True], curves[False], rtol=1e-3)
+    for (name, fused), reference in zip(models[True].state_dict().items(), models[False].state_dict().values()):
+        torch.testing.assert_close(fused, reference, rtol=1e-3, atol=1e-3, msg=name)
+
+
 def _message(kind: str, model, config: dict) -> Message:
     set_task_identity(run_id=1, node_id=SUPERLINK_NODE_ID)
     content = RecordDict({"arrays": ArrayRecord(model.state_dict()), "config": ConfigRecord(config)})

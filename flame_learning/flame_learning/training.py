@@ -52,12 +52,19 @@ class TrainConfig:
 
 
 def train(model: nn.Module, data: Samples, config: TrainConfig,
-          on_epoch: Callable[[int, float], None] | None = None) -> float:
-    """Train in place; returns the mean loss of the last epoch."""
+          on_epoch: Callable[[int, float], None] | None = None, *, fused_adam: bool = True) -> float:
+    """Train in place, on the device the model's parameters are on; returns the mean loss of the last epoch.
+
+    Each batch is drawn and prepared on the CPU, where the seeded generator draws its order, augmentation
+    and blanked states (so a device changes no random number), then moved to the model's device.
+    `fused_adam` False takes torch's per-parameter Adam: the reference that tests and `./flame bench train`
+    compare the fused kernel against (same update, rounded differently; 1.2-1.5x faster epochs on CPU)."""
     if len(data) == 0:
         raise ValueError("no training samples")
+    device = model_device(model)
     generator = torch.Generator().manual_seed(config.seed)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay,
+                                 fused=fused_adam)
     loss_fn = nn.MSELoss()
     model.train()
     epoch_loss = float("nan")
@@ -66,9 +73,9 @@ def train(model: nn.Module, data: Samples, config: TrainConfig,
         total, seen = 0.0, 0
         for start in range(0, len(data), config.batch_size):
             batch = order[start:start + config.batch_size]
-            images = augment(pixels(data.images[batch]), config.augment, generator)
-            prediction = model(images, blank_states(data.states[batch], config.state_dropout, generator))
-            loss = loss_fn(prediction, data.actions[batch])
+            images = augment(pixels(data.images[batch]), config.augment, generator).to(device)
+            states = blank_states(data.states[batch], config.state_dropout, generator).to(device)
+            loss = loss_fn(model(images, states), data.actions[batch].to(device))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -78,6 +85,11 @@ def train(model: nn.Module, data: Samples, config: TrainConfig,
         if on_epoch is not None:
             on_epoch(epoch + 1, epoch_loss)
     return epoch_loss
+
+
+def model_device(model: nn.Module) -> torch.device:
+    """Where the model's parameters are (the caller moved it there: flame_learning.devices.resolve_device)."""
+    return next(model.parameters()).device
 
 
 def blank_states(states: torch.Tensor, fraction: float, generator: torch.Generator) -> torch.Tensor:
@@ -101,15 +113,18 @@ class OfflineMetrics:
 
 @torch.no_grad()
 def offline_metrics(model: nn.Module, data: Samples) -> OfflineMetrics:
-    """Both offline metrics of the policy on held-out demonstrations, in one pass over batches of 32."""
+    """Both offline metrics of the policy on held-out demonstrations, in one pass over batches of 32, on the
+    model's device. Forward batches of 32 are kept: larger ones (128, 512) were no faster on the CPU
+    (`./flame bench train`'s notes), and neither was inference_mode."""
     if len(data) == 0:
         raise ValueError("no samples to evaluate")
     model.eval()
+    device = model_device(model)
     squared, batch_means, batches = 0.0, 0.0, 0
     for start in range(0, len(data), ELSA_BATCH_SIZE):
         end = start + ELSA_BATCH_SIZE
-        prediction = model(pixels(data.images[start:end]), data.states[start:end])
-        target = data.actions[start:end]
+        prediction = model(pixels(data.images[start:end].to(device)), data.states[start:end].to(device))
+        target = data.actions[start:end].to(device)
         squared += float(((prediction - target) ** 2).sum())
         batch_means += float(((raw_actions(prediction) - raw_actions(target)) ** 2).mean())
         batches += 1
