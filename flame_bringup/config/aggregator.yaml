@@ -15,11 +15,11 @@
     train_config: '{"local-epochs": 5, "batch-size": 32, "learning-rate": 0.001, "weight-decay": 0.00001}'
     evaluation:                # ... or as a YAML mapping (on the command line: -p evaluation.task:=close_box)
       task: close_box
-      validation_envs: [400, 401, 402, 403, 404]
+      validation_envs: [400, 401, 402, 403, 404, 405, 406, 407, 408, 409]
       test_envs: [410, 411, 412, 413, 414, 415, 416, 417, 418, 419]
       bag_root: bags
-      episodes: 2
-      demos_per_env: 2
+      episodes: 5
+      demos_per_env: 10
       max_steps: 300
     run_dir: runs/from-params-file
     heartbeat_timeout: 10

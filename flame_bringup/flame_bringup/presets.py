@@ -221,10 +221,12 @@ PRESETS = {
     "smoke": _preset("smoke", task="close_box", strategy="fedavg", clients=2, clients_per_round=2, demos_per_client=2,
                      eval_demos=1, rounds=2, local_epochs=1, batch_size=32, learning_rate=1e-3, weight_decay=1e-5,
                      image_size=64, validation_envs=1, test_envs=1, rollouts_per_env=1),
-    # `./flame demo`: long enough to show learning on 2 CPU cores.
+    # `./flame demo`: long enough to show learning on 2 CPU cores, judged by the paper's protocol (10
+    # validation and 10 test environments × 5 rollouts of up to 300 steps, 10 held-out demonstrations each).
     "default": _preset("default", task="close_box", strategy="fedavg", clients=8, clients_per_round=8,
-                       demos_per_client=10, eval_demos=2, rounds=8, local_epochs=5, batch_size=32, learning_rate=1e-3,
-                       weight_decay=1e-5, image_size=64, validation_envs=5, test_envs=10, rollouts_per_env=2),
+                       demos_per_client=10, eval_demos=10, rounds=8, local_epochs=5, batch_size=32,
+                       learning_rate=1e-3, weight_decay=1e-5, image_size=64, validation_envs=10, test_envs=10,
+                       rollouts_per_env=5),
     # Byzantine robots measured (docs/results/byzantine.md): 8 robots, all sampled every round, so a
     # robust strategy sees every attacker; run with --attack/--attacks and --attackers.
     "byzantine": _preset("byzantine", task="close_box", strategy="fedavg", clients=8, clients_per_round=8,

@@ -15,6 +15,8 @@ Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
   train-fraction  share of episodes trained on, the rest is the local validation split (0.9)
   seed            split and shuffling seed (0)
   torch-threads   threads torch may use in this process (0: torch's default)
+  device          where the robot trains: auto (CUDA where torch sees it, else the CPU), cpu or cuda
+                  (flame_learning.devices; default auto)
 Train config from the strategy: local-epochs, batch-size, learning-rate, weight-decay, augment,
 state-dropout (flame_learning.training.TrainConfig).
 
@@ -35,6 +37,7 @@ from flwr.clientapp import ClientApp
 from flame_client.progress import report
 from flame_learning.checkpoints import MODEL_ARGS_KEY
 from flame_learning.dataset import BagTopics, ClientData, Samples, load_client_data
+from flame_learning.devices import resolve_device
 from flame_learning.policy import (
     PAPER_GRIPPER_INPUT,
     PAPER_IMAGE_NORM,
@@ -71,7 +74,7 @@ def robot_setup(msg: Message, context: Context) -> tuple[BCPolicy, ClientData, i
                         demos, BagTopics.from_node_config(config))
     model = policy_from(policy)
     model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
-    return model, data, seed
+    return model.to(resolve_device(str(config.get("device", "auto")))), data, seed
 
 
 def _policy_config(msg: Message, node_config) -> PolicyConfig:
@@ -108,7 +111,7 @@ def train_reply(msg: Message, context: Context,
         stage="training", epoch=epoch, total_epochs=config.local_epochs, loss=loss,
         fraction=epoch / config.local_epochs))
     metrics = {"num-examples": len(samples), "train_loss": loss}
-    return Message(content=RecordDict({"arrays": ArrayRecord(model.state_dict()),
+    return Message(content=RecordDict({"arrays": ArrayRecord(model.cpu().state_dict()),
                                        "metrics": MetricRecord(metrics)}), reply_to=msg)
 
 
