@@ -342,3 +342,11 @@ def test_colour_jitter_changes_each_frames_colours_within_range_and_composes():
     for bad in ("random_shift+random_shift", "random_shift+", "none+colour_jitter"):
         with pytest.raises(ValueError, match=f"augment must be one of .*, got '{re.escape(bad)}'"):
             TrainConfig(augment=bad)
+
+
+def test_every_bench_train_table_holds_the_variants_its_rows_are_compared_with():
+    from flame_learning.bench import BARE, DEFAULT_THREADS_VARIANTS, VARIANTS
+    for table in (VARIANTS, DEFAULT_THREADS_VARIANTS):
+        names = {variant.name for variant in table}
+        assert BARE in names
+        assert {variant.reference for variant in table} <= names

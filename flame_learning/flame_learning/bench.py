@@ -118,13 +118,13 @@ VARIANTS = (
     Variant("+ Adam(fused=True)", _bare(Tweak(adam={"fused": True})), BARE),
     Variant("+ channels_last", _bare(Tweak(channels_last=True)), BARE),
     Variant("+ torch.compile (compile time included)", _bare(Tweak(compile=True)), BARE),
-    Variant(TRAIN_BEFORE, lambda data, size, epochs: train_losses(data, size, epochs, fused_adam=False),
-            TRAIN_BEFORE),
+    BEFORE := Variant(TRAIN_BEFORE, lambda data, size, epochs: train_losses(data, size, epochs, fused_adam=False),
+                      TRAIN_BEFORE),
     CHOSEN := Variant("flame train(), chosen: Adam(fused=True)", train_losses, TRAIN_BEFORE),
     Variant("chosen, with weights in/out as Flower records", round_with_records, TRAIN_BEFORE),
 )
-# Checked at torch's default threads as well: the baseline and the configuration train() uses.
-DEFAULT_THREADS_VARIANTS = (VARIANTS[0], CHOSEN)
+# Checked at torch's default threads as well: the baseline, and train() before and after.
+DEFAULT_THREADS_VARIANTS = (VARIANTS[0], BEFORE, CHOSEN)
 
 
 def _time(fn) -> float:
