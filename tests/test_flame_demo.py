@@ -278,3 +278,28 @@ def test_a_stop_between_two_process_starts_leaves_none_behind(tmp_path, monkeypa
     assert [Path(p.args[0]).name for p in started] == ["sim_node" if stage == "recording" else "aggregator"]
     assert all(p.poll() is not None for p in started)
     assert not _domain_processes(env["ROS_DOMAIN_ID"]), "processes left running"
+
+
+def test_robots_that_exit_stop_the_demo_with_their_error(tmp_path, monkeypatch):
+    """The aggregator waits for its robots for ever; the demo must not: a robot that exits is reported
+    with the last line of its log, and once too few are left for a round the demo stops and says why."""
+    from flame_bringup import benchmark
+    from flame_bringup.presets import PRESETS
+
+    real_rows = benchmark._robot_rows
+
+    def unparseable_node_config(*args):
+        rows = real_rows(*args)
+        for row in rows:
+            row["node_config"] += " device=auto"  # Flower's config syntax wants strings quoted
+        return rows
+
+    monkeypatch.setattr(benchmark, "_robot_rows", unparseable_node_config)
+    env = Fleet(tmp_path / "fleet").env
+    run = tmp_path / "run"
+    started = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"only 0 robot\(s\) left running, fewer than the 2 a round needs; "
+                                           r"robot_\d+ exited first: .*invalid format.*robot_\d+\.log"):
+        benchmark.federate(PRESETS["smoke"], tmp_path / "bags", run, run / "logs", env)
+    assert time.monotonic() - started < 120
+    assert not _domain_processes(env["ROS_DOMAIN_ID"]), "processes left running"

@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
@@ -155,30 +157,73 @@ def _robot_rows(preset: Preset, bag_root: Path, keys: Path, seed: int) -> list[d
                      "num_samples": _num_samples(bag_dir, preset.fleet.demos_per_client),
                      # The policy's shape comes with every instruction (the FLAME ServerApp's model-args).
                      "node_config": f"bag-dir='{bag_dir}' demos={preset.fleet.demos_per_client} seed={seed + e} "
-                                    f"torch-threads=1 device={preset.fleet.device} {attack_config}".rstrip(),
+                                    f"torch-threads=1 device='{preset.fleet.device}' {attack_config}".rstrip(),
                      "private_key": robot_parameters(keys, client_id)["private_key"]})
     return rows
 
 
+@dataclass
+class RobotProcess:
+    """A process the demo started for robots: one robot client, or a fleet host of several."""
+
+    process: subprocess.Popen
+    robots: int
+    log: Path
+
+    def exit_line(self) -> str:
+        """What the process said last (a traceback's last line names its error)."""
+        lines = [line for line in self.log.read_text(errors="replace").splitlines() if line.strip()] \
+            if self.log.is_file() else []
+        return (lines[-1].strip()[:300] if lines else "its log is empty") + f"; see {self.log}"
+
+
 def start_robots(preset: Preset, bag_root: Path, keys: Path, logs: Path, env: dict, seed: int,
-                 processes: list) -> None:
+                 processes: list) -> list[RobotProcess]:
     """The robot clients: a process each, or (`robots_per_host`) fleet hosts of that many robots, each
     appended to `processes` as it starts (a signal midway leaves the caller all there is to stop).
     Robots share the cores: one torch thread each keeps them from fighting over them."""
     rows = _robot_rows(preset, bag_root, keys, seed)
     aggregator_key = robot_parameters(keys, "")["aggregator_key"]
+    started = []
     if not preset.fleet.robots_per_host:
         for row in rows:
-            processes.append(start_robot_client(row.pop("client_id"), row.pop("client_app"), logs, env=env,
-                                                aggregator_key=aggregator_key, **row))
-        return
+            client_id = row.pop("client_id")
+            started.append(RobotProcess(start_robot_client(client_id, row.pop("client_app"), logs, env=env,
+                                                           aggregator_key=aggregator_key, **row),
+                                        1, logs / f"{client_id}.log"))
+            processes.append(started[-1].process)
+        return started
     for host, k in enumerate(range(0, len(rows), preset.fleet.robots_per_host)):
         robots_file = logs.parent / "fleet" / f"fleet_{host}.yaml"
         robots_file.parent.mkdir(parents=True, exist_ok=True)
-        robots_file.write_text(yaml.safe_dump({"robots": rows[k:k + preset.fleet.robots_per_host]}, sort_keys=False))
-        processes.append(start_node("flame_client", "fleet", logs / f"fleet_{host}.log", env=env,
-                                    node_name=f"fleet_{host}", robots_file=str(robots_file),
-                                    aggregator_key=aggregator_key, torch_threads=1))
+        hosted = rows[k:k + preset.fleet.robots_per_host]
+        robots_file.write_text(yaml.safe_dump({"robots": hosted}, sort_keys=False))
+        log = logs / f"fleet_{host}.log"
+        started.append(RobotProcess(start_node("flame_client", "fleet", log, env=env, node_name=f"fleet_{host}",
+                                               robots_file=str(robots_file), aggregator_key=aggregator_key,
+                                               torch_threads=1), len(hosted), log))
+        processes.append(started[-1].process)
+    return started
+
+
+class RobotWatch:
+    """Says when a robot process exits, and stops the demo once too few robots are left for a round:
+    the aggregator would wait for them for ever."""
+
+    def __init__(self, robots: list[RobotProcess], per_round: int):
+        self.robots, self.per_round, self.reported = robots, per_round, set()
+
+    def check(self, status: StatusLine) -> None:
+        for k, robot in enumerate(self.robots):
+            if k not in self.reported and robot.process.poll() is not None:
+                self.reported.add(k)
+                status.done(f"[{_now()}] {robot.log.stem} exited with {robot.process.returncode}: "
+                            f"{robot.exit_line()}")
+        alive = sum(r.robots for r in self.robots if r.process.poll() is None)
+        if alive < self.per_round:
+            first = self.robots[min(self.reported)]
+            raise RuntimeError(f"only {alive} robot(s) left running, fewer than the {self.per_round} a round "
+                               f"needs; {first.log.stem} exited first: {first.exit_line()}")
 
 
 def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, seed: int = 0) -> float:
@@ -205,7 +250,8 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
             evaluation=json.dumps(preset.evaluation.config(preset.task, str(bag_root), preset.fleet.device)),
             **aggregator_parameters(keys))
         processes.append(aggregator)
-        start_robots(preset, bag_root, keys, logs, env, seed, processes)
+        robots = RobotWatch(start_robots(preset, bag_root, keys, logs, env, seed, processes),
+                            preset.fleet.clients_per_round)
         fleet = preset.fleet
         print(f"[{_now()}] federation: {preset.strategy}, {fleet.rounds} rounds, {fleet.clients_per_round} of "
               f"{fleet.clients} robots per round, {preset.train.local_epochs} local epochs; logs in {logs}")
@@ -221,6 +267,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
                 continue
             if aggregator.poll() is not None:
                 break
+            robots.check(status)
             stage = ("evaluating the initial model" if shown == 0
                      else f"round {shown}: {_robots_line(out, preset, shown)}" if shown <= preset.fleet.rounds
                      else "rolling the best round out on the test environments")
