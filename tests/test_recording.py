@@ -7,6 +7,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from flame_bringup import recording
 from flame_learning import bags
+from flame_learning.devices import usable_cores
 from flame_transport import robot_contract as contract
 
 TASK = "close_box"
@@ -35,7 +36,7 @@ def test_environments_are_shared_out_by_the_work_left_and_never_split():
 
 
 def test_recording_scales_with_the_cores_this_process_may_use():
-    assert recording.default_pairs() == recording.PAIRS_PER_CORE * recording.usable_cores() >= 1
+    assert recording.default_pairs() == recording.PAIRS_PER_CORE * usable_cores() >= 1
 
 
 def test_a_command_serializes_to_the_same_bytes_wherever_it_is_serialized():

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from flame_bringup import recording
 from flame_learning.bags import env_dir, list_bags, recorded_messages
+from flame_learning.devices import usable_cores
 from flame_learning.evaluation import VALIDATION_START
 
 TASK = "close_box"
@@ -95,7 +96,7 @@ def run_record_benchmark(args) -> int:
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     train = {e: args.demos for e in range(args.train_envs)}
     held_out = {VALIDATION_START + k: args.held_out_demos for k in range(args.held_out_envs)}
-    cores, pairs = recording.usable_cores(), args.pairs or recording.default_pairs()
+    cores, pairs = usable_cores(), args.pairs or recording.default_pairs()
     ways = [Way(f"before (issue 25): {BEFORE_PAIRS} pairs, held-out envs last", BEFORE_PAIRS,
                 jobs_before(train, held_out)),
             Way(f"now: {pairs} pairs, all envs shared out", pairs, recording.share_out({**train, **held_out}, pairs))]

@@ -30,6 +30,7 @@ from flame_bringup.report import (
     write_report,
 )
 from flame_learning.bags import BagError, env_dir, list_bags, read_description, refuse_another_scene
+from flame_learning.devices import usable_cores
 from flame_server.run_records import FinalEvaluation, Progress, RoundRecord, RunSummary
 from flame_sim.envs import make_env
 from flame_sim.scene import scene_digest
@@ -87,7 +88,7 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
     jobs = recording.share_out(missing, pairs, recorded)
     to_record = sum(n - recorded[e] for e, n in missing.items())
     print(f"[{_now()}] recording {to_record} expert demonstrations through {len(jobs)} recorder(s), "
-          f"{min(pairs, len(jobs))} at a time ({recording.usable_cores()} cores) -> {bag_root}")
+          f"{min(pairs, len(jobs))} at a time ({usable_cores()} cores) -> {bag_root}")
     started, status = time.monotonic(), StatusLine()
 
     def progress(running: list[str]) -> None:

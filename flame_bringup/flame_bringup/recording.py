@@ -10,7 +10,6 @@ episodes must be recorded in order (episode k is the k-th successful attempt of 
 
 from __future__ import annotations
 
-import os
 import subprocess
 import time
 from collections.abc import Callable
@@ -18,20 +17,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from flame_bringup.processes import start_node, stop_all
+from flame_learning.devices import usable_cores
 
 # Measured on 2 cores (docs/ARCHITECTURE.md, "From robot to report"): 2 pairs left the cores ~40 % idle,
 # 4 pairs kept them busy.
 PAIRS_PER_CORE = 2
 ENVS_PER_RECORDER = 25  # at most, so that a failed recorder costs little
-
-
-def usable_cores() -> int:
-    """The cores this process may run on (its affinity mask: a container or `taskset` may give fewer
-    than the machine has)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 def default_pairs() -> int:

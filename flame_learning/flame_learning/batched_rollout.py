@@ -11,7 +11,6 @@ there and of many here.
 from __future__ import annotations
 
 import multiprocessing
-import os
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -20,7 +19,7 @@ import numpy as np
 import torch
 
 from .controller import BatchController
-from .devices import resolve_device
+from .devices import resolve_device, usable_cores
 from .policy import PolicyConfig, policy_from
 from .rollout import SimRobot
 
@@ -94,7 +93,7 @@ class LockstepRollouts:
 
 def default_workers() -> int:
     """One worker per core this process may run on."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return usable_cores()
 
 
 @dataclass
@@ -106,8 +105,8 @@ class _Worker:
 
 class RolloutPool:
     """Rollouts shared out among `workers` processes, each stepping its episodes in lockstep
-    (LockstepRollouts); with one worker, in this process. The workers start at the first call and live
-    until `close`, keeping their sims; each call sends them the policy (its config and weights)."""
+    (LockstepRollouts); with one worker, in this process. The workers start at `start` or the first call
+    and live until `close`, keeping their sims; each call sends them the policy (its config and weights)."""
 
     def __init__(self, task: str, index_seed: int = 0, camera_size: int = 64, workers: int = 0,
                  device: str = "cpu"):
@@ -124,7 +123,7 @@ class RolloutPool:
             outcomes = self._local.run(model.to(resolve_device(self.device)), episodes, max_steps)
             self.times.add(self._local.last_times)
             return outcomes
-        self._start()
+        self.start()
         policy = (model.config.to_json(), {k: v.detach().cpu().numpy() for k, v in model.state_dict().items()})
         for k, worker in enumerate(self._pool):
             # Round robin: each worker gets a share of every environment's episodes, so shares take alike.
@@ -138,8 +137,9 @@ class RolloutPool:
                 outcomes[i] = outcome
         return outcomes
 
-    def _start(self) -> None:
-        if self._pool:
+    def start(self) -> None:
+        """Start the workers now, if not yet: they import torch and MuJoCo while the caller goes on."""
+        if self._pool or self._local is not None:
             return
         context = multiprocessing.get_context("spawn")  # never fork a process that runs ROS 2 threads
         for k in range(self.workers):

@@ -21,10 +21,10 @@ from flame_sim.envs import FLAME_ENVS_PER_TASK, HELD_OUT, make_env, rollout_seed
 from flame_sim.tasks import TASKS
 
 from . import bags
-from .batched_rollout import Episode, RolloutPool
+from .batched_rollout import Episode, RolloutPool, default_workers
 from .controller import PolicyController
 from .dataset import Samples, load_episodes, samples_from
-from .devices import DEVICES, resolve_device
+from .devices import DEVICES, resolve_device, torch_threads
 from .knobs import at_least, between, check_knobs, knob
 from .rollout import CAMERA_SIZE, RosRobot, SimRobot, run_episode
 from .training import offline_metrics
@@ -244,8 +244,11 @@ class CentralEvaluator:
         return self._samples[key]
 
     def offline(self, model: torch.nn.Module, split: str) -> SplitResult:
-        metrics = {env: offline_metrics(model, self._held_out_samples(env, model.config.image_size))
-                   for env in self.config.envs(split)}
+        # Rounds are synchronous: the robots wait while the aggregator evaluates, so the offline pass
+        # takes the cores the rollouts will (1.7x faster on 2 cores than the aggregator's one thread).
+        with torch_threads(self._cores()):
+            metrics = {env: offline_metrics(model, self._held_out_samples(env, model.config.image_size))
+                       for env in self.config.envs(split)}
         return SplitResult(rmse={env: m.rmse for env, m in metrics.items()},
                            mse_raw={env: m.mse_raw for env, m in metrics.items()})
 
@@ -265,6 +268,9 @@ class CentralEvaluator:
 
     def _seed(self, env: int, episode: int) -> int:
         return rollout_seed(make_env(self.config.task, env, self.config.index_seed).seed, episode)
+
+    def _cores(self) -> int:
+        return self.config.workers or default_workers()
 
     def _pool(self, camera_size: int) -> RolloutPool:
         if camera_size not in self._pools:
@@ -299,6 +305,8 @@ class CentralEvaluator:
     def evaluate_round(self, arrays, server_round: int) -> EvaluationReport:
         model = self._model(arrays)
         started = time.perf_counter()
+        if server_round == 0 and self.config.online_validation and self.config.mode == "inprocess":
+            self._pool(self.camera_size(model)).start()  # its workers start while the bags are decoded
         report = EvaluationReport(self.offline(model, "validation"), self.offline(model, "test"))
         # Round 0 is the untrained model: its rollouts would only run out the clock.
         if self.config.online_validation and server_round > 0:

@@ -64,10 +64,11 @@ NODE_PARAMETERS = [
     ParameterSpec("run_dir", "", "the run folder (default runs/<timestamp>); also in the run config"),
     ParameterSpec("run_id", 0, "the run id (0: a fresh random one)", low=0),
     ParameterSpec("seed", 0, "seeds random, numpy and torch before the app starts (Flower's sampling)"),
-    # The central evaluation rolls policies out one frame at a time beside the robots on the same cores:
-    # torch's default (a thread per core) spins its threads against them, ten times slower (docs/ARCHITECTURE.md).
-    ParameterSpec("torch_threads", 1, "torch threads of the ServerApp's evaluation in this process "
-                  "(0: torch's default)", low=0),
+    # The ServerApp's torch work beside the robots on the same cores: torch's default (a thread per core)
+    # spins its threads against them, ten times slower (docs/ARCHITECTURE.md). The central evaluation's
+    # offline pass, while the robots wait, takes evaluation.workers' cores instead.
+    ParameterSpec("torch_threads", 1, "torch threads of the ServerApp in this process (0: torch's default); "
+                  "the central evaluation's offline pass takes as many as evaluation.workers", low=0),
     ParameterSpec("heartbeat_timeout", 10.0, "seconds: a client that lags the fleet's heartbeats this long is "
                   "dropped", low=1e-3),
     # Authenticated fleet (flame_transport.trust; `./flame keys generate`): both, or neither for an open fleet.
