@@ -249,7 +249,7 @@ PRESETS = {
 # the help of `flame demo` and the README's preset table say the same.
 WALL_TIMES = {
     "smoke": "about a minute (CI)",
-    "default": "12–20 minutes on 2 cores (as busy as the machine is)",
+    "default": "about 10 minutes on 2 cores from an empty bag folder, recording included",
     "byzantine": "about 3 minutes on 2 cores",
     "fleet": "about 12 minutes on 2 cores (400 robots in 4 processes)",
     "paper": "days on 2 CPU cores: for a machine with a GPU",
