@@ -1,5 +1,6 @@
 """flame_sim in-process: kinematics, determinism of environments, the expert, bad commands."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -175,22 +176,40 @@ def test_close_box_turns_as_rlbench_narrows_it():
     assert np.isclose(lo, -np.pi / 2 - np.pi / 8) and np.isclose(hi, -np.pi / 2 + np.pi / 8)
 
 
-def test_the_pegs_take_rlbenchs_colours_the_distractors_others():
+def test_the_peg_task_is_rlbenchs_variation_0_a_red_target_on_any_spoke():
+    """FLAME's data is variation 0 of insert_onto_square_peg: the target peg red, the two others two
+    distinct colours of the other 19, the target on any of the three spokes."""
+    from flame_sim.scene import scene_digest
     from flame_sim.tasks.insert_onto_square_peg import PEG_COLOURS
 
     names = [n for n, _ in PEG_COLOURS]
     assert len(names) == 20 and names[:3] == ["red", "maroon", "lime"] and names[-1] == "white"
+    assert make_env("insert_onto_square_peg", 3).factors.variation == 0
     s = FlameSim(make_task("insert_onto_square_peg"), NEUTRAL)
-    targets = set()
-    for seed in range(12):
+    spokes, distractors = [], set()
+    for seed in range(60):
         s.reset(seed)
         colours = s.task.peg_colours
-        assert len(set(colours)) == 3 and all(c in names for c in colours)
+        assert colours[s.task.target_peg] == "red" and colours.count("red") == 1 and len(set(colours)) == 3
         for i, name in enumerate(colours):
             np.testing.assert_allclose(s.model.geom(f"peg_{i}").rgba[:3], dict(PEG_COLOURS)[name])
-        targets.add(colours[s.task.target_peg])
-    assert len(targets) > 4
+        spokes.append(s.task.target_peg)
+        distractors |= set(colours) - {"red"}
+    assert sorted(set(spokes)) == [0, 1, 2] and min(spokes.count(k) for k in range(3)) >= 10
+    assert len(distractors) > 10
     s.close()
+    # Another variation is another scene (its recordings are refused), and a variation the task lacks is named.
+    blue = dataclasses.replace(NEUTRAL, variation=names.index("blue"))
+    task = make_task("insert_onto_square_peg")
+    assert scene_digest(task, blue) != scene_digest(task, NEUTRAL)
+    s = FlameSim(task, blue)
+    s.reset(0)
+    assert s.task.peg_colours[s.task.target_peg] == "blue"
+    s.close()
+    with pytest.raises(ValueError, match=r"insert_onto_square_peg has 20 variation\(s\), 0..19: got variation 20"):
+        FlameSim(make_task("insert_onto_square_peg"), dataclasses.replace(NEUTRAL, variation=20))
+    with pytest.raises(ValueError, match=r"close_box has 1 variation\(s\), 0..0: got variation 1"):
+        FlameSim(make_task("close_box"), dataclasses.replace(NEUTRAL, variation=1))
 
 
 def test_the_ring_sticks_to_the_hand_once_grasped():
@@ -198,7 +217,6 @@ def test_the_ring_sticks_to_the_hand_once_grasped():
 
 
 def test_object_size_scales_whole_objects():
-    import dataclasses
 
     def extent(task, scale, geom):
         s = FlameSim(make_task(task), dataclasses.replace(NEUTRAL, object_scale=scale))
@@ -215,7 +233,6 @@ def test_object_size_scales_whole_objects():
 
 
 def test_the_light_colour_sets_every_lights_diffuse_and_specular_and_no_headlight_adds_to_it():
-    import dataclasses
 
     s = FlameSim(make_task(TASK), dataclasses.replace(NEUTRAL, light_color=(0.1, 0.2, 0.3)))
     assert s.model.nlight >= 2

@@ -22,6 +22,9 @@ class Factors:
     camera_offset: RGB          # metres, each in [-0.05, 0.05]
     camera_rotation: RGB        # radians about x, y, z, each in [-0.05, 0.05]
     object_scale: float         # the task's manipulated-object size range; 1.0 where fixed
+    # RLBench's task variation (Task.variations of them). FLAME's data is variation 0 of every task, as
+    # RLBench's TaskEnvironment starts and as ELSA and The Colosseum record it: never drawn.
+    variation: int = 0
 
     def to_json(self) -> dict:
         return asdict(self)

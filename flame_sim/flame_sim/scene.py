@@ -57,6 +57,9 @@ def _rotation(rx, ry, rz) -> np.ndarray:
 
 
 def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames) -> str:
+    if not (isinstance(factors.variation, int) and 0 <= factors.variation < task.variations):
+        raise ValueError(f"{task.name} has {task.variations} variation(s), 0..{task.variations - 1}: "
+                         f"got variation {factors.variation!r}")
     appearance = panda.look()
     arm, actuators = panda.mjcf(names, base_pos=ROBOT_BASE, appearance=appearance)
     background, table_tex, object_tex = (texture(i) for i in
@@ -100,7 +103,7 @@ def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames)
     <body name="task_base" mocap="true" pos="0 0 0">{task.base_xml(factors)}</body>
     {task.objects_xml(factors)}
   </worldbody>
-  <contact>{task.contact_xml(factors)}</contact>
+  <contact>{task.contact_xml(factors)}</contact>{task.custom_xml(factors)}
   <equality>{panda.mjcf_equality(names)}{"".join(
       f'<weld name="attach_{b}" body1="{names.prefix}hand" body2="{b}" active="false" solref="0.004 1"/>'
       for b in task.attach_on_grasp)}</equality>

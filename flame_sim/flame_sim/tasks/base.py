@@ -43,6 +43,8 @@ class Task(ABC):
     workspace_y: tuple[float, float] = WORKSPACE_Y
     # The geoms a policy must see in the front camera to do the task (flame_sim.camera_view measures it).
     in_view: tuple[str, ...] = ()
+    # RLBench's variation_count: Factors.variation picks one (FLAME's data: 0).
+    variations: int = 1
 
     def assets_xml(self, factors: Factors) -> str:
         return ""
@@ -57,6 +59,11 @@ class Task(ABC):
 
     def contact_xml(self, factors: Factors) -> str:
         """Explicit contact pairs (e.g. a low-friction pair for a part that must slide)."""
+        return ""
+
+    def custom_xml(self, factors: Factors) -> str:
+        """The model's own <custom> record of the scene, e.g. which variation it is; it enters the scene's
+        fingerprint (flame_sim.scene.scene_digest), so recordings of another variation are refused."""
         return ""
 
     def base_ok(self, sim) -> bool:

@@ -24,7 +24,8 @@ INSERT_DEPTH = 0.0
 # from its base): a little inside it for the pegs, more for the ring, which is grasped low and turned.
 PEG_REACH, RING_REACH = (0.32, 0.72), (0.35, 0.66)
 # The colours a peg can take, with their names: RLBench's `rlbench.const.colors`. As in RLBench's
-# insert_onto_square_peg, the target peg takes one and the two other pegs two others of the list.
+# insert_onto_square_peg, variation v paints the target peg colour v and the two other pegs two others
+# of the list; FLAME's data is variation 0, a red target on one of the three spokes.
 PEG_COLOURS = [
     ("red", (1.0, 0.0, 0.0)), ("maroon", (0.5, 0.0, 0.0)), ("lime", (0.0, 1.0, 0.0)), ("green", (0.0, 0.5, 0.0)),
     ("blue", (0.0, 0.0, 1.0)), ("navy", (0.0, 0.0, 0.5)), ("yellow", (1.0, 1.0, 0.0)), ("cyan", (0.0, 1.0, 1.0)),
@@ -57,6 +58,8 @@ class InsertOntoSquarePeg(Task):
     # Anywhere on the task workspace (RLBench samples the base over its whole workspace boundary);
     # poses whose pegs or ring area the arm cannot reach are drawn again (base_ok).
 
+    variations = len(PEG_COLOURS)
+
     def __init__(self):
         self.target_peg = 0
         self.peg_colours = ["gray"] * len(PEG_X)  # colour names, peg by peg (the instruction names the target's)
@@ -64,6 +67,10 @@ class InsertOntoSquarePeg(Task):
     def assets_xml(self, factors: Factors) -> str:
         return "".join(f'<material name="peg_colour_{i}" rgba="{r} {g} {b} 1"/>'
                        for i, (_, (r, g, b)) in enumerate(PEG_COLOURS))
+
+    def custom_xml(self, factors: Factors) -> str:
+        return (f'<custom><text name="rlbench_variation" data="{factors.variation}: the target peg '
+                f'{PEG_COLOURS[factors.variation][0]}"/></custom>')
 
     def base_xml(self, factors: Factors) -> str:
         pegs = "".join(
@@ -92,8 +99,8 @@ class InsertOntoSquarePeg(Task):
         return all(within_reach(sim.base_pos[:2] + rotate_z(p, sim.base_yaw), r) for p, r in zip(points, reach))
 
     def place_objects(self, sim, rng: np.random.Generator) -> None:
-        self.target_peg = int(rng.integers(0, 3))
-        colour = int(rng.integers(0, len(PEG_COLOURS)))
+        self.target_peg = int(rng.integers(0, len(PEG_X)))
+        colour = sim.factors.variation
         others = iter(rng.choice([c for c in range(len(PEG_COLOURS)) if c != colour], size=len(PEG_X) - 1,
                                  replace=False))
         for i in range(len(PEG_X)):
