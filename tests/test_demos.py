@@ -20,7 +20,7 @@ from rosbags.rosbag2 import Reader
 from flame_bringup.processes import resolve_executable, ros_params
 from flame_learning import bags
 from flame_learning.dataset import decode_bag, load_client_data, load_episodes, split_episodes
-from flame_learning.normalization import normalize_action, normalize_state
+from flame_learning.normalization import action_to_command, normalize_action, normalize_state
 from flame_sim.envs import demo_seed, make_env
 from flame_sim.expert import WaypointExpert
 from flame_sim.factors import Factors
@@ -129,6 +129,39 @@ def test_a_demonstration_is_the_experts_episode_in_that_environment_and_seed(rec
     np.testing.assert_allclose(states[1:, 7], 2 * np.array(grippers[:-1]) - 1)
     np.testing.assert_allclose(states[:, :7], normalize_state(np.array(positions[:-1]), np.ones(episode.steps))[:, :7])
     assert np.abs(episode.actions()).max() <= 1.0 and np.abs(states).max() <= 1.0
+
+
+def test_elsa_labels_are_the_measured_joint_velocities_and_the_next_gripper_state(recorded):
+    """ELSA's dataset_loader: action_t = (obs_t.joint_velocities, obs_{t+1}.gripper_open), raw; at rollout
+    the joints clamped to ±1 rad/s and the gripper open where (p + 1) / 2 > 0.5."""
+    root, _ = recorded
+    episode = decode_bag(bags.list_bags(bags.env_dir(root, TASK, 3)).complete[1])
+    sim = FlameSim(make_task(TASK), make_env(TASK, 3).factors)
+    sim.reset(episode.description["episode_seed"])
+    expert = WaypointExpert(sim, sim.task.expert_waypoints(sim))
+    measured, next_gripper_open = [], []
+    while not sim.success():
+        measured.append(sim.observation().joint_velocities[:7])
+        velocity, gripper = expert.act()
+        sim.step(velocity, gripper)
+        next_gripper_open.append(sim.observation().joint_positions[7] > 0.035)  # the fingers apart: open
+    sim.close()
+    labels = episode.actions("elsa")
+    assert labels.shape == (episode.steps, 8) and labels.dtype == np.float32
+    np.testing.assert_allclose(labels[:, :7], np.array(measured), atol=1e-6)
+    assert np.abs(labels[:, :7]).max() > 0.1  # rad/s, not scaled
+    assert set(np.unique(labels[:, 7])) <= {0.0, 1.0}  # 0/1, not ±1
+    # The gripper label is the command sent, which is the state the next observation holds.
+    np.testing.assert_array_equal(labels[:, 7], episode.gripper)
+    agree = np.mean(labels[:, 7].astype(bool) == np.array(next_gripper_open))
+    assert agree > 0.9, agree  # the fingers take a few steps to follow a command
+    assert not np.allclose(labels, episode.actions("commanded"))
+    velocity, gripper = action_to_command(np.array([1.5, -2.0, 0.3, 0, 0, 0, 0, 0.1]), "elsa")
+    np.testing.assert_allclose(velocity, [1.0, -1.0, 0.3, 0, 0, 0, 0])
+    assert gripper == 1.0
+    assert action_to_command(np.array([0.0] * 8), "elsa")[1] == 0.0  # (0 + 1) / 2 is not > 0.5
+    with pytest.raises(ValueError, match="labels must be one of commanded, elsa, got 'measured'"):
+        episode.actions("measured")
 
 
 def test_client_data_splits_by_episode_and_resamples_images(recorded):

@@ -350,3 +350,11 @@ def test_every_bench_train_table_holds_the_variants_its_rows_are_compared_with()
         names = {variant.name for variant in table}
         assert BARE in names
         assert {variant.reference for variant in table} <= names
+
+
+def test_make_policy_takes_every_field_of_the_policy_config():
+    """The aggregator builds the global model as make_policy(**model_args), model_args being a PolicyConfig."""
+    from flame_learning.policy import PolicyConfig, make_policy
+
+    config = PolicyConfig(image_size=32, labels="elsa")
+    assert make_policy(**config.to_json()).config == config

@@ -25,7 +25,7 @@ class BatchController:
 
     def __init__(self, model: torch.nn.Module, robots: int = 1):
         self.model = model.eval()
-        self.image_size = model.config.image_size
+        self.image_size, self.labels = model.config.image_size, model.config.labels
         self.device = next(model.parameters()).device
         self.gripper_in_force = np.ones(robots)
 
@@ -45,7 +45,7 @@ class BatchController:
         image_input = pixels(prepare_images(images, self.image_size).to(self.device))
         state = torch.from_numpy(normalize_state(np.asarray(arm_positions)[:, :7], self.gripper_in_force[robots]))
         actions = fixed_shape_forward(self.model, image_input, state.to(self.device)).cpu().numpy()
-        commands = [action_to_command(action) for action in actions]
+        commands = [action_to_command(action, self.labels) for action in actions]
         velocities = np.stack([velocity for velocity, _ in commands])
         grippers = np.array([gripper for _, gripper in commands])
         self.gripper_in_force[robots] = grippers

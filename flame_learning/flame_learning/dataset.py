@@ -19,7 +19,7 @@ from rosbags.rosbag2 import Reader
 from flame_transport import robot_contract as contract
 
 from . import bags
-from .normalization import normalize_action, normalize_state, prepare_images
+from .normalization import label_actions, normalize_state, prepare_images
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,8 @@ class Episode:
     velocities: np.ndarray      # (T, 7) commanded, rad/s
     gripper: np.ndarray         # (T,) commanded, 1 open / 0 closed
     description: dict
+    measured_velocities: np.ndarray | None = None  # (T+1, 7) rad/s, from joint_states (None: the bag has none)
+    source: str = ""                                 # the bag it was decoded from
 
     @property
     def steps(self) -> int:
@@ -39,8 +41,13 @@ class Episode:
         in_force = np.concatenate([[1.0], self.gripper[:-1]]) if self.steps else np.ones(0)
         return normalize_state(self.arm_positions[:self.steps], in_force)
 
-    def actions(self) -> np.ndarray:
-        return normalize_action(self.velocities, self.gripper)
+    def actions(self, labels: str = "commanded") -> np.ndarray:
+        """The training targets (normalization.label_actions)."""
+        if labels == "elsa" and self.measured_velocities is None:
+            raise ValueError(f"labels 'elsa' need the joint velocities measured at each step, and this episode's "
+                             f"joint_states hold none ({self.source or 'no bag named'})")
+        measured = None if self.measured_velocities is None else self.measured_velocities[:self.steps]
+        return label_actions(labels, measured, self.velocities, self.gripper)
 
 
 STREAMS = (contract.IMAGE, contract.JOINT_STATES, contract.VELOCITY_COMMAND, contract.GRIPPER_COMMAND)
@@ -80,19 +87,24 @@ def _frame(msg, bag) -> np.ndarray:
         raise bags.BagError(f"{bag}: {err}") from None
 
 
-def _arm_positions(msg, bag) -> np.ndarray:
-    """The 7 arm joints' positions, by name where the message names them (panda_joint1 … or
-    fr3_joint1 …, in any order, fingers anywhere), else the first 7."""
+def _arm_state(msg, bag) -> tuple[np.ndarray, np.ndarray | None]:
+    """The 7 arm joints' positions and measured velocities (None where the message holds none), by name
+    where the message names them (panda_joint1 … or fr3_joint1 …, in any order, fingers anywhere), else
+    the first 7."""
     names = list(msg.name)
     if names:
         index = {name.rsplit("_", 1)[-1]: i for i, name in reversed(list(enumerate(names))) if "finger" not in name}
         missing = [f"joint{k}" for k in range(1, 8) if f"joint{k}" not in index]
         if missing:
             raise bags.BagError(f"{bag}: joint_states names {names[:9]}, without {', '.join(missing)}")
-        return np.asarray([msg.position[index[f"joint{k}"]] for k in range(1, 8)], dtype=np.float64)
-    if len(msg.position) < 7:
+        order = [index[f"joint{k}"] for k in range(1, 8)]
+    elif len(msg.position) < 7:
         raise bags.BagError(f"{bag}: a joint_states message holds {len(msg.position)} positions, 7 wanted")
-    return np.asarray(msg.position[:7], dtype=np.float64)
+    else:
+        order = list(range(7))
+    velocity = np.asarray(msg.velocity, dtype=np.float64)
+    velocities = velocity[order] if len(velocity) > max(order) else None
+    return np.asarray(msg.position, dtype=np.float64)[order], velocities
 
 
 @functools.lru_cache(maxsize=4096)
@@ -108,7 +120,7 @@ def _decode_cached(bag: str, _mtime_ns: int, topics: BagTopics) -> Episode:
                 if topic == contract.IMAGE:
                     value = _frame(msg, bag)
                 elif topic == contract.JOINT_STATES:
-                    value = _arm_positions(msg, bag)
+                    value = _arm_state(msg, bag)
                 elif topic == contract.VELOCITY_COMMAND:
                     value = np.asarray(msg.data, dtype=np.float64)
                     if value.shape != (7,):
@@ -131,13 +143,13 @@ def _decode_cached(bag: str, _mtime_ns: int, topics: BagTopics) -> Episode:
 
 def _by_step(streams: dict, description: dict, bag) -> Episode:
     """A lockstep robot's bag (ours): the k-th state of each topic is the state after k commands."""
-    frames, positions, velocities, gripper = ([v for _t, v in streams[t]] for t in STREAMS)
+    frames, joints, velocities, gripper = ([v for _t, v in streams[t]] for t in STREAMS)
     steps = len(velocities)
-    if not frames or len(frames) != steps + 1 or len(positions) != steps + 1 or len(gripper) != steps:
-        raise bags.BagError(f"bag {bag} is inconsistent: {len(frames)} images, {len(positions)} joint states, "
+    if not frames or len(frames) != steps + 1 or len(joints) != steps + 1 or len(gripper) != steps:
+        raise bags.BagError(f"bag {bag} is inconsistent: {len(frames)} images, {len(joints)} joint states, "
                             f"{steps} velocity and {len(gripper)} gripper commands (expected T+1, T+1, T, T)")
-    return Episode(np.stack(frames), np.stack(positions), np.stack(velocities).reshape(steps, 7),
-                   np.asarray(gripper), description)
+    return Episode(np.stack(frames), np.stack([p for p, _v in joints]), np.stack(velocities).reshape(steps, 7),
+                   np.asarray(gripper), description, _measured(joints), str(bag))
 
 
 def _by_time(streams: dict, bag) -> Episode:
@@ -155,10 +167,17 @@ def _by_time(streams: dict, bag) -> Episode:
         raise bags.BagError(f"bag {bag}: every velocity command comes before the first image or joint state")
     latest = lambda times, t: int(np.searchsorted(times, t, side="right")) - 1  # noqa: E731
     frames = [images[latest(image_times, t)][1] for t, _ in usable] + [images[-1][1]]
-    positions = [joints[latest(joint_times, t)][1] for t, _ in usable] + [joints[-1][1]]
+    states = [joints[latest(joint_times, t)][1] for t, _ in usable] + [joints[-1][1]]
     gripper = [grips[k][1] if (k := latest(grip_times, t)) >= 0 else GRIPPER_AT_START for t, _ in usable]
-    return Episode(np.stack(frames), np.stack(positions), np.stack([v for _, v in usable]), np.asarray(gripper),
-                   {"aligned": "by time", "steps": len(usable)})
+    return Episode(np.stack(frames), np.stack([p for p, _v in states]), np.stack([v for _, v in usable]),
+                   np.asarray(gripper), {"aligned": "by time", "steps": len(usable)}, _measured(states), str(bag))
+
+
+def _measured(joint_states: list) -> np.ndarray | None:
+    """The measured velocities of (position, velocity) joint states, where every one holds them."""
+    if any(v is None for _p, v in joint_states):
+        return None
+    return np.stack([v for _p, v in joint_states])
 
 
 def decode_bag(bag: Path, topics: BagTopics = BagTopics()) -> Episode:
@@ -182,14 +201,14 @@ class Samples:
         return len(self.actions)
 
 
-def samples_from(episodes: list[Episode], image_size: int) -> Samples:
+def samples_from(episodes: list[Episode], image_size: int, labels: str = "commanded") -> Samples:
     if not episodes:
         return Samples(torch.zeros(0, 3, image_size, image_size, dtype=torch.uint8), torch.zeros(0, 8),
                        torch.zeros(0, 8))
     return Samples(
         images=torch.cat([prepare_images(e.images[:e.steps], image_size) for e in episodes]),
         states=torch.from_numpy(np.concatenate([e.states() for e in episodes])),
-        actions=torch.from_numpy(np.concatenate([e.actions() for e in episodes])),
+        actions=torch.from_numpy(np.concatenate([e.actions(labels) for e in episodes])),
     )
 
 
@@ -231,7 +250,8 @@ def split_episodes(episodes: list[Episode], validation_fraction: float, seed: in
 
 
 def load_client_data(directory: Path, image_size: int, train_fraction: float = 0.9, seed: int = 0,
-                     demos: int | None = None, topics: BagTopics = BagTopics()) -> ClientData:
+                     demos: int | None = None, topics: BagTopics = BagTopics(),
+                     labels: str = "commanded") -> ClientData:
     train, validation = split_episodes(load_episodes(directory, demos, topics), 1.0 - train_fraction, seed)
-    return ClientData(samples_from(train, image_size), samples_from(validation, image_size), len(train),
-                      len(validation))
+    return ClientData(samples_from(train, image_size, labels), samples_from(validation, image_size, labels),
+                      len(train), len(validation))

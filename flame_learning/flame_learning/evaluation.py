@@ -26,6 +26,7 @@ from .controller import PolicyController
 from .dataset import Samples, load_episodes, samples_from
 from .devices import DEVICES, resolve_device, torch_threads
 from .knobs import at_least, between, check_knobs, knob
+from .policy import PolicyConfig
 from .rollout import CAMERA_SIZE, RosRobot, SimRobot, run_episode
 from .training import offline_metrics
 
@@ -234,11 +235,12 @@ class CentralEvaluator:
         self._pools: dict[int, RolloutPool] = {}  # by camera size
 
     # -- offline ---------------------------------------------------------------------------
-    def _held_out_samples(self, env_id: int, image_size: int) -> Samples:
-        key = (env_id, image_size)
+    def _held_out_samples(self, env_id: int, policy: PolicyConfig) -> Samples:
+        key = (env_id, policy.image_size, policy.labels)
         if key not in self._samples:  # decoded once per run
             directory = bags.env_dir(Path(self.config.bag_root), self.config.task, env_id)
-            samples = samples_from(load_episodes(directory, self.config.demos_per_env or None), image_size)
+            samples = samples_from(load_episodes(directory, self.config.demos_per_env or None), policy.image_size,
+                                   policy.labels)
             self._samples[key] = Samples(*(tensor.to(self.device) for tensor in
                                            (samples.images, samples.states, samples.actions)))
         return self._samples[key]
@@ -247,7 +249,7 @@ class CentralEvaluator:
         # Rounds are synchronous: the robots wait while the aggregator evaluates, so the offline pass
         # takes the cores the rollouts will (1.7x faster on 2 cores than the aggregator's one thread).
         with torch_threads(self._cores()):
-            metrics = {env: offline_metrics(model, self._held_out_samples(env, model.config.image_size))
+            metrics = {env: offline_metrics(model, self._held_out_samples(env, model.config))
                        for env in self.config.envs(split)}
         return SplitResult(rmse={env: m.rmse for env, m in metrics.items()},
                            mse_raw={env: m.mse_raw for env, m in metrics.items()})

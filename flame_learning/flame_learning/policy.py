@@ -11,6 +11,7 @@ from torch import nn
 from flame_transport.panda_spec import ARM_JOINTS
 
 from .knobs import check_knobs, knob
+from .normalization import LABELS
 
 # How the image encoder normalises its activations. "none" is the paper's encoder. "group" puts a
 # GroupNorm (8 groups) after each convolution and a LayerNorm on the 256 image features, each before
@@ -59,6 +60,10 @@ class PolicyConfig:
     image_pool: str = knob(PAPER_IMAGE_POOL, "how the image encoder pools its feature maps, beyond the paper: "
                            "spatial_softmax (one keypoint per channel) or flatten (the paper's)",
                            choices=IMAGE_POOLS, axis=True)
+    labels: str = knob("commanded", "what the policy learns to output: commanded (the expert's commands scaled by "
+                       "the Panda's velocity limits, the gripper ±1) or elsa (ELSA's: the measured joint velocities "
+                       "in rad/s and the next gripper state 0/1, unscaled; at rollout the joints clamped to ±1 "
+                       "rad/s, the gripper open where (p+1)/2 > 0.5)", choices=LABELS, axis=True)
 
     def __post_init__(self):
         check_knobs(self)
@@ -174,11 +179,11 @@ def _layer_key(config: PolicyConfig, kind: type, name: str) -> str:
 
 def make_policy(image_size: int = 128, image_norm: str = PAPER_IMAGE_NORM,
                 gripper_input: str = PAPER_GRIPPER_INPUT, image_pool: str = PAPER_IMAGE_POOL,
-                action_dim: int = 8) -> BCPolicy:
+                action_dim: int = 8, labels: str = "commanded") -> BCPolicy:
     """The policy at `image_size`, seeded so every process builds the same initial weights; its
     keyword arguments are PolicyConfig's fields (the aggregator's `model_args`)."""
     return policy_from(PolicyConfig(image_size=image_size, image_norm=image_norm, gripper_input=gripper_input,
-                                    image_pool=image_pool, action_dim=action_dim))
+                                    image_pool=image_pool, action_dim=action_dim, labels=labels))
 
 
 def policy_from(config: PolicyConfig) -> BCPolicy:

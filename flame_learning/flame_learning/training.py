@@ -12,7 +12,7 @@ from torch import nn
 from .augmentation import AUGMENTATIONS, COMBINE, NO_AUGMENTATION, augment, is_augmentation
 from .dataset import Samples
 from .knobs import at_least, check_knobs, knob, knobs, non_negative_finite, positive_finite
-from .normalization import pixels, raw_actions
+from .normalization import pixels, raw_actions, scaled_actions
 
 
 @dataclass(frozen=True)
@@ -119,14 +119,14 @@ def offline_metrics(model: nn.Module, data: Samples) -> OfflineMetrics:
     if len(data) == 0:
         raise ValueError("no samples to evaluate")
     model.eval()
-    device = model_device(model)
+    device, labels = model_device(model), model.config.labels
     squared, batch_means, batches = 0.0, 0.0, 0
     for start in range(0, len(data), ELSA_BATCH_SIZE):
         end = start + ELSA_BATCH_SIZE
         prediction = model(pixels(data.images[start:end].to(device)), data.states[start:end].to(device))
         target = data.actions[start:end].to(device)
-        squared += float(((prediction - target) ** 2).sum())
-        batch_means += float(((raw_actions(prediction) - raw_actions(target)) ** 2).mean())
+        squared += float(((scaled_actions(prediction, labels) - scaled_actions(target, labels)) ** 2).sum())
+        batch_means += float(((raw_actions(prediction, labels) - raw_actions(target, labels)) ** 2).mean())
         batches += 1
     return OfflineMetrics(rmse=(squared / data.actions.numel()) ** 0.5, mse_raw=batch_means / batches)
 

@@ -55,8 +55,8 @@ MAX_IMAGE_SIZE = 512  # 4x the paper's; its policy has ~135 M parameters
 
 @functools.lru_cache(maxsize=8)
 def _client_data(bag_dir: str, image_size: int, train_fraction: float, seed: int, demos: int | None,
-                 topics: BagTopics) -> ClientData:
-    return load_client_data(bag_dir, image_size, train_fraction, seed, demos, topics)
+                 topics: BagTopics, labels: str) -> ClientData:
+    return load_client_data(bag_dir, image_size, train_fraction, seed, demos, topics, labels)
 
 
 def robot_setup(msg: Message, context: Context) -> tuple[BCPolicy, ClientData, int]:
@@ -71,7 +71,7 @@ def robot_setup(msg: Message, context: Context) -> tuple[BCPolicy, ClientData, i
     seed = int(config.get("seed", 0))
     demos = int(config["demos"]) if "demos" in config else None
     data = _client_data(str(config["bag-dir"]), policy.image_size, float(config.get("train-fraction", 0.9)), seed,
-                        demos, BagTopics.from_node_config(config))
+                        demos, BagTopics.from_node_config(config), policy.labels)
     model = policy_from(policy)
     model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
     return model.to(resolve_device(str(config.get("device", "auto")))), data, seed
