@@ -82,6 +82,11 @@ def test_the_smoke_demo_writes_a_report_plots_a_gif_and_checkpoints(smoke_run):
         assert Image.open(run / png).format == "PNG" and f"({png})" in report
     evaluation = FinalEvaluation.load(run)
     assert evaluation.best_round in (1, 2) and evaluation.mode == "inprocess"
+    # ELSA's rule beside ours: the earliest round of the best validation success, rolled out too where it differs.
+    other = evaluation.other_rule
+    assert other.tie_break == "first" and other.best_round in (1, 2)
+    assert (other.test is None) == (other.best_round == evaluation.best_round)
+    assert "By the other rule (ties broken by the earliest round, as ELSA) the best round is" in report
     gif = Image.open(run / evaluation.gif)
     assert gif.format == "GIF" and gif.n_frames > 10
     rounds = [RoundRecord.load(RoundRecord.path(run, r)) for r in range(3)]

@@ -70,13 +70,30 @@ METRIC_DEFINITIONS = (
 def test_cells(evaluation: FinalEvaluation) -> dict:
     """The figures at the best validation round on test (metrics x1e-2): mean ± std over test
     environments, and success over all test episodes pooled (the paper's ±)."""
-    test = evaluation.test
+    return {**split_cells(evaluation.test), "best_round": evaluation.best_round}
+
+
+def split_cells(test) -> dict:
+    """A split's figures (evaluation.SplitResult), metrics x1e-2."""
     outcomes = [float(ok) for s in test.success.values() for ok in s]
     return {"rmse": mean_std(100 * v for v in test.rmse.values()),
             "mse_raw": mean_std(100 * v for v in test.mse_raw.values()),
             "success": mean_std(np.mean(s) for s in test.success.values()),
-            "success_episodes": mean_std(outcomes),
-            "best_round": evaluation.best_round, "episodes": len(outcomes), "envs": len(test.success)}
+            "success_episodes": mean_std(outcomes), "episodes": len(outcomes), "envs": len(test.success)}
+
+
+def other_rule_line(evaluation: FinalEvaluation) -> str:
+    """What the other best-round rule picks, and its test figures where that is another round."""
+    other = evaluation.other_rule
+    if other is None:
+        return "The other best-round rule was not applied (a run from before both were kept)."
+    rule = f"By the other rule ({TIE_BREAKS[other.tie_break]}) the best round is"
+    if other.test is None:
+        return f"{rule} the same, {other.best_round}."
+    cells = split_cells(other.test)
+    return (f"{rule} **{other.best_round}**: test success {fmt_pair(cells['success_episodes'])} over "
+            f"{cells['episodes']} episodes, MSE ×1e−2 (ELSA) {fmt_pair(cells['mse_raw'])}, RMSE ×1e−2 (scaled) "
+            f"{fmt_pair(cells['rmse'])}.")
 
 
 def fmt_pair(pair) -> str:
@@ -165,6 +182,7 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         f"| {method_name(preset.strategy)} | {fmt_pair(cells['mse_raw'])} | {paper_rmse} | "
         f"{fmt_pair(cells['success_episodes'])} | {paper_success} | {fmt_pair(cells['rmse'])} | "
         f"{fmt_pair(cells['success'])} |", "",
+        other_rule_line(evaluation), "",
         *[f"- {line}" for line in METRIC_DEFINITIONS], "",
         "The paper's numbers come from 400 clients × 100 demonstrations, 30 rounds × 50 epochs.", "",
         "## Rounds", "",

@@ -318,6 +318,10 @@ class CentralEvaluator:
             f" ({time.perf_counter() - started:.1f} s)")
         return report
 
+    def test_success(self, arrays) -> dict[int, list[bool]]:
+        """Success of the test rollouts, per environment."""
+        return self.online(self._model(arrays), "test")
+
     def evaluate_test(self, arrays) -> tuple[dict[int, list[bool]], RolloutFrames]:
         """Test rollouts, and the camera frames of one of them to look at: the first success if
         there is one (rollouts are deterministic, so replaying it costs one episode)."""

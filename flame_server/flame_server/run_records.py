@@ -200,6 +200,25 @@ class RolloutShown:
 
 
 @dataclass
+class OtherRule:
+    """The best round by the other tie-break rule (evaluation.BEST_ROUND_TIE_BREAKS), and its test figures
+    where it is another round (None: the same round as the run's rule)."""
+
+    tie_break: str
+    best_round: int
+    test: SplitResult | None = None
+
+    def to_json(self) -> dict:
+        return {"tie_break": self.tie_break, "best_round": self.best_round,
+                "test": None if self.test is None else self.test.to_json()}
+
+    @classmethod
+    def from_json(cls, data: dict) -> OtherRule:
+        test = data.get("test")
+        return cls(data["tie_break"], int(data["best_round"]), None if test is None else SplitResult.from_json(test))
+
+
+@dataclass
 class FinalEvaluation:
     """FLAME's protocol: the round best on validation, reported on test."""
 
@@ -211,6 +230,7 @@ class FinalEvaluation:
     gif: str
     gif_episode: RolloutShown
     test_rollout_s: float
+    other_rule: OtherRule | None = None  # None in runs from before both rules were kept
 
     FILE = EVALUATION_FILE
 
@@ -225,6 +245,7 @@ class FinalEvaluation:
     def save(self, run_dir: Path) -> Path:
         payload = asdict(self)
         payload["report"] = self.report.to_json()
+        payload["other_rule"] = None if self.other_rule is None else self.other_rule.to_json()
         payload["summary"] = self.summary  # for readers without this module
         return _save_json(Path(run_dir) / self.FILE, payload)
 
@@ -234,6 +255,8 @@ class FinalEvaluation:
         evaluation = _plain(cls, data)
         evaluation.report = EvaluationReport.from_json(data["report"])
         evaluation.gif_episode = _plain(RolloutShown, data["gif_episode"])
+        if data.get("other_rule") is not None:
+            evaluation.other_rule = OtherRule.from_json(data["other_rule"])
         return evaluation
 
 

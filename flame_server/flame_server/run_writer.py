@@ -7,11 +7,26 @@ from pathlib import Path
 
 from flwr.app import ArrayRecord, MetricRecord
 
-from flame_learning.evaluation import CentralEvaluator, EvaluationReport, SplitResult, best_round
+from flame_learning.evaluation import (
+    BEST_ROUND_TIE_BREAKS,
+    CentralEvaluator,
+    EvaluationReport,
+    SplitResult,
+    best_round,
+)
 from flame_sim.pictures import save_gif
 from flame_transport.flower_compat import AggregationLog
 
-from .run_records import FinalEvaluation, RolloutShown, RoundRecord, RunSummary, load_model, load_rounds, save_model
+from .run_records import (
+    FinalEvaluation,
+    OtherRule,
+    RolloutShown,
+    RoundRecord,
+    RunSummary,
+    load_model,
+    load_rounds,
+    save_model,
+)
 
 
 class RunWriter:
@@ -86,6 +101,18 @@ class RunWriter:
             raise RuntimeError(f"no round of {self.num_rounds} aggregated any update: the final model is the "
                                f"initial one (see the rejections in {self.run_dir}/round_*.json)")
 
+    def _other_rule(self, best: int) -> OtherRule:
+        """The best round by the other rule (ELSA's `first` beside our `lowest_rmse`, or the reverse), rolled
+        out on test too where it is another round: the paper's columns and ours each by their own rule."""
+        rule = next(r for r in BEST_ROUND_TIE_BREAKS if r != self.evaluator.config.tie_break)
+        other = best_round(self.central, rule)
+        if other == best:
+            return OtherRule(rule, other)
+        self.logger.info(f"best round by the other rule ({rule}): {other}; rolling it out on the test environments")
+        at_other = self.central[other]
+        success = self.evaluator.test_success(load_model(self.run_dir, other))
+        return OtherRule(rule, other, SplitResult(at_other.test.rmse, success, at_other.test.mse_raw))
+
     def _evaluate_best_round(self) -> None:
         """FLAME's protocol: the round best on validation is the one reported on test."""
         best = best_round(self.central, self.evaluator.config.tie_break)
@@ -101,7 +128,7 @@ class RunWriter:
         evaluation = FinalEvaluation(
             best_round=best, task=config.task, episodes_per_env=config.episodes, mode=config.mode, report=report,
             gif=gif.name, gif_episode=RolloutShown(shown.env_id, shown.episode, shown.success, shown.steps),
-            test_rollout_s=time.perf_counter() - started)
+            test_rollout_s=time.perf_counter() - started, other_rule=self._other_rule(best))
         evaluation.save(self.run_dir)
         self.logger.info(f"test at round {best}: {evaluation.summary}")
         self.evaluator.close()
