@@ -208,6 +208,39 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
         assert Image.open(tmp_path / f"ablation_{axis}.png").format == "PNG" and f"(ablation_{axis}.png)" in table
 
 
+def test_over_a_seed_axis_the_table_gives_the_mean_and_its_95_percent_interval(tmp_path):
+    from flame_bringup.experiment import t_interval, write_table
+
+    mean, half = t_interval([0.4, 0.5, 0.6])
+    assert mean == pytest.approx(0.5) and half == pytest.approx(4.303 * 0.1 / 3 ** 0.5)  # t(0.975, 2 df)
+    assert t_interval([0.3])[1] != t_interval([0.3])[1]  # one seed: no interval (NaN)
+    results = [{"task": "close_box", "strategy": "fedavg", "knobs": {"seed": seed}, "run": f"s{seed}",
+                "rmse": (5.0 + seed, 0.5), "mse_raw": (2.0, 0.1), "success": (0.4 + 0.1 * seed, 0.3),
+                "success_episodes": (0.4 + 0.1 * seed, 0.49), "best_round": 1, "episodes": 50, "envs": 10}
+               for seed in (0, 1, 2)]
+    table = write_table(tmp_path, results, "default", {"seed": [0, 1, 2]}).read_text()
+    assert "Seeds: 0, 1, 2." in table and "95 % Student-t confidence interval" in table
+    papers, ours = table.split("## Our metrics")
+    assert f"| FedAvg | 2.00 ± 0.00 | 0.50 ± {half:.2f} |" in papers and "| *paper FedAvg* |" in papers
+    assert f"| FedAvg | 6.00 ± {4.303 * 1.0 / 3 ** 0.5:.2f} | 0.50 ± {half:.2f} |" in ours
+    assert "- s0, s1, s2" not in table and "s0" in table.split("## Code")[1]  # provenance per run
+
+
+def test_a_run_seed_draws_other_rollouts_of_the_same_environments():
+    from flame_learning.evaluation import CentralEvaluator, EvaluationConfig
+
+    def seeds(run_seed):
+        config = EvaluationConfig.from_json({"task": "close_box", "validation_envs": [400], "test_envs": [410],
+                                             "run_seed": run_seed})
+        evaluator = CentralEvaluator(config, make_policy)
+        return [evaluator._seed(410, k) for k in range(5)]
+
+    assert seeds(0) == seeds(0) and seeds(1) == seeds(1)
+    assert not set(seeds(0)) & set(seeds(1)) and not set(seeds(1)) & set(seeds(2))
+    with pytest.raises(ValueError, match="run_seed must be a non-negative integer, got -1"):
+        EvaluationConfig.from_json({"task": "close_box", "validation_envs": [400], "test_envs": [410], "run_seed": -1})
+
+
 @pytest.mark.parametrize("args, message", [
     (["demo", "--preset", "smoke", "--clients", "0"], "bad value for clients"),
     (["demo", "--preset", "smoke", "--demos", "1"], "bad value for demos_per_client"),

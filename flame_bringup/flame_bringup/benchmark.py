@@ -248,7 +248,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
             round_timeout=preset.fleet.round_timeout, run_dir=str(out), seed=seed,
             model="flame_learning.policy:make_policy", model_args=json.dumps(preset.policy.to_json()),
             train_config=json.dumps(preset.train.to_flower()),
-            evaluation=json.dumps(preset.evaluation.config(preset.task, str(bag_root), preset.fleet.device)),
+            evaluation=json.dumps(preset.evaluation.config(preset.task, str(bag_root), preset.fleet.device, seed)),
             **aggregator_parameters(keys))
         processes.append(aggregator)
         robots = RobotWatch(start_robots(preset, bag_root, keys, logs, env, seed, processes),

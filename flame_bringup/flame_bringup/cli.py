@@ -216,6 +216,10 @@ def _add_experiment(sub) -> None:
     experiment.add_argument("--out", type=Path, default=None, help="experiment folder (default runs/experiment-<ts>)")
     experiment.add_argument("--attacks", nargs="+", default=None,
                             help=f"an axis of attacks, e.g. none sign_flip noise: {ATTACK_HELP}")
+    experiment.add_argument("--seeds", nargs="+", type=int, default=None,
+                            help="an axis of run seeds, e.g. 0 1 2: each changes the training and the evaluation's "
+                                 "rollouts, not the environments; the tables give the mean over seeds with a 95 %% "
+                                 "confidence interval")
     add_run_options(experiment, sweep=True)
     experiment.set_defaults(func=cmd_experiment)
 

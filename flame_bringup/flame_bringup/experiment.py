@@ -33,6 +33,11 @@ from flame_transport.provenance import describe_code  # noqa: E402
 
 ABLATIONS = {axis: k.name for axis, k in axis_knobs().items()}  # axis name -> the preset setting it sweeps
 ATTACK_AXIS = "attack"
+SEED_AXIS = "seed"
+# Student's t, two-sided 95 %, by degrees of freedom (no scipy here); beyond the table, the normal's.
+T_975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+         15: 2.131, 20: 2.086, 30: 2.042}
+SEEDED_FIGURES = ("rmse", "mse_raw", "success", "success_episodes")
 # Knobs whose values span decades: their curves read on a log axis.
 LOG_AXES = ("learning_rate", "weight_decay")
 
@@ -61,8 +66,12 @@ def run_experiment(args) -> int:
     if not args.attacks and (args.attackers is not None or args.attack_scale is not None):
         raise SystemExit("flame experiment: --attackers and --attack-scale need --attacks "
                          "(e.g. --attacks none sign_flip)")
+    if args.seeds and args.seed:
+        raise SystemExit("flame experiment: --seed and --seeds: give the seeds with --seeds alone")
     axes = {ATTACK_AXIS: args.attacks} if args.attacks else {}
     axes.update({axis: values for axis, name in ABLATIONS.items() if (values := getattr(args, name, None))})
+    if args.seeds:
+        axes[SEED_AXIS] = list(dict.fromkeys(args.seeds))
     grid = list(itertools.product(args.tasks, args.strategies, *axes.values()))
     # Every cell's preset first: a bad combination stops the experiment before its first run, not hours in.
     cells = []
@@ -94,7 +103,7 @@ def run_experiment(args) -> int:
         else:
             print(f"\n=== run {i}/{len(grid)}: {name} ===", flush=True)
             try:
-                evaluation = run_flame(preset, out / name, Path(args.bags), seed=args.seed)
+                evaluation = run_flame(preset, out / name, Path(args.bags), seed=knobs.get(SEED_AXIS, args.seed))
             except RuntimeError as err:
                 print(f"flame experiment: {name} failed: {err}", file=sys.stderr)
                 return 1
@@ -154,9 +163,38 @@ def _code_lines(results: list[dict]) -> list[str]:
     return [f"- {code}: {', '.join(runs)}" for code, runs in by_code.items()]
 
 
+def t_interval(values: list[float]) -> tuple[float, float]:
+    """The mean and the half-width of its two-sided 95 % Student-t confidence interval (NaN for one value)."""
+    n = len(values)
+    mean = sum(values) / n
+    if n < 2:
+        return mean, float("nan")
+    sd = (sum((v - mean) ** 2 for v in values) / (n - 1)) ** 0.5
+    t = T_975.get(n - 1) or next((T_975[df] for df in sorted(T_975) if df >= n - 1), 1.960)
+    return mean, t * sd / n ** 0.5
+
+
+def over_seeds(results: list[dict]) -> list[dict]:
+    """The cells that differ only in their seed, as one: each figure the mean over seeds of the seed's
+    figure with its 95 % confidence interval in place of the spread, `seeds` how many."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        rest = {k: v for k, v in r["knobs"].items() if k != SEED_AXIS}
+        groups.setdefault((r["task"], r["strategy"], tuple(rest.items())), []).append(r)
+    merged = []
+    for (task, strategy, rest), cells in groups.items():
+        merged.append({**cells[0], "task": task, "strategy": strategy, "knobs": dict(rest), "seeds": len(cells),
+                       "run": ", ".join(c["run"] for c in cells),
+                       **{key: t_interval([c[key][0] for c in cells]) for key in SEEDED_FIGURES}})
+    return merged
+
+
 def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path:
     """table.md: Table II twice, in the paper's metrics beside the paper's rows, then in ours; and
-    the plots of the grid's axes."""
+    the plots of the grid's axes. Over a seed axis, each cell is the mean over its seeds."""
+    runs = results
+    if SEED_AXIS in axes:
+        results, axes = over_seeds(results), {k: v for k, v in axes.items() if k != SEED_AXIS}
     tasks = [t for t in TASK_ORDER if any(r["task"] == t for r in results)]
     attacked = ATTACK_AXIS in axes
     lines = [f"# FLAME experiment — {preset} preset", "",
@@ -166,6 +204,11 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
         lines += ["Attack: what the attacking robots send (flame_client.attacks); attackers: how many of the robots, "
                   "the last ones. RMSE vs clean: the change in test RMSE against the same method and settings "
                   "without an attack.", ""]
+    if runs is not results:
+        lines += [f"Seeds: {', '.join(str(s) for s in dict.fromkeys(r['knobs'][SEED_AXIS] for r in runs))}. Our "
+                  "figures are the mean over seeds of each seed's figure (a seed's success: over its test episodes) "
+                  "± the half-width of its 95 % Student-t confidence interval over seeds; the paper's rows keep "
+                  "their ± (the std of the test episodes pooled).", ""]
     lines += ["## The paper's metrics", ""]
     lines += _table(results, tasks, axes, ("MSE ×1e−2 (ELSA)", "mse_raw"), ("success ± episodes", "success_episodes"),
                     with_paper=True)
@@ -178,7 +221,7 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
         if len(values) > 1:
             plot = plot_attacks(out, results) if axis == ATTACK_AXIS else plot_ablation(out, results, axis)
             lines += ["", f"![{axis}]({plot.name})"]
-    lines += ["", "## Code", "", *_code_lines(results)]
+    lines += ["", "## Code", "", *_code_lines(runs)]
     path = out / "table.md"
     path.write_text("\n".join(lines) + "\n")
     return path

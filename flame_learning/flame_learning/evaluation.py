@@ -57,6 +57,7 @@ class EvaluationConfig:
     camera_size: int | None = None  # in-process rollouts' camera, in pixels (None: the policy's input size)
     workers: int = 0               # in-process rollout worker processes (0: one per core)
     device: str = "cpu"            # where the policy runs (devices.DEVICES)
+    run_seed: int = 0              # the run's seed: which rollouts each environment gets (envs.rollout_seed)
 
     @classmethod
     def from_json(cls, data: dict) -> EvaluationConfig:
@@ -97,6 +98,9 @@ class EvaluationConfig:
             raise ValueError(f"evaluation: workers must be a non-negative integer (0: one per core), got {workers!r}")
         if values.get("device", "cpu") not in DEVICES:
             raise ValueError(f"evaluation: device must be one of {', '.join(DEVICES)}, got {values['device']!r}")
+        run_seed = values.get("run_seed", 0)
+        if not isinstance(run_seed, int) or run_seed < 0:
+            raise ValueError(f"evaluation: run_seed must be a non-negative integer, got {run_seed!r}")
         demos = values.get("demos_per_env", 0)
         if not isinstance(demos, int) or demos < 0:
             raise ValueError(f"evaluation: demos_per_env must be a non-negative integer (0: all), got {demos!r}")
@@ -149,14 +153,15 @@ class EvaluationProtocol:
     def test_env_ids(self) -> list[int]:
         return list(range(TEST_START, TEST_START + self.test_envs))
 
-    def config(self, task: str, bag_root: str, device: str = "cpu") -> dict:
+    def config(self, task: str, bag_root: str, device: str = "cpu", run_seed: int = 0) -> dict:
         """The aggregator's `evaluation` parameter (EvaluationConfig's JSON) for this protocol, the policy on
-        `device`."""
+        `device`, the rollouts of `run_seed`."""
         return {"task": task, "validation_envs": self.validation_env_ids, "test_envs": self.test_env_ids,
                 "bag_root": bag_root, "episodes": self.rollouts_per_env,
                 "validation_episodes": self.validation_rollouts, "demos_per_env": self.eval_demos,
                 "mode": self.eval_mode, "max_steps": self.eval_max_steps, "tie_break": self.tie_break,
-                "camera_size": self.eval_camera, "workers": self.eval_workers, "device": device}
+                "camera_size": self.eval_camera, "workers": self.eval_workers, "device": device,
+                "run_seed": run_seed}
 
 
 def mean_std(values) -> tuple[float, float]:
@@ -269,7 +274,7 @@ class CentralEvaluator:
         return {env: [next(outcomes).success for _ in range(per_env)] for env in envs}
 
     def _seed(self, env: int, episode: int) -> int:
-        return rollout_seed(make_env(self.config.task, env, self.config.index_seed).seed, episode)
+        return rollout_seed(make_env(self.config.task, env, self.config.index_seed).seed, episode, self.config.run_seed)
 
     def _cores(self) -> int:
         return self.config.workers or default_workers()
