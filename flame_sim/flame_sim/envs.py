@@ -63,7 +63,8 @@ def demo_seed(env_seed: int, attempt: int) -> int:
 def rollout_seed(env_seed: int, episode: int, run_seed: int = 0) -> int:
     """The scene seed of an environment's evaluation rollout; another run seed draws other rollouts
     of the same environment (0: FLAME-ROS's fixed ones)."""
-    return _hashed_seed(f"rollout/{env_seed}/{episode}" if run_seed == 0 else f"rollout/{env_seed}/{run_seed}/{episode}")
+    run = "" if run_seed == 0 else f"{run_seed}/"
+    return _hashed_seed(f"rollout/{env_seed}/{run}{episode}")
 
 
 def make_env(task: str, env_id: int, index_seed: int = 0, count: int = FLAME_ENVS_PER_TASK) -> EnvSpec:
