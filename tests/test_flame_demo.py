@@ -74,8 +74,9 @@ def test_the_smoke_demo_writes_a_report_plots_a_gif_and_checkpoints(smoke_run):
     run = tmp / "run"
     assert "recording 6 expert demonstrations" in done.stdout and "best round" in done.stdout
     report = (run / "report.md").read_text()
-    assert ("| method | MSE ×1e−2 (ELSA) | paper \"RMSE\" ×1e−2 | success ± episodes | paper success | "
-            "RMSE ×1e−2 (scaled) | success ± envs |") in report
+    assert ("| method | MSE ×1e−2 (ELSA) | √MSE ×1e−2 (ELSA) | paper \"RMSE\" ×1e−2 | success ± episodes | "
+            "paper success | RMSE ×1e−2 (scaled) | success ± envs |") in report
+    assert "√MSE is the likelier reading" in report
     assert "| FedAvg |" in report and "6.24 ± 0.79" in report  # the paper's close_box FedAvg beside ours
     assert "of at most 300 steps" in report and "ties broken by the lowest validation RMSE" in report
     for png in ("rmse_per_round.png", "success_per_round.png"):
@@ -221,7 +222,8 @@ def test_over_a_seed_axis_the_table_gives_the_mean_and_its_95_percent_interval(t
     table = write_table(tmp_path, results, "default", {"seed": [0, 1, 2]}).read_text()
     assert "Seeds: 0, 1, 2." in table and "95 % Student-t confidence interval" in table
     papers, ours = table.split("## Our metrics")
-    assert f"| FedAvg | 2.00 ± 0.00 | 0.50 ± {half:.2f} |" in papers and "| *paper FedAvg* |" in papers
+    assert f"| FedAvg | 2.00 ± 0.00 | — | 0.50 ± {half:.2f} |" in papers  # no √MSE in these (older) results
+    assert "| *paper FedAvg* | 6.24 ± 0.79 | 6.24 ± 0.79 | 0.84 ± 0.37 |" in papers  # its one figure, both readings
     assert f"| FedAvg | 6.00 ± {4.303 * 1.0 / 3 ** 0.5:.2f} | 0.50 ± {half:.2f} |" in ours
     assert "- s0, s1, s2" not in table and "s0" in table.split("## Code")[1]  # provenance per run
 

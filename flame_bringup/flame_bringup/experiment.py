@@ -37,7 +37,7 @@ SEED_AXIS = "seed"
 # Student's t, two-sided 95 %, by degrees of freedom (no scipy here); beyond the table, the normal's.
 T_975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
          15: 2.131, 20: 2.086, 30: 2.042}
-SEEDED_FIGURES = ("rmse", "mse_raw", "success", "success_episodes")
+SEEDED_FIGURES = ("rmse", "mse_raw", "rmse_raw", "success", "success_episodes")
 # Knobs whose values span decades: their curves read on a log axis.
 LOG_AXES = ("learning_rate", "weight_decay")
 
@@ -185,7 +185,8 @@ def over_seeds(results: list[dict]) -> list[dict]:
     for (task, strategy, rest), cells in groups.items():
         merged.append({**cells[0], "task": task, "strategy": strategy, "knobs": dict(rest), "seeds": len(cells),
                        "run": ", ".join(c["run"] for c in cells),
-                       **{key: t_interval([c[key][0] for c in cells]) for key in SEEDED_FIGURES}})
+                       **{key: t_interval([c[key][0] for c in cells]) for key in SEEDED_FIGURES
+                          if all(c.get(key) is not None for c in cells)}})  # older runs lack newer figures
     return merged
 
 
@@ -210,10 +211,11 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
                   "± the half-width of its 95 % Student-t confidence interval over seeds; the paper's rows keep "
                   "their ± (the std of the test episodes pooled).", ""]
     lines += ["## The paper's metrics", ""]
-    lines += _table(results, tasks, axes, ("MSE ×1e−2 (ELSA)", "mse_raw"), ("success ± episodes", "success_episodes"),
+    lines += _table(results, tasks, axes, [("MSE ×1e−2 (ELSA)", "mse_raw"), ("√MSE ×1e−2 (ELSA)", "rmse_raw")],
+                    ("success ± episodes", "success_episodes"),
                     with_paper=True)
     lines += ["", "## Our metrics", ""]
-    lines += _table(results, tasks, axes, ("RMSE ×1e−2 (scaled)", "rmse"), ("success ± envs", "success"),
+    lines += _table(results, tasks, axes, [("RMSE ×1e−2 (scaled)", "rmse")], ("success ± envs", "success"),
                     with_paper=False)
     if len(tasks) * len({r["strategy"] for r in results}) > 1:
         lines += ["", f"![Table II]({plot_table(out, results, tasks).name})"]
@@ -227,14 +229,14 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
     return path
 
 
-def _table(results: list[dict], tasks: list[str], axes: dict, offline: tuple[str, str], online: tuple[str, str],
+def _table(results: list[dict], tasks: list[str], axes: dict, offline: list[tuple[str, str]], online: tuple[str, str],
            with_paper: bool) -> list[str]:
-    """Methods (and knob settings) × tasks, one offline and one online figure per task; under each
-    method the paper's row where it has one."""
+    """Methods (and knob settings) × tasks, the offline figures and one online figure per task; under each
+    method the paper's row where it has one (its one offline figure under each reading)."""
     attacked = ATTACK_AXIS in axes and not with_paper
     axis_columns = [c for axis in axes for c in (("attack", "attackers") if axis == ATTACK_AXIS else (axis,))]
-    header = (["method", *axis_columns] + [f"{offline[0]} {t}" for t in tasks] + [f"{online[0]} {t}" for t in tasks]
-              + ([f"RMSE vs clean {t}" for t in tasks] if attacked else []))
+    header = (["method", *axis_columns] + [f"{label} {t}" for label, _key in offline for t in tasks]
+              + [f"{online[0]} {t}" for t in tasks] + ([f"RMSE vs clean {t}" for t in tasks] if attacked else []))
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for strategy in dict.fromkeys(r["strategy"] for r in results):
         for knobs in [dict(k) for k in dict.fromkeys(tuple(r["knobs"].items()) for r in results)]:
@@ -242,7 +244,7 @@ def _table(results: list[dict], tasks: list[str], axes: dict, offline: tuple[str
             if not cells:
                 continue
             row = ([method_name(strategy), *_knob_cells(knobs, next(iter(cells.values())))]
-                   + [fmt_pair(cells[t].get(offline[1])) if t in cells else "—" for t in tasks]
+                   + [fmt_pair(cells[t].get(key)) if t in cells else "—" for _label, key in offline for t in tasks]
                    + [fmt_pair(cells[t].get(online[1])) if t in cells else "—" for t in tasks])
             if attacked:
                 row += [_vs_clean(results, cells[t]) if t in cells else "—" for t in tasks]
@@ -250,7 +252,8 @@ def _table(results: list[dict], tasks: list[str], axes: dict, offline: tuple[str
         paper = [paper_cell(strategy, t) for t in tasks]
         if with_paper and any(p[0] != "—" for p in paper):
             lines.append("| " + " | ".join([f"*paper {method_name(strategy)}*", *([""] * len(axis_columns))]
-                                           + [p[0] for p in paper] + [p[1] for p in paper]) + " |")
+                                           + [p[0] for _reading in offline for p in paper] + [p[1] for p in paper])
+                         + " |")
     return lines
 
 

@@ -60,6 +60,10 @@ def round_cells(record: RoundRecord) -> list[str]:
 METRIC_DEFINITIONS = (
     "MSE (ELSA): the paper's \"RMSE\", ELSA's validate_one_epoch — the mean over batches of 32 of the mean squared "
     "error on raw actions (joint velocities in rad/s, gripper 0/1), no square root; mean ± std over test environments.",
+    "√MSE (ELSA): its square root, environment by environment; mean ± std over test environments. Which of the two the "
+    "paper prints cannot be settled from its text: ELSA's README reports an MSE of 0.0066 for close_box FedAvg "
+    "(30 rounds × 50 epochs) where the paper prints 6.24 ×1e−2, nearer √0.0066 = 8.1 ×1e−2 than 0.66 ×1e−2, so "
+    "√MSE is the likelier reading; both stand beside the paper's figure.",
     "RMSE (scaled): ours — the root mean squared error on actions scaled to [−1, 1] by the Panda's velocity "
     "limits (gripper ±1); mean ± std over test environments.",
     "success ± episodes: the paper's ± — the std of the outcomes of all test episodes pooled, √(p(1−p)).",
@@ -78,6 +82,7 @@ def split_cells(test) -> dict:
     outcomes = [float(ok) for s in test.success.values() for ok in s]
     return {"rmse": mean_std(100 * v for v in test.rmse.values()),
             "mse_raw": mean_std(100 * v for v in test.mse_raw.values()),
+            "rmse_raw": mean_std(100 * v ** 0.5 for v in test.mse_raw.values()),
             "success": mean_std(np.mean(s) for s in test.success.values()),
             "success_episodes": mean_std(outcomes), "episodes": len(outcomes), "envs": len(test.success)}
 
@@ -176,10 +181,11 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         "## Result (Table II layout)", "",
         f"Best round on validation ({TIE_BREAKS[protocol.tie_break]}): **{best}**, reported on test "
         f"({cells['envs']} environments, {cells['episodes']} episodes of at most {protocol.eval_max_steps} steps).", "",
-        "| method | MSE ×1e−2 (ELSA) | paper \"RMSE\" ×1e−2 | success ± episodes | paper success | "
-        "RMSE ×1e−2 (scaled) | success ± envs |",
-        "|---|---|---|---|---|---|---|",
-        f"| {method_name(preset.strategy)} | {fmt_pair(cells['mse_raw'])} | {paper_rmse} | "
+        "| method | MSE ×1e−2 (ELSA) | √MSE ×1e−2 (ELSA) | paper \"RMSE\" ×1e−2 | success ± episodes | "
+        "paper success | RMSE ×1e−2 (scaled) | success ± envs |",
+        "|---|---|---|---|---|---|---|---|",
+        f"| {method_name(preset.strategy)} | {fmt_pair(cells['mse_raw'])} | {fmt_pair(cells['rmse_raw'])} | "
+        f"{paper_rmse} | "
         f"{fmt_pair(cells['success_episodes'])} | {paper_success} | {fmt_pair(cells['rmse'])} | "
         f"{fmt_pair(cells['success'])} |", "",
         other_rule_line(evaluation), "",
@@ -191,12 +197,13 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
     lines += ["| " + " | ".join(round_cells(r)) + " |" for r in rounds]
     per_env = evaluation.test
     lines += ["", "## Test environments at the best round", "",
-              "| env | MSE ×1e−2 (ELSA) | RMSE ×1e−2 (scaled) | successes |", "|---|---|---|---|"]
+              "| env | MSE ×1e−2 (ELSA) | √MSE ×1e−2 (ELSA) | RMSE ×1e−2 (scaled) | successes |",
+              "|---|---|---|---|---|"]
     for env, rmse in per_env.rmse.items():
         outcomes = per_env.success.get(env, [])
         mse = per_env.mse_raw.get(env)
-        lines.append(f"| {env} | {'—' if mse is None else f'{100 * mse:.2f}'} | {100 * rmse:.2f} | "
-                     f"{sum(outcomes)}/{len(outcomes)} |")
+        raw = "— | —" if mse is None else f"{100 * mse:.2f} | {100 * mse ** 0.5:.2f}"
+        lines.append(f"| {env} | {raw} | {100 * rmse:.2f} | {sum(outcomes)}/{len(outcomes)} |")
     lines += ["", f"![offline]({rmse_png.name})", f"![online]({success_png.name})", "",
               f"The best round's policy on test environment {evaluation.gif_episode.env_id} "
               f"({'success' if evaluation.gif_episode.success else 'failure'} after "
