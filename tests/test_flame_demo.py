@@ -174,7 +174,8 @@ def test_a_run_with_a_normalised_encoder_keypoints_no_gripper_flag_elsa_labels_a
     from flame_learning.policy import SpatialSoftmax
 
     tmp = _one_round_after_the_smoke_run(smoke_run, "grouped", "--image-norm", "group", "--gripper-input", "none",
-                                         "--image-pool", "spatial_softmax", "--labels", "elsa", "--state-dropout", "0.5")
+                                         "--image-pool", "spatial_softmax", "--labels", "elsa",
+                                         "--state-dropout", "0.5")
     report = (tmp / "grouped" / "report.md").read_text()
     assert ("make_policy(image_size=64, image_norm='group', gripper_input='none', "
             "image_pool='spatial_softmax', labels='elsa')") in report
