@@ -147,9 +147,9 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     table = (tmp / "grid" / "table.md").read_text()
     papers, ours = table.split("## Our metrics")
-    for section in (papers, ours):
+    for section, figures in ((papers, 3), (ours, 2)):  # the paper's: MSE, √MSE and success; ours: RMSE and success
         rows = [line for line in section.splitlines() if line.startswith("| FedAvg")]
-        assert len(rows) == 4 and all(line.count("±") == 2 for line in rows), section
+        assert len(rows) == 4 and all(line.count("±") == figures for line in rows), section
     assert "*paper FedAvgM*" in papers and "11.90 ± 1.03" in papers and "*paper" not in ours
     assert Image.open(tmp / "grid" / "table_ii.png").format == "PNG" and "(table_ii.png)" in table
     assert Image.open(tmp / "grid" / "ablation_rounds.png").format == "PNG"
@@ -160,6 +160,7 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     for cell in (tmp / "grid").glob("close_box-*/preset.json"):
         recorded = json.loads(cell.read_text())
         del recorded["image_norm"], recorded["gripper_input"], recorded["image_pool"], recorded["state_dropout"]
+        del recorded["labels"]
         cell.write_text(json.dumps(recorded))
     again = flame(tmp, "experiment", "--preset", "smoke", "--tasks", "close_box", "--strategies", "fedavg",
                   "fedavgm", "--rounds", "1", "2", "--out", str(tmp / "grid"), "--bags", str(tmp / "bags"))
