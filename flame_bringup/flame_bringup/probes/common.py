@@ -8,8 +8,8 @@ import argparse
 import numpy as np
 import torch
 
-from flame_bringup.presets import PRESETS
 from flame_learning.controller import PolicyController
+from flame_learning.evaluation import VALIDATION_START
 from flame_learning.policy import SpatialSoftmax
 from flame_sim.envs import make_env, rollout_seed
 from flame_sim.expert import WaypointExpert
@@ -20,7 +20,9 @@ from flame_sim.tasks import make_task
 AUGMENT = "random_shift+colour_jitter"
 DEMOS = 30
 SCOOP = "scoop_with_spatula"
-VALIDATION_ENVS = tuple(PRESETS["default"].evaluation.validation_env_ids)  # the probed runs' (envs 400-404)
+# The probed runs' validation environments, 400-404: the default preset's before it took the paper's protocol
+# (ten), kept so the probes measure what those runs saw.
+VALIDATION_ENVS = tuple(range(VALIDATION_START, VALIDATION_START + 5))
 GRASP_COLUMNS = ("success", "steps", "first close", "attached at", "nearest to handle (cm)", "cube height (cm)")
 
 
