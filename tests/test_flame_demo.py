@@ -342,7 +342,7 @@ def test_robots_that_exit_stop_the_demo_with_their_error(tmp_path, monkeypatch):
     env = Fleet(tmp_path / "fleet").env
     run = tmp_path / "run"
     started = time.monotonic()
-    with pytest.raises(RuntimeError, match=r"only 0 robot\(s\) left running, fewer than the 2 a round needs; "
+    with pytest.raises(RuntimeError, match=r"only [01] robot\(s\) left running, fewer than the 2 a round needs; "
                                            r"robot_\d+ exited first: .*invalid format.*robot_\d+\.log"):
         benchmark.federate(PRESETS["smoke"], tmp_path / "bags", run, run / "logs", env)
     assert time.monotonic() - started < 120

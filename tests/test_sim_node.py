@@ -1,12 +1,10 @@
 """The sim node driven over ROS 2 from another process, like a real robot driver."""
 
-import threading
 import time
 
 import numpy as np
 import pytest
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from std_msgs.msg import Float64, Float64MultiArray, String
 
 from flame_sim.envs import make_env
@@ -14,6 +12,7 @@ from flame_sim.expert import WaypointExpert
 from flame_sim.sim import FlameSim
 from flame_sim.tasks import make_task
 from flame_transport import robot_contract as contract
+from flame_transport.node_runner import BackgroundSpinner
 
 TASK, ENV_ID, SEED = "slide_block_to_target", 5, 21
 
@@ -37,9 +36,7 @@ class Driver:
         subscribe(contract.CAMERA_INFO, self.infos.append)
         subscribe(contract.TASK_SUCCESS, lambda m: self.success.append(m.data))
         self.node.create_subscription(String, "sim_node/errors", lambda m: self.errors.append(m.data), qos)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        threading.Thread(target=self.executor.spin, daemon=True).start()
+        self.spinner = BackgroundSpinner(self.node)
 
     def wait(self, predicate, timeout=30.0, what="condition"):
         deadline = time.monotonic() + timeout
@@ -61,8 +58,7 @@ class Driver:
         self.wait(lambda: len(self.joints) > count, what="joint_states after a command")
 
     def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
+        self.spinner.close()
         rclpy.shutdown(context=self.context)
 
 

@@ -5,18 +5,17 @@ from __future__ import annotations
 
 import os
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 
 from flame_bringup.processes import start_node, stop_all
 from flame_sim.bench import run_sim_benchmark
 from flame_sim.envs import make_env
 from flame_sim.tasks import TASKS
+from flame_transport.node_runner import BackgroundSpinner
 from flame_transport.robot_contract import LockstepDriver
 
 DOMAIN_ID = 90
@@ -31,9 +30,7 @@ def lockstep_over_ros(task: str, steps: int = 300) -> float:
     rclpy.init(context=context, domain_id=DOMAIN_ID)
     node = rclpy.create_node("bench_driver", namespace="/bench", context=context)
     driver = LockstepDriver(node)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
+    spinner = BackgroundSpinner(node)
     try:
         driver.reset(0, make_env(task, 0).seed)
         zero = np.zeros(7)
@@ -43,8 +40,7 @@ def lockstep_over_ros(task: str, steps: int = 300) -> float:
             driver.state()
         return steps / (time.perf_counter() - started)
     finally:
-        executor.shutdown()
-        node.destroy_node()
+        spinner.close()
         rclpy.shutdown(context=context)
         stop_all([proc])
 

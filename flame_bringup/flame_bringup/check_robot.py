@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 
 from flame_transport import robot_contract as contract
+from flame_transport.node_runner import BackgroundSpinner
 from flame_transport.panda_spec import PREFIXES, VELOCITY_LIMITS, PandaJoints
 
 MIN_JOINT_STATES_HZ = 10.0
@@ -166,10 +166,7 @@ def check_robot(namespace: str, move: bool = False, timeout: float = 10.0) -> li
     namespace = "/" + namespace.strip("/")
     rclpy.init()
     node = rclpy.create_node("check_robot", namespace=namespace)
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
+    spinner = BackgroundSpinner(node)
     try:
         listener = _Listener(node)
         velocity = node.create_publisher(contract.VELOCITY_COMMAND.msg_type, contract.VELOCITY_COMMAND.name,
@@ -191,8 +188,7 @@ def check_robot(namespace: str, move: bool = False, timeout: float = 10.0) -> li
                 checks.append(_move(listener, velocity))
         return checks
     finally:
-        executor.shutdown()
-        node.destroy_node()
+        spinner.close()
         rclpy.try_shutdown()
 
 

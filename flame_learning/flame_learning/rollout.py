@@ -8,17 +8,16 @@ the same episode on either.
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import numpy as np
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
 
 from flame_sim.envs import make_env
 from flame_sim.sim import FlameSim
 from flame_sim.tasks import make_task
 from flame_transport import robot_contract as contract
+from flame_transport.node_runner import BackgroundSpinner
 
 from .controller import PolicyController
 
@@ -75,10 +74,7 @@ class RosRobot:
         self.node = rclpy.create_node("policy_driver", namespace=namespace)
         self._driver = contract.LockstepDriver(self.node, timeout=timeout)
         # A single-threaded executor of its own: lockstep traffic is latency-bound.
-        self._executor = SingleThreadedExecutor()
-        self._executor.add_node(self.node)
-        self._spinner = threading.Thread(target=self._executor.spin, daemon=True)
-        self._spinner.start()
+        self._spinner = BackgroundSpinner(self.node)
 
     def reset(self, env_id: int, seed: int) -> Frame:
         return self._frame(self._driver.reset(env_id, seed))
@@ -94,8 +90,7 @@ class RosRobot:
         return Frame(pixels, np.asarray(joints.position[:7]), bool(state[contract.TASK_SUCCESS].data))
 
     def close(self) -> None:
-        self._executor.shutdown()
-        self.node.destroy_node()
+        self._spinner.close()
 
 
 def run_episode(robot, controller: PolicyController, env_id: int, seed: int, max_steps: int,

@@ -10,7 +10,8 @@
   process exits 0, as a ROS node does on Ctrl-C. One whose main thread had not finished its job
   (the aggregator's run, a recording) says so in its log; what it leaves is safe to start again on
   (the aggregator resumes its run folder, a recording's half-written bag is never trained on).
-  An exception in the main thread ends the process with exit 1.
+  An exception in the main thread ends the process with exit 1. An event-driven node (EventsExecutor)
+  stops between two callbacks, within the 0.2 s its executor waits at most.
 """
 
 from __future__ import annotations
@@ -53,13 +54,18 @@ class _Stopped(KeyboardInterrupt):
 
 
 _signalled: list[int] = []  # the stop signals received, kept even where their exception was swallowed
+# Set while the main thread spins rclpy's EventsExecutor: its C++ callback wrapper logs any exception
+# (our stop included) as a FATAL "Exception in callback" before passing it on, so there the handler
+# only records the signal and spin_serving stops after the callback under way has finished.
+_stop_between_callbacks = threading.Event()
 
 
 def _raise_stopped(signum, _frame):
     # Remembered first: a signal landing while pybind11 converts a call argument (rclpy taking a
     # message) has its exception turned into a RuntimeError, and the stop would be lost.
     _signalled.append(signum)
-    raise _Stopped(signum)
+    if not _stop_between_callbacks.is_set():
+        raise _Stopped(signum)
 
 
 def spin_serving(executor: Executor, node: Node, stopping: threading.Event) -> None:
@@ -82,6 +88,27 @@ def spin_serving(executor: Executor, node: Node, stopping: threading.Event) -> N
                 last_logged[key] = now
                 node.get_logger().error("a callback failed; the node goes on serving:\n"
                                         + traceback.format_exc(limit=8)[-4000:])
+
+
+class BackgroundSpinner:
+    """`node` spun on a thread of its own, for code whose main thread waits on what the node receives
+    (a driver check, a policy driving a robot over ROS). `close()` ends the thread's loop and joins it
+    before the executor and the node go: destroyed under a waiting executor, they can abort the process
+    at exit ("terminate called without an active exception")."""
+
+    def __init__(self, node: Node):
+        self.node = node
+        self.executor = SingleThreadedExecutor(context=node.context)
+        self.executor.add_node(node)
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=spin_serving, args=(self.executor, node, self._stopping), daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stopping.set()
+        self._thread.join(timeout=SPINNER_STOP_S)
+        self.executor.shutdown()
+        self.node.destroy_node()
 
 
 class ServingExecutor(MultiThreadedExecutor):
@@ -164,6 +191,8 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     spinner = None
     try:
         if main_thread is None:
+            if event_driven:  # its callbacks run on this thread, where the signal handler does
+                _stop_between_callbacks.set()
             spin_serving(executor, node, stopping)
         else:
             spinner = threading.Thread(target=spin_serving, args=(executor, node, stopping), daemon=True)
@@ -184,6 +213,7 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     finally:
         for signum in STOP_SIGNALS:  # already stopping: a signal now must not cut the clean-up short
             signal.signal(signum, signal.SIG_IGN)
+        _stop_between_callbacks.clear()
         stopping.set()
         if spinner is not None:  # out of its wait first: a node destroyed under a waiting executor can abort
             spinner.join(timeout=SPINNER_STOP_S)
