@@ -2,16 +2,19 @@
 
 Each test names the fault; docs/ARCHITECTURE.md ("Faults") says what happens for each."""
 
+import os
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 from fleet import train_replies
 
 from flame_server.run_records import RoundRecord, RunSummary, load_model, load_rounds
+from flame_transport import dds_shared_memory
 
 
 @pytest.mark.slow
@@ -211,3 +214,52 @@ def test_a_run_in_which_no_round_aggregates_fails_loudly(fleet, tmp_path):
         in aggregator.log
     record = RoundRecord.load(RoundRecord.path(tmp_path / "run", 1))
     assert not record.model_updated and record.updates_aggregated == 2
+
+
+def _dds_files_of(pid: int) -> tuple[set[str], set[str]]:
+    """The Fast DDS files in /dev/shm that a live process maps (its segment, its peers', its ports) and
+    those it owns: the ones whose lock file it holds open, and those lock files."""
+    mapped = {line.split("/dev/shm/", 1)[1].strip() for line in open(f"/proc/{pid}/maps")
+              if "/dev/shm/fastrtps_" in line}
+    locks = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except FileNotFoundError:  # closed while we looked
+            continue
+        if target.startswith("/dev/shm/fastrtps_"):
+            locks.add(target.removeprefix("/dev/shm/"))
+    return mapped | locks, locks | {lock.removesuffix("_el") for lock in locks}
+
+
+def _owned_dds_files(robot, timeout: float = 60.0) -> set[str]:
+    deadline = time.monotonic() + timeout
+    while not _dds_files_of(robot.popen.pid)[1]:
+        assert time.monotonic() < deadline, f"{robot.name} never opened a Fast DDS segment"
+        time.sleep(0.2)
+    time.sleep(1.0)  # every port it listens on opened
+    return _dds_files_of(robot.popen.pid)[1]
+
+
+def test_what_killed_nodes_leave_in_shared_memory_is_cleaned_and_a_live_nodes_is_kept(fleet):
+    """A node killed with no live peer to notice leaves its 281 MB Fast DDS segment in /dev/shm (RAM)."""
+    robots = [fleet.client(f"robot_{i}", partition=i) for i in range(2)]
+    dead = set().union(*(_owned_dds_files(robot) for robot in robots))
+    for robot in robots:
+        robot.kill()
+    for robot in robots:
+        robot.popen.wait()
+    left = {name for name in dead if (dds_shared_memory.SHM / name).exists()}
+    assert sum((dds_shared_memory.SHM / name).stat().st_blocks * 512 for name in left) > 100e6, left
+    survivor = fleet.client("robot_2", partition=2)
+    kept, _ = _dds_files_of(survivor.popen.pid)
+    kept |= _owned_dds_files(survivor)
+
+    later = time.time() + dds_shared_memory.MIN_AGE_S + 1
+    stale = {path.name for path in dds_shared_memory.stale_files(now=later)}
+    assert {name for name in left if "port" not in name} <= stale and not stale & kept
+    assert not {path.name for path in dds_shared_memory.stale_files()} & left, "younger than MIN_AGE_S: kept"
+    done = dds_shared_memory.remove_stale_files(now=later)
+    assert done.removed >= len(stale) and done.freed_bytes > 100e6
+    assert not any((dds_shared_memory.SHM / name).exists() for name in stale)
+    assert all((dds_shared_memory.SHM / name).exists() for name in kept) and survivor.popen.poll() is None

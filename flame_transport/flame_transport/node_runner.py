@@ -1,5 +1,7 @@
 """How FLAME's nodes start, serve and stop: one place for `main()`'s plumbing.
 
+- Fast DDS shared-memory files left in /dev/shm by dead processes are removed before the node's
+  participant starts (flame_transport.dds_shared_memory).
 - `-h`/`--help` (outside `--ros-args`) prints the node's parameters, from the same declarations the
   node makes, and exits 0 before anything of ROS starts (flame_transport.node_help).
 - Bad parameters and unparsable or unknown `--ros-args` end the process at start-up with exit code 2
@@ -30,6 +32,7 @@ from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedEx
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
+from .dds_shared_memory import remove_stale_files
 from .memory import keep_large_buffers
 from .node_help import help_text, wants_help
 
@@ -155,6 +158,7 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         print(help_text(name, summary, parameters))
         return 0
     keep_large_buffers()  # before rclpy's and the executor's threads: models are tens of MB a message
+    cleaned = remove_stale_files()  # what killed nodes left in /dev/shm, before our participant starts
     try:
         rclpy.init(args=sys.argv)
     except RCLError as err:
@@ -164,6 +168,9 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         print(f"{name}: unknown --ros-args {err} (ROS arguments only there; for this node's parameters: "
               f"{name} --help)", file=sys.stderr)
         return EXIT_BAD_PARAMETER
+    if cleaned.removed:
+        rclpy.logging.get_logger(name).info(f"removed {cleaned.removed} Fast DDS shared-memory file(s) of dead "
+                                            f"processes ({cleaned.freed_bytes / 1e6:.0f} MB)")
     # rclpy's own handlers shut the context down but leave a waiting main thread waiting.
     for signum in STOP_SIGNALS:
         signal.signal(signum, _raise_stopped)
