@@ -38,7 +38,9 @@ class Process:
         try:
             return self.popen.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
-            raise AssertionError(f"{self.name} still running after {timeout} s; log:\n{self.log[-4000:]}") from None
+            os.kill(self.popen.pid, signal.SIGUSR1)  # a FLAME node prints every thread's stack (node_runner)
+            time.sleep(1.0)
+            raise AssertionError(f"{self.name} still running after {timeout} s; log:\n{self.log[-6000:]}") from None
 
     def wait_for_log(self, text: str, timeout: float) -> None:
         deadline = time.monotonic() + timeout

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from fleet import train_replies
 
 from flame_server.run_records import RoundRecord, RunSummary, load_model, load_rounds
@@ -173,6 +174,7 @@ def test_an_aggregator_killed_between_and_within_rounds_resumes_to_the_same_weig
     assert "resuming the run" in third.log
 
     assert [r.round for r in load_rounds(run)] == list(range(6)) and RunSummary.load(run).num_rounds == 5
+    assert len({r.run_id for r in load_rounds(run)} | {RunSummary.load(run).run_id}) == 1, "one run id throughout"
     expected, got = load_model(tmp_path / "reference", 5), load_model(run, 5)
     assert not np.allclose(got["0.weight"].numpy(), load_model(run, 0)["0.weight"].numpy())
     for name in expected:
@@ -182,6 +184,75 @@ def test_an_aggregator_killed_between_and_within_rounds_resumes_to_the_same_weig
     assert finished.wait(timeout=60) == 2 and "holds a finished run; it is not overwritten" in finished.log
     other = fleet.toy_aggregator(tmp_path / "reference", name="other", **{**params, "num_rounds": 6})
     assert other.wait(timeout=60) == 2 and "holds another run (num_rounds: 5 there, 6 now)" in other.log
+
+
+@pytest.mark.slow
+def test_a_run_folder_with_rounds_but_nothing_to_resume_from_is_refused_unchanged_until_overwrite(fleet, tmp_path):
+    run = tmp_path / "run"
+    for i in range(2):
+        fleet.client(f"robot_{i}", partition=i)
+    first = fleet.toy_aggregator(run, name="first")
+    assert first.wait(timeout=120) == 0, first.log[-3000:]
+    (run / "summary.json").unlink()  # as if killed after its last round
+    (run / "evaluation.json").unlink(missing_ok=True)
+    resume = (run / "resume.pkl").read_bytes()
+    checkpoint = (run / "round_002.pt").read_bytes()
+
+    def refused(name: str, why: str) -> None:
+        before = {p.name: p.stat().st_mtime_ns for p in run.iterdir()}
+        started = fleet.toy_aggregator(run, name=name)
+        assert started.wait(timeout=60) == 2, started.log[-3000:]
+        assert why in started.log and "overwrite:=true" in started.log, started.log[-3000:]
+        assert {p.name: p.stat().st_mtime_ns for p in run.iterdir()} == before, "a refused start changed the folder"
+
+    (run / "resume.pkl").unlink()
+    refused("deleted", "holds rounds 1–2 but no resume.pkl to go on from")
+    (run / "resume.pkl").write_bytes(resume[: len(resume) // 2])
+    refused("truncated", "resume.pkl cannot be read back")
+    (run / "resume.pkl").write_bytes(resume)
+    (run / "round_002.pt").write_bytes(checkpoint[:100])
+    refused("damaged", "round_002.pt, the model to resume from, cannot be read")
+
+    orphan = run / ".round_002.json.k3j2.tmp"  # a writer killed mid-write
+    orphan.write_bytes(b"{")
+    again = fleet.toy_aggregator(run, name="again", overwrite=True)
+    assert again.wait(timeout=120) == 0, again.log[-3000:]
+    assert "overwrite: removed the run" in again.log and not orphan.exists()
+    assert [r.round for r in load_rounds(run)] == [0, 1, 2] and RunSummary.load(run).num_rounds == 2
+    assert torch.load(run / "round_002.pt", weights_only=True)
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MiB tmpfs: a disk that fills up (needs root, as CI has)."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)], capture_output=True).returncode:
+        pytest.skip("mounting a tmpfs needs root")
+    yield mount
+    subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+@pytest.mark.slow
+def test_a_full_disk_stops_the_aggregator_with_one_line_and_the_run_goes_on_once_there_is_room(fleet, small_disk):
+    filler = small_disk / "filler"
+    with open(filler, "wb") as f:
+        try:
+            while True:
+                f.write(b"\0" * 4096)
+                f.flush()
+        except OSError:
+            pass
+    run = small_disk / "run"
+    full = fleet.toy_aggregator(run, name="full")
+    assert full.wait(timeout=60) == 1, full.log[-3000:]
+    assert f"no space left on the device for {run}/run.json" in full.log and "Traceback" not in full.log
+    assert not list(run.glob(".*.tmp")), "a temporary file was left behind"
+    filler.unlink()
+    for i in range(2):
+        fleet.client(f"robot_{i}", partition=i)
+    roomy = fleet.toy_aggregator(run, name="roomy")
+    assert roomy.wait(timeout=120) == 0, roomy.log[-3000:]
 
 
 @pytest.mark.slow

@@ -34,6 +34,7 @@ DESCRIPTIONS = {
     "evaluate_config": "sent to the clients with each evaluation instruction (a Flower ConfigRecord)",
     "evaluation": "the central evaluation (flame_learning.evaluation.EvaluationConfig); none if not given",
     "run_dir": "checkpoints and records (the aggregator sets it from its own run_dir)",
+    "overwrite": "start over in a run_dir that holds another, a finished or an unresumable run: its records go",
 }
 
 
@@ -52,6 +53,7 @@ class FlameConfig:
     evaluate_config: dict = field(default_factory=dict)
     evaluation: EvaluationConfig | None = None
     run_dir: str = "runs/flame"
+    overwrite: bool = False
 
     def __post_init__(self):
         if self.num_rounds < 1:

@@ -14,6 +14,7 @@ The aggregator writes them; the report, the live table of `flame demo` and the t
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import pickle
@@ -30,19 +31,42 @@ from flame_learning.checkpoints import EVALUATION_FILE, model_path, model_spec_p
 from flame_learning.evaluation import EvaluationReport, SplitResult
 from flame_transport.errors import short
 
+TEMPORARY_SUFFIX = ".tmp"
+
 
 def atomic_write(path: Path, write) -> None:
-    """Write to a temporary file beside `path`, then rename: readers never see half a file."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    """Write to a temporary file beside `path`, then rename: readers never see half a file.
+    A full disk raises an OSError that names `path`."""
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=TEMPORARY_SUFFIX)
+    except OSError as err:
+        raise _named(err, path) from None
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        Path(tmp).unlink(missing_ok=True)
+        raise _named(err, path) from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _named(err: OSError, path: Path) -> OSError:
+    if err.errno == errno.ENOSPC:
+        return OSError(errno.ENOSPC, f"no space left on the device for {path}")
+    return err
+
+
+def remove_orphaned_temporaries(run_dir: Path) -> list[Path]:
+    """What a writer killed mid-write left (its temporary file): never read, removed at start."""
+    orphans = sorted(Path(run_dir).glob(f".*{TEMPORARY_SUFFIX}"))
+    for orphan in orphans:
+        orphan.unlink(missing_ok=True)
+    return orphans
 
 
 def _save_json(path: Path, payload: dict) -> Path:
@@ -295,8 +319,12 @@ class RunIdentity:
     server_app: str
     config: dict
     code: dict = field(default_factory=dict)
+    run_id: int | None = None  # the first process's; a resumed run keeps it
 
     FILE = "run.json"
+    # What the aggregator writes in a run folder: removed when a run starts over there.
+    RUN_FILES = ("round_[0-9][0-9][0-9].pt", "round_[0-9][0-9][0-9].json", "round_[0-9][0-9][0-9].model.json",
+                 "progress.json", "evaluation.json", "summary.json", "run.json", "resume.pkl")
 
     def save(self, run_dir: Path) -> Path:
         return _save_json(Path(run_dir) / self.FILE, asdict(self))
@@ -347,11 +375,15 @@ class ResumeState:
 
     @classmethod
     def load(cls, run_dir: Path) -> ResumeState | None:
+        """None where there is none; a file that does not read back as one is a ValueError naming it."""
         path = Path(run_dir) / cls.FILE
         if not path.is_file():
             return None
-        with open(path, "rb") as f:
-            state = pickle.load(f)
+        try:
+            with open(path, "rb") as f:
+                state = pickle.load(f)
+        except Exception as err:  # noqa: BLE001 - truncated, overwritten or foreign: any of pickle's errors
+            raise ValueError(f"{path} cannot be read back ({type(err).__name__}: {short(str(err), 120)})") from None
         if not isinstance(state, cls):
             raise ValueError(f"{path} holds a {type(state).__name__}, not a resume state")
         return state

@@ -12,12 +12,17 @@
   process exits 0, as a ROS node does on Ctrl-C. One whose main thread had not finished its job
   (the aggregator's run, a recording) says so in its log; what it leaves is safe to start again on
   (the aggregator resumes its run folder, a recording's half-written bag is never trained on).
-  An exception in the main thread ends the process with exit 1. An event-driven node (EventsExecutor)
-  stops between two callbacks, within the 0.2 s its executor waits at most.
+  An exception in the main thread ends the process with exit 1, and so does a clean-up still running
+  20 s after the stop (its threads' stacks printed first). SIGUSR1 prints every thread's stack.
+  An event-driven node (EventsExecutor) stops between two callbacks, within the 0.2 s its executor
+  waits at most.
 """
 
 from __future__ import annotations
 
+import errno
+import faulthandler
+import os
 import signal
 import sys
 import threading
@@ -40,6 +45,7 @@ EXIT_FAILED = 1
 EXIT_BAD_PARAMETER = 2
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPINNER_STOP_S = 5.0  # how long a stopping node waits for its spinning thread
+CLEANUP_LIMIT_S = 20.0  # a stopping node still cleaning up after this long is stuck: it exits 1
 ERROR_LOG_PERIOD_S = 1.0  # the same failing callback is logged at most this often
 
 
@@ -157,6 +163,7 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     if wants_help(sys.argv):
         print(help_text(name, summary, parameters))
         return 0
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: where is every thread?
     keep_large_buffers()  # before rclpy's and the executor's threads: models are tens of MB a message
     cleaned = remove_stale_files()  # what killed nodes left in /dev/shm, before our participant starts
     try:
@@ -215,11 +222,18 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         if _signalled:  # a stop signal whose exception came out disguised
             _log_stopping(node, signal.Signals(_signalled[0]).name, main_thread is not None)
             return 0
+        if isinstance(err, OSError) and err.errno == errno.ENOSPC:  # one line: where, not how
+            where = f": {err.filename}" if err.filename else ""
+            node.get_logger().fatal(f"{name} failed: {err.strerror}{where}")
+            return EXIT_FAILED
         node.get_logger().fatal(f"{name} failed: {type(err).__name__}: {err}\n{traceback.format_exc(limit=12)}")
         return EXIT_FAILED
     finally:
         for signum in STOP_SIGNALS:  # already stopping: a signal now must not cut the clean-up short
             signal.signal(signum, signal.SIG_IGN)
+        watchdog = threading.Timer(CLEANUP_LIMIT_S, _cleanup_hung, args=(name,))
+        watchdog.daemon = True
+        watchdog.start()
         _stop_between_callbacks.clear()
         stopping.set()
         if spinner is not None:  # out of its wait first: a node destroyed under a waiting executor can abort
@@ -232,4 +246,13 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
+        watchdog.cancel()
     return 0
+
+
+def _cleanup_hung(name: str) -> None:
+    """A stopping node whose clean-up hangs would never exit: say where every thread is, and end it."""
+    print(f"[{name}] the clean-up after the stop still runs after {CLEANUP_LIMIT_S:g} s; exiting {EXIT_FAILED}. "
+          "Its threads:", file=sys.stderr, flush=True)
+    faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+    os._exit(EXIT_FAILED)

@@ -7,7 +7,9 @@ keys are FlameConfig's fields (see flame_server/flame_config.py).
 
 A run folder remembers its run: started again on it (after a crash), the app resumes after the
 last round it recorded, with the strategy's state and the random generators as they were; a
-folder of another configuration, or of a finished run, is refused.
+folder of another configuration, of a finished run, or with rounds but nothing to resume them from
+(a deleted or damaged resume.pkl or checkpoint) is refused with exit 2, nothing changed; with
+`overwrite` the run starts over there. The run keeps its first process's run id.
 """
 
 from __future__ import annotations
@@ -22,12 +24,19 @@ from flwr.app import ArrayRecord, ConfigRecord, Context
 from flwr.serverapp import Grid, ServerApp
 from rclpy.logging import get_logger
 
-from flame_learning.checkpoints import MODEL_ARGS_KEY, model_spec
+from flame_learning.checkpoints import MODEL_ARGS_KEY, model_path, model_spec
 from flame_learning.evaluation import CentralEvaluator
 from flame_server.flame_config import FlameConfig
-from flame_server.run_records import ResumeState, RunIdentity, RunSummary, load_model
+from flame_server.run_records import (
+    ResumeState,
+    RunIdentity,
+    RunSummary,
+    load_model,
+    remove_orphaned_temporaries,
+)
 from flame_server.run_writer import RunWriter
 from flame_server.strategies import build_strategy, infeasibility
+from flame_transport.errors import short
 from flame_transport.flower_compat import continue_rounds, observe_aggregation, restore_strategy, strategy_state
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError
@@ -36,6 +45,9 @@ from flame_transport.provenance import provenance
 app = ServerApp()
 logger = get_logger("flame_server_app")
 APP = "flame_server.apps.flame:app"
+NOT_IDENTITY = ("run_dir", "overwrite")  # where and how a run starts, not which run it is
+START_OVER_HINT = "start over there with -p overwrite:=true (its records are removed)"
+START_OVER = f"nothing was changed; {START_OVER_HINT}, or give this run a folder of its own"
 
 
 def _initial_model(config: FlameConfig):
@@ -50,23 +62,63 @@ def _initial_model(config: FlameConfig):
     return make_model, model
 
 
-def _run_to_resume(config: FlameConfig) -> ResumeState | None:
-    """What the run folder holds: nothing to resume, a run to go on with, or one to leave alone."""
+def _run_to_resume(config: FlameConfig, run_id: int) -> tuple[ResumeState | None, int]:
+    """What the run folder holds: nothing to resume, a run to go on with (its state and run id), or one
+    to leave alone (a StartupError saying why and how to start over)."""
     run_dir = Path(config.run_dir)
-    settings = json.loads(json.dumps({k: v for k, v in asdict(config).items() if k != "run_dir"}))
-    identity = RunIdentity(APP, settings, provenance())
+    for orphan in remove_orphaned_temporaries(run_dir):
+        logger.info(f"removed {orphan.name}, a file whose writer was killed mid-write")
+    settings = json.loads(json.dumps({k: v for k, v in asdict(config).items() if k not in NOT_IDENTITY}))
+    identity = RunIdentity(APP, settings, provenance(), run_id)
     found = RunIdentity.load(run_dir)
+    if found is not None and config.overwrite:
+        removed = _remove_run(run_dir)
+        logger.warning(f"overwrite: removed the run in {run_dir} ({removed} file(s)); starting over")
+        found = None
     if found is None:
+        rounds = _recorded_rounds(run_dir)
+        if rounds:
+            raise StartupError(f"run_dir {run_dir} holds round records ({_span(rounds)}) but no {RunIdentity.FILE}; "
+                               f"{START_OVER}")
         identity.save(run_dir)
-        return None
+        return None, run_id
     differences = found.differences(identity)
     if differences:
         raise StartupError(f"run_dir {run_dir} holds another run ({'; '.join(differences)}); "
-                           "give this run a folder of its own")
+                           f"give this run a folder of its own, or {START_OVER_HINT}")
     if (run_dir / RunSummary.FILE).is_file():
         raise StartupError(f"run_dir {run_dir} holds a finished run; it is not overwritten (give this run a "
-                           "folder of its own)")
-    return ResumeState.load(run_dir)
+                           f"folder of its own, or {START_OVER_HINT})")
+    try:
+        resume = ResumeState.load(run_dir)
+    except ValueError as err:
+        raise StartupError(f"{err}; {START_OVER}") from None
+    rounds = [r for r in _recorded_rounds(run_dir) if r > 0]
+    if resume is None and rounds:
+        raise StartupError(f"run_dir {run_dir} holds rounds {_span(rounds)} but no {ResumeState.FILE} to go on "
+                           f"from; {START_OVER}")
+    if resume is not None:
+        try:
+            load_model(run_dir, resume.round)
+        except Exception as err:  # noqa: BLE001 - missing, truncated or not a state_dict: torch's many errors
+            raise StartupError(f"{model_path(run_dir, resume.round)}, the model to resume from, cannot be read "
+                               f"({type(err).__name__}: {short(str(err), 120)}); {START_OVER}") from None
+    return resume, found.run_id if found.run_id is not None else run_id
+
+
+def _recorded_rounds(run_dir: Path) -> list[int]:
+    return sorted(int(p.name[6:9]) for p in run_dir.glob("round_[0-9][0-9][0-9].json"))
+
+
+def _span(rounds: list[int]) -> str:
+    return f"{rounds[0]}–{rounds[-1]}" if len(rounds) > 1 else str(rounds[0])
+
+
+def _remove_run(run_dir: Path) -> int:
+    files = [p for pattern in RunIdentity.RUN_FILES for p in run_dir.glob(pattern)]
+    for path in files:
+        path.unlink()
+    return len(files)
 
 
 @app.main()
@@ -80,7 +132,7 @@ def main(grid: Grid, context: Context) -> None:
         raise StartupError(str(err)) from None
     make_model, model = _initial_model(config)
     Path(config.run_dir).mkdir(parents=True, exist_ok=True)
-    resume = _run_to_resume(config)
+    resume, run_id = _run_to_resume(config, context.run_id)
     if resume is not None:
         strategy = restore_strategy(resume.strategy)
     try:
@@ -88,7 +140,7 @@ def main(grid: Grid, context: Context) -> None:
     except TypeError as err:
         raise StartupError(str(err)) from None
     evaluator = CentralEvaluator(config.evaluation, make_model, log=logger.info) if config.evaluation else None
-    writer = RunWriter(config.run_dir, context.run_id, config.strategy, config.num_rounds, grid, aggregation,
+    writer = RunWriter(config.run_dir, run_id, config.strategy, config.num_rounds, grid, aggregation,
                        evaluator, logger, model_spec(config.model, config.model_args))
     writer.on_round_recorded = lambda r: ResumeState.capture(r, strategy_state(watched)).save(config.run_dir)
     writer.explain_unchanged = functools.partial(infeasibility, strategy)
@@ -97,15 +149,15 @@ def main(grid: Grid, context: Context) -> None:
     train_config = ConfigRecord({**config.train_config, **shape})
     evaluate_config = ConfigRecord({**config.evaluate_config, **shape})
     if resume is None:
-        logger.info(f"run {context.run_id}: {type(strategy).__name__} {config.strategy_args}, "
+        logger.info(f"run {run_id}: {type(strategy).__name__} {config.strategy_args}, "
                     f"{config.num_rounds} round(s), "
                     f"waiting for {config.min_clients} client(s); writing to {config.run_dir}")
         watched.start(grid=grid, initial_arrays=ArrayRecord(model.state_dict()), num_rounds=config.num_rounds,
                       timeout=config.round_timeout, train_config=train_config, evaluate_config=evaluate_config,
                       evaluate_fn=writer.end_of_round)
     else:
-        logger.info(f"resuming the run in {config.run_dir} after round {resume.round} of {config.num_rounds}: "
-                    f"{type(strategy).__name__}, waiting for {config.min_clients} client(s)")
+        logger.info(f"resuming the run in {config.run_dir} after round {resume.round} of {config.num_rounds} "
+                    f"(run {run_id}): {type(strategy).__name__}, waiting for {config.min_clients} client(s)")
         writer.restore(resume.round)
         resume.restore_random()
         continue_rounds(watched, grid, ArrayRecord(load_model(config.run_dir, resume.round)),
