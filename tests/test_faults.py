@@ -235,15 +235,16 @@ def small_disk(tmp_path):
 
 @pytest.mark.slow
 def test_a_full_disk_stops_the_aggregator_with_one_line_and_the_run_goes_on_once_there_is_room(fleet, small_disk):
-    filler = small_disk / "filler"
-    with open(filler, "wb") as f:
-        try:
-            while True:
-                f.write(b"\0" * 4096)
-                f.flush()
-        except OSError:
+    run, filler = small_disk / "run", small_disk / "filler"
+    run.mkdir()
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT)
+    try:
+        while os.write(fd, b"\0" * 4096):
             pass
-    run = small_disk / "run"
+    except OSError:  # full
+        pass
+    finally:
+        os.close(fd)
     full = fleet.toy_aggregator(run, name="full")
     assert full.wait(timeout=60) == 1, full.log[-3000:]
     assert f"no space left on the device for {run}/run.json" in full.log and "Traceback" not in full.log

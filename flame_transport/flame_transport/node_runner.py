@@ -12,8 +12,8 @@
   process exits 0, as a ROS node does on Ctrl-C. One whose main thread had not finished its job
   (the aggregator's run, a recording) says so in its log; what it leaves is safe to start again on
   (the aggregator resumes its run folder, a recording's half-written bag is never trained on).
-  An exception in the main thread ends the process with exit 1, and so does a clean-up still running
-  20 s after the stop (its threads' stacks printed first). SIGUSR1 prints every thread's stack.
+  An exception in the main thread ends the process with exit 1, and so does a process not ended
+  25 s after it began to shut down (its threads' stacks printed first). SIGUSR1 prints every thread's stack.
   An event-driven node (EventsExecutor) stops between two callbacks, within the 0.2 s its executor
   waits at most.
 """
@@ -45,7 +45,7 @@ EXIT_FAILED = 1
 EXIT_BAD_PARAMETER = 2
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPINNER_STOP_S = 5.0  # how long a stopping node waits for its spinning thread
-CLEANUP_LIMIT_S = 20.0  # a stopping node still cleaning up after this long is stuck: it exits 1
+CLEANUP_LIMIT_S = 25.0  # a node not ended this long after it began to shut down is stuck: it exits 1
 ERROR_LOG_PERIOD_S = 1.0  # the same failing callback is logged at most this often
 
 
@@ -246,13 +246,14 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
-        watchdog.cancel()
+        # Not cancelled: the interpreter's exit joins rclpy's executor threads (concurrent.futures), and
+        # a callback still stuck in one would hold the process for ever.
     return 0
 
 
 def _cleanup_hung(name: str) -> None:
-    """A stopping node whose clean-up hangs would never exit: say where every thread is, and end it."""
-    print(f"[{name}] the clean-up after the stop still runs after {CLEANUP_LIMIT_S:g} s; exiting {EXIT_FAILED}. "
+    """A stopping node whose clean-up or exit hangs would never end: say where every thread is, and end it."""
+    print(f"[{name}] still not ended {CLEANUP_LIMIT_S:g} s after it began to shut down; exiting {EXIT_FAILED}. "
           "Its threads:", file=sys.stderr, flush=True)
     faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
     os._exit(EXIT_FAILED)
