@@ -44,6 +44,7 @@ wrong_dtype_app = _faulty(lambda i, a: a.astype(np.float64) if i == 0 else a)
 
 # Lies in the metrics: the weight FedAvg trusts, a poisoned loss, a key nobody else sends.
 huge_weight_app = _faulty(_honest, lambda m: {**m, "num-examples": 10**9})
+inflated_weight_app = _faulty(_honest, lambda m: {**m, "num-examples": 10**6})  # an insider within every cap
 negative_weight_app = _faulty(_honest, lambda m: {**m, "num-examples": -30})
 nan_loss_app = _faulty(_honest, lambda m: {**m, "train_loss": float("nan")})
 extra_metric_app = _faulty(_honest, lambda m: {**m, "bonus": 1.0})

@@ -13,8 +13,10 @@ import time
 
 import numpy as np
 import pytest
+import yaml
 from fleet import Fleet, train_replies
 
+from flame_client.apps import toy
 from flame_msgs.msg import Heartbeat
 from flame_server.run_records import load_model
 from flame_transport.trust import (
@@ -322,3 +324,28 @@ def test_a_rogue_aggregator_gets_nothing_from_the_robots(secure_fleet, tmp_path,
     rounds_of_the_rogue = sorted((tmp_path / "rogue_run").glob("round_00[1-9].json"))
     for path in rounds_of_the_rogue:
         assert not any(reply.accepted for reply in train_replies(tmp_path / "rogue_run", int(path.stem[-3:])).values())
+
+
+@pytest.mark.parametrize("stated", [False, True], ids=["counts_unstated", "counts_in_the_allow_list"])
+def test_an_insider_claiming_a_huge_dataset_cannot_take_over_fedavg(fleet, tmp_path, stated):
+    """A keyed robot is who it says it is, not honest about its data: claiming 1e6 examples beside
+    three robots claiming 10, its update would outweigh theirs 33,000 to 1."""
+    robots = [*ROBOTS, "insider"]
+    keys = fleet.authenticate(robots)
+    if stated:  # the operator vouches for every robot's count
+        allow_list = keys / "authorized_keys.yaml"
+        entries = yaml.safe_load(allow_list.read_text())
+        allow_list.write_text(yaml.safe_dump({rid: {"key": key, "num_examples": 10} for rid, key in entries.items()}))
+    aggregator = fleet.toy_aggregator(tmp_path / "run", num_rounds=1, min_clients=len(robots))
+    for robot in ROBOTS:
+        fleet.client(robot, partition=0)  # target 1, 10 examples
+    fleet.client("insider", client_app="faulty_apps:inflated_weight_app", partition=4)  # target 5
+    assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
+
+    reply = train_replies(tmp_path / "run", 1)["insider"]
+    assert not reply.accepted
+    assert ("the operator's count in the allow-list" if stated else "max_weight_ratio") in reply.reason, reply.reason
+    start, end = load_model(tmp_path / "run", 0), load_model(tmp_path / "run", 1)
+    for name in start:  # exactly the honest robots' step toward their target
+        honest = start[name].numpy() + toy.LEARNING_RATE * (1.0 - start[name].numpy())
+        np.testing.assert_allclose(end[name].numpy(), honest, rtol=1e-6, atol=1e-6)

@@ -80,6 +80,9 @@ NODE_PARAMETERS = [
     ParameterSpec("max_reply_string", ReplyLimits.max_string_chars, "characters in any header string of a reply, "
                   "and in a client id", low=1),
     ParameterSpec("max_reply_entries", ReplyLimits.max_entries, "metric and config entries in a reply", low=1),
+    ParameterSpec("max_weight_ratio", ReplyLimits.max_weight_ratio, "a reply claiming more num-examples than this "
+                  "times the median of the round's other replies is refused, unless the allow-list states the "
+                  "robot's count (0: no such check)", low=0.0),
 ]
 PROGRESS_PERIOD_S = 2.0
 
@@ -123,7 +126,7 @@ class AggregatorNode(Node):
             raise StartupError(f"server_app '{self.server_app_spec}' is a {type(self.server_app).__name__}, "
                                "not a flwr ServerApp")
         self.limits = ReplyLimits(max_string_chars=own["max_reply_string"], max_entries=own["max_reply_entries"],
-                                  max_num_examples=own["max_num_examples"])
+                                  max_num_examples=own["max_num_examples"], max_weight_ratio=own["max_weight_ratio"])
         self.run_id = own["run_id"] or uuid.uuid4().int >> 65
         self.seed = own["seed"]
         self.torch_threads = own["torch_threads"]

@@ -40,6 +40,8 @@ from flame_transport.validation import (
     check_metrics,
     check_routing,
     check_sizes,
+    claimed_examples,
+    inflated_claims,
     record_signature,
 )
 
@@ -145,12 +147,22 @@ class RosGrid(Grid):
                     instruction_id=message.metadata.message_id, client_id=client.client_id,
                     server_round=instruction.header.round, arrays=array_specs(message.content),
                     expects_arrays=message.metadata.message_type.startswith("train"),
-                    max_num_examples=client.num_samples or self._limits.max_num_examples),
+                    **self._examples_bound(client)),
             )
             with self._cond:
                 self._pending[message.metadata.message_id] = pending
             self._send_goal(pending, Instruction.Goal(message=instruction))
         return [message.metadata.message_id for message in messages]
+
+    def _examples_bound(self, client: ClientEntry) -> dict:
+        """The most num-examples a robot's reply may claim: what the operator states, else what the robot
+        declared at registration, else the fleet's cap."""
+        stated = self._keys.num_examples.get(client.client_id) if self._keys is not None else None
+        if stated is not None:
+            return {"max_num_examples": stated, "num_examples_source": "the operator's count in the allow-list"}
+        if client.num_samples:
+            return {"max_num_examples": client.num_samples, "num_examples_source": "the robot's declared samples"}
+        return {"max_num_examples": self._limits.max_num_examples, "num_examples_source": "max_num_examples"}
 
     def pull_messages(self, message_ids: Iterable[str]) -> Iterable[Message]:
         with self._cond:
@@ -189,18 +201,25 @@ class RosGrid(Grid):
 
     def _settle(self, replies: list[Message]) -> list[Message]:
         """Verdicts for the exchange: replies whose records disagree with the round's majority (one
-        extra metric key would make Flower refuse the whole aggregation) become error replies."""
+        extra metric key would make Flower refuse the whole aggregation), and replies claiming far more
+        examples than the others without the operator's word for it, become error replies."""
         with self._cond:
             answered = {m.metadata.reply_to_message_id: self._answered.pop(m.metadata.reply_to_message_id, None)
                         for m in replies}
         signatures = [record_signature(m) for m in replies if not m.has_error()]
         majority = max(dict.fromkeys(signatures), key=signatures.count) if signatures else None
+        inflated = self._inflated(replies, answered)
         settled = []
         for reply in replies:
-            pending = answered[reply.metadata.reply_to_message_id]
+            message_id = reply.metadata.reply_to_message_id
+            pending = answered[message_id]
+            reason = None
             if pending is not None and not reply.has_error() and record_signature(reply) != majority:
                 reason = (f"its records {short(record_signature(reply), 120)} differ from the round's "
                           f"{short(majority, 120)}")
+            elif pending is not None and message_id in inflated:
+                reason = inflated[message_id]
+            if reason is not None:
                 self._reject(pending, PayloadError(PayloadError.BAD_METRICS, reason))
                 reply = Message(Error(code=PayloadError.BAD_METRICS, reason=pending.record.reason),
                                 reply_to=pending.instruction)
@@ -209,6 +228,14 @@ class RosGrid(Grid):
                                       reason=pending.record.reason)
             settled.append(reply)
         return settled
+
+    def _inflated(self, replies: list[Message], answered: dict) -> dict[str, str]:
+        """Reply (by instruction id) -> why its claimed sample count is not believed."""
+        claims = {m.metadata.reply_to_message_id: claimed_examples(m) for m in replies}
+        claims = {k: c for k, c in claims.items() if isinstance(c, int) and answered.get(k) is not None}
+        suspects = inflated_claims(claims, self._limits.max_weight_ratio)
+        stated = self._keys.num_examples if self._keys is not None else {}
+        return {k: why for k, why in suspects.items() if answered[k].client.client_id not in stated}
 
     # -- internals -------------------------------------------------------------------
     def _client_of(self, message: Message) -> ClientEntry:

@@ -21,13 +21,15 @@ import stat
 import struct
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+from .errors import short
 
 AGGREGATOR_KEY_NAME = "aggregator"
 AUTHORIZED_KEYS_FILE = "authorized_keys.yaml"
@@ -120,9 +122,19 @@ def load_public_key(path: str | Path) -> Ed25519PublicKey:
     return key
 
 
-def load_authorized_keys(path: str | Path) -> dict[str, Ed25519PublicKey]:
-    """The allow-list: robot id -> public key. Two robots sharing one key are refused (one key
-    holder could then speak for both)."""
+@dataclass(frozen=True)
+class AllowList:
+    """The robots an authenticated aggregator admits: id -> public key, and for those the operator
+    vouches for, how many samples each trains on (FedAvg weighs a reply by the count it claims; a
+    key proves who a robot is, not that its claims are true)."""
+
+    keys: dict[str, Ed25519PublicKey]
+    num_examples: dict[str, int]
+
+
+def load_allow_list(path: str | Path) -> AllowList:
+    """The allow-list YAML: `robot_id: <public key hex>`, or `robot_id: {key: <hex>, num_examples: N}`.
+    Two robots sharing one key are refused (one key holder could then speak for both)."""
     path = Path(path)
     try:
         entries = yaml.safe_load(path.read_text())
@@ -134,17 +146,36 @@ def load_authorized_keys(path: str | Path) -> dict[str, Ed25519PublicKey]:
         raise TrustError(f"the allow-list {path} must map robot ids to public keys (hex); it holds "
                          f"{type(entries).__name__}")
     keys: dict[str, Ed25519PublicKey] = {}
+    counts: dict[str, int] = {}
     seen: dict[bytes, str] = {}
     for robot_id, value in entries.items():
+        robot_id = str(robot_id)
+        if isinstance(value, dict):
+            unknown = sorted(set(value) - {"key", "num_examples"})
+            if unknown or "key" not in value:
+                raise TrustError(f"the allow-list {path}: '{robot_id}' must hold key (and may hold num_examples); "
+                                 f"it holds {', '.join(map(str, value)) or 'nothing'}")
+            count = value.get("num_examples")
+            if count is not None:
+                if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+                    raise TrustError(f"the allow-list {path}: num_examples of '{robot_id}' must be a positive "
+                                     f"integer, got {short(repr(count), 40)}")
+                counts[robot_id] = count
+            value = value["key"]
         try:
             raw = bytes.fromhex(str(value))
-            keys[str(robot_id)] = Ed25519PublicKey.from_public_bytes(raw)
+            keys[robot_id] = Ed25519PublicKey.from_public_bytes(raw)
         except ValueError:
             raise TrustError(f"the allow-list {path}: the key of '{robot_id}' is not 32 bytes of hex") from None
         if raw in seen:
             raise TrustError(f"the allow-list {path}: '{seen[raw]}' and '{robot_id}' share one public key")
-        seen[raw] = str(robot_id)
-    return keys
+        seen[raw] = robot_id
+    return AllowList(keys, counts)
+
+
+def load_authorized_keys(path: str | Path) -> dict[str, Ed25519PublicKey]:
+    """The allow-list's robot id -> public key."""
+    return load_allow_list(path).keys
 
 
 # ----------------------------------------------------------------------------- signatures
@@ -354,6 +385,7 @@ class AggregatorKeys:
     signer: Signer
     robots: dict[str, Ed25519PublicKey]
     allow_list: str  # where the allow-list came from, for messages
+    num_examples: dict[str, int] = field(default_factory=dict)  # the operator's counts, where stated
 
     @classmethod
     def load(cls, private_key: str, authorized_keys: str) -> AggregatorKeys | None:
@@ -363,7 +395,8 @@ class AggregatorKeys:
         if not (private_key and authorized_keys):
             raise TrustError("an authenticated aggregator needs both private_key (its own key, to sign what it "
                              "sends) and authorized_keys (the robots it admits); `./flame keys generate` makes both")
-        return cls(Signer(load_private_key(private_key)), load_authorized_keys(authorized_keys), authorized_keys)
+        allowed = load_allow_list(authorized_keys)
+        return cls(Signer(load_private_key(private_key)), allowed.keys, authorized_keys, allowed.num_examples)
 
 
 @dataclass(frozen=True)

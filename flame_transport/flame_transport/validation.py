@@ -25,6 +25,9 @@ class ReplyLimits:
     max_string_chars: int = 256      # every header string
     max_entries: int = 1024          # metric and config entries, all records together
     max_num_examples: int = 10_000_000  # where the robot declared no sample count at registration
+    # A reply claiming more examples than this many times the median of the round's other replies is
+    # refused, unless the operator states the robot's count (0: no such check).
+    max_weight_ratio: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -37,7 +40,8 @@ class Expectation:
     # Name, dtype, shape of the arrays sent; a train reply must return exactly these.
     arrays: ArraySpecs
     expects_arrays: bool
-    max_num_examples: int = ReplyLimits.max_num_examples  # what the robot declared, or the fleet's cap
+    max_num_examples: int = ReplyLimits.max_num_examples  # the operator's count, the robot's, or the fleet's cap
+    num_examples_source: str = "max_num_examples"  # which of the three, for the refusal
 
     @property
     def array_elements(self) -> int:
@@ -125,7 +129,30 @@ def check_metrics(expect: Expectation, reply: Message) -> None:
             if not isinstance(weight, int) or not 0 < weight <= expect.max_num_examples:
                 raise PayloadError(PayloadError.BAD_METRICS,
                                    f"'{WEIGHT_KEY}' is {short(repr(weight), 40)}; it must be an integer in "
-                                   f"1..{expect.max_num_examples} (the robot's declared samples)")
+                                   f"1..{expect.max_num_examples} ({expect.num_examples_source})")
+
+
+def claimed_examples(reply: Message) -> int | None:
+    """The sample count a reply claims (what FedAvg weighs it by), if it claims one."""
+    if reply.has_error():
+        return None
+    claims = [record[WEIGHT_KEY] for record in reply.content.metric_records.values() if WEIGHT_KEY in record]
+    return claims[0] if claims else None
+
+
+def inflated_claims(claims: dict[str, int], ratio: float) -> dict[str, str]:
+    """Which of a round's claims (id -> count) lie far above the others': each is compared with the
+    median of the other claims (so that one liar cannot move the yardstick), id -> the reason."""
+    if ratio <= 0 or len(claims) < 2:
+        return {}
+    found = {}
+    for key, claim in claims.items():
+        others = float(np.median([c for k, c in claims.items() if k != key]))
+        if claim > ratio * others:
+            found[key] = (f"'{WEIGHT_KEY}' is {claim}, more than {ratio:g} × the median ({others:g}) of the round's "
+                          f"other replies (max_weight_ratio); the operator may state this robot's count in the "
+                          f"allow-list")
+    return found
 
 
 def record_signature(reply: Message) -> tuple:
