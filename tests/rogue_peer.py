@@ -60,6 +60,13 @@ def registrations(node) -> None:
                                                            instruction_action="/rogue_e/instruction")
                      for i in range(30)})
     requests["moved"] = RegisterClient.Request(client_id="rogue_e", instruction_action="/elsewhere/instruction")
+    # An id that would forge log lines and repaint a terminal, were it echoed as sent (first of its kind:
+    # the aggregator logs each kind of refusal once per 5 s).
+    requests = {"control characters": RegisterClient.Request(
+        client_id="evil\n[FATAL] [aggregator]: forged\x1b[2J", num_samples=10**15,
+        instruction_action="/rogue_f/instruction"), **requests}
+    requests.update({f"flood {i}": RegisterClient.Request(client_id="", instruction_action="/rogue_g/instruction")
+                     for i in range(100)})
     for what, request in requests.items():
         future = client.call_async(request)
         rclpy.spin_until_future_complete(node, future, timeout_sec=30)

@@ -189,7 +189,7 @@ class AggregatorNode(Node):
         refusal = self._registration_refusal(request) or self._authentication_refusal(request)
         if refusal:
             response.accepted, response.reason = False, refusal
-            self.get_logger().warning(f"refused a registration: {refusal}")
+            self._refusals.warning(f"refused a registration: {short(refusal)}")
             return self._signed(request, response)
         previous = self.registry.get(request.client_id)
         node_id = node_id_for(request.client_id)

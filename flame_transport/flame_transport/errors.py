@@ -30,9 +30,11 @@ REASON_CHARS = 300  # a peer's text is never written at length: logs, records an
 
 
 def short(text: str, limit: int = REASON_CHARS) -> str:
-    """`text` cut to `limit` characters, saying how much was left out."""
+    """`text` cut to `limit` characters, saying how much was left out, its control characters escaped
+    (`\\n`, `\\x1b`, …): a peer's newline must not forge a log line, nor its escape codes a terminal."""
     text = str(text)
-    return text if len(text) <= limit else f"{text[:limit]}… ({len(text) - limit} more characters)"
+    cut = text if len(text) <= limit else f"{text[:limit]}… ({len(text) - limit} more characters)"
+    return cut if cut.isprintable() else "".join(c if c.isprintable() else repr(c)[1:-1] for c in cut)
 
 
 class NodeUnavailable(RuntimeError):
