@@ -64,6 +64,7 @@ def test_malformed_and_repeated_registrations_are_refused_and_the_aggregator_ser
     assert "x" * 400 not in aggregator.log  # the 100 kB id is never echoed
     assert all(answers[f"flood {i}"].startswith("accepted=False") for i in range(100))
     assert aggregator.log.count("refused a registration") < 20, "each refusal logged: a flood floods the log"
+    aggregator.wait_for_log("more like it in the last", timeout=15)  # what was held back is counted
     assert "\n[FATAL] [aggregator]: forged" not in aggregator.log and "\x1b[2J" not in aggregator.log
     assert "'evil\\n[FATAL] [aggregator]: forged\\x1b[2J' declares" in aggregator.log  # escaped, as sent
     # Meanwhile the aggregator still serves: an honest fleet joins and the run completes.

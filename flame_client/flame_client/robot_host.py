@@ -111,7 +111,6 @@ class ModelCache:
 
     def __init__(self, log, aggregator_key, source: str, reference_timeout: float,
                  our_runs: Callable[[], set[int]]):
-        self._log = log
         self._refusals = ThrottledLog(log)
         self._aggregator_key = aggregator_key  # None in an open fleet
         self._source = source
@@ -132,7 +131,7 @@ class ModelCache:
         try:
             received = read_global_model_cdr(data)
         except PayloadError as err:
-            self._log.error(f"refused a global model from the model topic: {err.reason}")
+            self._refusals.error(f"refused a global model from the model topic: {err.reason}")
             return
         msg = received.envelope
         header = msg.header
@@ -143,13 +142,13 @@ class ModelCache:
         ours = header.run_id in self._our_runs()
         newest = self._newest_round.get(header.run_id, 0)
         if ours and header.round < newest:
-            self._log.warning(f"refused a global model of round {header.round}, older than round {newest}")
+            self._refusals.warning(f"refused a global model of round {header.round}, older than round {newest}")
             return
         try:
             record = received.decode()
         except Exception as err:  # noqa: BLE001 - whatever arrives on the topic, the robots keep serving
             reason = err.reason if isinstance(err, PayloadError) else f"{type(err).__name__}: {short(err)}"
-            self._log.error(f"refused a global model from the model topic: {reason}")
+            self._refusals.error(f"refused a global model from the model topic: {reason}")
             return
         with self._changed:
             if ours:
