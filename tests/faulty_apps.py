@@ -50,6 +50,19 @@ nan_loss_app = _faulty(_honest, lambda m: {**m, "train_loss": float("nan")})
 extra_metric_app = _faulty(_honest, lambda m: {**m, "bonus": 1.0})
 
 
+# A ClientApp whose every update holds no arrays at all.
+empty_arrays_app = ClientApp()
+
+
+@empty_arrays_app.train()
+def _no_arrays(msg: Message, context: Context) -> Message:
+    reply = toy.train(msg, context)
+    return Message(content=RecordDict({"arrays": ArrayRecord({}), "metrics": reply.content["metrics"]}), reply_to=msg)
+
+
+empty_arrays_app.evaluate()(toy.evaluate)
+
+
 # A ClientApp that hangs in round 1 (it would never answer), and trains like the toy app after.
 hang_once_app = ClientApp()
 

@@ -227,6 +227,23 @@ def test_a_run_folder_with_rounds_but_nothing_to_resume_from_is_refused_unchange
     assert torch.load(run / "round_002.pt", weights_only=True)
 
 
+@pytest.mark.slow
+def test_a_run_that_keeps_aggregating_fewer_updates_than_it_needs_fails_with_the_reason(fleet, tmp_path):
+    """min_clients 2, and one of the two robots' every update is refused: the run must not quietly
+    become a one-robot run."""
+    run = tmp_path / "run"
+    aggregator = fleet.toy_aggregator(run, num_rounds=6, max_short_rounds=2)
+    fleet.client("robot_0", partition=0)
+    fleet.client("robot_1", client_app="faulty_apps:empty_arrays_app", partition=1)
+    assert aggregator.wait(timeout=120) == 1, aggregator.log[-3000:]
+    assert "rounds 1, 2, 3 aggregated fewer than min_replies (2) updates, more than max_short_rounds (2)" \
+        in aggregator.log
+    records = load_rounds(run)
+    assert [r.round for r in records] == [0, 1, 2, 3] and all(r.short_of_replies for r in records[1:])
+    refused = records[1].train_replies()["robot_1"]
+    assert not refused.accepted and "array record 'arrays' is empty; the global model has 4 array(s)" in refused.reason
+
+
 @pytest.fixture
 def small_disk(tmp_path):
     """A 1 MiB tmpfs: a disk that fills up (needs root, as CI has)."""

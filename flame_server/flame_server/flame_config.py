@@ -25,6 +25,8 @@ DESCRIPTIONS = {
     "strategy_args": "the strategy's own keyword arguments",
     "num_rounds": "federated rounds to run",
     "min_clients": "Flower's min_available_nodes, min_train_nodes and min_evaluate_nodes",
+    "min_replies": "updates a round must aggregate to count as whole (0: min_clients); see max_short_rounds",
+    "max_short_rounds": "rounds allowed to aggregate fewer than min_replies updates; one more and the run fails",
     "fraction_train": "fraction of the clients sampled for training each round",
     "fraction_evaluate": "fraction of the clients sampled for evaluation each round",
     "round_timeout": "Flower's per-round reply timeout, seconds",
@@ -44,6 +46,8 @@ class FlameConfig:
     strategy_args: dict = field(default_factory=dict)
     num_rounds: int = 3
     min_clients: int = 2
+    min_replies: int = 0
+    max_short_rounds: int = 2
     fraction_train: float = 1.0
     fraction_evaluate: float = 1.0
     round_timeout: float = 120.0
@@ -60,6 +64,9 @@ class FlameConfig:
             raise StartupError(f"num_rounds must be at least 1, got {self.num_rounds}")
         if self.min_clients < 1:
             raise StartupError(f"min_clients must be at least 1, got {self.min_clients}")
+        if self.min_replies < 0 or self.max_short_rounds < 0:
+            raise StartupError(f"min_replies and max_short_rounds must be at least 0, got {self.min_replies} and "
+                               f"{self.max_short_rounds}")
         if not self.round_timeout > 0:
             raise StartupError(f"round_timeout must be positive (seconds), got {self.round_timeout}")
         for name in ("fraction_train", "fraction_evaluate"):

@@ -130,6 +130,7 @@ class RoundRecord:
     pushes: list[PushStats] = field(default_factory=list)
     central: EvaluationReport | None = None
     model_updated: bool = True     # False: the strategy aggregated nothing (too few valid replies)
+    short_of_replies: bool = False  # fewer updates aggregated than the run's min_replies
 
     @staticmethod
     def path(run_dir: Path, server_round: int) -> Path:
@@ -334,10 +335,13 @@ class RunIdentity:
         path = Path(run_dir) / cls.FILE
         return _plain(cls, _load_json(path)) if path.is_file() else None
 
-    def differences(self, other: RunIdentity) -> list[str]:
-        keys = sorted(set(self.config) | set(other.config))
-        found = [f"{k}: {short(repr(self.config.get(k)), 60)} there, {short(repr(other.config.get(k)), 60)} now"
-                 for k in keys if self.config.get(k) != other.config.get(k)]
+    def differences(self, other: RunIdentity, defaults: dict | None = None) -> list[str]:
+        """How `other` differs from this run; a setting this run's folder predates counts as its default."""
+        defaults = defaults or {}
+        mine = {**{k: v for k, v in defaults.items() if k not in self.config}, **self.config}
+        keys = sorted(set(mine) | set(other.config))
+        found = [f"{k}: {short(repr(mine.get(k)), 60)} there, {short(repr(other.config.get(k)), 60)} now"
+                 for k in keys if mine.get(k) != other.config.get(k)]
         if self.server_app != other.server_app:
             found.insert(0, f"server_app: {self.server_app} there, {other.server_app} now")
         return found

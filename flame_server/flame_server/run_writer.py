@@ -45,6 +45,10 @@ class RunWriter:
         self.central: dict[int, EvaluationReport] = {}
         self.on_round_recorded = lambda server_round: None  # after each round's files are written
         self.explain_unchanged = lambda updates: ""  # why a strategy could not aggregate that many updates
+        # Rounds aggregating fewer updates than `min_replies`: past `max_short_rounds` of them the run
+        # is not the run asked for, and fails (0 replies needed: never).
+        self.min_replies, self.max_short_rounds = 0, 0
+        self.short_rounds: list[int] = []
         self._round_started = time.monotonic()
 
     def restore(self, last_round: int) -> None:
@@ -59,6 +63,8 @@ class RunWriter:
             self.aggregation.evaluate_metrics[record.round] = record.evaluate_metrics
             if not record.model_updated:
                 self.aggregation.unchanged.add(record.round)
+            if record.short_of_replies:
+                self.short_rounds.append(record.round)
 
     def end_of_round(self, server_round: int, arrays: ArrayRecord) -> MetricRecord | None:
         """Flower's `evaluate_fn`: called with the initial model (round 0) and after every round."""
@@ -75,8 +81,11 @@ class RunWriter:
             evaluate_metrics=self.aggregation.evaluate_metrics.get(server_round, {}),
             replies=replies, pushes=pushes, central=self.central.get(server_round),
             model_updated=server_round not in self.aggregation.unchanged)
+        record.short_of_replies = server_round > 0 and record.updates_aggregated < self.min_replies
         record.save(self.run_dir)
         self.on_round_recorded(server_round)
+        if record.short_of_replies:
+            self._short_round(record)
         if not record.model_updated:
             why = self.explain_unchanged(record.updates_aggregated)
             self.logger.error(f"round {server_round}: {self.strategy} aggregated nothing ({record.updates_aggregated} "
@@ -89,6 +98,17 @@ class RunWriter:
                              + (f"; failed or rejected: {rejected}" if rejected else ""))
         self._round_started = time.monotonic()
         return MetricRecord(record.central.summary()) if record.central is not None else None
+
+    def _short_round(self, record: RoundRecord) -> None:
+        self.short_rounds.append(record.round)
+        allowed = self.max_short_rounds
+        self.logger.warning(f"round {record.round}: {record.updates_aggregated} update(s) aggregated, fewer than the "
+                            f"{self.min_replies} the run needs (min_replies); {len(self.short_rounds)} such round(s) "
+                            f"so far, {allowed} allowed (max_short_rounds)")
+        if len(self.short_rounds) > allowed:
+            raise RuntimeError(f"rounds {', '.join(map(str, self.short_rounds))} aggregated fewer than min_replies "
+                               f"({self.min_replies}) updates, more than max_short_rounds ({allowed}) allows: the run "
+                               f"is not the one asked for (see the rejections in {self.run_dir}/round_*.json)")
 
     def finish(self) -> None:
         """The test evaluation and the summary; a run in which no round changed the model failed."""

@@ -166,6 +166,9 @@ def _compare(key, sent, got) -> None:
     sent_names = [s[0] for s in sent]
     got_names = [g[0] for g in got]
     if sent_names != got_names:
+        if not got_names:
+            raise PayloadError(PayloadError.ARRAY_MISMATCH, f"array record '{key}' is empty; the global model "
+                               f"has {len(sent_names)} array(s)")
         if got_names == [str(i) for i in range(len(got_names))]:
             raise PayloadError(PayloadError.ARRAY_MISMATCH, (
                 f"array record '{key}': names differ from the global model: the reply names its arrays "

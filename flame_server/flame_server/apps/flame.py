@@ -68,7 +68,7 @@ def _run_to_resume(config: FlameConfig, run_id: int) -> tuple[ResumeState | None
     run_dir = Path(config.run_dir)
     for orphan in remove_orphaned_temporaries(run_dir):
         logger.info(f"removed {orphan.name}, a file whose writer was killed mid-write")
-    settings = json.loads(json.dumps({k: v for k, v in asdict(config).items() if k not in NOT_IDENTITY}))
+    settings = _identity_settings(config)
     identity = RunIdentity(APP, settings, provenance(), run_id)
     found = RunIdentity.load(run_dir)
     if found is not None and config.overwrite:
@@ -82,7 +82,7 @@ def _run_to_resume(config: FlameConfig, run_id: int) -> tuple[ResumeState | None
                                f"{START_OVER}")
         identity.save(run_dir)
         return None, run_id
-    differences = found.differences(identity)
+    differences = found.differences(identity, defaults=_identity_settings(FlameConfig()))
     if differences:
         raise StartupError(f"run_dir {run_dir} holds another run ({'; '.join(differences)}); "
                            f"give this run a folder of its own, or {START_OVER_HINT}")
@@ -104,6 +104,10 @@ def _run_to_resume(config: FlameConfig, run_id: int) -> tuple[ResumeState | None
             raise StartupError(f"{model_path(run_dir, resume.round)}, the model to resume from, cannot be read "
                                f"({type(err).__name__}: {short(str(err), 120)}); {START_OVER}") from None
     return resume, found.run_id if found.run_id is not None else run_id
+
+
+def _identity_settings(config: FlameConfig) -> dict:
+    return json.loads(json.dumps({k: v for k, v in asdict(config).items() if k not in NOT_IDENTITY}))
 
 
 def _recorded_rounds(run_dir: Path) -> list[int]:
@@ -144,6 +148,7 @@ def main(grid: Grid, context: Context) -> None:
                        evaluator, logger, model_spec(config.model, config.model_args))
     writer.on_round_recorded = lambda r: ResumeState.capture(r, strategy_state(watched)).save(config.run_dir)
     writer.explain_unchanged = functools.partial(infeasibility, strategy)
+    writer.min_replies, writer.max_short_rounds = config.min_replies or config.min_clients, config.max_short_rounds
     # The model's arguments travel with it, so a robot builds the network the weights are for.
     shape = {MODEL_ARGS_KEY: json.dumps(config.model_args)}
     train_config = ConfigRecord({**config.train_config, **shape})
