@@ -14,6 +14,7 @@ import pytest
 import torch
 from fleet import train_replies
 
+from flame_client.apps import toy
 from flame_server.run_records import RoundRecord, RunSummary, load_model, load_rounds
 from flame_transport import dds_shared_memory
 
@@ -357,3 +358,41 @@ def test_what_killed_nodes_leave_in_shared_memory_is_cleaned_and_a_live_nodes_is
     assert done.removed >= len(stale) and done.freed_bytes > 100e6
     assert not any((dds_shared_memory.SHM / name).exists() for name in stale)
     assert all((dds_shared_memory.SHM / name).exists() for name in kept) and survivor.popen.poll() is None
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_fleet_host_killed_and_restarted_again_and_again_registers_every_time_and_leaves_no_memory(fleet, tmp_path):
+    """Issue: a fleet host restarted every ~8 s stopped registering for good. Every robot here trains
+    toward the same target, so whichever robots a round hears, the global model's path is fixed."""
+    rounds, kills = 16, 15
+    run = tmp_path / "run"
+    aggregator = fleet.toy_aggregator(run, num_rounds=rounds, min_clients=2, round_timeout=30.0,
+                                      heartbeat_timeout=3.0, max_short_rounds=rounds)
+    fleet.client("robot_0", partition=0, node_config="train-delay=0.5")
+    dead: list[set[str]] = []
+    for k in range(kills + 1):
+        # Files of the dead older than 2 s go at each start (FLAME_DDS_STALE_AGE_S; 30 s by default).
+        host = fleet.fleet_host(f"host_{k}", robots={f"hosted_{i}": 0 for i in range(30)},
+                                node_config="train-delay=0.5", env={"FLAME_DDS_STALE_AGE_S": "2"})
+        deadline = time.monotonic() + 60
+        while "'hosted_29' registered with" not in host.log:  # every restart is heard, each time
+            if aggregator.popen.poll() is not None:
+                break
+            assert time.monotonic() < deadline, f"host_{k} never registered all its robots:\n{host.log[-3000:]}"
+            time.sleep(0.1)
+        if k == kills or aggregator.popen.poll() is not None:
+            break
+        time.sleep(3.0 + (k % 3))
+        dead.append(_dds_files_of(host.popen.pid)[1])
+        host.kill()
+        host.popen.wait()
+    assert aggregator.wait(timeout=300) == 0, aggregator.log[-3000:]
+    start, end = load_model(run, 0), load_model(run, rounds)
+    for name in start:  # every round aggregated someone, and everyone steps toward 1
+        expected = 1.0 + (start[name].numpy() - 1.0) * (1.0 - toy.LEARNING_RATE) ** rounds
+        np.testing.assert_allclose(end[name].numpy(), expected, rtol=1e-5, atol=1e-6)
+    # What each killed host left in /dev/shm went with a later start (the last one's may be too young).
+    left = {name for files in dead[:-1] for name in files if "port" not in name
+            and (dds_shared_memory.SHM / name).exists()}
+    assert not left, f"{len(left)} files of dead hosts still in /dev/shm: {sorted(left)[:6]}"

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 SHM = Path("/dev/shm")
-MIN_AGE_S = 30.0
+MIN_AGE_S = float(os.environ.get("FLAME_DDS_STALE_AGE_S", "30"))  # tests of kill storms lower it
 _SEGMENT = re.compile(r"^fastrtps_(?:port\d+|[0-9a-f]+)(?:_el)?$")
 _PORT_MUTEX = re.compile(r"^sem\.(fastrtps_port\d+)_mutex$")
 
