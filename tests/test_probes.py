@@ -40,7 +40,8 @@ def table_rows(text: str) -> list[list[str]]:
 
 
 LEAST_ARGUMENTS = {"grasp": ["x.pt"], "image-reliance": ["run", "bags"], "local-round": ["run", "bags"],
-                   "solo": ["run", "bags"], "localisation": ["run"], "localisation-plot": ["folder"]}
+                   "solo": ["run", "bags"], "localisation": ["run"], "localisation-plot": ["folder"],
+                   "actuation": ["run"]}
 
 
 def test_the_command_line_has_a_subcommand_per_probe():
@@ -128,3 +129,40 @@ def test_localisation_probe_and_its_plot(run_dir, tmp_path, capsys):
     (tmp_path / "locate_envs0-1_on_env2.txt").write_text(out)
     assert probes.main(["localisation-plot", str(tmp_path)]) == 0
     assert (tmp_path / "localisation.png").stat().st_size > 0
+
+
+def _finished_run(folder, labels: str):
+    """A finished run's folder as the actuation probe reads it: run.json, evaluation.json, the best round."""
+    from flwr.app import ArrayRecord
+
+    from flame_learning.checkpoints import model_spec
+    from flame_server.run_records import RunIdentity, save_model
+
+    folder.mkdir()
+    args = {"image_size": SIZE, "labels": labels}
+    save_model(folder, 1, ArrayRecord(make_policy(**args).state_dict()), model_spec("flame_learning.policy:make_policy",
+                                                                                     args))
+    evaluation = {"task": "close_box", "validation_envs": [0], "test_envs": [0, 1], "max_steps": 3}
+    RunIdentity("flame_server.apps.flame:app", {"evaluation": evaluation}).save(folder)
+    (folder / "evaluation.json").write_text('{"best_round": 1}')
+    return folder
+
+
+def test_elsas_actuation_clamps_velocities_and_opens_the_gripper_above_zero():
+    from flame_bringup.probes.actuation import actuation
+
+    action = [2.0, -3.0, 0.5, 0, 0, 0, 0, 0.2]  # a closed gripper's label is 0: 0.2 is "closed, a little off"
+    velocity, gripper = actuation("elsa")(action)
+    assert list(velocity[:3]) == [1.0, -1.0, 0.5] and gripper == 1.0  # ELSA's (p + 1)/2 > 0.5 opens it
+    velocity, gripper = actuation("no-clamp+midpoint")(action)
+    assert list(velocity[:3]) == [2.0, -3.0, 0.5] and gripper == 0.0
+
+
+def test_the_actuation_probe_rolls_the_best_round_out_under_each_variant(tmp_path, capsys):
+    run = _finished_run(tmp_path / "run", "elsa")
+    assert probes.main(["actuation", str(run), "--episodes", "1"]) == 0
+    rows = table_rows(capsys.readouterr().out)
+    assert [row[0] for row in rows] == ["elsa", "no-clamp", "midpoint", "no-clamp+midpoint"]
+    assert all(row[3].endswith("/2") for row in rows)  # two test environments × one episode
+    with pytest.raises(SystemExit, match="trained on 'commanded' labels"):
+        probes.main(["actuation", str(_finished_run(tmp_path / "ours", "commanded"))])

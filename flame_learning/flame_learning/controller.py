@@ -23,11 +23,12 @@ class BatchController:
     the gripper flag the policy was trained on (the gripper command in force, open at the start of an
     episode)."""
 
-    def __init__(self, model: torch.nn.Module, robots: int = 1):
+    def __init__(self, model: torch.nn.Module, robots: int = 1, to_command=action_to_command):
         self.model = model.eval()
         self.image_size, self.labels = model.config.image_size, model.config.labels
         self.device = next(model.parameters()).device
         self.gripper_in_force = np.ones(robots)
+        self.to_command = to_command  # (action, labels) -> (velocity, gripper): the robot's actuation
 
     def reset(self, robot: int | None = None) -> None:
         """A new episode for `robot` (None: for every one)."""
@@ -45,7 +46,7 @@ class BatchController:
         image_input = pixels(prepare_images(images, self.image_size).to(self.device))
         state = torch.from_numpy(normalize_state(np.asarray(arm_positions)[:, :7], self.gripper_in_force[robots]))
         actions = fixed_shape_forward(self.model, image_input, state.to(self.device)).cpu().numpy()
-        commands = [action_to_command(action, self.labels) for action in actions]
+        commands = [self.to_command(action, self.labels) for action in actions]
         velocities = np.stack([velocity for velocity, _ in commands])
         grippers = np.array([gripper for _, gripper in commands])
         self.gripper_in_force[robots] = grippers
@@ -55,8 +56,8 @@ class BatchController:
 class PolicyController(BatchController):
     """Drives one robot: a batch of one."""
 
-    def __init__(self, model: torch.nn.Module):
-        super().__init__(model, robots=1)
+    def __init__(self, model: torch.nn.Module, to_command=action_to_command):
+        super().__init__(model, robots=1, to_command=to_command)
 
     def act(self, image: np.ndarray, arm_positions: np.ndarray) -> tuple[np.ndarray, float]:
         velocities, grippers = self.act_batch(image[None], np.asarray(arm_positions)[None])

@@ -18,6 +18,7 @@ PROBES = {
     "solo": ("solo", "a policy trained without federation on one robot or several pooled, then grasp-probed"),
     "localisation": ("localisation", "how many scenes the image encoder needs to find the objects a grasp needs"),
     "localisation-plot": ("localisation_plot", "draws the localisation probe's tables as error against scenes"),
+    "actuation": ("actuation", "a run's best round on test with ELSA's velocity clamp and gripper threshold or not"),
 }
 
 
