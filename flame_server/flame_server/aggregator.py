@@ -25,7 +25,6 @@ import torch
 from flwr.app import Context, RecordDict
 from flwr.serverapp import ServerApp
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.validate_full_topic_name import validate_full_topic_name
 from std_msgs.msg import String
@@ -36,7 +35,7 @@ from flame_transport import names
 from flame_transport.errors import short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
-from flame_transport.node_runner import SPINNER_STOP_S, StartupError, run_node, spin_serving
+from flame_transport.node_runner import BackgroundSpinner, StartupError, run_node
 from flame_transport.parameters import AUTO_DECLARE, ROS_PARAMETERS, ParameterSpec, declare_parameters, refuse_changes
 from flame_transport.throttled_log import ThrottledLog
 from flame_transport.trust import (
@@ -97,18 +96,10 @@ class Liveness:
         self.node = rclpy.create_node("_liveness", namespace=owner.get_fully_qualified_name(),
                                       context=owner.context, use_global_arguments=False)
         self.node.create_subscription(Heartbeat, topic, on_heartbeat, names.HEARTBEAT_QOS)
-        self._executor = SingleThreadedExecutor(context=owner.context)
-        self._executor.add_node(self.node)
-        self._stopping = threading.Event()
-        self._thread = threading.Thread(target=spin_serving, args=(self._executor, self.node, self._stopping),
-                                        daemon=True, name="liveness")
-        self._thread.start()
+        self._spinner = BackgroundSpinner(self.node, name="liveness")
 
     def close(self) -> None:
-        self._stopping.set()
-        self._thread.join(timeout=SPINNER_STOP_S)
-        self._executor.shutdown()
-        self.node.destroy_node()
+        self._spinner.close()
 
 
 class AggregatorNode(Node):

@@ -105,12 +105,13 @@ class BackgroundSpinner:
     before the executor and the node go: destroyed under a waiting executor, they can abort the process
     at exit ("terminate called without an active exception")."""
 
-    def __init__(self, node: Node):
+    def __init__(self, node: Node, name: str | None = None):
         self.node = node
         self.executor = SingleThreadedExecutor(context=node.context)
         self.executor.add_node(node)
         self._stopping = threading.Event()
-        self._thread = threading.Thread(target=spin_serving, args=(self.executor, node, self._stopping), daemon=True)
+        self._thread = threading.Thread(target=spin_serving, args=(self.executor, node, self._stopping), daemon=True,
+                                        name=name)
         self._thread.start()
 
     def close(self) -> None:
