@@ -176,6 +176,29 @@ def test_close_box_turns_as_rlbench_narrows_it():
     assert np.isclose(lo, -np.pi / 2 - np.pi / 8) and np.isclose(hi, -np.pi / 2 + np.pi / 8)
 
 
+def test_the_close_box_expert_keeps_the_gripper_open_and_its_revision_is_in_the_fingerprint():
+    """RLBench's Panda begins open and close_box grasps nothing: under ELSA's labels every gripper label
+    is then 1, away from ELSA's rollout threshold. A new expert revision refuses the older expert's bags."""
+    from flame_sim.expert import WaypointExpert
+    from flame_sim.scene import scene_digest
+
+    task = make_task("close_box")
+    for env_id in range(3):
+        s = FlameSim(task, make_env("close_box", env_id).factors)
+        s.reset(env_id)
+        expert = WaypointExpert(s, s.task.expert_waypoints(s))
+        commands = []
+        while not s.done and not expert.finished:
+            qdot, gripper = expert.act()
+            commands.append(gripper)
+            s.step(qdot, gripper)
+        assert s.success() and set(commands) == {1.0}
+        s.close()
+    older = make_task("close_box")
+    older.expert_revision = 1
+    assert scene_digest(older, NEUTRAL) != scene_digest(task, NEUTRAL)
+
+
 def test_the_peg_task_is_rlbenchs_variation_0_a_red_target_on_any_spoke():
     """FLAME's data is variation 0 of insert_onto_square_peg: the target peg red, the two others two
     distinct colours of the other 19, the target on any of the three spokes."""

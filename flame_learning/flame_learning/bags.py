@@ -63,15 +63,16 @@ def list_bags(directory: Path) -> BagListing:
 
 def refuse_another_scene(directory: Path, scene: str) -> None:
     """Demonstrations are only mixed with ones of the same scene (`flame_sim.scene.scene_digest`):
-    a folder recorded before the camera, objects, lights or textures changed is named, not reused."""
+    a folder recorded before the camera, objects, lights, textures or the expert changed is named, not
+    reused."""
     stale = [(bag, old) for bag in list_bags(directory).complete
              if (old := read_description(bag).get("scene")) != scene]
     if stale:
         bag, old = stale[0]
         raise BagError(f"{len(stale)} demonstration(s) in {directory} show another scene than this environment's "
                        f"now ({bag.name}: {old or 'recorded before scenes were fingerprinted'}, now {scene}: the "
-                       f"camera, objects, lights or textures changed since); record into a fresh bag folder "
-                       f"or remove them")
+                       f"camera, objects, lights, textures or the expert changed since); record into a fresh "
+                       f"bag folder or remove them")
 
 
 def read_description(bag: Path) -> dict:

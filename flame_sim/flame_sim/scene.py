@@ -115,8 +115,11 @@ def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames)
 def scene_digest(task, factors: Factors) -> str:
     """A fingerprint of an environment's scene as this code builds it: the same on every machine
     (files are named, not located), another once the camera, the objects, the lights or the textures
-    change. Recordings keep it, so demonstrations of an older scene are never mixed with new ones."""
+    change, or the task's expert (`Task.expert_revision`). Recordings keep it, so demonstrations of an
+    older scene are never mixed with new ones."""
     xml = build_mjcf(task, factors, 128, panda.PandaNames("panda_"))
     xml = re.sub(r'file="[^"]*/([^"/]*)"', r'file="\1"', xml)
+    if task.expert_revision != 1:  # revision 1 is every bag recorded before experts had revisions
+        xml += f"<!-- expert revision {task.expert_revision} -->"
     return hashlib.sha256(xml.encode()).hexdigest()[:16]
 

@@ -45,6 +45,9 @@ class Task(ABC):
     in_view: tuple[str, ...] = ()
     # RLBench's variation_count: Factors.variation picks one (FLAME's data: 0).
     variations: int = 1
+    # Bumped whenever the expert's demonstrations change; it enters the scene's fingerprint
+    # (flame_sim.scene.scene_digest), so bags of an older expert are refused, not mixed with new ones.
+    expert_revision: int = 1
 
     def assets_xml(self, factors: Factors) -> str:
         return ""

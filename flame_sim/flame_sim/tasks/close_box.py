@@ -33,6 +33,8 @@ class CloseBox(Task):
     # reach-checked redraws) the expert's sweep over the open lid failed 4 of 50 episodes.
     workspace_x = (0.08, 0.16)
     workspace_y = (-0.12, 0.12)
+    # 2: the gripper stays open (revision 1 closed it before the sweep).
+    expert_revision = 2
 
     def _size(self, factors: Factors) -> tuple[np.ndarray, np.ndarray]:
         return BOX * factors.object_scale, LID * factors.object_scale
@@ -75,6 +77,10 @@ class CloseBox(Task):
         hinge_y, hinge_z = -box[1] / 2, box[2]
         length = lid[1]
         grip_yaw = sim.base_yaw  # fingers' opening axis along the hinge: a wide pusher
+        # Open all along, as RLBench's Panda begins every episode and close_box grasps nothing. Closed,
+        # every ELSA gripper label is 0, exactly on ELSA's rollout threshold ((p + 1)/2 > 0.5), and a
+        # policy's noise about it opened and shut the hand over the lid (docs/results/table_ii, probe actuation).
+        gripper = 1.0
         start = self.hinge_angle(sim) - HINGE_RANGE[0]  # angle from shut
 
         def on_arc(phi: float, radius: float) -> tuple[float, float, float]:
@@ -83,13 +89,13 @@ class CloseBox(Task):
             return base_to_world(sim, 0.0, y, z)
 
         outside = length + 0.03
-        plan = [Waypoint(on_arc(start + 0.12, outside + 0.05), grip_yaw, 0.0, tolerance=0.02),
-                Waypoint(on_arc(start + 0.12, length - 0.01), grip_yaw, 0.0, tolerance=0.01, max_speed=0.15)]
+        plan = [Waypoint(on_arc(start + 0.12, outside + 0.05), grip_yaw, gripper, tolerance=0.02),
+                Waypoint(on_arc(start + 0.12, length - 0.01), grip_yaw, gripper, tolerance=0.01, max_speed=0.15)]
         for phi in np.linspace(start, math.radians(70), 9):
             # The lid pushes back and twists the hand: close enough is enough.
-            plan.append(Waypoint(on_arc(phi, length - 0.02), grip_yaw, 0.0, tolerance=0.025, max_speed=0.2,
+            plan.append(Waypoint(on_arc(phi, length - 0.02), grip_yaw, gripper, tolerance=0.025, max_speed=0.2,
                                  orientation_tolerance=1.0, give_up_after=20))
-        plan.append(Waypoint(on_arc(math.radians(70), length + 0.08), grip_yaw, 0.0, tolerance=0.03))
-        plan.append(Waypoint(base_to_world(sim, 0.0, hinge_y - 0.15, hinge_z + 0.25), grip_yaw, 0.0,
+        plan.append(Waypoint(on_arc(math.radians(70), length + 0.08), grip_yaw, gripper, tolerance=0.03))
+        plan.append(Waypoint(base_to_world(sim, 0.0, hinge_y - 0.15, hinge_z + 0.25), grip_yaw, gripper,
                              tolerance=0.03, settle_steps=25))
         return plan
