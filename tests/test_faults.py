@@ -15,8 +15,10 @@ import torch
 from fleet import train_replies
 
 from flame_client.apps import toy
+from flame_learning.policy import make_policy, weight_bytes
 from flame_server.run_records import RoundRecord, RunSummary, load_model, load_rounds
 from flame_transport import dds_shared_memory
+from flame_transport.dds_shared_memory import segment_env
 
 
 @pytest.mark.slow
@@ -358,6 +360,62 @@ def test_what_killed_nodes_leave_in_shared_memory_is_cleaned_and_a_live_nodes_is
     assert done.removed >= len(stale) and done.freed_bytes > 100e6
     assert not any((dds_shared_memory.SHM / name).exists() for name in stale)
     assert all((dds_shared_memory.SHM / name).exists() for name in kept) and survivor.popen.poll() is None
+
+
+def _own_segment_bytes(process) -> int:
+    """The size of the segment a process writes its messages into (with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST,
+    as in these fleets, it also holds a 0.5 MB one of Fast DDS's defaults)."""
+    segments = [name for name in _owned_dds_files(process) if "port" not in name and not name.endswith("_el")]
+    return max((dds_shared_memory.SHM / name).stat().st_size for name in segments)
+
+
+@pytest.mark.slow
+def test_segments_sized_to_what_the_fleet_sends_carry_its_models_exactly(fleet, tmp_path):
+    """Fast DDS fills its whole segment when a process starts: 281 MB of RAM by the shipped profile, whatever
+    the process sends. Told the size of the model, each process maps what its messages need, and rounds of
+    the real 64 px policy (9.7 MB a message) go through them to the exact weights."""
+    update = weight_bytes(make_policy(image_size=64))
+    rounds, run = 2, tmp_path / "run"
+    asked = {"aggregator": segment_env(update, in_flight=2), "robot": segment_env(update)}
+    aggregator = fleet.toy_aggregator(run, num_rounds=rounds, model="flame_learning.policy:make_policy",
+                                      model_args='{"image_size": 64}', env=asked["aggregator"])
+    robots = [fleet.client(f"robot_{i}", partition=0, env=asked["robot"]) for i in range(2)]
+    for process, env in [(aggregator, asked["aggregator"]), *((robot, asked["robot"]) for robot in robots)]:
+        wanted = int(env[dds_shared_memory.SEGMENT_ENV]) * 2**20
+        assert wanted < 64 * 2**20 and wanted <= _own_segment_bytes(process) < wanted * 1.1, process.name
+    assert aggregator.wait(timeout=180) == 0, aggregator.log[-3000:]
+    start, end = load_model(run, 0), load_model(run, rounds)
+    for name in start:  # both robots step toward 1: FedAvg of the two is the same step
+        if start[name].is_floating_point():
+            expected = 1.0 + (start[name].numpy() - 1.0) * (1.0 - toy.LEARNING_RATE) ** rounds
+            np.testing.assert_allclose(end[name].numpy(), expected, rtol=1e-5, atol=1e-6, err_msg=name)
+
+
+def test_a_segment_size_that_is_not_one_stops_a_node_at_start_naming_it(fleet, tmp_path):
+    for bad in ("lots", "0", "100000"):
+        robot = fleet.client("robot_0", env={dds_shared_memory.SEGMENT_ENV: bad})
+        assert robot.wait(timeout=30) == 2, robot.log[-2000:]
+        assert f"{dds_shared_memory.SEGMENT_ENV}='{bad}': want a whole number of MB from 16 to 4096" in robot.log
+
+
+def test_a_segment_size_yields_to_a_profile_of_the_users_own(fleet, tmp_path):
+    own = tmp_path / "mine.xml"
+    own.write_text(dds_shared_memory.shipped_profile().read_text())
+    robot = fleet.client("robot_0", env={dds_shared_memory.SEGMENT_ENV: "16",
+                                         dds_shared_memory.PROFILE_ENV: str(own)})
+    robot.wait_for_log(f"FLAME_DDS_SEGMENT_MB not applied: FASTRTPS_DEFAULT_PROFILES_FILE is a profile of your "
+                       f"own ({own})", timeout=30)
+    assert _own_segment_bytes(robot) > 256 * 2**20  # the size of the profile it was given
+
+
+def test_segment_sizes_grow_with_what_is_in_flight_within_bounds():
+    mib = 2**20
+    assert dds_shared_memory.segment_mb(0, 1) == dds_shared_memory.MIN_SEGMENT_MB
+    assert dds_shared_memory.segment_mb(10 * mib, 1) == 25  # the update and one more, with headroom
+    assert dds_shared_memory.segment_mb(10 * mib, 30) == 388  # a fleet host of 30 whose robots reply together
+    assert dds_shared_memory.segment_mb(10_000 * mib, 1) == dds_shared_memory.MAX_SEGMENT_MB
+    with pytest.raises(ValueError, match="at least one message"):
+        dds_shared_memory.segment_mb(mib, 0)
 
 
 @pytest.mark.slow

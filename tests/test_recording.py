@@ -12,10 +12,11 @@ from flame_transport import robot_contract as contract
 
 TASK = "close_box"
 TOPICS = {t.name: t for t in bags.RECORDED_TOPICS}
-# Env 0's first demonstration as the recorder before issue 25 recorded it (its commands' padding zeroed;
-# rclpy leaves that uninitialised). A change here is a change of the demonstration: the robot's scene,
-# the expert, the sim node's messages, or the renderer (llvmpipe) drawing other pixels.
-ENV_0_FIRST_DEMO = "3056340c78e95520"
+# Env 0's first demonstration as the close_box expert of revision 2 (gripper kept open) records it, its
+# commands' padding zeroed (rclpy leaves that uninitialised); revision 1 gave 3056340c78e95520. A change here
+# is a change of the demonstration: the robot's scene, the expert, the sim node's messages, or the renderer
+# (llvmpipe) drawing other pixels.
+ENV_0_FIRST_DEMO = "d59253af723fcecf"
 
 
 def test_environments_are_shared_out_by_the_work_left_and_never_split():

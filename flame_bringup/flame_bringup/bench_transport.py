@@ -3,9 +3,11 @@
     ./flame bench transport [--clients 20] [--repeats 5]
 
 1. Round trip of the model aggregator -> client -> aggregator (one client, weights inline in
-   the goal and the result), against a raw loopback TCP echo of the same bytes, same run.
-2. One FedAvg round with N clients whose training is trivial, split into serialization,
-   transport and aggregation, against raw TCP moving the same bytes to and from N peers.
+   the goal and the result), against a raw loopback TCP echo of the same bytes, same run; then
+   the same with a client whose Fast DDS segment is sized to the model (FLAME_DDS_SEGMENT_MB, as
+   `./flame demo` starts robots) against the shipped profile's 256 MB, and the RAM each maps.
+2. One FedAvg round with N clients (segments sized) whose training is trivial, split into
+   serialization, transport and aggregation, against raw TCP moving the same bytes to and from N peers.
 3. What authentication adds per message (Ed25519 signing and checking, flame_transport.trust),
    against the checksum every message is verified with anyway and against the round trip.
 """
@@ -34,6 +36,7 @@ from flame_learning.policy import BCPolicy, num_parameters
 from flame_msgs.msg import Heartbeat
 from flame_server.aggregator import AggregatorNode
 from flame_transport.codec import encode_message, message_checksum, tensors_digest
+from flame_transport.dds_shared_memory import SEGMENT_ENV, segment_env
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, observe_aggregation, set_task_identity
 from flame_transport.memory import keep_large_buffers
 from flame_transport.node_runner import SPINNER_STOP_S, spin_serving
@@ -177,8 +180,8 @@ def _table(rows: list[tuple[str, str]]) -> str:
     return "\n".join(f"  {name:<{width}}  {value}" for name, value in rows)
 
 
-def bench_round_trip(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload: bytes, repeats: int) -> dict:
-    node_id = next(iter(agg.grid.get_node_ids()))
+def bench_round_trip(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload: bytes, repeats: int,
+                     node_id: int) -> dict:
     ros, tcp_times, parts = [], [], []
     for i in range(repeats + 1):  # the first is a warm-up
         message = Message(RecordDict({"arrays": _new_model(arrays), "config": ConfigRecord({"server-round": 1})}),
@@ -262,6 +265,14 @@ def bench_signing(arrays: ArrayRecord, work: Path, repeats: int) -> dict:
                                                for _ in range(n)]) / n)
 
 
+def shared_memory_mb(pid: int) -> float:
+    """The shared memory a process has resident (its own Fast DDS segment, and the pages of peers' it read)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("RssShmem:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def run_transport_benchmark(args) -> int:
     env = dict(os.environ)
     env.setdefault("ROS_DOMAIN_ID", "77")
@@ -280,8 +291,15 @@ def run_transport_benchmark(args) -> int:
         print("[1/3] round trip aggregator -> client -> aggregator (1 client) ...", flush=True)
         procs.append(start_robot_client("bench_0", "flame_client.apps.toy:app", work / "logs", env=env))
         agg.wait_for_clients(1)
+        shipped_node, = agg.grid.get_node_ids()
         tcp = TcpEcho(len(payload), 1)
-        rt = bench_round_trip(agg, tcp, arrays, payload, args.repeats)
+        rt = bench_round_trip(agg, tcp, arrays, payload, args.repeats, shipped_node)
+        sized_env = {**env, **segment_env(len(payload))}
+        procs.append(start_robot_client("bench_1", "flame_client.apps.toy:app", work / "logs", env=sized_env,
+                                        node_config="partition-id=1"))
+        agg.wait_for_clients(2)
+        sized_node, = set(agg.grid.get_node_ids()) - {shipped_node}
+        sized = bench_round_trip(agg, tcp, arrays, payload, args.repeats, sized_node)
         tcp.close()
         mb = 2 * len(payload) / 1e6
         print(_table([
@@ -293,11 +311,15 @@ def run_transport_benchmark(args) -> int:
             ("raw loopback TCP echo, same bytes", f"{rt['tcp_s'] * 1e3:8.1f} ms  ({mb / rt['tcp_s']:6.0f} MB/s)"),
             ("ratio transport / TCP speed", f"{rt['tcp_s'] / rt['transport_s']:8.2f} x"),
             ("ratio end to end / TCP speed", f"{rt['tcp_s'] / rt['ros_s']:8.2f} x"),
+            ("client's segment sized to the model: round trip", f"{sized['ros_s'] * 1e3:8.1f} ms  "
+             f"(ratio to the shipped 256 MB: {sized['ros_s'] / rt['ros_s']:.2f} x)"),
+            ("  shared memory it maps, sized vs shipped", f"{shared_memory_mb(procs[1].pid):8.0f} MB  vs "
+             f"{shared_memory_mb(procs[0].pid):.0f} MB ({sized_env[SEGMENT_ENV]} MB asked)"),
         ]))
         print(f"[2/3] one FedAvg round with {args.clients} clients (trivial training); "
               "starting clients ...", flush=True)
-        for i in range(1, args.clients):
-            procs.append(start_robot_client(f"bench_{i}", "flame_client.apps.toy:app", work / "logs", env=env,
+        for i in range(2, args.clients):
+            procs.append(start_robot_client(f"bench_{i}", "flame_client.apps.toy:app", work / "logs", env=sized_env,
                                             node_config=f"partition-id={i}"))
         agg.wait_for_clients(args.clients)
         tcp = TcpEcho(len(payload), args.clients)

@@ -31,10 +31,12 @@ from flame_bringup.report import (
 )
 from flame_learning.bags import BagError, env_dir, list_bags, read_description, refuse_another_scene
 from flame_learning.devices import usable_cores
+from flame_learning.policy import policy_from, weight_bytes
 from flame_server.run_records import FinalEvaluation, Progress, RoundRecord, RunSummary
 from flame_sim.envs import make_env
 from flame_sim.scene import scene_digest
 from flame_sim.tasks import make_task
+from flame_transport.dds_shared_memory import segment_env
 from flame_transport.trust import aggregator_parameters, ensure_keys, robot_parameters
 
 
@@ -185,11 +187,13 @@ def start_robots(preset: Preset, bag_root: Path, keys: Path, logs: Path, env: di
     Robots share the cores: one torch thread each keeps them from fighting over them."""
     rows = _robot_rows(preset, bag_root, keys, seed)
     aggregator_key = robot_parameters(keys, "")["aggregator_key"]
+    update_bytes = weight_bytes(policy_from(preset.policy))
     started = []
     if not preset.fleet.robots_per_host:
+        robot_env = {**env, **segment_env(update_bytes)}  # its update is all a robot sends of size
         for row in rows:
             client_id = row.pop("client_id")
-            started.append(RobotProcess(start_robot_client(client_id, row.pop("client_app"), logs, env=env,
+            started.append(RobotProcess(start_robot_client(client_id, row.pop("client_app"), logs, env=robot_env,
                                                            aggregator_key=aggregator_key, **row),
                                         1, logs / f"{client_id}.log"))
             processes.append(started[-1].process)
@@ -200,7 +204,8 @@ def start_robots(preset: Preset, bag_root: Path, keys: Path, logs: Path, env: di
         hosted = rows[k:k + preset.fleet.robots_per_host]
         robots_file.write_text(yaml.safe_dump({"robots": hosted}, sort_keys=False))
         log = logs / f"fleet_{host}.log"
-        started.append(RobotProcess(start_node("flame_client", "fleet", log, env=env, node_name=f"fleet_{host}",
+        host_env = {**env, **segment_env(update_bytes, in_flight=len(hosted))}  # its robots may reply together
+        started.append(RobotProcess(start_node("flame_client", "fleet", log, env=host_env, node_name=f"fleet_{host}",
                                                robots_file=str(robots_file), aggregator_key=aggregator_key,
                                                torch_threads=1), len(hosted), log))
         processes.append(started[-1].process)
@@ -233,13 +238,16 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
     keys = out / "keys"
     ensure_keys(keys, [f"robot_{e}" for e in preset.train_envs])
     processes = []  # every process started, so a signal between two starts leaves none behind
+    small_env = {**env, **segment_env(0)}  # a sim node's camera images
+    # The global model, latched, and the next round's beside it while robots still read the last.
+    aggregator_env = {**env, **segment_env(weight_bytes(policy_from(preset.policy)), in_flight=2)}
     try:
         if preset.evaluation.eval_mode == "ros":
-            processes.append(start_node("flame_sim", "sim_node", logs / "evaluator_sim.log", env=env,
+            processes.append(start_node("flame_sim", "sim_node", logs / "evaluator_sim.log", env=small_env,
                                         namespace="/evaluator", task=preset.task,
                                         env_id=preset.evaluation.validation_env_ids[0]))
         aggregator = start_node(
-            "flame_server", "aggregator", logs / "aggregator.log", env=env, strategy=preset.strategy,
+            "flame_server", "aggregator", logs / "aggregator.log", env=aggregator_env, strategy=preset.strategy,
             num_rounds=preset.fleet.rounds, min_clients=preset.fleet.clients, fraction_train=fraction,
             fraction_evaluate=fraction,
             strategy_args=json.dumps({"min_train_nodes": preset.fleet.clients_per_round,

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from flame_bringup.processes import start_node, stop_all
 from flame_learning.devices import usable_cores
+from flame_transport.dds_shared_memory import segment_env
 
 # Measured on 2 cores (docs/ARCHITECTURE.md, "From robot to report"): 2 pairs left the cores ~40 % idle,
 # 4 pairs kept them busy.
@@ -79,6 +80,7 @@ def run_pairs(task: str, jobs: list[RecorderJob], bag_root: Path, logs: Path, en
     `on_progress` gets the names of the running jobs between polls. Every process started is
     stopped on the way out, a signal between two starts included."""
     queue, running, processes = list(jobs), [], []
+    env = {**env, **segment_env(0)}  # camera images and actions: small messages only
     try:
         while queue or running:
             while queue and len(running) < pairs:

@@ -161,6 +161,11 @@ def num_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
+def weight_bytes(model: nn.Module) -> int:
+    """What the model's state_dict takes on the wire: every array a Flower ArrayRecord of it carries."""
+    return sum(t.numel() * t.element_size() for t in model.state_dict().values())
+
+
 STATE_ENCODER_KEY = "state_encoder.0.weight"  # (256, state_dim): its shape tells a checkpoint's gripper_input
 
 

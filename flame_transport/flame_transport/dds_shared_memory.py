@@ -13,14 +13,21 @@ inspect are looked at (a process it may not read is another user's, or not a ROS
 
 `python -m flame_transport.dds_shared_memory [--dry-run]` cleans by hand; every FLAME node cleans
 before it starts (flame_transport.node_runner).
+
+Fast DDS fills its segment when the participant starts, so every byte of it is RAM for the process's
+life whatever the process sends. The shipped profile's 256 MB holds seven models of the paper's size;
+a process told what it will send (`FLAME_DDS_SEGMENT_MB`, which `segment_env` computes from the largest
+message and how many of them may be in flight at once) starts on a copy of that profile sized to it.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +36,12 @@ SHM = Path("/dev/shm")
 MIN_AGE_S = float(os.environ.get("FLAME_DDS_STALE_AGE_S", "30"))  # tests of kill storms lower it
 _SEGMENT = re.compile(r"^fastrtps_(?:port\d+|[0-9a-f]+)(?:_el)?$")
 _PORT_MUTEX = re.compile(r"^sem\.(fastrtps_port\d+)_mutex$")
+
+PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+SEGMENT_ENV = "FLAME_DDS_SEGMENT_MB"
+MIN_SEGMENT_MB, MAX_SEGMENT_MB = 16, 4096
+SEGMENT_HEADROOM = 1.25  # CDR framing, the segment's own bookkeeping, and a message or two being freed
+_SIZE_ELEMENTS = re.compile(r"<(segment_size|maxMessageSize)>\s*\d+\s*</\1>")
 
 
 @dataclass(frozen=True)
@@ -94,6 +107,71 @@ def remove_stale_files(shm: Path = SHM, now: float | None = None) -> Cleanup:
             continue
         removed, freed = removed + 1, freed + size
     return Cleanup(removed, freed)
+
+
+def segment_mb(largest_message_bytes: int, in_flight: int) -> int:
+    """The segment a process needs to have `in_flight` messages of `largest_message_bytes` out at once
+    (a writer's sample stays in its segment until every local reader has taken it), plus one more."""
+    if largest_message_bytes < 0 or in_flight < 1:
+        raise ValueError(f"largest_message_bytes {largest_message_bytes} and in_flight {in_flight}: "
+                         "want a size >= 0 and at least one message")
+    wanted = (in_flight + 1) * largest_message_bytes * SEGMENT_HEADROOM / 2**20
+    return min(MAX_SEGMENT_MB, max(MIN_SEGMENT_MB, math.ceil(wanted)))
+
+
+def segment_env(largest_message_bytes: int, in_flight: int = 1) -> dict[str, str]:
+    """What to add to a process's environment so that it maps the segment its messages need."""
+    return {SEGMENT_ENV: str(segment_mb(largest_message_bytes, in_flight))}
+
+
+class SegmentSizeError(ValueError):
+    """FLAME_DDS_SEGMENT_MB is not a size this process can start with."""
+
+
+def shipped_profile() -> Path:
+    from ament_index_python.packages import get_package_share_directory
+
+    return Path(get_package_share_directory("flame_transport")) / "config" / "fastdds.xml"
+
+
+def apply_segment_size(environ=os.environ) -> Path | None:
+    """Point this process at a copy of the shipped profile whose segment is FLAME_DDS_SEGMENT_MB, before its
+    participant starts. Returns that copy; None where no size is asked for, or where the profile in use is
+    the user's own (theirs wins: its size is theirs to choose)."""
+    text = environ.get(SEGMENT_ENV, "").strip()
+    if not text:
+        return None
+    try:
+        size_mb = int(text)
+    except ValueError:
+        size_mb = None
+    if size_mb is None or not MIN_SEGMENT_MB <= size_mb <= MAX_SEGMENT_MB:
+        raise SegmentSizeError(f"{SEGMENT_ENV}={text!r}: want a whole number of MB from {MIN_SEGMENT_MB} "
+                               f"to {MAX_SEGMENT_MB}")
+    shipped = shipped_profile()
+    current = environ.get(PROFILE_ENV)
+    if current and Path(current).resolve() != shipped.resolve() and not _is_sized_copy(Path(current)):
+        return None
+    size = size_mb * 2**20
+    profile, count = _SIZE_ELEMENTS.subn(lambda m: f"<{m.group(1)}>{size}</{m.group(1)}>", shipped.read_text())
+    if count != 2:
+        raise SegmentSizeError(f"{shipped}: expected one segment_size and one maxMessageSize, found {count}")
+    folder = Path(tempfile.gettempdir()) / f"flame-fastdds-{os.getuid()}"
+    folder.mkdir(mode=0o700, exist_ok=True)
+    if folder.stat().st_uid != os.getuid():
+        raise SegmentSizeError(f"{folder} belongs to another user: set TMPDIR to a folder of yours")
+    path = folder / f"fastdds_segment_{size_mb}MB.xml"
+    if not (path.is_file() and path.read_text() == profile):  # processes starting together may all write it
+        scratch = folder / f".{path.name}.{os.getpid()}"
+        scratch.write_text(profile)
+        os.replace(scratch, path)
+    environ[PROFILE_ENV] = str(path)
+    return path
+
+
+def _is_sized_copy(path: Path) -> bool:
+    """A profile `apply_segment_size` wrote (a node started by one that was already sized inherits it)."""
+    return path.parent.name == f"flame-fastdds-{os.getuid()}" and path.name.startswith("fastdds_segment_")
 
 
 def main(argv: list[str] | None = None) -> int:

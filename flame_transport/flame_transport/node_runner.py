@@ -1,7 +1,8 @@
 """How FLAME's nodes start, serve and stop: one place for `main()`'s plumbing.
 
 - Fast DDS shared-memory files left in /dev/shm by dead processes are removed before the node's
-  participant starts (flame_transport.dds_shared_memory).
+  participant starts, and its own segment is the size FLAME_DDS_SEGMENT_MB asks for where set
+  (flame_transport.dds_shared_memory).
 - `-h`/`--help` (outside `--ros-args`) prints the node's parameters, from the same declarations the
   node makes, and exits 0 before anything of ROS starts (flame_transport.node_help).
 - Bad parameters and unparsable or unknown `--ros-args` end the process at start-up with exit code 2
@@ -37,7 +38,7 @@ from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedEx
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
-from .dds_shared_memory import remove_stale_files
+from .dds_shared_memory import SEGMENT_ENV, SegmentSizeError, apply_segment_size, remove_stale_files
 from .memory import keep_large_buffers
 from .node_help import help_text, wants_help
 
@@ -168,6 +169,11 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     keep_large_buffers()  # before rclpy's and the executor's threads: models are tens of MB a message
     cleaned = remove_stale_files()  # what killed nodes left in /dev/shm, before our participant starts
     try:
+        sized = apply_segment_size()
+    except SegmentSizeError as err:
+        print(f"{name}: {err}", file=sys.stderr)
+        return EXIT_BAD_PARAMETER
+    try:
         rclpy.init(args=sys.argv)
     except RCLError as err:
         print(f"{name}: bad --ros-args: {err}", file=sys.stderr)
@@ -179,6 +185,10 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     if cleaned.removed:
         rclpy.logging.get_logger(name).info(f"removed {cleaned.removed} Fast DDS shared-memory file(s) of dead "
                                             f"processes ({cleaned.freed_bytes / 1e6:.0f} MB)")
+    if sized is None and os.environ.get(SEGMENT_ENV, "").strip():
+        own = os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"]
+        rclpy.logging.get_logger(name).warning(f"{SEGMENT_ENV} not applied: FASTRTPS_DEFAULT_PROFILES_FILE is "
+                                               f"a profile of your own ({own})")
     # rclpy's own handlers shut the context down but leave a waiting main thread waiting.
     for signum in STOP_SIGNALS:
         signal.signal(signum, _raise_stopped)
