@@ -9,6 +9,7 @@ find_package(action_msgs REQUIRED)
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Tensor.msg"
   "msg/ArrayRecord.msg"
+  "msg/Bytes.msg"
   "msg/Value.msg"
   "msg/NamedValue.msg"
   "msg/MetricRecord.msg"

@@ -1,15 +1,16 @@
-"""A ServerApp + ClientApp pair written as in Flower's quickstart-pytorch, to host over ROS 2.
+"""A ServerApp + ClientApp pair in the structure of Flower's quickstart-pytorch, to host over ROS 2.
 
-Nothing here knows about ROS: the ServerApp builds its strategy inside `main`, runs
-`strategy.start(...)` with a central `evaluate_fn` and saves the final weights, exactly as it would
-under Flower's own engines. The aggregator hosts it with `-p server_app:=quickstart_app:server_app`.
-
-Run config: num-server-rounds (3), fraction-train (1.0), local-epochs (2), lr (0.1), out (the file
-for the final weights; $QUICKSTART_OUT where the engine passes no run config).
+It mirrors `examples/quickstart-pytorch` (client_app.py, server_app.py, task.py) with its data
+replaced by small synthetic tensors: the ClientApp reads `local-epochs` and `batch-size` from
+`context.run_config` and the learning rate from the train message's config, trains on mini-batches
+of a shuffled DataLoader and replies with its weights, loss and example count; the ServerApp reads
+`num-server-rounds`, `fraction-train` and `lr` from its run config and runs FedAvg with a central
+`evaluate_fn`. Nothing here knows about ROS. The aggregator hosts it with
+`-p server_app:=quickstart_app:server_app -p run_config:="num-server-rounds=3 …"`; Flower runs it
+with the same run config (tests/flower_reference.py). `out` names the file for the final weights.
 """
 
 import json
-import os
 
 import torch
 from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
@@ -17,6 +18,7 @@ from flwr.clientapp import ClientApp
 from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import FedAvg
 from torch import nn
+from torch.utils.data import DataLoader, TensorDataset
 
 NUM_PARTITIONS = 3
 
@@ -43,15 +45,20 @@ def load_data(partition_id: int) -> tuple[torch.Tensor, torch.Tensor]:
     return x, (x @ w).unsqueeze(1)
 
 
-def train(net: Net, data, epochs: int, lr: float) -> float:
-    x, y = data
+def train(net: Net, data, epochs: int, lr: float, batch_size: int, partition_id: int) -> float:
+    # Shuffled as the quickstart's trainloader is, by a seeded generator so both engines draw the same batches.
+    loader = DataLoader(TensorDataset(*data), batch_size=batch_size, shuffle=True,
+                        generator=torch.Generator().manual_seed(partition_id))
     optimizer = torch.optim.SGD(net.parameters(), lr=lr)
-    for _ in range(epochs):  # full batch: deterministic
-        optimizer.zero_grad()
-        loss = nn.functional.mse_loss(net(x), y)
-        loss.backward()
-        optimizer.step()
-    return float(loss)
+    running = 0.0
+    for _ in range(epochs):
+        for x, y in loader:
+            optimizer.zero_grad()
+            loss = nn.functional.mse_loss(net(x), y)
+            loss.backward()
+            optimizer.step()
+            running += float(loss.detach())
+    return running / (epochs * len(loader))
 
 
 def test(net: Net, data) -> float:
@@ -67,8 +74,10 @@ client_app = ClientApp()
 def train_fn(msg: Message, context: Context) -> Message:
     net = make_net()
     net.load_state_dict(msg.content["arrays"].to_torch_state_dict())
-    data = load_data(int(context.node_config["partition-id"]))
-    loss = train(net, data, int(msg.content["config"]["local-epochs"]), float(msg.content["config"]["lr"]))
+    partition_id = int(context.node_config["partition-id"])
+    data = load_data(partition_id)
+    loss = train(net, data, context.run_config["local-epochs"], msg.content["config"]["lr"],
+                 context.run_config["batch-size"], partition_id)
     metrics = MetricRecord({"train_loss": loss, "num-examples": len(data[0])})
     return Message(RecordDict({"arrays": ArrayRecord(net.state_dict()), "metrics": metrics}), reply_to=msg)
 
@@ -88,7 +97,7 @@ server_app = ServerApp()
 @server_app.main()
 def main(grid: Grid, context: Context) -> None:
     config = context.run_config
-    strategy = FedAvg(fraction_train=float(config.get("fraction-train", 1.0)), min_available_nodes=NUM_PARTITIONS,
+    strategy = FedAvg(fraction_train=float(config["fraction-train"]), min_available_nodes=NUM_PARTITIONS,
                       min_train_nodes=NUM_PARTITIONS, min_evaluate_nodes=NUM_PARTITIONS)
     central = {}
 
@@ -100,11 +109,9 @@ def main(grid: Grid, context: Context) -> None:
 
     result = strategy.start(
         grid=grid, initial_arrays=ArrayRecord(make_net().state_dict()),
-        num_rounds=int(config.get("num-server-rounds", 3)),
-        train_config=ConfigRecord({"local-epochs": int(config.get("local-epochs", 2)),
-                                   "lr": float(config.get("lr", 0.1))}),
+        num_rounds=int(config["num-server-rounds"]), train_config=ConfigRecord({"lr": float(config["lr"])}),
         evaluate_fn=central_evaluate)
-    out = str(config.get("out", "")) or os.environ["QUICKSTART_OUT"]
+    out = str(config["out"])
     torch.save(result.arrays.to_torch_state_dict(), out)
     with open(out + ".json", "w") as f:
         json.dump({"central_loss": central,

@@ -12,9 +12,12 @@ from flame_transport.codec import (
     Route,
     WireRecords,
     array_specs,
+    config_digest,
+    decode_config,
     decode_global_model_cdr,
     decode_message,
     encode_array_record,
+    encode_config,
     encode_message,
     error_reply,
     global_model_cdr,
@@ -50,7 +53,10 @@ def sample_message() -> Message:
         "arrays": arrays,
         "metrics": MetricRecord({"num-examples": 90, "loss": 0.25, "curve": [0.5, 0.25], "ids": [1, 2]}),
         "config": ConfigRecord({"server-round": 3, "lr": 1e-4, "name": "slide", "on": True,
-                                "blob": b"\x00\xff", "tags": ["a", "b"], "flags": [True, False]}),
+                                "blob": b"\x00\xff", "tags": ["a", "b"], "flags": [True, False],
+                                # SecAgg+ sends keys and shares as list[bytes]; Flower's ints reach 2**64 - 1
+                                "shares": [b"\x01\x02", b"", b"\xff" * 40], "big": 2**64 - 1,
+                                "bigs": [2**63, 0], "negatives": [-2**63, 5]}),
     })
     return Message(content, 42, "train", group_id="g")
 
@@ -73,6 +79,31 @@ def test_round_trip_keeps_every_record_value_and_dtype():
         np.testing.assert_array_equal(got, array.numpy())
     assert dict(decoded.content["metrics"]) == dict(original.content["metrics"])
     assert dict(decoded.content["config"]) == dict(original.content["config"])
+
+
+def test_a_list_of_bytes_is_checksummed_item_by_item():
+    a, b = (sample_message() for _ in range(2))
+    a.content["config"]["shares"], b.content["config"]["shares"] = [b"ab", b"c"], [b"a", b"bc"]
+    assert encoded(a).header.checksum != encoded(b).header.checksum
+
+
+@pytest.mark.parametrize("value, reason", [
+    (2**64, "integers from 18446744073709551616 to 18446744073709551616 fit in neither int64 nor uint64"),
+    ([-1, 2**63], "integers from -1 to 9223372036854775808 fit in neither int64 nor uint64"),
+    ([b"a", "b"], "a list of bytes and str cannot be sent"),
+])
+def test_values_no_flower_record_holds_are_refused_by_name(value, reason):
+    with pytest.raises(PayloadError, match=f"'bad': {reason}"):  # a run config is a plain dict
+        encode_config("run_config", {"ok": 1, "bad": value})
+
+
+def test_a_run_config_round_trips_and_its_digest_covers_every_value():
+    run_config = {"num-server-rounds": 3, "lr": 0.1, "batch-size": 32, "name": "quickstart", "on": True}
+    record = encode_config("run_config", run_config)
+    assert decode_config(record) == run_config
+    changed = encode_config("run_config", {**run_config, "batch-size": 33})
+    assert config_digest(record) == config_digest(encode_config("run_config", dict(run_config)))
+    assert config_digest(record) != config_digest(changed)
 
 
 def test_tensors_travel_as_raw_little_endian_bytes():

@@ -102,6 +102,8 @@ def test_poisoned_global_models_are_refused_and_the_robots_keep_serving(fleet, t
         assert robot.popen.poll() is None, f"{robot.name} died:\n{robot.log[-3000:]}"
         assert "refused a global model from the model topic" in robot.log
         assert "at most 32 dimensions" in robot.log and "unsupported dtype" in robot.log
+        refusals = robot.log.count("refused a global model")
+        assert refusals < 15, f"{refusals} log lines for the 69 poisoned models: refusals must be throttled"
     for r in (1, 2, 3):
         assert sorted(c for c, reply in train_replies(tmp_path / "run", r).items() if reply.accepted) == \
             ["robot_0", "robot_1"]

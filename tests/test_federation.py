@@ -173,13 +173,17 @@ def test_bad_updates_are_rejected_logged_on_both_sides_and_never_aggregated(flee
         np.testing.assert_allclose(got[name], expected[name], rtol=1e-6)
 
 
+QUICKSTART_CONFIG = "num-server-rounds=3 fraction-train=1.0 local-epochs=2 batch-size=8 lr=0.05"
+
+
 @pytest.mark.slow
-def test_the_aggregator_hosts_a_quickstart_style_server_app_like_flowers_own_engine(fleet, tmp_path):
-    """A ServerApp + ClientApp pair that knows nothing of ROS (tests/quickstart_app.py): hosted by the
-    aggregator and three robot clients, and under Flower's simulation engine, the same final weights."""
+def test_the_aggregator_hosts_a_quickstart_pytorch_app_like_flowers_own_engine(fleet, tmp_path):
+    """Flower's quickstart-pytorch in structure (tests/quickstart_app.py), its ClientApp reading its run config
+    as Flower's does: hosted by the aggregator and three robot clients, and run by Flower's Simulation Runtime
+    with the same run config, the same final weights and central losses."""
     ros_out, flower_out = tmp_path / "ros.pt", tmp_path / "flower.pt"
     aggregator = fleet.aggregator(server_app="quickstart_app:server_app", run_dir=str(tmp_path / "run"),
-                                  run_config="num-server-rounds=3 lr=0.1", out=str(ros_out))
+                                  run_config=f"{QUICKSTART_CONFIG} out='{ros_out}'")
     for i in range(3):
         fleet.client(f"robot_{i}", client_app="quickstart_app:client_app", partition=i)
     assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
@@ -188,8 +192,8 @@ def test_the_aggregator_hosts_a_quickstart_style_server_app_like_flowers_own_eng
     with open(log, "wb") as out:
         done = subprocess.run([sys.executable, str(TESTS_DIR / "flower_reference.py"), "apps", "--server-app",
                                "quickstart_app:server_app", "--client-app", "quickstart_app:client_app",
-                               "--supernodes", "3"], env={**fleet.env, "QUICKSTART_OUT": str(flower_out)},
-                              stdout=out, stderr=subprocess.STDOUT, timeout=240)
+                               "--supernodes", "3", "--run-config", f"{QUICKSTART_CONFIG} out='{flower_out}'"],
+                              env=fleet.env, stdout=out, stderr=subprocess.STDOUT, timeout=240)
     assert done.returncode == 0, log.read_text()[-3000:]
     ros, flower = torch.load(ros_out), torch.load(flower_out)
     assert sorted(ros) == sorted(flower)
@@ -204,3 +208,17 @@ def test_the_aggregator_hosts_a_quickstart_style_server_app_like_flowers_own_eng
     for r in ros_central:
         assert ros_central[r] == pytest.approx(flower_central[r], rel=1e-5)
     assert ros_central["3"] < ros_central["0"]
+
+
+@pytest.mark.slow
+def test_a_server_app_whose_robots_never_train_fails_with_the_reason(fleet, tmp_path):
+    """Issue: a ClientApp failing every train (here: its run config lacks the batch size) left the global model
+    the initial one, and the aggregator logged "the ServerApp finished" and exited 0."""
+    aggregator = fleet.aggregator(server_app="quickstart_app:server_app", run_dir=str(tmp_path / "run"),
+                                  run_config=f"num-server-rounds=2 fraction-train=1.0 local-epochs=1 lr=0.05 "
+                                             f"out='{tmp_path / 'ros.pt'}'")
+    for i in range(3):
+        fleet.client(f"robot_{i}", client_app="quickstart_app:client_app", partition=i)
+    assert aggregator.wait(timeout=120) == 1, aggregator.log[-3000:]
+    assert "none of the 6 train instruction(s) it sent got an accepted reply: no robot trained" in aggregator.log
+    assert "KeyError: 'batch-size'" in fleet.processes[1].log

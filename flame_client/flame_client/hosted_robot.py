@@ -27,7 +27,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from flame_msgs.action import Instruction
 from flame_msgs.msg import FlowerMessage, Heartbeat, Timing, UpdateVerdict
 from flame_msgs.srv import RegisterClient
-from flame_transport.codec import Route, decode_message, encode_message, error_reply
+from flame_transport.codec import Route, decode_config, decode_message, encode_message, error_reply
 from flame_transport.errors import PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
 from flame_transport.throttled_log import ThrottledLog
@@ -98,6 +98,7 @@ class HostedRobot:
         self._instructions_taken = SeenIds(INSTRUCTIONS_REMEMBERED)
         self._refusals = ThrottledLog(logger)  # forged traffic must not flood the log
         self._contexts: dict[int, Context] = {}
+        self._run_configs: dict[int, dict] = {}  # by run id, from the registration answers
         self._replies_sent: deque[str] = deque(maxlen=REPLIES_REMEMBERED)
         self._registration = None
         self._registration_sent = 0.0
@@ -163,6 +164,12 @@ class HostedRobot:
         if not response.accepted:
             self.log.error(f"aggregator refused registration: {short(response.reason)}")
             return
+        try:
+            run_config = decode_config(response.run_config)
+        except PayloadError as err:
+            self.log.error(f"ignored a registration answer: its run config is malformed ({err.reason}); asking again")
+            return
+        self._run_configs[response.run_id] = run_config  # a run's config never changes (the aggregator's rule)
         if response.epoch != self.epoch:  # another aggregator process: its rounds count afresh
             self.host.models.forget_rounds(response.run_id)
         self.node_id, self.run_id, self.epoch = response.node_id, response.run_id, response.epoch
@@ -342,5 +349,5 @@ class HostedRobot:
         if run_id not in self._contexts:
             self._contexts[run_id] = Context(run_id=run_id, node_id=self.node_id,
                                              node_config=dict(self.spec.node_config), state=RecordDict(),
-                                             run_config={})
+                                             run_config=dict(self._run_configs.get(run_id, {})))
         return self._contexts[run_id]

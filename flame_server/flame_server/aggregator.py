@@ -32,7 +32,8 @@ from std_msgs.msg import String
 from flame_msgs.msg import GlobalModel, Heartbeat, UpdateVerdict
 from flame_msgs.srv import RegisterClient
 from flame_transport import names
-from flame_transport.errors import short
+from flame_transport.codec import encode_config
+from flame_transport.errors import PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import BackgroundSpinner, StartupError, run_node
@@ -123,6 +124,10 @@ class AggregatorNode(Node):
         self.torch_threads = own["torch_threads"]
         self.run_dir = Path(own["run_dir"] or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
         self.run_config = self._run_config(own["run_config"])
+        try:  # what every registered robot's ClientApps get as context.run_config
+            self._wire_run_config = encode_config("run_config", self.run_config)
+        except PayloadError as err:
+            raise StartupError(f"the run config cannot go to the robots: {err.reason}") from None
         try:
             self.keys = AggregatorKeys.load(own["private_key"], own["authorized_keys"])
         except TrustError as err:
@@ -196,6 +201,7 @@ class AggregatorNode(Node):
             f"(node {node_id}, task '{short(request.task, 40)}', env {request.env_id}, {request.num_samples} "
             f"samples) -> {len(self.registry)} client(s)")
         response.accepted, response.node_id, response.run_id, response.epoch = True, node_id, self.run_id, self.epoch
+        response.run_config = self._wire_run_config
         return self._signed(request, response)
 
     def _signed(self, request, response):
@@ -288,7 +294,7 @@ class AggregatorNode(Node):
         outbox = Outbox(self.model_publisher, self.verdict_publisher,
                         signer=None if self.keys is None else self.keys.signer)
         grid = RosGrid(self, self.registry, self.run_id, outbox, self.actions_group, limits=self.limits,
-                       keys=self.keys)
+                       keys=self.keys, train_replies_carry_arrays=self.server_app_spec == DEFAULT_SERVER_APP)
         grid.on_progress = self._on_progress
         self._grid = grid
         return grid
@@ -305,7 +311,12 @@ class AggregatorNode(Node):
         context = Context(run_id=self.run_id, node_id=SUPERLINK_NODE_ID, node_config={}, state=RecordDict(),
                           run_config=dict(self.run_config))
         self.get_logger().info(f"run {self.run_id}: hosting {self.server_app_spec}; run folder {self.run_dir}")
-        self.server_app(self.make_grid(), context)
+        grid = self.make_grid()
+        self.server_app(grid, context)
+        if grid.trains_sent and not grid.trains_accepted:
+            raise RuntimeError(f"the ServerApp finished, but none of the {grid.trains_sent} train instruction(s) it "
+                               "sent got an accepted reply: no robot trained, and the global model is the one it "
+                               "started from (each robot's log says why it failed)")
         self.get_logger().info(f"the ServerApp finished; results in {self.run_dir}")
 
 

@@ -83,8 +83,15 @@ class GridLedger:
 
 class RosGrid(Grid):
     def __init__(self, node: Node, registry: ClientRegistry, run_id: int, outbox: Outbox, actions_group,
-                 poll_interval: float = 0.05, limits: ReplyLimits = ReplyLimits(), keys: AggregatorKeys | None = None):
+                 poll_interval: float = 0.05, limits: ReplyLimits = ReplyLimits(), keys: AggregatorKeys | None = None,
+                 train_replies_carry_arrays: bool = True):
+        """`train_replies_carry_arrays`: the FLAME ServerApp's rule. Other ServerApps' train messages may be
+        answered by config records alone (SecAgg+'s key and share stages are train messages)."""
         self._node = node
+        self._train_replies_carry_arrays = train_replies_carry_arrays
+        # Train instructions sent through send_and_receive, and the replies to them the ServerApp got as
+        # replies (not errors): a run that sent some and got none never trained.
+        self.trains_sent = self.trains_accepted = 0
         self._outbox = outbox
         self._limits = limits
         self._keys = keys
@@ -146,7 +153,8 @@ class RosGrid(Grid):
                 expectation=Expectation(
                     instruction_id=message.metadata.message_id, client_id=client.client_id,
                     server_round=instruction.header.round, arrays=array_specs(message.content),
-                    expects_arrays=message.metadata.message_type.startswith("train"),
+                    expects_arrays=(self._train_replies_carry_arrays
+                                    and message.metadata.message_type.startswith("train")),
                     **self._examples_bound(client)),
             )
             with self._cond:
@@ -170,7 +178,9 @@ class RosGrid(Grid):
         return ready
 
     def send_and_receive(self, messages: Iterable[Message], *, timeout: float | None = None) -> Iterable[Message]:
-        sent = list(self.push_messages(messages))
+        messages = list(messages)
+        sent = list(self.push_messages(messages))  # which gives each message its id
+        trains = {i for i, m in zip(sent, messages) if m.metadata.message_type.startswith("train")}
         waiting = set(sent)
         deadline = None if timeout is None else time.monotonic() + timeout
         replies: list[Message] = []
@@ -188,8 +198,11 @@ class RosGrid(Grid):
         # In the order the instructions were sent, not the order the replies arrived: float sums
         # depend on the order, and the same seeds should give the same global model.
         order = {message_id: i for i, message_id in enumerate(sent)}
-        replies = sorted(replies, key=lambda m: order[m.metadata.reply_to_message_id])
-        return self._settle(replies)
+        replies = self._settle(sorted(replies, key=lambda m: order[m.metadata.reply_to_message_id]))
+        self.trains_sent += len(trains)
+        self.trains_accepted += sum(1 for m in replies
+                                    if m.metadata.reply_to_message_id in trains and not m.has_error())
+        return replies
 
     def client_restarted(self, client_id: str) -> None:
         """A robot registered again: whatever it was serving died with its old process."""

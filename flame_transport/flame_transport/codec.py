@@ -84,6 +84,12 @@ def _value_bytes(v: ros.Value) -> bytes:
         return struct.pack(f"<{len(v.double_array_value)}d", *v.double_array_value)
     if t == ros.Value.TYPE_STRING_ARRAY:
         return b"\0".join(s.encode() for s in v.string_array_value)
+    if t == ros.Value.TYPE_UNSIGNED:
+        return struct.pack("<Q", v.unsigned_value)
+    if t == ros.Value.TYPE_UNSIGNED_ARRAY:
+        return struct.pack(f"<{len(v.unsigned_array_value)}Q", *v.unsigned_array_value)
+    if t == ros.Value.TYPE_BYTES_ARRAY:  # each length-prefixed: [b"ab"] and [b"a", b"b"] differ
+        return b"".join(struct.pack("<Q", len(item.data)) + bytes(item.data) for item in v.bytes_array_value)
     raise PayloadError(PayloadError.MALFORMED, f"value of unknown type {t}")
 
 
@@ -266,6 +272,8 @@ def _encode_value(key: str, value) -> ros.Value:
     if isinstance(value, bool):
         return V(type=V.TYPE_BOOL, bool_value=value)
     if isinstance(value, int):
+        if _unsigned(key, [value]):
+            return V(type=V.TYPE_UNSIGNED, unsigned_value=value)
         return V(type=V.TYPE_INTEGER, integer_value=value)
     if isinstance(value, float):
         return V(type=V.TYPE_DOUBLE, double_value=value)
@@ -282,11 +290,28 @@ def _encode_value(key: str, value) -> ros.Value:
         if kinds == {bool}:
             return V(type=V.TYPE_BOOL_ARRAY, bool_array_value=value)
         if kinds == {int}:
+            if _unsigned(key, value):
+                return V(type=V.TYPE_UNSIGNED_ARRAY, unsigned_array_value=value)
             return V(type=V.TYPE_INTEGER_ARRAY, integer_array_value=value)
         if kinds == {str}:
             return V(type=V.TYPE_STRING_ARRAY, string_array_value=value)
+        if kinds == {bytes}:
+            return V(type=V.TYPE_BYTES_ARRAY, bytes_array_value=[ros.Bytes(data=v) for v in value])
+        mixed = " and ".join(sorted(k.__name__ for k in kinds))
+        raise PayloadError(PayloadError.MALFORMED, f"'{key}': a list of {mixed} cannot be sent (a list holds one "
+                           "type: bool, int, float, str or bytes)")
     raise PayloadError(PayloadError.MALFORMED,
                        f"'{key}': values of type {type(value).__name__} cannot be sent")
+
+
+def _unsigned(key: str, values: list[int]) -> bool:
+    """Whether these integers go as uint64, as Flower sends any above int64's range; refused if they fit in
+    neither (Flower's records hold nothing wider)."""
+    low, high = min(values), max(values)
+    if low < -2**63 or high >= 2**64 or (high >= 2**63 and low < 0):
+        raise PayloadError(PayloadError.MALFORMED, f"'{key}': integers from {low} to {high} fit in neither int64 "
+                           "nor uint64, the widest Flower's records hold")
+    return high >= 2**63
 
 
 def _decode_value(v: ros.Value):
@@ -301,6 +326,9 @@ def _decode_value(v: ros.Value):
         V.TYPE_INTEGER_ARRAY: lambda: list(v.integer_array_value),
         V.TYPE_DOUBLE_ARRAY: lambda: list(v.double_array_value),
         V.TYPE_STRING_ARRAY: lambda: list(v.string_array_value),
+        V.TYPE_BYTES_ARRAY: lambda: [bytes(item.data) for item in v.bytes_array_value],
+        V.TYPE_UNSIGNED: lambda: v.unsigned_value,
+        V.TYPE_UNSIGNED_ARRAY: lambda: list(v.unsigned_array_value),
     }.get(v.type, lambda: _bad_type(v.type))()
 
 
@@ -314,6 +342,26 @@ def _encode_entries(record: Mapping) -> list[ros.NamedValue]:
 
 def _decode_entries(entries) -> dict:
     return {e.key: _decode_value(e.value) for e in entries}
+
+
+def encode_config(key: str, values: Mapping) -> ros.ConfigRecord:
+    """A Flower ConfigRecord's values (or a run config, Flower's `UserConfig`) as a typed record."""
+    return ros.ConfigRecord(key=key, entries=_encode_entries(values))
+
+
+def decode_config(record: ros.ConfigRecord) -> dict:
+    return _decode_entries(record.entries)
+
+
+def config_digest(record: ros.ConfigRecord) -> str:
+    """sha256 over a typed config record's keys, types and values (what a signature over it covers)."""
+    h = hashlib.sha256()
+    _feed(h, record.key.encode())
+    for entry in record.entries:
+        _feed(h, entry.key.encode())
+        _feed(h, bytes([entry.value.type]))
+        _feed(h, _value_bytes(entry.value))
+    return h.hexdigest()
 
 
 # ----------------------------------------------------------------------------- messages

@@ -29,6 +29,7 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
+from .codec import config_digest
 from .errors import short
 
 AGGREGATOR_KEY_NAME = "aggregator"
@@ -239,7 +240,7 @@ def registration_fields(request) -> tuple:
 
 def registration_answer_fields(request, response) -> tuple:
     return (request.challenge, request.client_id, request.incarnation, response.accepted, response.reason,
-            response.node_id, response.run_id, response.epoch)
+            response.node_id, response.run_id, response.epoch, config_digest(response.run_config))
 
 
 def sign_instruction(signer: Signer, message, receiver: str) -> None:
