@@ -7,6 +7,7 @@
   <maintainer email="maintainers@flame-ros.dev">FLAME-ROS maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <exec_depend>ament_index_python</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>flame_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
