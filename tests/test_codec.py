@@ -182,7 +182,7 @@ def test_error_replies_round_trip():
 def expectation(content=None):
     content = content or sample_message().content
     return Expectation(instruction_id="m-1", client_id="robot_1", server_round=3,
-                       arrays=array_specs(content), expects_arrays=True)
+                       arrays=array_specs(content), mirrors_arrays=True)
 
 
 def reply_with(arrays: dict) -> Message:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import secagg_app
 import torch
 from fleet import TESTS_DIR, Fleet, train_replies
 from quickstart_app import make_net
@@ -222,3 +223,43 @@ def test_a_server_app_whose_robots_never_train_fails_with_the_reason(fleet, tmp_
     assert aggregator.wait(timeout=120) == 1, aggregator.log[-3000:]
     assert "none of the 6 train instruction(s) it sent got an accepted reply: no robot trained" in aggregator.log
     assert "KeyError: 'batch-size'" in fleet.processes[1].log
+
+
+SECAGG_CONFIG = ("num-server-rounds=1 fraction-evaluate=0.5 local-epochs=1 learning-rate=0.1 batch-size=8 "
+                 "num-shares=3 reconstruction-threshold=2 max-weight=9000 timeout=15.0 is-demo=false num-partitions=5")
+
+
+@pytest.mark.slow
+def test_flowers_secure_aggregation_app_runs_over_ros_as_under_flowers_engine(fleet, tmp_path):
+    """Flower's flower-secure-aggregation example in structure (tests/secagg_app.py: SecAggPlusWorkflow on the
+    server, secaggplus_mod on the client): its four stages are train messages answered by config records
+    (public keys, encrypted shares and masked vectors as list[bytes]). Over an authenticated ROS fleet of five
+    robots and under Flower's Simulation Runtime, the same final weights."""
+    ros_out, flower_out = tmp_path / "ros.npz", tmp_path / "flower.npz"
+    robots = [f"robot_{i}" for i in range(5)]
+    fleet.authenticate(robots)
+    aggregator = fleet.aggregator(server_app="secagg_app:server_app", run_dir=str(tmp_path / "run"),
+                                  run_config=f"{SECAGG_CONFIG} out='{ros_out}'", start_with_robots=5)
+    for i, robot in enumerate(robots):
+        fleet.client(robot, client_app="secagg_app:client_app", partition=i)
+    assert aggregator.wait(timeout=240) == 0, aggregator.log[-3000:]
+    assert "aggregate_fit: received 5 results and 0 failures" in aggregator.log, aggregator.log[-3000:]
+    log = tmp_path / "flower.log"
+    with open(log, "wb") as out:
+        done = subprocess.run([sys.executable, str(TESTS_DIR / "flower_reference.py"), "apps", "--server-app",
+                               "secagg_app:server_app", "--client-app", "secagg_app:client_app", "--supernodes", "5",
+                               "--run-config", f"{SECAGG_CONFIG} out='{flower_out}'"],
+                              env=fleet.env, stdout=out, stderr=subprocess.STDOUT, timeout=300)
+    assert done.returncode == 0, log.read_text()[-3000:]
+    ros, flower = np.load(ros_out), np.load(flower_out)
+    initial = secagg_app.get_weights(secagg_app.make_net())
+    assert sorted(ros.files) == sorted(flower.files) and len(ros.files) == len(initial)
+    # SecAgg+ sums the updates exactly (its masks cancel), but each robot scales its weights by
+    # num-examples / max_weight and quantises them by stochastic rounding (unseeded, as in Flower) to steps of
+    # 2 x clipping range / quantisation range; the sum, over the summed scales, carries under one step per robot.
+    # One round of each engine is that close to the exact average, and so the two are within twice that.
+    step, robots, scale = 2 * 8.0 / 2**22, 5, 32 / 1000.0  # SecAggPlusWorkflow's defaults; 32 examples each
+    bound = 2 * robots * step / (robots * scale)
+    for k, name in enumerate(sorted(flower.files, key=lambda f: int(f.split("_")[1]))):
+        np.testing.assert_allclose(ros[name], flower[name], rtol=0, atol=bound)
+        assert not np.allclose(ros[name], initial[k]), f"array {k} never trained"

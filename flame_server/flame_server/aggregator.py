@@ -64,6 +64,9 @@ NODE_PARAMETERS = [
     ParameterSpec("run_dir", "", "the run folder (default runs/<timestamp>); also in the run config"),
     ParameterSpec("run_id", 0, "the run id (0: a fresh random one)", low=0),
     ParameterSpec("seed", 0, "seeds random, numpy and torch before the app starts (Flower's sampling)"),
+    ParameterSpec("start_with_robots", 0, "the ServerApp starts once this many robots are registered (0: at "
+                  "once), as a Flower app run after its SuperNodes connected sees them all from its start",
+                  low=0),
     # The ServerApp's torch work beside the robots on the same cores: torch's default (a thread per core)
     # spins its threads against them, ten times slower (docs/ARCHITECTURE.md). The central evaluation's
     # offline pass, while the robots wait, takes evaluation.workers' cores instead.
@@ -121,6 +124,7 @@ class AggregatorNode(Node):
                                   max_num_examples=own["max_num_examples"], max_weight_ratio=own["max_weight_ratio"])
         self.run_id = own["run_id"] or uuid.uuid4().int >> 65
         self.seed = own["seed"]
+        self.start_with_robots = own["start_with_robots"]
         self.torch_threads = own["torch_threads"]
         self.run_dir = Path(own["run_dir"] or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
         self.run_config = self._run_config(own["run_config"])
@@ -175,6 +179,15 @@ class AggregatorNode(Node):
         return {**config, **extra, "run_dir": str(self.run_dir)}
 
     # -- fleet ---------------------------------------------------------------------------
+    def _wait_for_robots(self) -> None:
+        said = time.monotonic()
+        while len(self.registry) < self.start_with_robots:
+            if time.monotonic() - said >= 10.0:
+                self.get_logger().info(f"waiting for robots: {len(self.registry)} of the {self.start_with_robots} "
+                                       "the ServerApp starts with are registered")
+                said = time.monotonic()
+            time.sleep(0.05)
+
     def _on_register(self, request, response):
         if (self.keys is not None and not request.challenge and request.client_id in self.keys.robots
                 and not self._registration_refusal(request)):
@@ -294,7 +307,7 @@ class AggregatorNode(Node):
         outbox = Outbox(self.model_publisher, self.verdict_publisher,
                         signer=None if self.keys is None else self.keys.signer)
         grid = RosGrid(self, self.registry, self.run_id, outbox, self.actions_group, limits=self.limits,
-                       keys=self.keys, train_replies_carry_arrays=self.server_app_spec == DEFAULT_SERVER_APP)
+                       keys=self.keys, flame_protocol=self.server_app_spec == DEFAULT_SERVER_APP)
         grid.on_progress = self._on_progress
         self._grid = grid
         return grid
@@ -312,6 +325,7 @@ class AggregatorNode(Node):
                           run_config=dict(self.run_config))
         self.get_logger().info(f"run {self.run_id}: hosting {self.server_app_spec}; run folder {self.run_dir}")
         grid = self.make_grid()
+        self._wait_for_robots()
         self.server_app(grid, context)
         if grid.trains_sent and not grid.trains_accepted:
             raise RuntimeError(f"the ServerApp finished, but none of the {grid.trains_sent} train instruction(s) it "

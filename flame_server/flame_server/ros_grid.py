@@ -84,11 +84,12 @@ class GridLedger:
 class RosGrid(Grid):
     def __init__(self, node: Node, registry: ClientRegistry, run_id: int, outbox: Outbox, actions_group,
                  poll_interval: float = 0.05, limits: ReplyLimits = ReplyLimits(), keys: AggregatorKeys | None = None,
-                 train_replies_carry_arrays: bool = True):
-        """`train_replies_carry_arrays`: the FLAME ServerApp's rule. Other ServerApps' train messages may be
-        answered by config records alone (SecAgg+'s key and share stages are train messages)."""
+                 flame_protocol: bool = True):
+        """`flame_protocol`: the FLAME ServerApp's rule, a train reply carries the sent arrays back. Other
+        ServerApps' replies are checked by what they hold (SecAgg+'s stages are train messages answered
+        by config records)."""
         self._node = node
-        self._train_replies_carry_arrays = train_replies_carry_arrays
+        self._flame_protocol = flame_protocol
         # Train instructions sent through send_and_receive, and the replies to them the ServerApp got as
         # replies (not errors): a run that sent some and got none never trained.
         self.trains_sent = self.trains_accepted = 0
@@ -153,8 +154,7 @@ class RosGrid(Grid):
                 expectation=Expectation(
                     instruction_id=message.metadata.message_id, client_id=client.client_id,
                     server_round=instruction.header.round, arrays=array_specs(message.content),
-                    expects_arrays=(self._train_replies_carry_arrays
-                                    and message.metadata.message_type.startswith("train")),
+                    mirrors_arrays=(self._flame_protocol and message.metadata.message_type.startswith("train")),
                     **self._examples_bound(client)),
             )
             with self._cond:

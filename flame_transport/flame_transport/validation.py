@@ -20,7 +20,9 @@ WEIGHT_KEY = "num-examples"  # Flower's strategies weigh replies by this metric 
 
 @dataclass(frozen=True)
 class ReplyLimits:
-    """Bounds a reply must keep before it is decoded. Its arrays may not exceed what was sent."""
+    """Bounds a reply must keep before it is decoded. Under the FLAME protocol its arrays may not exceed what
+    was sent; other ServerApps' replies may carry arrays of their own (a client's initial parameters), up to
+    `max_array_bytes`."""
 
     max_string_chars: int = 256      # every header string
     max_entries: int = 1024          # metric and config entries, all records together
@@ -28,6 +30,7 @@ class ReplyLimits:
     # A reply claiming more examples than this many times the median of the round's other replies is
     # refused, unless the operator states the robot's count (0: no such check).
     max_weight_ratio: float = 10.0
+    max_array_bytes: int = 256 * 2**20  # the shipped Fast DDS profile's largest message
 
 
 @dataclass(frozen=True)
@@ -37,9 +40,12 @@ class Expectation:
     instruction_id: str
     client_id: str
     server_round: int
-    # Name, dtype, shape of the arrays sent; a train reply must return exactly these.
+    # Name, dtype, shape of the arrays sent; under the FLAME protocol a train reply returns exactly these.
     arrays: ArraySpecs
-    expects_arrays: bool
+    # The FLAME protocol (its ServerApp's train messages): the reply carries the sent arrays back, mirrored.
+    # Other ServerApps' replies are checked by what they hold (SecAgg+ answers train messages with config
+    # records, Flower's legacy fit replies rename the record).
+    mirrors_arrays: bool
     max_num_examples: int = ReplyLimits.max_num_examples  # the operator's count, the robot's, or the fleet's cap
     num_examples_source: str = "max_num_examples"  # which of the three, for the refusal
 
@@ -62,11 +68,16 @@ def check_sizes(expect: Expectation, reply: ros.FlowerMessage, limits: ReplyLimi
         raise PayloadError(PayloadError.OVERSIZED, f"reply holds {entries} metric/config entries "
                            f"(at most {limits.max_entries})")
     tensors = [t for record in content.array_records for t in record.tensors]
+    got = sum(len(t.data) for t in tensors)
+    if not expect.mirrors_arrays:
+        if got > limits.max_array_bytes:
+            raise PayloadError(PayloadError.OVERSIZED, f"reply holds {got} bytes of arrays (at most "
+                               f"{limits.max_array_bytes})")
+        return
     if len(tensors) > sum(len(specs) for specs in expect.arrays.values()):
         raise PayloadError(PayloadError.OVERSIZED, f"reply holds {len(tensors)} arrays, more than the "
                            f"{sum(len(s) for s in expect.arrays.values())} sent")
     bound = expect.array_elements * MAX_ITEMSIZE  # a wrong dtype is named later, by check_arrays
-    got = sum(len(t.data) for t in tensors)
     if got > bound:
         raise PayloadError(PayloadError.OVERSIZED, f"reply holds {got} bytes of arrays; the {expect.array_elements} "
                            f"values sent fit in {bound} in any dtype")
@@ -93,12 +104,12 @@ def check_arrays(expect: Expectation, reply: Message) -> None:
     if reply.has_error():
         return
     records = reply.content.array_records
-    if expect.expects_arrays and not records:
+    if expect.mirrors_arrays and not records:
         raise PayloadError(PayloadError.ARRAY_MISMATCH, "train reply carries no array record")
     for key, record in records.items():
-        sent = expect.arrays.get(key)
+        sent = expect.arrays.get(key) if expect.mirrors_arrays else None
         if sent is None:
-            if expect.arrays:
+            if expect.mirrors_arrays and expect.arrays:
                 raise PayloadError(PayloadError.ARRAY_MISMATCH,
                                    f"array record '{key}' was not sent (sent: {', '.join(expect.arrays)})")
         else:
