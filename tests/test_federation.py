@@ -227,6 +227,42 @@ def test_a_server_app_whose_robots_never_train_fails_with_the_reason(fleet, tmp_
 
 SECAGG_CONFIG = ("num-server-rounds=1 fraction-evaluate=0.5 local-epochs=1 learning-rate=0.1 batch-size=8 "
                  "num-shares=3 reconstruction-threshold=2 max-weight=9000 timeout=15.0 is-demo=false num-partitions=5")
+# fl-dp-sa's config but for the noise: Gaussian noise draws differ between two runs, clipping does not.
+# 25 sampled of 5 at fraction_fit 0.2 samples all five, so both engines aggregate the same robots.
+DPSA_CONFIG = ("num-server-rounds=1 num-sampled-clients=25 noise-multiplier=0.0 clipping-norm=0.05 num-shares=3 "
+               "reconstruction-threshold=2 batch-size=8 num-partitions=5")
+
+
+def _over_ros_and_under_flower(fleet, tmp_path, app: str, config: str, robots: int = 5) -> tuple[dict, dict]:
+    """The app over an authenticated fleet and under Flower's Simulation Runtime: each one's final arrays."""
+    ros_out, flower_out = tmp_path / "ros.npz", tmp_path / "flower.npz"
+    names = [f"robot_{i}" for i in range(robots)]
+    fleet.authenticate(names)
+    aggregator = fleet.aggregator(server_app=f"{app}:server_app", run_dir=str(tmp_path / "run"),
+                                  run_config=f"{config} out='{ros_out}'", start_with_robots=robots)
+    for i, robot in enumerate(names):
+        fleet.client(robot, client_app=f"{app}:client_app", partition=i)
+    assert aggregator.wait(timeout=240) == 0, aggregator.log[-3000:]
+    assert f"aggregate_fit: received {robots} results and 0 failures" in aggregator.log, aggregator.log[-3000:]
+    log = tmp_path / "flower.log"
+    with open(log, "wb") as out:
+        done = subprocess.run([sys.executable, str(TESTS_DIR / "flower_reference.py"), "apps", "--server-app",
+                               f"{app}:server_app", "--client-app", f"{app}:client_app", "--supernodes", str(robots),
+                               "--run-config", f"{config} out='{flower_out}'"],
+                              env=fleet.env, stdout=out, stderr=subprocess.STDOUT, timeout=300)
+    assert done.returncode == 0, log.read_text()[-3000:]
+    ros, flower = np.load(ros_out), np.load(flower_out)
+    assert sorted(ros.files) == sorted(flower.files)
+    order = sorted(flower.files, key=lambda f: int(f.split("_")[1]))
+    return [ros[name] for name in order], [flower[name] for name in order]
+
+
+# SecAgg+ sums the updates exactly (its masks cancel), but each robot scales its weights by num-examples /
+# max_weight and quantises them by stochastic rounding (unseeded, as in Flower) to steps of 2 x clipping range /
+# quantisation range; the sum, over the summed scales, carries under one step per robot. One round of each
+# engine is that close to the exact average, and so the two are within twice that.
+SECAGG_STEP, SECAGG_SCALE = 2 * 8.0 / 2**22, 32 / 1000.0  # SecAggPlusWorkflow's defaults; 32 examples a robot
+SECAGG_BOUND = 2 * SECAGG_STEP / SECAGG_SCALE
 
 
 @pytest.mark.slow
@@ -235,31 +271,22 @@ def test_flowers_secure_aggregation_app_runs_over_ros_as_under_flowers_engine(fl
     server, secaggplus_mod on the client): its four stages are train messages answered by config records
     (public keys, encrypted shares and masked vectors as list[bytes]). Over an authenticated ROS fleet of five
     robots and under Flower's Simulation Runtime, the same final weights."""
-    ros_out, flower_out = tmp_path / "ros.npz", tmp_path / "flower.npz"
-    robots = [f"robot_{i}" for i in range(5)]
-    fleet.authenticate(robots)
-    aggregator = fleet.aggregator(server_app="secagg_app:server_app", run_dir=str(tmp_path / "run"),
-                                  run_config=f"{SECAGG_CONFIG} out='{ros_out}'", start_with_robots=5)
-    for i, robot in enumerate(robots):
-        fleet.client(robot, client_app="secagg_app:client_app", partition=i)
-    assert aggregator.wait(timeout=240) == 0, aggregator.log[-3000:]
-    assert "aggregate_fit: received 5 results and 0 failures" in aggregator.log, aggregator.log[-3000:]
-    log = tmp_path / "flower.log"
-    with open(log, "wb") as out:
-        done = subprocess.run([sys.executable, str(TESTS_DIR / "flower_reference.py"), "apps", "--server-app",
-                               "secagg_app:server_app", "--client-app", "secagg_app:client_app", "--supernodes", "5",
-                               "--run-config", f"{SECAGG_CONFIG} out='{flower_out}'"],
-                              env=fleet.env, stdout=out, stderr=subprocess.STDOUT, timeout=300)
-    assert done.returncode == 0, log.read_text()[-3000:]
-    ros, flower = np.load(ros_out), np.load(flower_out)
+    ros, flower = _over_ros_and_under_flower(fleet, tmp_path, "secagg_app", SECAGG_CONFIG)
     initial = secagg_app.get_weights(secagg_app.make_net())
-    assert sorted(ros.files) == sorted(flower.files) and len(ros.files) == len(initial)
-    # SecAgg+ sums the updates exactly (its masks cancel), but each robot scales its weights by
-    # num-examples / max_weight and quantises them by stochastic rounding (unseeded, as in Flower) to steps of
-    # 2 x clipping range / quantisation range; the sum, over the summed scales, carries under one step per robot.
-    # One round of each engine is that close to the exact average, and so the two are within twice that.
-    step, robots, scale = 2 * 8.0 / 2**22, 5, 32 / 1000.0  # SecAggPlusWorkflow's defaults; 32 examples each
-    bound = 2 * robots * step / (robots * scale)
-    for k, name in enumerate(sorted(flower.files, key=lambda f: int(f.split("_")[1]))):
-        np.testing.assert_allclose(ros[name], flower[name], rtol=0, atol=bound)
-        assert not np.allclose(ros[name], initial[k]), f"array {k} never trained"
+    for k, (got, expected) in enumerate(zip(ros, flower)):
+        np.testing.assert_allclose(got, expected, rtol=0, atol=SECAGG_BOUND)
+        assert not np.allclose(got, initial[k]), f"array {k} never trained"
+
+
+@pytest.mark.slow
+def test_flowers_dp_and_secure_aggregation_app_clips_over_ros_as_under_flowers_engine(fleet, tmp_path):
+    """Flower's fl-dp-sa example in structure (tests/dpsa_app.py: client-side fixed clipping, SecAgg+): over
+    ROS and under Flower's engine the same final weights, and the global model moved no further than the
+    clipping norm (every update clipped to it; FedAvg of such updates is no longer). At clipping norm 0.5 the
+    same round moved it by 0.28."""
+    ros, flower = _over_ros_and_under_flower(fleet, tmp_path, "dpsa_app", DPSA_CONFIG)
+    initial = secagg_app.get_weights(secagg_app.make_net())
+    for got, expected in zip(ros, flower):
+        np.testing.assert_allclose(got, expected, rtol=0, atol=SECAGG_BOUND)
+    moved = np.sqrt(sum(float(np.sum((got - start) ** 2)) for got, start in zip(ros, initial)))
+    assert 0.01 < moved <= 0.05 + len(ros) * SECAGG_BOUND, f"the global model moved by {moved}, clipping norm 0.05"
