@@ -79,3 +79,7 @@ def main(grid: Grid, context: Context) -> None:
         reconstruction_threshold=context.run_config["reconstruction-threshold"]))(grid, context)
     final = context.state.array_records[MAIN_PARAMS_RECORD]
     np.savez(out, *[array.numpy() for array in final.values()])
+
+
+# The same ClientApp without its mods, for robots given them as a parameter (-p client_mods:=...).
+bare_client_app = ClientApp(client_fn=client_fn)

@@ -99,6 +99,7 @@ def flame_run(tmp_path, *args, timeout=60):
     (["strategy:=bulyan", "min_clients:=4", """strategy_args:='{"num_malicious_nodes": 1}'"""],
      "needs at least 7 (4f + 3) replies per round, but rounds may sample only 4"),
     (["max_num_examples:=0"], "parameter 'max_num_examples' must be at least 1, got 0"),
+    (["start_with_robots:=-1"], "parameter 'start_with_robots' must be at least 0, got -1"),
 ])
 @pytest.mark.slow
 def test_bad_aggregator_parameters_fail_at_start_up(tmp_path, params, message):
@@ -112,6 +113,10 @@ def test_bad_aggregator_parameters_fail_at_start_up(tmp_path, params, message):
     (["client_id:=robot_1"], "parameter 'client_app' is required"),
     (["client_id:=robot_1", "client_app:=no_such_app:app"], "cannot import module 'no_such_app'"),
     (["client_id:=robot_1", "client_app:=json:loads"], "is a function, not a flwr ClientApp"),
+    (["client_id:=robot_1", "client_app:=flame_client.apps.toy:app", "client_mods:='flwr.client.mod:no_such_mod'"],
+     "has no attribute 'no_such_mod'"),
+    (["client_id:=robot_1", "client_app:=flame_client.apps.toy:app", "client_mods:='math:pi'"],
+     "client mod 'math:pi' is a float, not a Flower Mod"),
 ])
 @pytest.mark.slow
 def test_bad_client_parameters_fail_at_start_up(tmp_path, params, message):

@@ -233,15 +233,17 @@ DPSA_CONFIG = ("num-server-rounds=1 num-sampled-clients=25 noise-multiplier=0.0 
                "reconstruction-threshold=2 batch-size=8 num-partitions=5")
 
 
-def _over_ros_and_under_flower(fleet, tmp_path, app: str, config: str, robots: int = 5) -> tuple[dict, dict]:
-    """The app over an authenticated fleet and under Flower's Simulation Runtime: each one's final arrays."""
+def _over_ros_and_under_flower(fleet, tmp_path, app: str, config: str, robots: int = 5, robot_app: str = "",
+                               **robot_params) -> tuple[dict, dict]:
+    """The app over an authenticated fleet (its robots serving `robot_app`, by default the app's own ClientApp)
+    and under Flower's Simulation Runtime: each one's final arrays."""
     ros_out, flower_out = tmp_path / "ros.npz", tmp_path / "flower.npz"
     names = [f"robot_{i}" for i in range(robots)]
     fleet.authenticate(names)
     aggregator = fleet.aggregator(server_app=f"{app}:server_app", run_dir=str(tmp_path / "run"),
                                   run_config=f"{config} out='{ros_out}'", start_with_robots=robots)
     for i, robot in enumerate(names):
-        fleet.client(robot, client_app=f"{app}:client_app", partition=i)
+        fleet.client(robot, client_app=robot_app or f"{app}:client_app", partition=i, **robot_params)
     assert aggregator.wait(timeout=240) == 0, aggregator.log[-3000:]
     assert f"aggregate_fit: received {robots} results and 0 failures" in aggregator.log, aggregator.log[-3000:]
     log = tmp_path / "flower.log"
@@ -279,12 +281,17 @@ def test_flowers_secure_aggregation_app_runs_over_ros_as_under_flowers_engine(fl
 
 
 @pytest.mark.slow
-def test_flowers_dp_and_secure_aggregation_app_clips_over_ros_as_under_flowers_engine(fleet, tmp_path):
+@pytest.mark.parametrize("mods", ["in the app", "by parameter"])
+def test_flowers_dp_and_secure_aggregation_app_clips_over_ros_as_under_flowers_engine(fleet, tmp_path, mods):
     """Flower's fl-dp-sa example in structure (tests/dpsa_app.py: client-side fixed clipping, SecAgg+): over
     ROS and under Flower's engine the same final weights, and the global model moved no further than the
     clipping norm (every update clipped to it; FedAvg of such updates is no longer). At clipping norm 0.5 the
-    same round moved it by 0.28."""
-    ros, flower = _over_ros_and_under_flower(fleet, tmp_path, "dpsa_app", DPSA_CONFIG)
+    same round moved it by 0.28. The mods work the same given to the robots (`client_mods`) around the
+    app without them."""
+    by_parameter = {"robot_app": "dpsa_app:bare_client_app",
+                    "client_mods": "flwr.client.mod:secaggplus_mod,flwr.client.mod:fixedclipping_mod"}
+    ros, flower = _over_ros_and_under_flower(fleet, tmp_path, "dpsa_app", DPSA_CONFIG,
+                                             **(by_parameter if mods == "by parameter" else {}))
     initial = secagg_app.get_weights(secagg_app.make_net())
     for got, expected in zip(ros, flower):
         np.testing.assert_allclose(got, expected, rtol=0, atol=SECAGG_BOUND)

@@ -39,7 +39,7 @@ from .hosted_robot import RobotSpec
 from .robot_client import load_client_app
 from .robot_host import ROBOT_PARAMETERS, RobotHost, host_parameters
 
-ROBOT_FIELDS = {"client_id": str, "namespace": str, "client_app": str, "task": str, "env_id": int,
+ROBOT_FIELDS = {"client_id": str, "namespace": str, "client_app": str, "client_mods": str, "task": str, "env_id": int,
                 "num_samples": int, "node_config": str, "private_key": str}
 EXECUTOR_THREADS_SPARE = 4  # beyond one per robot: an instruction holds a thread while its robot serves it
 
@@ -165,7 +165,8 @@ class FleetHostNode(Node):
         except (ValueError, TrustError) as err:
             raise StartupError(f"{where}: {err}") from None
         return RobotSpec(client_id=row["client_id"], namespace=row["namespace"],
-                         client_app=load_client_app(row["client_app"]), client_app_spec=row["client_app"],
+                         client_app=load_client_app(row["client_app"], row.get("client_mods", "")),
+                         client_app_spec=row["client_app"],
                          task=row.get("task", ""), env_id=row["env_id"], num_samples=row.get("num_samples", 0),
                          node_config=config, keys=keys)
 

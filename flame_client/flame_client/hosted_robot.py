@@ -20,7 +20,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from flwr.app import Context, Message, RecordDict
-from flwr.clientapp import ClientApp
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 
@@ -65,7 +64,7 @@ class RobotSpec:
 
     client_id: str
     namespace: str            # the robot's ROS namespace: its action is <namespace>/instruction
-    client_app: ClientApp
+    client_app: Callable[[Message, Context], Message]  # a ClientApp, or one behind client mods
     client_app_spec: str      # 'module:attribute', for the log
     task: str = ""
     env_id: int = -1

@@ -9,8 +9,11 @@ Many robots in one process: the fleet host (flame_client.fleet). Both host `Host
 
 from __future__ import annotations
 
+import functools
 import sys
+from collections.abc import Callable
 
+from flwr.app import Context, Message
 from flwr.clientapp import ClientApp
 from rclpy.node import Node
 
@@ -24,15 +27,31 @@ from flame_transport.trust import RobotKeys, TrustError
 from .hosted_robot import RobotSpec
 from .robot_host import ROBOT_PARAMETERS, RobotHost, host_parameters
 
+ClientAppCall = Callable[[Message, Context], Message]
 
-def load_client_app(spec: str) -> ClientApp:
+
+def load_client_app(spec: str, mods: str = "") -> ClientAppCall:
+    """The ClientApp at `spec`, behind the client mods listed in `mods` ('module:mod,module:mod2'), the first
+    outermost, as Flower applies `ClientApp(mods=[...])`; the app's own mods run inside them."""
     try:
         app = load_object(spec, "client_app")
+        wrappers = [load_object(m.strip(), "client mod") for m in mods.split(",") if m.strip()]
     except ValueError as err:
         raise StartupError(str(err)) from None
     if not isinstance(app, ClientApp):
         raise StartupError(f"client_app '{spec}' is a {type(app).__name__}, not a flwr ClientApp")
-    return app
+    for name, mod in zip(mods.split(","), wrappers):
+        if not callable(mod):
+            raise StartupError(f"client mod '{name.strip()}' is a {type(mod).__name__}, not a Flower Mod "
+                               "(a function of message, context and call_next)")
+    call: ClientAppCall = app
+    for mod in reversed(wrappers):
+        call = functools.partial(_through_mod, mod, call)
+    return call
+
+
+def _through_mod(mod, call_next: ClientAppCall, message: Message, context: Context) -> Message:
+    return mod(message, context, call_next)
 
 
 class RobotClientNode(Node):
@@ -44,12 +63,12 @@ class RobotClientNode(Node):
         for name in ("client_id", "client_app"):
             if not p[name]:
                 raise StartupError(f"parameter '{name}' is required (e.g. -p {name}:=...)")
-        client_id, app_spec, aggregator = p["client_id"], p["client_app"], p["aggregator"]
+        client_id, app_spec, mods, aggregator = p["client_id"], p["client_app"], p["client_mods"], p["aggregator"]
         task, env_id, num_samples, node_config = p["task"], p["env_id"], p["num_samples"], p["node_config"]
         heartbeat_period, reference_timeout = p["heartbeat_period"], p["reference_timeout"]
         private_key, aggregator_key = p["private_key"], p["aggregator_key"]
 
-        app = load_client_app(app_spec)
+        app = load_client_app(app_spec, mods)
         try:
             config = parse_config(node_config)
             keys = RobotKeys.load(private_key, aggregator_key)
