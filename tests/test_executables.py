@@ -117,6 +117,8 @@ def test_bad_aggregator_parameters_fail_at_start_up(tmp_path, params, message):
      "has no attribute 'no_such_mod'"),
     (["client_id:=robot_1", "client_app:=flame_client.apps.toy:app", "client_mods:='math:pi'"],
      "client mod 'math:pi' is a float, not a Flower Mod"),
+    (["client_id:=robot_1", "client_app:=flame_client.apps.toy:app", "client_mods:='fit=math:sqrt'"],
+     "client mod 'fit=math:sqrt': 'fit=' names no message type (one of train, evaluate, query)"),
 ])
 @pytest.mark.slow
 def test_bad_client_parameters_fail_at_start_up(tmp_path, params, message):

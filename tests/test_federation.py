@@ -13,6 +13,8 @@ import torch
 from fleet import TESTS_DIR, Fleet, train_replies
 from quickstart_app import make_net
 
+from flame_client.apps import toy
+from flame_server import privacy
 from flame_server.run_records import RoundRecord, RunSummary, load_model
 
 
@@ -297,3 +299,44 @@ def test_flowers_dp_and_secure_aggregation_app_clips_over_ros_as_under_flowers_e
         np.testing.assert_allclose(got, expected, rtol=0, atol=SECAGG_BOUND)
     moved = np.sqrt(sum(float(np.sum((got - start) ** 2)) for got, start in zip(ros, initial)))
     assert 0.01 < moved <= 0.05 + len(ros) * SECAGG_BOUND, f"the global model moved by {moved}, clipping norm 0.05"
+
+
+@pytest.mark.slow
+def test_differential_privacy_clips_every_update_to_its_norm_and_noise_moves_it(fleet, tmp_path):
+    """The FLAME ServerApp with dp_clipping_norm: Flower's DifferentialPrivacyClientSideFixedClipping around
+    FedAvg, and robots running fixedclipping_mod (client_mods). The toy robots step 0.5 of the way to 1, far
+    more than the norm: each round moves the model by exactly the clipped step; with noise it lands elsewhere."""
+    norm, rounds = 0.1, 2
+    mods = {"client_mods": privacy.CLIENT_MOD}
+    clipped = fleet.toy_aggregator(tmp_path / "clipped", num_rounds=rounds, dp_clipping_norm=norm)
+    robots = [fleet.client(f"robot_{i}", partition=0, **mods) for i in range(2)]
+    assert clipped.wait(timeout=120) == 0, clipped.log[-3000:]
+    assert "differential privacy: updates clipped to 0.1 on the robots, noise multiplier 0" in clipped.log
+    assert "replied with an error" not in clipped.log, "the clipping mod met an evaluate message"
+    model = load_model(tmp_path / "clipped", 0)
+    for _ in range(rounds):
+        step = {name: toy.LEARNING_RATE * (1.0 - w.numpy()) for name, w in model.items()}
+        scale = min(1.0, norm / np.sqrt(sum(float(np.sum(s ** 2)) for s in step.values())))
+        model = {name: torch.from_numpy(w.numpy() + scale * step[name]) for name, w in model.items()}
+    got = load_model(tmp_path / "clipped", rounds)
+    for name in model:
+        np.testing.assert_allclose(got[name].numpy(), model[name].numpy(), rtol=1e-5, atol=1e-6)
+    for robot in robots:
+        robot.stop()
+    noisy = fleet.toy_aggregator(tmp_path / "noisy", num_rounds=1, dp_clipping_norm=norm, dp_noise_multiplier=1.0)
+    for i in range(2):
+        fleet.client(f"robot_{i}", partition=0, **mods)
+    assert noisy.wait(timeout=120) == 0, noisy.log[-3000:]
+    moved = np.sqrt(sum(float(np.sum((load_model(tmp_path / "noisy", 1)[n].numpy() - w.numpy()) ** 2))
+                        for n, w in load_model(tmp_path / "noisy", 0).items()))
+    # The clipped step (0.1) plus noise of std 1.0 x 0.1 / 2 robots in each of the toy model's 23 weights.
+    assert 0.1 < moved < 0.6, moved
+
+
+def test_the_privacy_accountant_gives_the_gaussian_mechanisms_known_epsilon():
+    # One release at sigma 1, delta 1e-5: min over alpha of alpha/2 + log(1e5)/(alpha - 1), at alpha = 5.798.
+    assert privacy.epsilon(1.0, 1, 1e-5) == pytest.approx(5.298, abs=1e-3)
+    assert privacy.epsilon(1.0, 4) > privacy.epsilon(1.0, 1) > privacy.epsilon(2.0, 1)  # more rounds, less noise
+    assert privacy.epsilon(0.0, 3) == float("inf") and privacy.epsilon(1.0, 0) == 0.0
+    with pytest.raises(ValueError, match="0 < delta < 1"):
+        privacy.epsilon(1.0, 1, delta=0.0)

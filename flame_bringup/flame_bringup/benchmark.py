@@ -26,12 +26,14 @@ from flame_bringup.report import (
     ROUND_COLUMNS,
     byzantine_line,
     byzantine_record,
+    privacy_line,
     round_cells,
     write_report,
 )
 from flame_learning.bags import BagError, env_dir, list_bags, read_description, refuse_another_scene
 from flame_learning.devices import usable_cores
 from flame_learning.policy import policy_from, weight_bytes
+from flame_server import privacy
 from flame_server.run_records import FinalEvaluation, Progress, RoundRecord, RunSummary
 from flame_sim.envs import make_env
 from flame_sim.scene import scene_digest
@@ -149,6 +151,13 @@ def _robot_app(preset: Preset, env_id: int) -> tuple[str, str]:
     return BYZANTINE_APP, preset.byzantine.spec.node_config()
 
 
+def _privacy_parameters(preset: Preset) -> dict:
+    """The FLAME ServerApp's differential privacy (its robots get the clipping mod, _robot_rows)."""
+    if not preset.privacy.dp_clip:
+        return {}
+    return {"dp_clipping_norm": preset.privacy.dp_clip, "dp_noise_multiplier": preset.privacy.dp_noise}
+
+
 def _robot_rows(preset: Preset, bag_root: Path, keys: Path, seed: int) -> list[dict]:
     """Every robot's fields (flame_client.fleet's robot fields): id, app, environment, data, keys."""
     rows = []
@@ -161,7 +170,8 @@ def _robot_rows(preset: Preset, bag_root: Path, keys: Path, seed: int) -> list[d
                      # The policy's shape comes with every instruction (the FLAME ServerApp's model-args).
                      "node_config": f"bag-dir='{bag_dir}' demos={preset.fleet.demos_per_client} seed={seed + e} "
                                     f"torch-threads=1 device='{preset.fleet.device}' {attack_config}".rstrip(),
-                     "private_key": robot_parameters(keys, client_id)["private_key"]})
+                     "private_key": robot_parameters(keys, client_id)["private_key"],
+                     **({"client_mods": privacy.CLIENT_MOD} if preset.privacy.dp_clip else {})})
     return rows
 
 
@@ -257,7 +267,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
             model="flame_learning.policy:make_policy", model_args=json.dumps(preset.policy.to_json()),
             train_config=json.dumps(preset.train.to_flower()),
             evaluation=json.dumps(preset.evaluation.config(preset.task, str(bag_root), preset.fleet.device, seed)),
-            **aggregator_parameters(keys))
+            **_privacy_parameters(preset), **aggregator_parameters(keys))
         processes.append(aggregator)
         robots = RobotWatch(start_robots(preset, bag_root, keys, logs, env, seed, processes),
                             preset.fleet.clients_per_round)
@@ -266,6 +276,8 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
               f"{fleet.clients} robots per round, {preset.train.local_epochs} local epochs; logs in {logs}")
         if preset.byzantine.attackers:
             print(f"[{_now()}] Byzantine robots: {byzantine_line(preset)}")
+        if preset.privacy.dp_clip:
+            print(f"[{_now()}] differential privacy: {privacy_line(preset)}")
         print(_row(ROUND_COLUMNS), flush=True)
         started, shown, status = time.monotonic(), 0, StatusLine()
         while True:

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from flame_client.attacks import ATTACKS, NO_ATTACK, Attack
 from flame_learning.devices import DEVICES
 from flame_learning.evaluation import VALIDATION_START, EvaluationProtocol
-from flame_learning.knobs import Knob, at_least, check_knobs, knob, knob_values, knobs
+from flame_learning.knobs import Knob, at_least, check_knobs, knob, knob_values, knobs, non_negative_finite
 from flame_learning.policy import PolicyConfig
 from flame_learning.training import TrainConfig
 
@@ -76,9 +76,24 @@ class ByzantineConfig:
         return None if self.attack == NO_ATTACK else Attack(self.attack, self.attack_scale)
 
 
+@dataclass(frozen=True)
+class PrivacyConfig:
+    """Client-level differential privacy (flame_server.privacy): Flower's client-side fixed clipping."""
+
+    dp_clip: float = knob(0.0, "clip every robot's update to this L2 norm on the robot (0: no differential "
+                          "privacy)", **non_negative_finite())
+    dp_noise: float = knob(0.0, "Gaussian noise added to the sum of the updates, in clipping norms (needs "
+                           "--dp-clip)", **non_negative_finite())
+
+    def __post_init__(self):
+        check_knobs(self)
+        if self.dp_noise and not self.dp_clip:
+            raise ValueError(f"dp_noise {self.dp_noise} needs dp_clip: the noise is scaled to the clipping norm")
+
+
 # The parts of a preset, by attribute; every knob of every part has a name of its own.
 PARTS = {"fleet": FleetConfig, "policy": PolicyConfig, "train": TrainConfig, "evaluation": EvaluationProtocol,
-         "byzantine": ByzantineConfig}
+         "byzantine": ByzantineConfig, "privacy": PrivacyConfig}
 PART_OF = {k.name: part for part, config_type in PARTS.items() for k in knobs(config_type)}
 RUN_FIELDS = ("name", "task", "strategy", "strategy_args")  # the preset's own settings, beside its parts' knobs
 # Knobs `./flame experiment` sweeps with a flag of its own (--attacks: an axis that pairs each attacked cell
@@ -105,6 +120,7 @@ class Preset:
     train: TrainConfig
     evaluation: EvaluationProtocol
     byzantine: ByzantineConfig = field(default_factory=ByzantineConfig)
+    privacy: PrivacyConfig = field(default_factory=PrivacyConfig)
     strategy_args: str = "{}"  # JSON: the strategy's own arguments (e.g. FedAvgM's server_momentum)
 
     def settings(self) -> dict:

@@ -17,6 +17,7 @@ from matplotlib.ticker import MaxNLocator  # noqa: E402
 from flame_bringup.paper import method_name, paper_cell  # noqa: E402
 from flame_learning.evaluation import mean_std  # noqa: E402
 from flame_learning.knobs import knob_values  # noqa: E402
+from flame_server import privacy  # noqa: E402
 from flame_server.run_records import FinalEvaluation, RoundRecord, RunIdentity, load_rounds  # noqa: E402
 from flame_transport.provenance import describe_code  # noqa: E402
 
@@ -39,6 +40,16 @@ def byzantine_line(preset) -> str:
     robots = ", ".join(f"robot_{e}" for e in preset.attacker_envs)
     return (f"{preset.byzantine.attackers} of {preset.fleet.clients} ({robots}) carry out {spec.describe()} "
             "(flame_client.attacks); the others train honestly.")
+
+
+def privacy_line(preset) -> str:
+    dp = preset.privacy
+    if not dp.dp_clip:
+        return "none."
+    epsilon = privacy.epsilon(dp.dp_noise, preset.fleet.rounds)
+    return (f"every update clipped to L2 norm {dp.dp_clip:g} on its robot, Gaussian noise of {dp.dp_noise:g} clipping "
+            f"norms on their sum each round (Flower's client-side fixed clipping): (ε, δ) = ({epsilon:.3g}, "
+            f"{privacy.DEFAULT_DELTA:g}) client-level after {preset.fleet.rounds} rounds (flame_server.privacy).")
 
 
 ROUND_COLUMNS = ("round", "updates", "train loss", "clients' val RMSE", "val RMSE", "test RMSE", "test MSE (ELSA)",
@@ -177,6 +188,7 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         f"{protocol.test_env_ids[-1]}, {protocol.rollouts_per_env} rollout(s) per environment "
         f"({evaluation.mode}).", "",
         f"Byzantine robots: {byzantine_line(preset)}", "",
+        f"Differential privacy: {privacy_line(preset)}", "",
         f"Code: {describe_code(run_code(run_dir))}.", "",
         "## Result (Table II layout)", "",
         f"Best round on validation ({TIE_BREAKS[protocol.tie_break]}): **{best}**, reported on test "

@@ -28,29 +28,42 @@ from .hosted_robot import RobotSpec
 from .robot_host import ROBOT_PARAMETERS, RobotHost, host_parameters
 
 ClientAppCall = Callable[[Message, Context], Message]
+MESSAGE_TYPES = ("train", "evaluate", "query")  # Flower's, each also as "<type>.<action>"
 
 
 def load_client_app(spec: str, mods: str = "") -> ClientAppCall:
-    """The ClientApp at `spec`, behind the client mods listed in `mods` ('module:mod,module:mod2'), the first
-    outermost, as Flower applies `ClientApp(mods=[...])`; the app's own mods run inside them."""
+    """The ClientApp at `spec`, behind the client mods listed in `mods`, the first outermost, with the app's own
+    mods inside them: 'module:mod' wraps every message, as Flower's `ClientApp(mods=[...])` does, and
+    '<type>=module:mod' (e.g. 'train=flwr.clientapp.mod:fixedclipping_mod') only messages of that type, as
+    `@app.train(mods=[...])` does."""
+    scoped = [_parse_mod(entry.strip()) for entry in mods.split(",") if entry.strip()]
     try:
         app = load_object(spec, "client_app")
-        wrappers = [load_object(m.strip(), "client mod") for m in mods.split(",") if m.strip()]
+        wrappers = [(kind, name, load_object(name, "client mod")) for kind, name in scoped]
     except ValueError as err:
         raise StartupError(str(err)) from None
     if not isinstance(app, ClientApp):
         raise StartupError(f"client_app '{spec}' is a {type(app).__name__}, not a flwr ClientApp")
-    for name, mod in zip(mods.split(","), wrappers):
-        if not callable(mod):
-            raise StartupError(f"client mod '{name.strip()}' is a {type(mod).__name__}, not a Flower Mod "
-                               "(a function of message, context and call_next)")
     call: ClientAppCall = app
-    for mod in reversed(wrappers):
-        call = functools.partial(_through_mod, mod, call)
+    for kind, name, mod in reversed(wrappers):
+        if not callable(mod):
+            raise StartupError(f"client mod '{name}' is a {type(mod).__name__}, not a Flower Mod (a function of "
+                               "message, context and call_next)")
+        call = functools.partial(_through_mod, mod, kind, call)
     return call
 
 
-def _through_mod(mod, call_next: ClientAppCall, message: Message, context: Context) -> Message:
+def _parse_mod(entry: str) -> tuple[str, str]:
+    kind, _, name = entry.rpartition("=")
+    if kind not in ("", *MESSAGE_TYPES):
+        raise StartupError(f"client mod '{entry}': '{kind}=' names no message type (one of {', '.join(MESSAGE_TYPES)})")
+    return kind, name
+
+
+def _through_mod(mod, kind: str, call_next: ClientAppCall, message: Message, context: Context) -> Message:
+    message_type = message.metadata.message_type
+    if kind and message_type != kind and not message_type.startswith(f"{kind}."):
+        return call_next(message, context)
     return mod(message, context, call_next)
 
 

@@ -48,7 +48,8 @@ ROBOT_PARAMETERS = [
     ParameterSpec("client_app", "", "'module:attribute' of the flwr ClientApp serving instructions (required), "
                   "e.g. flame_client.apps.bc:app"),
     ParameterSpec("client_mods", "", "Flower client mods around the ClientApp, 'module:mod,module:mod2' (the first "
-                  "outermost; the app's own mods run inside them), e.g. flwr.client.mod:fixedclipping_mod"),
+                  "outermost; the app's own mods run inside them); 'train=module:mod' for train messages only, "
+                  "e.g. train=flwr.clientapp.mod:fixedclipping_mod"),
     ParameterSpec("task", "", "the FLAME task this robot's data is of, told to the aggregator"),
     ParameterSpec("env_id", -1, "the robot's training environment, told to the aggregator (-1: none)"),
     ParameterSpec("num_samples", 0, "training samples the robot declares at registration", low=0),

@@ -37,6 +37,10 @@ DESCRIPTIONS = {
     "evaluation": "the central evaluation (flame_learning.evaluation.EvaluationConfig); none if not given",
     "run_dir": "checkpoints and records (the aggregator sets it from its own run_dir)",
     "overwrite": "start over in a run_dir that holds another, a finished or an unresumable run: its records go",
+    "dp_clipping_norm": "differential privacy: every robot's update clipped to this L2 norm (0: none); its robots "
+                        "need client_mods:=train=flwr.clientapp.mod:fixedclipping_mod (flame_server.privacy)",
+    "dp_noise_multiplier": "differential privacy: Gaussian noise of this many clipping norms added to the sum of "
+                           "the updates each round (needs dp_clipping_norm)",
 }
 
 
@@ -58,6 +62,8 @@ class FlameConfig:
     evaluation: EvaluationConfig | None = None
     run_dir: str = "runs/flame"
     overwrite: bool = False
+    dp_clipping_norm: float = 0.0
+    dp_noise_multiplier: float = 0.0
 
     def __post_init__(self):
         if self.num_rounds < 1:
@@ -72,6 +78,12 @@ class FlameConfig:
         for name in ("fraction_train", "fraction_evaluate"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise StartupError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
+        for name in ("dp_clipping_norm", "dp_noise_multiplier"):
+            if not 0.0 <= getattr(self, name) < float("inf"):
+                raise StartupError(f"{name} must be a finite number at least 0, got {getattr(self, name)}")
+        if self.dp_noise_multiplier and not self.dp_clipping_norm:
+            raise StartupError(f"dp_noise_multiplier {self.dp_noise_multiplier} needs dp_clipping_norm: noise is "
+                               "scaled to the clipping norm")
 
     @classmethod
     def parameter_specs(cls) -> list[ParameterSpec]:

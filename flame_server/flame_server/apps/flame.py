@@ -22,10 +22,12 @@ from pathlib import Path
 import torch
 from flwr.app import ArrayRecord, ConfigRecord, Context
 from flwr.serverapp import Grid, ServerApp
+from flwr.serverapp.strategy import DifferentialPrivacyClientSideFixedClipping
 from rclpy.logging import get_logger
 
 from flame_learning.checkpoints import MODEL_ARGS_KEY, model_path, model_spec
 from flame_learning.evaluation import CentralEvaluator
+from flame_server import privacy
 from flame_server.flame_config import FlameConfig
 from flame_server.run_records import (
     ResumeState,
@@ -125,6 +127,19 @@ def _remove_run(run_dir: Path) -> int:
     return len(files)
 
 
+def _with_differential_privacy(strategy, config: FlameConfig):
+    """Flower's client-side fixed clipping around the strategy (flame_server.privacy); its noise is scaled to the
+    robots sampled each round."""
+    sampled = getattr(strategy, "min_train_nodes", config.min_clients)
+    logger.info(f"differential privacy: updates clipped to {config.dp_clipping_norm:g} on the robots, noise "
+                f"multiplier {config.dp_noise_multiplier:g} over {sampled} robots a round; epsilon "
+                f"{privacy.epsilon(config.dp_noise_multiplier, config.num_rounds):.3g} at delta "
+                f"{privacy.DEFAULT_DELTA:g} after {config.num_rounds} round(s)")
+    return DifferentialPrivacyClientSideFixedClipping(strategy, noise_multiplier=config.dp_noise_multiplier,
+                                                      clipping_norm=config.dp_clipping_norm,
+                                                      num_sampled_clients=sampled)
+
+
 @app.main()
 def main(grid: Grid, context: Context) -> None:
     config = FlameConfig.from_run_config(context.run_config)
@@ -134,6 +149,8 @@ def main(grid: Grid, context: Context) -> None:
                                   extra=config.strategy_args)
     except ValueError as err:
         raise StartupError(str(err)) from None
+    if config.dp_clipping_norm:
+        strategy = _with_differential_privacy(strategy, config)
     make_model, model = _initial_model(config)
     Path(config.run_dir).mkdir(parents=True, exist_ok=True)
     resume, run_id = _run_to_resume(config, context.run_id)
