@@ -83,7 +83,7 @@ class PrivacyConfig:
     dp_clip: float = knob(0.0, "clip every robot's update to this L2 norm on the robot (0: no differential "
                           "privacy)", **non_negative_finite())
     dp_noise: float = knob(0.0, "Gaussian noise added to the sum of the updates, in clipping norms (needs "
-                           "--dp-clip)", **non_negative_finite())
+                           "--dp-clip)", **non_negative_finite(), axis=True)
 
     def __post_init__(self):
         check_knobs(self)
