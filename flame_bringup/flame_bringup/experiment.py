@@ -38,6 +38,8 @@ SEED_AXIS = "seed"
 T_975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
          15: 2.131, 20: 2.086, 30: 2.042}
 SEEDED_FIGURES = ("rmse", "mse_raw", "rmse_raw", "success", "success_episodes")
+# Knobs that leave a cell the paper's experiment (which labels train it, which seed): its bar gets the paper's tick.
+BESIDE_THE_PAPER = {"labels", "seed"}
 # Knobs whose values span decades: their curves read on a log axis.
 LOG_AXES = ("learning_rate", "weight_decay")
 
@@ -273,7 +275,7 @@ def plot_table(out: Path, results: list[dict], tasks: list[str]) -> Path:
                 if figure is not None and figure[0] == figure[0]:
                     ax.bar(x, figure[0], 0.7, yerr=figure[1], capsize=2, color=f"C{x % 10}")
                 paper = paper_figures(strategy, task)
-                if paper is not None and not knobs:
+                if paper is not None and set(dict(knobs)) <= BESIDE_THE_PAPER:
                     ax.errorbar(x, paper[paper_index], yerr=paper[paper_index + 1], fmt="_", color="black",
                                 markersize=18, capsize=3, label="paper" if x == 0 else None)
             ax.set_xticks(range(len(rows)), [", ".join([method_name(s)] + [f"{k} {v}" for k, v in k_])
