@@ -33,11 +33,26 @@ def _sim(fleet, name: str, namespace: str, **params):
                               f"__ns:={namespace}", *ros_params(task="close_box", image_size=64, **params)])
 
 
+def _catches_sigterm(pid: int) -> bool:
+    """Whether the process handles SIGTERM: Python does not by default, flame_transport.executable does from
+    its first line."""
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+    return False
+
+
 @pytest.mark.parametrize("package, executable", [("flame_server", "aggregator"), ("flame_sim", "sim_node")])
 def test_a_node_stopped_while_it_starts_exits_quietly(fleet, package, executable):
-    # Its modules take seconds to import; a stop then must not end in a KeyboardInterrupt traceback.
-    for k, (signum, delay) in enumerate(zip(SIGNALS * 2, (0.3, 0.6, 1.2, 2.0))):
+    # Its modules take seconds to import; a stop then must not end in a KeyboardInterrupt traceback. The
+    # delays count from the executable's first line: before it, the interpreter and setuptools' entry script
+    # start up (0.1 s on a quiet machine, over 0.3 s on a loaded one), which no code of ours can guard.
+    for k, (signum, delay) in enumerate(zip(SIGNALS * 2, (0.0, 0.3, 1.0, 2.0))):
         node = fleet.start(f"{executable}_{k}", [str(resolve_executable(package, executable))])
+        deadline = time.monotonic() + 30
+        while not _catches_sigterm(node.popen.pid):
+            assert time.monotonic() < deadline and node.popen.poll() is None, node.log[-3000:]
+            time.sleep(0.005)
         time.sleep(delay)
         _stopped_cleanly(node, signum)
 
