@@ -350,14 +350,17 @@ def test_what_killed_nodes_leave_in_shared_memory_is_cleaned_and_a_live_nodes_is
         robot.popen.wait()
     left = {name for name in dead if (dds_shared_memory.SHM / name).exists()}
     assert sum((dds_shared_memory.SHM / name).stat().st_blocks * 512 for name in left) > 100e6, left
-    survivor = fleet.client("robot_2", partition=2)
+    # The survivor must not clean at its own start here: this test does, by hand.
+    survivor = fleet.client("robot_2", partition=2, env={"FLAME_DDS_STALE_AGE_S": "3600"})
     kept, _ = _dds_files_of(survivor.popen.pid)
     kept |= _owned_dds_files(survivor)
 
     later = time.time() + dds_shared_memory.MIN_AGE_S + 1
     stale = {path.name for path in dds_shared_memory.stale_files(now=later)}
     assert {name for name in left if "port" not in name} <= stale and not stale & kept
-    assert not {path.name for path in dds_shared_memory.stale_files()} & left, "younger than MIN_AGE_S: kept"
+    newest = max(left, key=lambda name: (dds_shared_memory.SHM / name).stat().st_ctime)
+    just_after = (dds_shared_memory.SHM / newest).stat().st_ctime + dds_shared_memory.MIN_AGE_S / 2
+    assert newest not in {p.name for p in dds_shared_memory.stale_files(now=just_after)}, "younger than MIN_AGE_S: kept"
     done = dds_shared_memory.remove_stale_files(now=later)
     assert done.removed >= len(stale) and done.freed_bytes > 100e6
     assert not any((dds_shared_memory.SHM / name).exists() for name in stale)
@@ -432,9 +435,9 @@ def test_a_fleet_host_killed_and_restarted_again_and_again_registers_every_time_
     fleet.client("robot_0", partition=0, node_config="train-delay=0.5")
     dead: list[set[str]] = []
     for k in range(kills + 1):
-        # Files of the dead older than 2 s go at each start (FLAME_DDS_STALE_AGE_S; 30 s by default).
+        # Files of the dead older than FLAME_DDS_STALE_AGE_S (5 s by default) go at each start.
         host = fleet.fleet_host(f"host_{k}", robots={f"hosted_{i}": 0 for i in range(30)},
-                                node_config="train-delay=0.5", env={"FLAME_DDS_STALE_AGE_S": "2"})
+                                node_config="train-delay=0.5")
         deadline = time.monotonic() + 60
         while "'hosted_29' registered with" not in host.log:  # every restart is heard, each time
             if aggregator.popen.poll() is not None:

@@ -33,7 +33,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 SHM = Path("/dev/shm")
-MIN_AGE_S = float(os.environ.get("FLAME_DDS_STALE_AGE_S", "30"))  # tests of kill storms lower it
+# A process creates its segment and maps it in one call of Fast DDS's: seconds are a wide margin, and a host
+# restarted within them finds its predecessor's files (the kill-storm test restarts every 3-5 s).
+MIN_AGE_S = float(os.environ.get("FLAME_DDS_STALE_AGE_S", "5"))
 _SEGMENT = re.compile(r"^fastrtps_(?:port\d+|[0-9a-f]+)(?:_el)?$")
 _PORT_MUTEX = re.compile(r"^sem\.(fastrtps_port\d+)_mutex$")
 
