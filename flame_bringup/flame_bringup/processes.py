@@ -70,6 +70,7 @@ def start_robot_client(client_id: str, client_app: str, log_dir: Path, env: dict
 
 
 def stop_all(processes: list[subprocess.Popen], timeout: float = 5.0) -> None:
+    """Stop every process and its session's other processes (each was started a session leader)."""
     for p in processes:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGINT)
@@ -77,5 +78,18 @@ def stop_all(processes: list[subprocess.Popen], timeout: float = 5.0) -> None:
         try:
             p.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
+            _kill_group(p.pid)
             p.wait()
+    # With its leader gone, what is left of a group is orphaned: a crashed aggregator's rollout workers, or
+    # multiprocessing's resource tracker, which ignores SIGINT and lingers until it notices.
+    for p in processes:
+        _kill_group(p.pid)
+
+
+def _kill_group(pgid: int) -> None:
+    # The kernel keeps a process-group id from being reused while any member lives, so this reaches only
+    # what the leader left, or nothing.
+    try:
+        os.killpg(pgid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
