@@ -12,33 +12,27 @@ run config, and the ServerApp saves the final weights to `out`.
 """
 
 import numpy as np
-import torch
-from flwr.client import ClientApp, NumPyClient
+import secagg_app
+from flwr.client import ClientApp
 from flwr.client.mod import fixedclipping_mod, secaggplus_mod
 from flwr.common import Context, Metrics, ndarrays_to_parameters
 from flwr.server import Grid, LegacyContext, ServerApp, ServerConfig
 from flwr.server.strategy import DifferentialPrivacyClientSideFixedClipping, FedAvg
 from flwr.server.workflow import DefaultWorkflow, SecAggPlusWorkflow
 from flwr.server.workflow.constant import MAIN_PARAMS_RECORD
-from secagg_app import get_weights, load_data, make_net, set_weights, test, train
+from secagg_app import get_weights, load_data, make_net, test
 
 
-class FlowerClient(NumPyClient):
+class FlowerClient(secagg_app.FlowerClient):
+    """The example's client: one local epoch at lr 0.1, training figures of its own in the fit metrics."""
+
     def __init__(self, trainloader, testloader) -> None:
-        self.net = make_net()
-        self.trainloader, self.testloader = trainloader, testloader
-        self.device = torch.device("cpu")
+        super().__init__(trainloader, testloader, local_epochs=1, learning_rate=0.1)
 
     def fit(self, parameters, config):
-        set_weights(self.net, parameters)
-        results = train(self.net, self.trainloader, self.testloader, 1, 0.1, self.device)
+        weights, examples, results = super().fit(parameters, config)
         results["train_loss"], results["train_accuracy"] = test(self.net, self.trainloader, self.device)
-        return get_weights(self.net), len(self.trainloader.dataset), results
-
-    def evaluate(self, parameters, config):
-        set_weights(self.net, parameters)
-        loss, accuracy = test(self.net, self.testloader, self.device)
-        return loss, len(self.testloader.dataset), {"accuracy": accuracy}
+        return weights, examples, results
 
 
 def client_fn(context: Context):

@@ -166,7 +166,9 @@ class HostedRobot:
         try:
             run_config = decode_config(response.run_config)
         except PayloadError as err:
-            self.log.error(f"ignored a registration answer: its run config is malformed ({err.reason}); asking again")
+            # Whoever answers may lie (an open fleet's aggregator is anyone): throttled, its text escaped by `short`.
+            self._refusals.error(f"ignored a registration answer: its run config is malformed ({err.reason}); "
+                                 "asking again")
             return
         self._run_configs[response.run_id] = run_config  # a run's config never changes (the aggregator's rule)
         if response.epoch != self.epoch:  # another aggregator process: its rounds count afresh
