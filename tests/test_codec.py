@@ -165,7 +165,7 @@ def test_by_reference_records_need_a_resolver():
     with pytest.raises(PayloadError, match="by reference"):
         decode_message(msg, ROUTE)
     original = sample_message().content["arrays"]
-    decoded = decode_message(msg, ROUTE, resolve_reference=lambda sha: original)
+    decoded = decode_message(msg, ROUTE, resolve_reference=lambda sha, _key: original)
     assert decoded.content["arrays"] is original
 
 

@@ -26,7 +26,15 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from flame_msgs.action import Instruction
 from flame_msgs.msg import FlowerMessage, Heartbeat, Timing, UpdateVerdict
 from flame_msgs.srv import RegisterClient
-from flame_transport.codec import Route, decode_config, decode_message, encode_message, error_reply
+from flame_transport.codec import (
+    Route,
+    decode_config,
+    decode_message,
+    encode_message,
+    error_reply,
+    sealed_array_records,
+)
+from flame_transport.confidentiality import PayloadKeyPair, SealError
 from flame_transport.errors import PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
 from flame_transport.throttled_log import ThrottledLog
@@ -93,6 +101,9 @@ class HostedRobot:
         self.registered = False
         self._registration_changed = threading.Condition()
         self.incarnation = uuid.uuid4().hex  # tells the aggregator a restart from a repeated registration
+        # Authenticated fleets: this process's half of the payload key, agreed anew at each registration.
+        self._payload_key_pair = PayloadKeyPair() if spec.keys is not None else None
+        self.payload_key: bytes | None = None  # None: weights travel in clear (the aggregator does not seal)
         self._heartbeats_sent = 0
         self._instructions_taken = SeenIds(INSTRUCTIONS_REMEMBERED)
         self._refusals = ThrottledLog(logger)  # forged traffic must not flood the log
@@ -127,6 +138,8 @@ class HostedRobot:
         request = RegisterClient.Request(client_id=spec.client_id, task=spec.task, env_id=spec.env_id,
                                          num_samples=spec.num_samples, instruction_action=spec.instruction_action,
                                          incarnation=self.incarnation, challenge=challenge)
+        if self._payload_key_pair is not None:
+            request.encryption_key = self._payload_key_pair.public_bytes
         if self.keys is not None and challenge:
             sign_registration(self.keys.signer, request)
         self._registration, self._registration_sent = client.call_async(request), time.monotonic()
@@ -170,7 +183,17 @@ class HostedRobot:
             self._refusals.error(f"ignored a registration answer: its run config is malformed ({err.reason}); "
                                  "asking again")
             return
+        payload_key = None
+        if len(response.encryption_key) and self._payload_key_pair is not None:
+            try:
+                payload_key = self._payload_key_pair.agree(
+                    response.encryption_key, run_id=response.run_id, client_id=self.client_id,
+                    incarnation=self.incarnation, epoch=response.epoch)
+            except SealError as err:
+                self._refusals.error(f"ignored a registration answer: {err}; asking again")
+                return
         self._run_configs[response.run_id] = run_config  # a run's config never changes (the aggregator's rule)
+        self.payload_key = payload_key
         if response.epoch != self.epoch:  # another aggregator process: its rounds count afresh
             self.host.models.forget_rounds(response.run_id)
         self.node_id, self.run_id, self.epoch = response.node_id, response.run_id, response.epoch
@@ -216,7 +239,7 @@ class HostedRobot:
             return GoalResponse.ACCEPT
         header = goal.message.header
         refusal = instruction_refusal(self.keys.aggregator, goal.message, receiver=self.client_id)
-        if not refusal and header.run_id != self.run_id:
+        if not refusal and (header.run_id != self.run_id or not self.registered):
             with self._registration_changed:  # the aggregator may instruct us before its answer reached us
                 self._registration_changed.wait_for(lambda: self.registered, timeout=REGISTRATION_WAIT_S)
             if header.run_id != self.run_id:
@@ -257,6 +280,7 @@ class HostedRobot:
     def _serve(self, instruction: FlowerMessage, goal_handle) -> tuple[FlowerMessage, Timing]:
         timing = Timing()
         header = instruction.header
+        payload_key = self.payload_key  # the reply goes sealed under the key the instruction came under
         def feedback(p: Progress) -> None:
             if not self.host.closing.is_set():  # a left-behind ClientApp may report after the node is gone
                 goal_handle.publish_feedback(Instruction.Feedback(
@@ -266,7 +290,7 @@ class HostedRobot:
         t0 = time.perf_counter()
         try:
             message = decode_message(instruction, Route(src_node_id=SUPERLINK_NODE_ID, dst_node_id=self.node_id),
-                                     resolve_reference=self.host.models.resolve)
+                                     resolve_reference=self.host.models.resolve, payload_key=payload_key)
         except Exception as err:  # noqa: BLE001 - a bad instruction is answered, never fatal
             if not isinstance(err, PayloadError):
                 err = PayloadError(PayloadError.MALFORMED, f"undecodable instruction: {type(err).__name__}: {err}")
@@ -291,9 +315,12 @@ class HostedRobot:
         feedback(Progress(stage="replying", fraction=1.0))
         t0 = time.perf_counter()
         try:
-            # Views of the ClientApp's arrays, unless a last look may edit the reply.
-            encoded = encode_message(reply, sender=self.client_id, server_round=header.round,
-                                     copy=self._finalize_reply is not None)
+            # Views of the ClientApp's arrays (or of their sealed bytes), unless a last look may edit the reply.
+            copy = self._finalize_reply is not None
+            sealed = (sealed_array_records(reply.content, payload_key, copy)
+                      if payload_key is not None and reply.has_content() else None)
+            encoded = encode_message(reply, sender=self.client_id, server_round=header.round, array_records=sealed,
+                                     copy=copy)
         except PayloadError as err:
             self.log.error(f"cannot send the ClientApp's reply: {err.reason}")
             return error_reply(header, sender=self.client_id, code=err.code, reason=err.reason), timing

@@ -13,6 +13,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
+from dataclasses import dataclass
 
 from flwr.app import ArrayRecord
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -21,7 +22,7 @@ from std_msgs.msg import String
 from flame_msgs.msg import GlobalModel, Heartbeat, UpdateVerdict
 from flame_msgs.srv import RegisterClient
 from flame_transport import names
-from flame_transport.codec import read_global_model_cdr
+from flame_transport.codec import ReceivedModel, read_global_model_cdr
 from flame_transport.errors import PayloadError, short
 from flame_transport.parameters import ParameterSpec
 from flame_transport.throttled_log import ThrottledLog
@@ -107,10 +108,19 @@ class AppSlots:
         return Slot(self._semaphore)
 
 
+@dataclass(frozen=True)
+class OpenedModel:
+    """A sealed model, opened with the key the first instruction naming it brought."""
+
+    record: ArrayRecord
+
+
 class ModelCache:
     """The latest global models of the robots' runs, and apart from them the latest of other runs (or
     of any run, before a robot registered: a latched model may come first). Junk is refused and nothing
-    but our runs' models can push our runs' models out."""
+    but our runs' models can push our runs' models out. A model in clear is decoded once, on arrival; a
+    sealed one is kept as it came until the first instruction naming it brings its key, then opened once
+    for all the host's robots."""
 
     def __init__(self, log, aggregator_key, source: str, reference_timeout: float,
                  our_runs: Callable[[], set[int]]):
@@ -120,8 +130,8 @@ class ModelCache:
         self._reference_timeout = reference_timeout
         self._our_runs = our_runs
         self._newest_round: dict[int, int] = {}  # of the models received, per run of ours
-        self._ours: OrderedDict[str, ArrayRecord] = OrderedDict()
-        self._others: OrderedDict[str, ArrayRecord] = OrderedDict()
+        self._ours: OrderedDict[str, ArrayRecord | ReceivedModel | OpenedModel] = OrderedDict()
+        self._others: OrderedDict[str, ArrayRecord | ReceivedModel | OpenedModel] = OrderedDict()
         self._changed = threading.Condition()
 
     def forget_rounds(self, run_id: int) -> None:
@@ -148,7 +158,11 @@ class ModelCache:
             self._refusals.warning(f"refused a global model of round {header.round}, older than round {newest}")
             return
         try:
-            record = received.decode()
+            if received.sealed:
+                received.verify()
+                record = received
+            else:
+                record = received.decode()
         except Exception as err:  # noqa: BLE001 - whatever arrives on the topic, the robots keep serving
             reason = err.reason if isinstance(err, PayloadError) else f"{type(err).__name__}: {short(err)}"
             self._refusals.error(f"refused a global model from the model topic: {reason}")
@@ -162,17 +176,30 @@ class ModelCache:
                 cache.popitem(last=False)
             self._changed.notify_all()
 
-    def resolve(self, sha256: str) -> ArrayRecord:
-        """The model an instruction names, waiting for it to arrive (PayloadError if it does not)."""
-        def lookup():
-            return self._ours.get(sha256) or self._others.get(sha256)
+    def resolve(self, sha256: str, content_key: bytes | None = None) -> ArrayRecord:
+        """The model an instruction names, waiting for it to arrive (PayloadError if it does not), opened with
+        the content key the instruction carried when sealed."""
+        def cache():
+            return next((c for c in (self._ours, self._others) if sha256 in c), None)
 
         with self._changed:
-            if not self._changed.wait_for(lambda: lookup() is not None, timeout=self._reference_timeout):
+            if not self._changed.wait_for(lambda: cache() is not None, timeout=self._reference_timeout):
                 raise PayloadError(PayloadError.UNKNOWN_REFERENCE,
                                    f"referenced model {short(sha256, 12)}… did not arrive on {self._source} "
                                    f"within {self._reference_timeout:g} s")
-            return lookup()
+            found = cache()
+            entry = found[sha256]
+            if isinstance(entry, ArrayRecord):
+                if content_key is not None:
+                    raise PayloadError(PayloadError.UNSEALED, f"model {short(sha256, 12)}… came in clear, but "
+                                       "the instruction naming it says it is sealed")
+                return entry
+            if content_key is None:
+                raise PayloadError(PayloadError.UNSEALED, f"model {short(sha256, 12)}… is sealed and the "
+                                   "instruction naming it carries no key")
+            if isinstance(entry, ReceivedModel):  # opened once, for every robot of the host
+                entry = found[sha256] = OpenedModel(entry.decode(content_key))
+            return entry.record
 
 
 class RobotHost:

@@ -10,3 +10,9 @@ string sha256
 # True: the tensors travel once on the latched model topic (flame_msgs/GlobalModel);
 # this record names them by sha256 instead of carrying a copy.
 bool by_reference
+# Confidential fleets (flame_transport.confidentiality): "aes-256-gcm" when each tensor's data is sealed
+# (its bytes and a 16-byte tag) under the record's content key; "" when the data is in clear.
+string cipher
+# The record's content key sealed for the receiver (nonce, sealed key, tag); empty on the model topic,
+# where every instruction naming the record carries it for its robot.
+uint8[] sealed_key

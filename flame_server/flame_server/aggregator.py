@@ -37,6 +37,7 @@ from flame_transport.errors import PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import BackgroundSpinner, StartupError, run_node
+from flame_transport.confidentiality import PayloadKeyPair, SealError
 from flame_transport.parameters import AUTO_DECLARE, ROS_PARAMETERS, ParameterSpec, declare_parameters, refuse_changes
 from flame_transport.throttled_log import ThrottledLog
 from flame_transport.trust import (
@@ -77,6 +78,8 @@ NODE_PARAMETERS = [
     # Authenticated fleet (flame_transport.trust; `./flame keys generate`): both, or neither for an open fleet.
     ParameterSpec("private_key", "", "the aggregator's Ed25519 private key (PEM, mode 600); with authorized_keys"),
     ParameterSpec("authorized_keys", "", "the allow-list (YAML): robot id -> public key; empty: an open fleet"),
+    ParameterSpec("seal_payloads", True, "with keys: the weights go sealed to their receiver, so that no other node "
+                  "on the domain reads them (flame_transport.confidentiality); false: signed, in clear"),
     # Bounds on what a robot may send (flame_transport.validation.ReplyLimits).
     ParameterSpec("max_num_examples", ReplyLimits.max_num_examples, "the cap on a reply's num-examples, and on "
                   "the num_samples a robot declares", low=1),
@@ -137,6 +140,8 @@ class AggregatorNode(Node):
         except TrustError as err:
             raise StartupError(str(err)) from None
         self.challenges = Challenges()
+        # This process's half of every robot's payload key (None: the weights travel in clear).
+        self.payload_key_pair = PayloadKeyPair() if self.keys is not None and own["seal_payloads"] else None
         self._refusals = ThrottledLog(self.get_logger())  # forged traffic must not flood the log
         if self.keys is None:
             self.get_logger().warning(
@@ -144,7 +149,9 @@ class AggregatorNode(Node):
                 "give -p private_key:=FILE -p authorized_keys:=FILE to admit only known robots")
         else:
             self.get_logger().info(f"authenticated fleet: {len(self.keys.robots)} robot(s) on the allow-list "
-                                   f"{self.keys.allow_list}")
+                                   f"{self.keys.allow_list}; weights "
+                                   + ("sealed to their receivers" if self.payload_key_pair else
+                                      "in clear (seal_payloads is false): any node on the domain can read them"))
 
         self.registry = ClientRegistry(own["heartbeat_timeout"])
         self.actions_group = MutuallyExclusiveCallbackGroup()  # see RosGrid: sends must not interleave
@@ -196,6 +203,9 @@ class AggregatorNode(Node):
             response.reason = "authentication required: sign the challenge"
             return self._signed(request, response)
         refusal = self._registration_refusal(request) or self._authentication_refusal(request)
+        payload_key = None
+        if not refusal and self.payload_key_pair is not None:
+            payload_key, refusal = self._payload_key(request)
         if refusal:
             response.accepted, response.reason = False, refusal
             self._refusals.warning(f"refused a registration: {short(refusal)}")
@@ -205,7 +215,7 @@ class AggregatorNode(Node):
         self.registry.add(ClientEntry(
             client_id=request.client_id, node_id=node_id, task=request.task, env_id=request.env_id,
             num_samples=request.num_samples, instruction_action=request.instruction_action,
-            incarnation=request.incarnation))
+            incarnation=request.incarnation, payload_key=payload_key))
         restarted = previous is not None and previous.incarnation != request.incarnation
         if restarted and self._grid is not None:
             self._grid.client_restarted(request.client_id)
@@ -215,7 +225,22 @@ class AggregatorNode(Node):
             f"samples) -> {len(self.registry)} client(s)")
         response.accepted, response.node_id, response.run_id, response.epoch = True, node_id, self.run_id, self.epoch
         response.run_config = self._wire_run_config
+        if self.payload_key_pair is not None:
+            response.encryption_key = self.payload_key_pair.public_bytes
         return self._signed(request, response)
+
+    def _payload_key(self, request) -> tuple[bytes | None, str]:
+        """The payload key agreed with a registering robot process, or why there is none."""
+        if not len(request.encryption_key):
+            return None, (f"'{request.client_id}' sent no encryption key, and this aggregator seals the weights it "
+                          "sends and takes (a robot of an earlier FLAME-ROS, or start the aggregator with "
+                          "-p seal_payloads:=false)")
+        try:
+            return self.payload_key_pair.agree(request.encryption_key, run_id=self.run_id,
+                                               client_id=request.client_id, incarnation=request.incarnation,
+                                               epoch=self.epoch), ""
+        except SealError as err:
+            return None, f"'{request.client_id}' sent {err}"
 
     def _signed(self, request, response):
         if self.keys is not None:
@@ -305,7 +330,8 @@ class AggregatorNode(Node):
     # -- hosting the ServerApp -----------------------------------------------------------
     def make_grid(self) -> RosGrid:
         outbox = Outbox(self.model_publisher, self.verdict_publisher,
-                        signer=None if self.keys is None else self.keys.signer)
+                        signer=None if self.keys is None else self.keys.signer,
+                        sealing=self.payload_key_pair is not None)
         grid = RosGrid(self, self.registry, self.run_id, outbox, self.actions_group, limits=self.limits,
                        keys=self.keys, flame_protocol=self.server_app_spec == DEFAULT_SERVER_APP)
         grid.on_progress = self._on_progress

@@ -25,6 +25,7 @@ class ClientEntry:
     num_samples: int
     instruction_action: str
     incarnation: str = ""  # the robot process's own id: a new one means the robot restarted
+    payload_key: bytes | None = None  # agreed with that process when the aggregator seals (confidentiality)
     last_sequence: int = 0  # of the newest heartbeat taken
     last_seen: float = field(default_factory=time.monotonic)
     timeouts_in_a_row: int = 0  # instructions it let run out since its last reply

@@ -146,7 +146,8 @@ class RosGrid(Grid):
         messages = list(messages)
         clients = [self._client_of(message) for message in messages]
         instructions, stats = self._outbox.instructions(messages, [c.client_id for c in clients],
-                                                        run_id=self._run.run_id)
+                                                        run_id=self._run.run_id,
+                                                        payload_keys=[c.payload_key for c in clients])
         self.ledger.pushes.append(stats)
         for message, client, instruction in zip(messages, clients, instructions):
             pending = _Pending(
@@ -397,7 +398,8 @@ class RosGrid(Grid):
                           server_round=header.round,
                           registered=self._registry.get(header.sender) is not None)
             reply = decode_message(result.reply, Route(src_node_id=pending.client.node_id,
-                                                       dst_node_id=SUPERLINK_NODE_ID))
+                                                       dst_node_id=SUPERLINK_NODE_ID),
+                                   payload_key=pending.client.payload_key)
             check_arrays(pending.expectation, reply)
             check_metrics(pending.expectation, reply)
         except Exception as err:  # noqa: BLE001 - any undecodable reply is a rejected reply

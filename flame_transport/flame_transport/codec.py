@@ -10,6 +10,11 @@ The weights are the only large part, and they are touched as few times as the ch
 once (`WireRecords` remembers the records last sent); a typed message may carry those views
 instead of copies (`copy=False`); the global model goes out pre-serialized (`global_model_cdr`)
 and comes in from CDR bytes (`read_global_model_cdr`), one copy from the wire into each Array.
+
+In a confidential fleet a record's tensors travel sealed (flame_transport.confidentiality): `seal_record`
+seals a wire record under a fresh content key, `sealed_array_record` and `sealed_reference` carry it to one
+receiver, and `decode_message` with a payload key opens every record and refuses one in clear. Hashes are
+over what travels, the sealed bytes; the checks before decoding see the same bytes.
 """
 
 from __future__ import annotations
@@ -29,6 +34,8 @@ from flwr.app import ArrayRecord, ConfigRecord, Error, Message, Metadata, Metric
 
 from flame_msgs import msg as ros
 
+from . import confidentiality
+from .confidentiality import SealError
 from .errors import PayloadError, short
 from .flower_compat import ndarray_to_array, ndarray_view
 
@@ -38,7 +45,8 @@ SUPPORTED_DTYPES = frozenset(
      "uint8", "uint16", "uint32", "uint64", "bool"]
 )
 
-ReferenceResolver = Callable[[str], ArrayRecord]
+# A record an instruction names by sha256, and its content key when sealed (None in clear).
+ReferenceResolver = Callable[[str, bytes | None], ArrayRecord]
 
 
 # ----------------------------------------------------------------------------- hashing
@@ -102,6 +110,8 @@ def message_checksum(header: ros.Header, content: ros.RecordDict, error: ros.Err
     for record in content.array_records:
         _feed(h, record.key.encode())
         _feed(h, record.sha256.encode())
+        _feed(h, record.cipher.encode())
+        _feed(h, memoryview(record.sealed_key).cast("B"))
     for records in (content.metric_records, content.config_records):
         _feed(h, str(len(records)).encode())
         for record in records:
@@ -148,6 +158,12 @@ def _raw_bytes(nd: np.ndarray) -> memoryview:
 
 def wire_record(record: ArrayRecord) -> WireRecord:
     """The record's arrays as they travel, hashed once."""
+    tensors = wire_tensors(record)
+    return WireRecord(tensors=tensors, sha256=_digest((t.name, t.dtype, t.shape, t.data) for t in tensors))
+
+
+def wire_tensors(record: ArrayRecord) -> tuple[WireTensor, ...]:
+    """The record's arrays as they travel, not hashed (for a record that is sealed before it goes)."""
     tensors = []
     for name, array in record.items():
         nd = np.require(ndarray_view(array), requirements="C")  # ascontiguousarray would make scalars 1-d
@@ -157,7 +173,7 @@ def wire_record(record: ArrayRecord) -> WireRecord:
         nd = nd.astype(nd.dtype.newbyteorder("<"), copy=False)
         tensors.append(WireTensor(name=name, dtype=nd.dtype.name, shape=tuple(int(d) for d in nd.shape),
                                   data=_raw_bytes(nd)))
-    return WireRecord(tensors=tuple(tensors), sha256=_digest((t.name, t.dtype, t.shape, t.data) for t in tensors))
+    return tuple(tensors)
 
 
 class WireRecords:
@@ -184,6 +200,80 @@ class WireRecords:
         return wire
 
 
+@dataclass(frozen=True)
+class SealedRecord:
+    """A wire record's tensors sealed under a content key of their own (their sha256 is over the sealed
+    bytes), and that key, which goes to each receiver sealed under its payload key."""
+
+    wire: WireRecord
+    content_key: bytes
+
+
+def seal_record(plain: Sequence[WireTensor]) -> SealedRecord:
+    """A record's tensors in clear, sealed under a fresh content key."""
+    content_key = confidentiality.new_content_key()
+    sealed = confidentiality.seal_tensors(content_key, [(t.name, t.dtype, t.shape, t.data) for t in plain])
+    tensors = tuple(WireTensor(name=t.name, dtype=t.dtype, shape=t.shape, data=memoryview(data))
+                    for t, data in zip(plain, sealed))
+    return SealedRecord(WireRecord(tensors, _digest((t.name, t.dtype, t.shape, t.data) for t in tensors)),
+                        content_key)
+
+
+def _for_receiver(record: ros.ArrayRecord, sealed: SealedRecord, payload_key: bytes) -> ros.ArrayRecord:
+    record.cipher = confidentiality.CIPHER
+    record.sealed_key = array_module.array("B", confidentiality.seal_content_key(payload_key, sealed.content_key,
+                                                                                 sealed.wire.sha256))
+    return record
+
+
+def sealed_array_record(key: str, sealed: SealedRecord, payload_key: bytes, copy: bool = False) -> ros.ArrayRecord:
+    """A sealed record inline (views of its sealed bytes, or copies), its content key sealed for one receiver."""
+    return _for_receiver(encode_array_record(key, None, wire=sealed.wire, copy=copy), sealed, payload_key)
+
+
+def sealed_array_records(content: RecordDict, payload_key: bytes, copy: bool = False) -> list[ros.ArrayRecord]:
+    """Every array record of a message's content sealed for its one receiver, in the content's order."""
+    return [sealed_array_record(key, seal_record(wire_tensors(record)), payload_key, copy)
+            for key, record in content.array_records.items()]
+
+
+def sealed_reference(key: str, sealed: SealedRecord, payload_key: bytes) -> ros.ArrayRecord:
+    """A sealed record on the model topic, named by its sha256, its content key sealed for one receiver."""
+    return _for_receiver(reference(key, sealed.wire.sha256), sealed, payload_key)
+
+
+def _content_key(record: ros.ArrayRecord, payload_key: bytes | None) -> bytes | None:
+    """The content key of a received record: None in clear (PayloadError where the fleet seals, or where a
+    sealed record cannot be opened)."""
+    key = short(record.key, 80)
+    if not record.cipher:
+        if payload_key is not None:
+            raise PayloadError(PayloadError.UNSEALED, f"array record '{key}' travels in clear; this fleet seals "
+                               "its weights (flame_transport.confidentiality)")
+        return None
+    if record.cipher != confidentiality.CIPHER:
+        raise PayloadError(PayloadError.UNSEALED, f"array record '{key}' is sealed with '{short(record.cipher, 40)}'; "
+                           f"only {confidentiality.CIPHER} is known")
+    if payload_key is None:
+        raise PayloadError(PayloadError.UNSEALED, f"array record '{key}' is sealed, but no payload key was agreed "
+                           "with its sender (an open fleet, or registered before the sender sealed)")
+    try:
+        return confidentiality.open_content_key(payload_key, record.sealed_key, record.sha256)
+    except SealError as err:
+        raise PayloadError(PayloadError.UNSEALED, f"array record '{key}': {err}") from None
+
+
+def _opened(key: str, tensors: list, content_key: bytes | None) -> list:
+    """Verified (name, dtype, shape, data) tensors with their data opened, when sealed."""
+    if content_key is None:
+        return tensors
+    try:
+        plain = confidentiality.open_tensors(content_key, tensors)
+    except SealError as err:
+        raise PayloadError(PayloadError.UNSEALED, f"array record '{short(key, 80)}': {err}") from None
+    return [(name, dtype, shape, memoryview(data)) for (name, dtype, shape, _), data in zip(tensors, plain)]
+
+
 def _share(tensor: ros.Tensor, data: memoryview) -> None:
     """Let a typed Tensor carry a view of the bytes instead of a copy. The generated `data` setter
     would copy anything but an array.array element by element; rclpy's conversion to the wire reads
@@ -191,7 +281,7 @@ def _share(tensor: ros.Tensor, data: memoryview) -> None:
     tensor._data = data
 
 
-def encode_array_record(key: str, record: ArrayRecord, *, wire: WireRecord | None = None,
+def encode_array_record(key: str, record: ArrayRecord | None, *, wire: WireRecord | None = None,
                         copy: bool = True) -> ros.ArrayRecord:
     """An ArrayRecord with its tensors inline and its sha256 set. `copy=False` leaves each tensor's data
     a read-only view of the Flower Array's bytes (for a message that is sent, not edited)."""
@@ -242,13 +332,17 @@ def tensor_to_ndarray(t: ros.Tensor) -> np.ndarray:
     return _to_ndarray(t.name, t.dtype, t.shape, t.data)
 
 
-def _flower_record(key: str, tensors, declared: str, actual: str) -> ArrayRecord:
-    """A Flower ArrayRecord from verified tensor fields (name, dtype, shape, data): one copy of the
-    data, into each Array's .npy bytes."""
+def _verify(key: str, tensors, declared: str) -> None:
+    actual = _digest(tensors)
     if actual != declared:
         raise PayloadError(PayloadError.CHECKSUM_MISMATCH,
-                           f"checksum mismatch in array record '{key}': "
+                           f"checksum mismatch in array record '{short(key, 80)}': "
                            f"declared {declared[:12]}…, content hashes to {actual[:12]}…")
+
+
+def _flower_record(key: str, tensors) -> ArrayRecord:
+    """A Flower ArrayRecord from verified tensor fields (name, dtype, shape, data): one copy of the
+    data, into each Array's .npy bytes."""
     names = [t[0] for t in tensors]
     if len(set(names)) != len(names):
         raise PayloadError(PayloadError.MALFORMED, f"array record '{key}' repeats array names")
@@ -256,13 +350,15 @@ def _flower_record(key: str, tensors, declared: str, actual: str) -> ArrayRecord
                         for name, dtype, shape, data in tensors})
 
 
-def decode_array_record(record: ros.ArrayRecord) -> ArrayRecord:
-    """Verify the record's sha256 and rebuild the Flower ArrayRecord."""
+def decode_array_record(record: ros.ArrayRecord, content_key: bytes | None = None) -> ArrayRecord:
+    """Verify the record's sha256, open its tensors with `content_key` when sealed, and rebuild the Flower
+    ArrayRecord."""
     if record.by_reference:
         raise PayloadError(PayloadError.MALFORMED,
                            f"array record '{record.key}' is a reference; resolve it instead")
     tensors = [(t.name, t.dtype, t.shape, memoryview(t.data).cast("B")) for t in record.tensors]
-    return _flower_record(record.key, tensors, record.sha256, _digest(tensors))
+    _verify(record.key, tensors, record.sha256)
+    return _flower_record(record.key, _opened(record.key, tensors, content_key))
 
 
 # ----------------------------------------------------------------------------- values
@@ -431,8 +527,9 @@ def error_reply(instruction: ros.Header, *, sender: str, code: int, reason: str)
 
 
 def decode_message(message: ros.FlowerMessage, route: Route,
-                   resolve_reference: ReferenceResolver | None = None) -> Message:
-    """Verify checksums and rebuild the Flower Message (raises PayloadError)."""
+                   resolve_reference: ReferenceResolver | None = None, payload_key: bytes | None = None) -> Message:
+    """Verify checksums, open sealed records with the key agreed with the sender (`payload_key`: then every
+    array record must be sealed), and rebuild the Flower Message (raises PayloadError)."""
     header = message.header
     actual = message_checksum(header, message.content, message.error if message.has_error else None)
     if actual != header.checksum:
@@ -449,13 +546,14 @@ def decode_message(message: ros.FlowerMessage, route: Route,
         return Message(metadata=metadata, error=Error(code=message.error.code, reason=message.error.reason))
     content = RecordDict()
     for record in message.content.array_records:
+        content_key = _content_key(record, payload_key)
         if record.by_reference:
             if resolve_reference is None:
                 raise PayloadError(PayloadError.UNKNOWN_REFERENCE,
                                    f"array record '{record.key}' is sent by reference, which is not allowed here")
-            content[record.key] = resolve_reference(record.sha256)
+            content[record.key] = resolve_reference(record.sha256, content_key)
         else:
-            content[record.key] = decode_array_record(record)
+            content[record.key] = decode_array_record(record, content_key)
     for record in message.content.metric_records:
         content[record.key] = MetricRecord(_decode_entries(record.entries))
     for record in message.content.config_records:
@@ -632,17 +730,19 @@ def _read_header(r: _CdrReader) -> ros.Header:
 
 
 def global_model_envelope(key: str, wire: WireRecord, *, run_id: int, server_round: int,
-                          sender: str) -> ros.GlobalModel:
-    """A GlobalModel announcing `wire` under `key`, without its tensors: what is signed
-    (`trust.sign_model`) before its header goes out with the tensors (`global_model_cdr`)."""
+                          sender: str, cipher: str = "") -> ros.GlobalModel:
+    """A GlobalModel announcing `wire` under `key` (its tensors sealed with `cipher`, or in clear), without
+    its tensors: what is signed (`trust.sign_model`) before its header goes out with the tensors
+    (`global_model_cdr`)."""
     header = ros.Header(run_id=run_id, round=server_round, sender=sender, message_id=str(uuid.uuid4()),
                         created_at=time.time(), checksum=wire.sha256)
-    return ros.GlobalModel(header=header, arrays=ros.ArrayRecord(key=key, sha256=wire.sha256))
+    return ros.GlobalModel(header=header, arrays=ros.ArrayRecord(key=key, sha256=wire.sha256, cipher=cipher))
 
 
-def global_model_cdr(header: ros.Header, key: str, wire: WireRecord) -> bytes:
+def global_model_cdr(header: ros.Header, key: str, wire: WireRecord, cipher: str = "") -> bytes:
     """A flame_msgs/GlobalModel carrying `wire` under `key`, serialized: what rclpy would send for the
-    typed message, built from the arrays' bytes in one copy. `header` is sent as it is (signed or not)."""
+    typed message, built from the arrays' bytes in one copy. `header` is sent as it is (signed or not);
+    `cipher` says how the tensors are sealed ("": in clear)."""
     w = _CdrWriter()
     _write_header(w, header)
     w.string(key)
@@ -654,6 +754,8 @@ def global_model_cdr(header: ros.Header, key: str, wire: WireRecord) -> bytes:
         w.octets(t.data)
     w.string(wire.sha256)
     w.boolean(False)
+    w.string(cipher)
+    w.octets(b"")  # no sealed key on the topic: each instruction carries it for its robot
     return w.getvalue()
 
 
@@ -667,14 +769,30 @@ class ReceivedModel:
     envelope: ros.GlobalModel
     tensors: tuple[WireTensor, ...]
 
-    def decode(self) -> ArrayRecord:
-        """Verify the record's sha256 and build the Flower ArrayRecord (one copy of the data)."""
+    @property
+    def sealed(self) -> bool:
+        return bool(self.envelope.arrays.cipher)
+
+    def verify(self) -> None:
+        """Check the record's sha256 over the tensors as they came (sealed or in clear)."""
         record = self.envelope.arrays
         if record.by_reference:
             raise PayloadError(PayloadError.MALFORMED,
                                f"array record '{record.key}' is a reference; resolve it instead")
+        if record.cipher and record.cipher != confidentiality.CIPHER:
+            raise PayloadError(PayloadError.UNSEALED, f"the model is sealed with '{short(record.cipher, 40)}'; "
+                               f"only {confidentiality.CIPHER} is known")
+        _verify(record.key, [(t.name, t.dtype, t.shape, t.data) for t in self.tensors], record.sha256)
+
+    def decode(self, content_key: bytes | None = None) -> ArrayRecord:
+        """The Flower ArrayRecord (one copy of the data), after `verify`; a sealed model opens with the content
+        key an instruction naming it carried."""
+        self.verify()
+        if self.sealed and content_key is None:
+            raise PayloadError(PayloadError.UNSEALED, "the model is sealed; its key comes with an instruction")
         tensors = [(t.name, t.dtype, t.shape, t.data) for t in self.tensors]
-        return _flower_record(record.key, tensors, record.sha256, _digest(tensors))
+        return _flower_record(self.envelope.arrays.key,
+                              _opened(self.envelope.arrays.key, tensors, content_key if self.sealed else None))
 
 
 def read_global_model_cdr(data: bytes) -> ReceivedModel:
@@ -688,6 +806,8 @@ def read_global_model_cdr(data: bytes) -> ReceivedModel:
         tensors.append(WireTensor(name=name, dtype=dtype, shape=shape, data=r.octets()))
     envelope.arrays.sha256 = r.string()
     envelope.arrays.by_reference = r.boolean()
+    envelope.arrays.cipher = r.string()
+    envelope.arrays.sealed_key = array_module.array("B", bytes(r.octets()))
     r.end()
     return ReceivedModel(envelope=envelope, tensors=tuple(tensors))
 

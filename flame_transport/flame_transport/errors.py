@@ -18,6 +18,7 @@ class PayloadError(ValueError):
     UNKNOWN_REFERENCE = 106
     OVERSIZED = 107
     BAD_METRICS = 108
+    UNSEALED = 109  # a sealed record that does not open, or one in clear where the fleet seals
 
     def __init__(self, code: int, reason: str):
         reason = short(reason)

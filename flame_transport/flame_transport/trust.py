@@ -220,7 +220,7 @@ def _reply_fields(h) -> tuple:
 
 def _model_fields(msg) -> tuple:
     h = msg.header
-    return msg.arrays.sha256, h.run_id, h.round, h.sender, h.message_id
+    return msg.arrays.sha256, h.run_id, h.round, h.sender, h.message_id, msg.arrays.cipher
 
 
 def _verdict_fields(msg) -> tuple:
@@ -235,12 +235,13 @@ def _heartbeat_fields(msg) -> tuple:
 
 def registration_fields(request) -> tuple:
     return (request.challenge, request.client_id, request.task, request.env_id, request.num_samples,
-            request.instruction_action, request.incarnation)
+            request.instruction_action, request.incarnation, bytes(request.encryption_key).hex())
 
 
 def registration_answer_fields(request, response) -> tuple:
     return (request.challenge, request.client_id, request.incarnation, response.accepted, response.reason,
-            response.node_id, response.run_id, response.epoch, config_digest(response.run_config))
+            response.node_id, response.run_id, response.epoch, config_digest(response.run_config),
+            bytes(response.encryption_key).hex())
 
 
 def sign_instruction(signer: Signer, message, receiver: str) -> None:

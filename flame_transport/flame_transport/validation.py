@@ -10,6 +10,7 @@ from flwr.app import Message
 
 from flame_msgs import msg as ros
 
+from .confidentiality import TAG_BYTES
 from .errors import PayloadError, short
 from .flower_compat import ndarray_view
 
@@ -77,7 +78,8 @@ def check_sizes(expect: Expectation, reply: ros.FlowerMessage, limits: ReplyLimi
     if len(tensors) > sum(len(specs) for specs in expect.arrays.values()):
         raise PayloadError(PayloadError.OVERSIZED, f"reply holds {len(tensors)} arrays, more than the "
                            f"{sum(len(s) for s in expect.arrays.values())} sent")
-    bound = expect.array_elements * MAX_ITEMSIZE  # a wrong dtype is named later, by check_arrays
+    # A wrong dtype is named later, by check_arrays; a sealed tensor carries its tag besides its values.
+    bound = expect.array_elements * MAX_ITEMSIZE + len(tensors) * TAG_BYTES
     if got > bound:
         raise PayloadError(PayloadError.OVERSIZED, f"reply holds {got} bytes of arrays; the {expect.array_elements} "
                            f"values sent fit in {bound} in any dtype")
