@@ -1,6 +1,7 @@
 """The aggregator's outbox over a real DDS domain: a model many instructions share goes once on the model
 topic and the instructions name it; what goes out is signed and reads back at the robots' end."""
 
+import os
 import time
 
 import numpy as np
@@ -14,6 +15,7 @@ from flame_msgs.msg import GlobalModel, UpdateVerdict
 from flame_server.outbox import Outbox
 from flame_transport import names
 from flame_transport.codec import Route, decode_message, read_global_model_cdr, wire_record
+from flame_transport.errors import PayloadError
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
 from flame_transport.trust import Signer, instruction_refusal, model_refusal, verdict_refusal
 
@@ -131,3 +133,42 @@ def test_an_open_fleet_sends_unsigned():
     assert not len(instruction.header.signature)
     with pytest.raises(ValueError, match="2 instructions for 1 receivers"):
         outbox.instructions(instructions_of(global_model(), "train", ROBOTS[:2]), ROBOTS[:1], run_id=RUN_ID)
+
+
+def test_a_sealing_outbox_publishes_the_model_sealed_once_and_gives_each_robot_its_key(ends):
+    signer = Signer(Ed25519PrivateKey.generate())
+    outbox = Outbox(ends.model_publisher, ends.verdict_publisher, signer, sealing=True)
+    payload_keys = [os.urandom(32) for _ in ROBOTS]
+    record = global_model()
+    with pytest.raises(ValueError, match="one payload key per receiver"):
+        outbox.instructions(instructions_of(record, "train", ROBOTS), ROBOTS, run_id=RUN_ID)
+
+    sent, stats = outbox.instructions(instructions_of(record, "train", ROBOTS), ROBOTS, run_id=RUN_ID,
+                                      payload_keys=payload_keys)
+    assert (stats.referenced_records, stats.inline_records) == (1, 0)
+    assert ends.spin_until(lambda: ends.models)
+    received = read_global_model_cdr(ends.models[0])
+    assert received.sealed and record["w"].numpy().tobytes() not in ends.models[0]
+    assert model_refusal(signer.public_key, received.envelope) == ""
+    sealed_keys = {bytes(i.content.array_records[0].sealed_key) for i in sent}
+    assert len(sealed_keys) == len(ROBOTS)  # one content key, sealed for each robot apart
+    for instruction, payload_key in zip(sent, payload_keys):
+        decoded = decode_message(instruction, Route(SUPERLINK_NODE_ID, 1), payload_key=payload_key,
+                                 resolve_reference=lambda sha, key: received.decode(key))
+        np.testing.assert_array_equal(decoded.content["arrays"]["w"].numpy(), record["w"].numpy())
+    with pytest.raises(PayloadError, match="not sealed for this receiver"):
+        decode_message(sent[0], Route(SUPERLINK_NODE_ID, 1), payload_key=payload_keys[1],
+                       resolve_reference=lambda sha, key: received.decode(key))
+
+    # The evaluate push of the same model: not sealed again, not published again.
+    evaluate, again = outbox.instructions(instructions_of(record, "evaluate", ROBOTS[:1]), ROBOTS[:1],
+                                          run_id=RUN_ID, payload_keys=payload_keys[:1])
+    assert again.bytes_published == 0 and evaluate[0].content.array_records[0].sha256 == received.envelope.arrays.sha256
+    # A record one robot gets goes inline, sealed for it.
+    (inline,), _stats = outbox.instructions(instructions_of(global_model(), "train", ROBOTS[:1]), ROBOTS[:1],
+                                            run_id=RUN_ID, payload_keys=payload_keys[:1])
+    (arrays,) = inline.content.array_records
+    assert not arrays.by_reference and arrays.cipher
+    assert record["w"].numpy().tobytes() not in bytes(arrays.tensors[0].data)
+    decoded = decode_message(inline, Route(SUPERLINK_NODE_ID, 1), payload_key=payload_keys[0])
+    np.testing.assert_array_equal(decoded.content["arrays"]["w"].numpy(), record["w"].numpy())

@@ -33,11 +33,11 @@ from flame_msgs.msg import GlobalModel, Heartbeat, UpdateVerdict
 from flame_msgs.srv import RegisterClient
 from flame_transport import names
 from flame_transport.codec import encode_config
+from flame_transport.confidentiality import PayloadKeyPair, SealError
 from flame_transport.errors import PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, parse_config, set_task_identity
 from flame_transport.loading import load_object
 from flame_transport.node_runner import BackgroundSpinner, StartupError, run_node
-from flame_transport.confidentiality import PayloadKeyPair, SealError
 from flame_transport.parameters import AUTO_DECLARE, ROS_PARAMETERS, ParameterSpec, declare_parameters, refuse_changes
 from flame_transport.throttled_log import ThrottledLog
 from flame_transport.trust import (
