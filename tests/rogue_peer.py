@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
-from flwr.app import ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
+from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
 from rclpy.action import ActionClient, ActionServer, GoalResponse
 
 from flame_msgs.action import Instruction
@@ -136,7 +136,7 @@ def action_server(node, robot: str, key_file: str = "") -> None:
     own = Signer(load_private_key(key_file)) if key_file else None
     models: dict[str, ArrayRecord] = {}
     node.create_subscription(GlobalModel, names.model_topic(AGGREGATOR),
-                             lambda m: models.__setitem__(m.arrays.sha256, decode_array_record(m.arrays)),
+                             lambda m: models.__setitem__(m.arrays.sha256, _readable(m.arrays)),
                              names.MODEL_READER_QOS)
     goals = {"n": 0}
     earlier = []
@@ -181,6 +181,14 @@ def action_server(node, robot: str, key_file: str = "") -> None:
     ActionServer(node, Instruction, f"/{robot}/instruction", execute_callback=execute, goal_callback=on_goal)
     print(f"serving /{robot}/instruction", flush=True)
     _spin_forever(node)
+
+
+def _readable(record) -> ArrayRecord:
+    """A global model's weights; of a sealed one only its layout (names, dtypes and shapes go in clear),
+    filled with ones."""
+    if not record.cipher:
+        return decode_array_record(record)
+    return ArrayRecord({t.name: Array(np.ones(tuple(t.shape), np.dtype(t.dtype))) for t in record.tensors})
 
 
 def _own_key_file() -> str:

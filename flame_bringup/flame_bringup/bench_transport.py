@@ -9,7 +9,9 @@
 2. One FedAvg round with N clients (segments sized) whose training is trivial, split into
    serialization, transport and aggregation, against raw TCP moving the same bytes to and from N peers.
 3. What authentication adds per message (Ed25519 signing and checking, flame_transport.trust),
-   against the checksum every message is verified with anyway and against the round trip.
+   against the checksum every message is verified with anyway and against the round trip; and what
+   sealing the weights adds (AES-256-GCM, flame_transport.confidentiality) to encoding and decoding a
+   model-carrying message, against the same message in clear.
 """
 
 from __future__ import annotations
@@ -35,7 +37,14 @@ from flame_bringup.processes import start_robot_client, stop_all
 from flame_learning.policy import BCPolicy, num_parameters
 from flame_msgs.msg import Heartbeat
 from flame_server.aggregator import AggregatorNode
-from flame_transport.codec import encode_message, message_checksum, tensors_digest
+from flame_transport.codec import (
+    Route,
+    decode_message,
+    encode_message,
+    message_checksum,
+    sealed_array_records,
+    tensors_digest,
+)
 from flame_transport.dds_shared_memory import SEGMENT_ENV, segment_env
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, observe_aggregation, set_task_identity
 from flame_transport.memory import keep_large_buffers
@@ -265,6 +274,24 @@ def bench_signing(arrays: ArrayRecord, work: Path, repeats: int) -> dict:
                                                for _ in range(n)]) / n)
 
 
+def bench_sealing(arrays: ArrayRecord, repeats: int) -> dict:
+    """Seconds to encode and decode a reply carrying the whole model, in clear and sealed for its receiver
+    (what a sealing fleet does to every model-carrying instruction and reply)."""
+    message = Message(RecordDict({"arrays": arrays, "config": ConfigRecord({"server-round": 1})}), 0, "train")
+    payload_key = os.urandom(32)
+    route = Route(src_node_id=2, dst_node_id=SUPERLINK_NODE_ID)
+
+    def clear():
+        decode_message(encode_message(message, sender="bench_0", server_round=1, copy=False), route)
+
+    def sealed():
+        records = sealed_array_records(message.content, payload_key)
+        decode_message(encode_message(message, sender="bench_0", server_round=1, array_records=records), route,
+                       payload_key=payload_key)
+
+    return dict(clear_s=_best_of(repeats, clear), sealed_s=_best_of(repeats, sealed))
+
+
 def shared_memory_mb(pid: int) -> float:
     """The shared memory a process has resident (its own Fast DDS segment, and the pages of peers' it read)."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -344,7 +371,7 @@ def run_transport_benchmark(args) -> int:
              f"peak {rd['robot_usage'].peak_mb:.0f} MB)"),
             ("  CPUs of this machine", f"{os.cpu_count():7d}"),
         ]))
-        print("[3/3] authentication (Ed25519) per message ...", flush=True)
+        print("[3/3] authentication (Ed25519) and sealing (AES-256-GCM) per message ...", flush=True)
         sg = bench_signing(arrays, work, args.repeats)
         per_exchange = 2 * (sg["sign_s"] + sg["verify_s"])  # instruction and reply, each signed and checked
         print(_table([
@@ -354,6 +381,16 @@ def run_transport_benchmark(args) -> int:
             ("checksums of that message (verified signed or not)", f"{sg['checksum_s'] * 1e6:8.1f} us"),
             ("ratio signing + checking / checksum", f"{(sg['sign_s'] + sg['verify_s']) / sg['checksum_s']:8.4f} x"),
             ("share of the 1-client round trip, per exchange", f"{100 * per_exchange / rt['ros_s']:8.3f} %"),
+        ]))
+        sl = bench_sealing(arrays, args.repeats)
+        added = 2 * (sl["sealed_s"] - sl["clear_s"])  # the model out and the update back, each sealed and opened
+        print(_table([
+            ("encode + decode a model-carrying message, in clear", f"{sl['clear_s'] * 1e3:8.1f} ms"),
+            ("  sealed for its receiver (AES-256-GCM)", f"{sl['sealed_s'] * 1e3:8.1f} ms  "
+             f"({len(payload) / 1e6 / max(sl['sealed_s'] - sl['clear_s'], 1e-9):.0f} MB/s sealed and opened)"),
+            ("ratio sealed / clear", f"{sl['sealed_s'] / sl['clear_s']:8.2f} x"),
+            ("added to the 1-client round trip, per exchange", f"{added * 1e3:8.1f} ms "
+             f"({100 * added / rt['ros_s']:.1f} % of it)"),
         ]))
     finally:
         stop_all(procs)
