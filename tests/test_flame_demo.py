@@ -263,6 +263,11 @@ def test_a_run_seed_draws_other_rollouts_of_the_same_environments():
      "close_box-fedavg-learning_rate0.0: preset 'smoke': bad value for learning_rate"),
     (["experiment", "--preset", "smoke", "--tasks", "close_box", "--weight-decay=-1e-5"],
      "bad value for weight_decay (a finite number, 0 or above)"),
+    (["demo", "--preset", "smoke", "--secure-aggregation", "yes"], "bad value for secure_aggregation (one of off, on)"),
+    (["demo", "--preset", "smoke", "--secure-aggregation", "on", "--strategy", "krum"],
+     "bad value for strategy (fedavg with secure aggregation"),
+    (["demo", "--preset", "smoke", "--secure-aggregation", "on", "--dp-clip", "1"],
+     "bad value for dp_clip (0 with secure aggregation"),
 ])
 def test_bad_demo_arguments_are_named(tmp_path, args, message):
     done = flame(tmp_path, *args, timeout=120)
@@ -347,3 +352,24 @@ def test_robots_that_exit_stop_the_demo_with_their_error(tmp_path, monkeypatch):
         benchmark.federate(PRESETS["smoke"], tmp_path / "bags", run, run / "logs", env)
     assert time.monotonic() - started < 120
     assert not _domain_processes(env["ROS_DOMAIN_ID"]), "processes left running"
+
+
+@pytest.mark.slow
+def test_secure_aggregation_gives_fedavgs_model_to_within_secagg_quantisation(smoke_run):
+    """SecAgg+ around FedAvg (--secure-aggregation on): each robot's update reaches the strategy only inside
+    one unmasked sum, and round 1's model is plain FedAvg's of the smoke run to within SecAgg+'s
+    quantisation (the robots weigh by their counts before masking; the launcher sets the largest weight to
+    the largest count, so nothing is clipped)."""
+    tmp = _one_round_after_the_smoke_run(smoke_run, "secure", "--secure-aggregation", "on")
+    log = (tmp / "secure" / "logs" / "aggregator.log").read_text()
+    assert "SecAgg+ around FedAvg" in log and "hosting flame_client.apps.bc_secagg:app" in log
+    assert "round 1: SecAgg+ hands FedAvg 2 robots' results carrying 1 set(s) of weights" in log
+    record = RoundRecord.load(RoundRecord.path(tmp / "secure", 1))
+    trains = [r for r in record.replies if r.is_train]
+    assert len(trains) == 4 * 2 and all(r.accepted for r in trains)  # four SecAgg+ stages, two robots
+    assert record.updates_aggregated == 2
+    plain, secure = (load_model(tmp / run, 1) for run in ("run", "secure"))
+    for name in plain:
+        assert plain[name].dtype == secure[name].dtype, name
+        assert torch.allclose(plain[name].float(), secure[name].float(), atol=1e-4, rtol=0), name
+    assert "Privacy: secure aggregation (SecAgg+" in (tmp / "secure" / "report.md").read_text()

@@ -33,7 +33,7 @@ from flame_bringup.report import (
 from flame_learning.bags import BagError, env_dir, list_bags, read_description, refuse_another_scene
 from flame_learning.devices import usable_cores
 from flame_learning.policy import policy_from, weight_bytes
-from flame_server import privacy
+from flame_server import privacy, secure_aggregation
 from flame_server.run_records import FinalEvaluation, Progress, RoundRecord, RunSummary
 from flame_sim.envs import make_env
 from flame_sim.scene import scene_digest
@@ -146,16 +146,25 @@ BYZANTINE_APP = "flame_client.apps.byzantine:app"
 def _robot_app(preset: Preset, env_id: int) -> tuple[str, str]:
     """The ClientApp a robot hosts and the node config it adds to the BC app's: the one place that
     decides which robots are Byzantine (`Preset.attacker_envs`)."""
+    if preset.privacy.secure_aggregation == "on":
+        return secure_aggregation.CLIENT_APP, ""
     if env_id not in preset.attacker_envs:
         return HONEST_APP, ""
     return BYZANTINE_APP, preset.byzantine.spec.node_config()
 
 
-def _privacy_parameters(preset: Preset) -> dict:
-    """The FLAME ServerApp's differential privacy (its robots get the clipping mod, _robot_rows)."""
+def _privacy_parameters(preset: Preset, bag_root: Path) -> dict:
+    """The FLAME ServerApp's differential privacy (its robots get the clipping mod, _robot_rows) and secure
+    aggregation (its robots host the SecAgg+ ClientApp, _robot_app), whose largest weight is the largest
+    sample count a robot declares: SecAgg+ quantises each update scaled by its weight over that."""
+    secure = {}
+    if preset.privacy.secure_aggregation == "on":
+        secure = {"secure_aggregation": True, "secagg_max_weight": float(max(
+            _num_samples(env_dir(bag_root, preset.task, e), preset.fleet.demos_per_client)
+            for e in preset.train_envs))}
     if not preset.privacy.dp_clip:
-        return {}
-    return {"dp_clipping_norm": preset.privacy.dp_clip, "dp_noise_multiplier": preset.privacy.dp_noise}
+        return secure
+    return {"dp_clipping_norm": preset.privacy.dp_clip, "dp_noise_multiplier": preset.privacy.dp_noise, **secure}
 
 
 def _robot_rows(preset: Preset, bag_root: Path, keys: Path, seed: int) -> list[dict]:
@@ -267,7 +276,7 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
             model="flame_learning.policy:make_policy", model_args=json.dumps(preset.policy.to_json()),
             train_config=json.dumps(preset.train.to_flower()),
             evaluation=json.dumps(preset.evaluation.config(preset.task, str(bag_root), preset.fleet.device, seed)),
-            **_privacy_parameters(preset), **aggregator_parameters(keys))
+            **_privacy_parameters(preset, bag_root), **aggregator_parameters(keys))
         processes.append(aggregator)
         robots = RobotWatch(start_robots(preset, bag_root, keys, logs, env, seed, processes),
                             preset.fleet.clients_per_round)
@@ -276,8 +285,8 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
               f"{fleet.clients} robots per round, {preset.train.local_epochs} local epochs; logs in {logs}")
         if preset.byzantine.attackers:
             print(f"[{_now()}] Byzantine robots: {byzantine_line(preset)}")
-        if preset.privacy.dp_clip:
-            print(f"[{_now()}] differential privacy: {privacy_line(preset)}")
+        if preset.privacy.dp_clip or preset.privacy.secure_aggregation == "on":
+            print(f"[{_now()}] privacy: {privacy_line(preset)}")
         print(_row(ROUND_COLUMNS), flush=True)
         started, shown, status = time.monotonic(), 0, StatusLine()
         while True:

@@ -78,12 +78,16 @@ class ByzantineConfig:
 
 @dataclass(frozen=True)
 class PrivacyConfig:
-    """Client-level differential privacy (flame_server.privacy): Flower's client-side fixed clipping."""
+    """Client-level differential privacy (flame_server.privacy): Flower's client-side fixed clipping; and
+    secure aggregation (flame_server.secure_aggregation): SecAgg+ around FedAvg."""
 
     dp_clip: float = knob(0.0, "clip every robot's update to this L2 norm on the robot (0: no differential "
                           "privacy)", **non_negative_finite())
     dp_noise: float = knob(0.0, "Gaussian noise added to the sum of the updates, in clipping norms (needs "
                            "--dp-clip)", **non_negative_finite(), axis=True)
+    secure_aggregation: str = knob("off", "on: SecAgg+ around FedAvg, the aggregator sees only the sum of the "
+                                   "robots' updates (with strategy fedavg, no --dp-clip, no attackers)",
+                                   flag="secure-aggregation", choices=("off", "on"), axis=True)
 
     def __post_init__(self):
         check_knobs(self)
@@ -218,6 +222,13 @@ def _bad_settings(settings: dict) -> list[str]:
             bad.append(f"attack_scale ({err})")
     elif settings["attack_scale"] is not None:
         bad.append("attack_scale (given without an attack)")
+    if settings["secure_aggregation"] == "on":
+        if settings["strategy"] != "fedavg":
+            bad.append("strategy (fedavg with secure aggregation: the aggregator sees only the sum of the updates)")
+        if settings["dp_clip"]:
+            bad.append("dp_clip (0 with secure aggregation: the two are not offered together yet)")
+        if settings["attackers"]:
+            bad.append("attackers (0 with secure aggregation: the attacks are the message-API ClientApp's)")
     return bad
 
 

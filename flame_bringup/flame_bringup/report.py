@@ -44,8 +44,10 @@ def byzantine_line(preset) -> str:
 
 def privacy_line(preset) -> str:
     dp = preset.privacy
+    secure = ("secure aggregation (SecAgg+ around FedAvg, flame_server.secure_aggregation): the aggregator saw only "
+              "the sum of each round's updates, never one robot's." if dp.secure_aggregation == "on" else "")
     if not dp.dp_clip:
-        return "none."
+        return secure or "none."
     epsilon = privacy.epsilon(dp.dp_noise, preset.fleet.rounds)
     return (f"every update clipped to L2 norm {dp.dp_clip:g} on its robot, Gaussian noise of {dp.dp_noise:g} clipping "
             f"norms on their sum each round (Flower's client-side fixed clipping): (ε, δ) = ({epsilon:.3g}, "
@@ -188,7 +190,7 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         f"{protocol.test_env_ids[-1]}, {protocol.rollouts_per_env} rollout(s) per environment "
         f"({evaluation.mode}).", "",
         f"Byzantine robots: {byzantine_line(preset)}", "",
-        f"Differential privacy: {privacy_line(preset)}", "",
+        f"Privacy: {privacy_line(preset)}", "",
         f"Code: {describe_code(run_code(run_dir))}.", "",
         "## Result (Table II layout)", "",
         f"Best round on validation ({TIE_BREAKS[protocol.tie_break]}): **{best}**, reported on test "

@@ -41,6 +41,14 @@ DESCRIPTIONS = {
                         "need client_mods:=train=flwr.clientapp.mod:fixedclipping_mod (flame_server.privacy)",
     "dp_noise_multiplier": "differential privacy: Gaussian noise of this many clipping norms added to the sum of "
                            "the updates each round (needs dp_clipping_norm)",
+    "secure_aggregation": "SecAgg+ around FedAvg: the aggregator sees only the sum of the updates; its robots host "
+                          "flame_client.apps.bc_secagg:app (flame_server.secure_aggregation)",
+    "secagg_num_shares": "secure aggregation: robots each robot's key is shared with, a number or a fraction "
+                         "(at most 1) of the round's robots",
+    "secagg_reconstruction_threshold": "secure aggregation: shares that rebuild a dropped robot's key, a number or "
+                                       "a fraction (at most 1) of the shares",
+    "secagg_max_weight": "secure aggregation: the largest sample count a robot's update is weighted by (more is "
+                         "counted as this); larger costs quantisation precision",
 }
 
 
@@ -64,6 +72,10 @@ class FlameConfig:
     overwrite: bool = False
     dp_clipping_norm: float = 0.0
     dp_noise_multiplier: float = 0.0
+    secure_aggregation: bool = False
+    secagg_num_shares: float = 1.0
+    secagg_reconstruction_threshold: float = 0.67
+    secagg_max_weight: float = 10_000.0
 
     def __post_init__(self):
         if self.num_rounds < 1:
@@ -81,6 +93,9 @@ class FlameConfig:
         for name in ("dp_clipping_norm", "dp_noise_multiplier"):
             if not 0.0 <= getattr(self, name) < float("inf"):
                 raise StartupError(f"{name} must be a finite number at least 0, got {getattr(self, name)}")
+        for name in ("secagg_num_shares", "secagg_reconstruction_threshold", "secagg_max_weight"):
+            if not 0.0 < getattr(self, name) < float("inf"):
+                raise StartupError(f"{name} must be a finite number above 0, got {getattr(self, name)}")
         if self.dp_noise_multiplier and not self.dp_clipping_norm:
             raise StartupError(f"dp_noise_multiplier {self.dp_noise_multiplier} needs dp_clipping_norm: noise is "
                                "scaled to the clipping norm")

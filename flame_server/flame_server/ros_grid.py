@@ -54,6 +54,7 @@ SERVER_POLL_S = 0.05   # how often sends waiting for a robot's instruction serve
 SERVER_WAIT_S = 30.0   # how long a robot's instruction server may take to be discovered
 REPLIES_REMEMBERED = 4096  # reply ids taken, to refuse a replayed reply
 GOAL_SUCCEEDED = 4     # action_msgs/GoalStatus.STATUS_SUCCEEDED
+FLAME_ARRAYS_KEY = "arrays"  # where Flower's message-API strategies put the global model
 
 
 @dataclass
@@ -155,13 +156,20 @@ class RosGrid(Grid):
                 expectation=Expectation(
                     instruction_id=message.metadata.message_id, client_id=client.client_id,
                     server_round=instruction.header.round, arrays=array_specs(message.content),
-                    mirrors_arrays=(self._flame_protocol and message.metadata.message_type.startswith("train")),
+                    mirrors_arrays=self._mirrored(message),
                     **self._examples_bound(client)),
             )
             with self._cond:
                 self._pending[message.metadata.message_id] = pending
             self._send_goal(pending, Instruction.Goal(message=instruction))
         return [message.metadata.message_id for message in messages]
+
+    def _mirrored(self, message: Message) -> bool:
+        """Whether the reply must carry the sent arrays back: a FLAME protocol train message, which holds the
+        global model under the message API's key (the FLAME ServerApp's SecAgg+ rounds send legacy messages,
+        answered by config records)."""
+        return (self._flame_protocol and message.metadata.message_type.startswith("train")
+                and FLAME_ARRAYS_KEY in message.content.array_records)
 
     def _examples_bound(self, client: ClientEntry) -> dict:
         """The most num-examples a robot's reply may claim: what the operator states, else what the robot

@@ -141,7 +141,9 @@ class RoundRecord:
 
     @property
     def updates_aggregated(self) -> int:
-        return sum(r.accepted for r in self.replies if r.is_train)
+        """Robots whose train replies were accepted: one update each (a SecAgg+ round takes four replies of a
+        robot for its one masked update)."""
+        return len({r.client_id for r in self.replies if r.is_train and r.accepted})
 
     def save(self, run_dir: Path) -> Path:
         payload = asdict(self)

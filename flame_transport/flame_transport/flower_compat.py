@@ -9,7 +9,8 @@ On a Flower upgrade this is the file to check: everything else uses `flwr.app`, 
 - the `key=value` config syntax of `--run-config` / `--node-config`;
 - the bytes inside a Flower `Array` (NumPy .npy), read without copying;
 - watching a strategy's aggregation (timing and per-round metrics): `Strategy.start` has no hook;
-- resuming a run: Flower's round loop from a given round, and a strategy's state between rounds.
+- resuming a run: Flower's round loop from a given round, and a strategy's state between rounds;
+- where a legacy workflow (SecAgg+'s) keeps its round and global arrays.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ import numpy as np
 from flwr.app import Array, ArrayRecord, Message, MetricRecord
 from flwr.common.config import parse_config_args
 from flwr.common.constant import SUPERLINK_NODE_ID, SType
+from flwr.server.workflow.constant import MAIN_CONFIGS_RECORD, MAIN_PARAMS_RECORD
+from flwr.server.workflow.constant import Key as LegacyKey
 from flwr.serverapp.strategy import Strategy
 from flwr.supercore.run import Run
 from flwr.supercore.task_identity import TaskIdentity
@@ -178,3 +181,10 @@ def restore_strategy(state: bytes) -> Strategy:
     if not isinstance(strategy, Strategy):
         raise TypeError(f"the saved strategy state holds a {type(strategy).__name__}, not a Flower Strategy")
     return strategy
+
+
+def legacy_round(context) -> tuple[int, ArrayRecord]:
+    """The round a legacy workflow (`flwr.server.workflow.DefaultWorkflow` on a `LegacyContext`) is in, and
+    its global arrays: the workflow keeps both in the context's state records, under its own constants."""
+    return (int(context.state.config_records[MAIN_CONFIGS_RECORD][LegacyKey.CURRENT_ROUND]),
+            context.state.array_records[MAIN_PARAMS_RECORD])

@@ -20,16 +20,18 @@ Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
 Train config from the strategy: local-epochs, batch-size, learning-rate, weight-decay, augment,
 state-dropout (flame_learning.training.TrainConfig).
 
-`flame_client.apps.byzantine` wraps `train_reply` and `robot_setup` for its attacks; the training
-itself lives only here.
+`flame_client.apps.byzantine` wraps `train_reply` and `robot_setup` for its attacks, and
+`flame_client.apps.bc_secagg` serves `train_weights` and `evaluate_weights` through Flower's legacy client
+API (which SecAgg+ speaks); the training itself lives only here.
 """
 
 from __future__ import annotations
 
 import functools
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 
+import numpy as np
 import torch
 from flwr.app import ArrayRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
@@ -59,27 +61,45 @@ def _client_data(bag_dir: str, image_size: int, train_fraction: float, seed: int
     return load_client_data(bag_dir, image_size, train_fraction, seed, demos, topics, labels)
 
 
+def _flower_config(msg: Message) -> Mapping:
+    return msg.content["config"] if "config" in msg.content else {}
+
+
 def robot_setup(msg: Message, context: Context) -> tuple[BCPolicy, ClientData, int]:
     """The global model of `msg` as a policy, the robot's demonstrations and its seed."""
+    return setup_policy(msg.content["arrays"], _flower_config(msg), context)
+
+
+def setup_policy(weights: ArrayRecord | Sequence[np.ndarray], flower_config: Mapping,
+                 context: Context) -> tuple[BCPolicy, ClientData, int]:
+    """The global model as a policy (`weights` by name, or in the policy's state_dict order as Flower's
+    legacy API sends them), the robot's demonstrations and its seed."""
     config = context.node_config
     if "bag-dir" not in config:
         raise ValueError("node_config has no 'bag-dir' (the robot's demonstration folder)")
     threads = int(config.get("torch-threads", 0))
     if threads:
         torch.set_num_threads(threads)
-    policy = _policy_config(msg, config)
+    policy = _policy_config(flower_config, config)
     seed = int(config.get("seed", 0))
     demos = int(config["demos"]) if "demos" in config else None
     data = _client_data(str(config["bag-dir"]), policy.image_size, float(config.get("train-fraction", 0.9)), seed,
                         demos, BagTopics.from_node_config(config), policy.labels)
     model = policy_from(policy)
-    model.load_state_dict(msg.content["arrays"].to_torch_state_dict())
+    model.load_state_dict(weights.to_torch_state_dict() if isinstance(weights, ArrayRecord)
+                          else _in_order(model, weights))
     return model.to(resolve_device(str(config.get("device", "auto")))), data, seed
 
 
-def _policy_config(msg: Message, node_config) -> PolicyConfig:
+def _in_order(model: BCPolicy, weights: Sequence[np.ndarray]) -> dict[str, torch.Tensor]:
+    names = list(model.state_dict())
+    if len(weights) != len(names):
+        raise ValueError(f"{len(weights)} arrays for a policy of {len(names)} ({', '.join(names[:3])}, …)")
+    return {name: torch.from_numpy(np.asarray(w)) for name, w in zip(names, weights)}
+
+
+def _policy_config(flower_config: Mapping, node_config) -> PolicyConfig:
     """The policy the instruction's weights are for: its `model-args`, else the node config's keys."""
-    flower_config = msg.content["config"] if "config" in msg.content else {}
     if MODEL_ARGS_KEY in flower_config:
         try:
             policy = PolicyConfig.from_json(json.loads(str(flower_config[MODEL_ARGS_KEY])))
@@ -102,17 +122,22 @@ def train_reply(msg: Message, context: Context,
                 poison: Callable[[Samples, int], Samples] | None = None) -> Message:
     """Train the global model on the robot's demonstrations and reply with the result; `poison`
     (a data-poisoning attack) may first replace the training samples, given them and a seed."""
-    model, data, seed = robot_setup(msg, context)
-    flower_config = msg.content["config"] if "config" in msg.content else {}
+    state, metrics = train_weights(msg.content["arrays"], _flower_config(msg), context, poison)
+    return Message(content=RecordDict({"arrays": ArrayRecord(state), "metrics": MetricRecord(metrics)}),
+                   reply_to=msg)
+
+
+def train_weights(weights: ArrayRecord | Sequence[np.ndarray], flower_config: Mapping, context: Context,
+                  poison: Callable[[Samples, int], Samples] | None = None) -> tuple[dict[str, torch.Tensor], dict]:
+    """The global model trained on the robot's demonstrations (its state_dict) and the train metrics."""
+    model, data, seed = setup_policy(weights, flower_config, context)
     server_round = int(flower_config.get("server-round", 0))
     config = TrainConfig.from_flower(flower_config, seed=seed * 100_003 + server_round)
     samples = data.train if poison is None else poison(data.train, config.seed)
     loss = train(model, samples, config, on_epoch=lambda epoch, loss: report(
         stage="training", epoch=epoch, total_epochs=config.local_epochs, loss=loss,
         fraction=epoch / config.local_epochs))
-    metrics = {"num-examples": len(samples), "train_loss": loss}
-    return Message(content=RecordDict({"arrays": ArrayRecord(model.cpu().state_dict()),
-                                       "metrics": MetricRecord(metrics)}), reply_to=msg)
+    return model.cpu().state_dict(), {"num-examples": len(samples), "train_loss": loss}
 
 
 @app.train()
@@ -122,9 +147,14 @@ def train_policy(msg: Message, context: Context) -> Message:
 
 @app.evaluate()
 def evaluate_policy(msg: Message, context: Context) -> Message:
-    model, data, _seed = robot_setup(msg, context)
+    metrics = evaluate_weights(msg.content["arrays"], _flower_config(msg), context)
+    return Message(content=RecordDict({"metrics": MetricRecord(metrics)}), reply_to=msg)
+
+
+def evaluate_weights(weights: ArrayRecord | Sequence[np.ndarray], flower_config: Mapping, context: Context) -> dict:
+    """The global model's action RMSE on the robot's validation split."""
+    model, data, _seed = setup_policy(weights, flower_config, context)
     if not len(data.validation):
         raise ValueError(f"{context.node_config['bag-dir']} has too few demonstrations for a validation split "
                          "(at least 2 are needed)")
-    metrics = {"num-examples": len(data.validation), "val_rmse": action_rmse(model, data.validation)}
-    return Message(content=RecordDict({"metrics": MetricRecord(metrics)}), reply_to=msg)
+    return {"num-examples": len(data.validation), "val_rmse": action_rmse(model, data.validation)}

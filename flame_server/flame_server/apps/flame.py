@@ -10,6 +10,9 @@ last round it recorded, with the strategy's state and the random generators as t
 folder of another configuration, of a finished run, or with rounds but nothing to resume them from
 (a deleted or damaged resume.pkl or checkpoint) is refused with exit 2, nothing changed; with
 `overwrite` the run starts over there. The run keeps its first process's run id.
+
+With `secure_aggregation` the rounds are SecAgg+ around FedAvg (flame_server.secure_aggregation), recorded
+and evaluated the same way; such a run cannot be resumed.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from rclpy.logging import get_logger
 
 from flame_learning.checkpoints import MODEL_ARGS_KEY, model_path, model_spec
 from flame_learning.evaluation import CentralEvaluator
-from flame_server import privacy
+from flame_server import privacy, secure_aggregation
 from flame_server.flame_config import FlameConfig
 from flame_server.run_records import (
     ResumeState,
@@ -39,7 +42,13 @@ from flame_server.run_records import (
 from flame_server.run_writer import RunWriter
 from flame_server.strategies import build_strategy, infeasibility
 from flame_transport.errors import short
-from flame_transport.flower_compat import continue_rounds, observe_aggregation, restore_strategy, strategy_state
+from flame_transport.flower_compat import (
+    AggregationLog,
+    continue_rounds,
+    observe_aggregation,
+    restore_strategy,
+    strategy_state,
+)
 from flame_transport.loading import load_object
 from flame_transport.node_runner import StartupError
 from flame_transport.provenance import provenance
@@ -143,6 +152,9 @@ def _with_differential_privacy(strategy, config: FlameConfig):
 @app.main()
 def main(grid: Grid, context: Context) -> None:
     config = FlameConfig.from_run_config(context.run_config)
+    if config.secure_aggregation:
+        _main_secure(grid, context, config)
+        return
     try:
         strategy = build_strategy(config.strategy, min_clients=config.min_clients,
                                   fraction_train=config.fraction_train, fraction_evaluate=config.fraction_evaluate,
@@ -185,4 +197,30 @@ def main(grid: Grid, context: Context) -> None:
         continue_rounds(watched, grid, ArrayRecord(load_model(config.run_dir, resume.round)),
                         first_round=resume.round + 1, num_rounds=config.num_rounds, timeout=config.round_timeout,
                         train_config=train_config, evaluate_config=evaluate_config, evaluate_fn=writer.end_of_round)
+    writer.finish()
+
+
+def _main_secure(grid: Grid, context: Context, config: FlameConfig) -> None:
+    """The run's rounds under SecAgg+ (flame_server.secure_aggregation)."""
+    refusal = secure_aggregation.refusal(config)
+    if refusal:
+        raise StartupError(refusal)
+    make_model, model = _initial_model(config)
+    Path(config.run_dir).mkdir(parents=True, exist_ok=True)
+    resume, run_id = _run_to_resume(config, context.run_id)
+    if resume is not None:
+        raise StartupError(f"run_dir {config.run_dir} holds a secure-aggregation run stopped after round "
+                           f"{resume.round}; Flower's SecAgg+ workflow always begins at round 1, so it cannot go "
+                           f"on: {START_OVER_HINT}")
+    aggregation = AggregationLog()
+    evaluator = CentralEvaluator(config.evaluation, make_model, log=logger.info) if config.evaluation else None
+    writer = RunWriter(config.run_dir, run_id, config.strategy, config.num_rounds, grid, aggregation,
+                       evaluator, logger, model_spec(config.model, config.model_args))
+    writer.min_replies, writer.max_short_rounds = config.min_replies or config.min_clients, config.max_short_rounds
+    shape = {MODEL_ARGS_KEY: json.dumps(config.model_args)}
+    logger.info(f"run {run_id}: SecAgg+ around FedAvg, {config.num_rounds} round(s), waiting for "
+                f"{config.min_clients} client(s) hosting {secure_aggregation.CLIENT_APP}; writing to {config.run_dir}")
+    secure_aggregation.run_rounds(grid, context, config, model, writer, aggregation,
+                                  {**config.train_config, **shape}, {**config.evaluate_config, **shape},
+                                  say=logger.info)
     writer.finish()
