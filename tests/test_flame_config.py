@@ -37,8 +37,23 @@ def test_defaults_and_typed_values():
     ({"evaluation": '{"task": "fly"}'}, "evaluation: missing key(s) validation_envs, test_envs"),
     ({"num_round": 3}, "unknown parameter(s) num_round (did you mean num_rounds?)"),
     ({"strategy_args": "{}", "strategy_args.beta": 0.2}, "'strategy_args' is given both as a value and as a mapping"),
+    ({"secagg_max_weight": 0.0}, "secagg_max_weight must be a finite number above 0, got 0.0"),
 ])
 def test_bad_values_are_named(run_config, message):
     with pytest.raises(StartupError) as refused:
         FlameConfig.from_run_config(run_config)
     assert message in str(refused.value)
+
+
+@pytest.mark.parametrize("run_config, message", [
+    ({"strategy": "krum"}, "strategy 'krum' needs more than the sum"),
+    ({"dp_clipping_norm": 1.0}, "secure aggregation with differential privacy is not offered yet"),
+    ({"strategy_args": '{"server_momentum": 0.9}'}, "takes min_train_nodes and min_evaluate_nodes of strategy_args, "
+                                                     "not server_momentum"),
+    ({"strategy_args": '{"min_train_nodes": 4}'}, ""),
+])
+def test_what_secure_aggregation_cannot_hide_behind_its_sum_is_refused_by_name(run_config, message):
+    from flame_server import secure_aggregation
+
+    config = FlameConfig.from_run_config({"secure_aggregation": True, **run_config})
+    assert (message in secure_aggregation.refusal(config)) and bool(secure_aggregation.refusal(config)) == bool(message)
