@@ -9,7 +9,6 @@ makes it the "trivial training" of the transport benchmark.
 import time
 
 import numpy as np
-import torch
 from flwr.app import Array, ArrayRecord, Context, Message, MetricRecord, RecordDict
 from flwr.clientapp import ClientApp
 
@@ -20,8 +19,11 @@ LEARNING_RATE = 0.5
 app = ClientApp()
 
 
-def make_model() -> torch.nn.Module:
-    """A small initial global model for toy federations."""
+def make_model():
+    """A small initial global model for toy federations (a torch.nn.Module). Torch is imported here, for the
+    aggregator: the ClientApp itself needs only NumPy, so a robot hosting it stays lean."""
+    import torch
+
     torch.manual_seed(0)
     return torch.nn.Sequential(torch.nn.Linear(4, 3), torch.nn.ReLU(), torch.nn.Linear(3, 2))
 
