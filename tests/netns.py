@@ -233,6 +233,26 @@ class Topology:
         return counter("rx"), counter("tx")
 
 
+def fleet_on_network(log_dir: Path, hosts: list[str]):
+    """For a test fixture (`yield from`): a Fleet logging to `log_dir` and a built Topology of `hosts`; the
+    test is skipped where namespaces cannot be made, and the processes stop before the namespaces go."""
+    import pytest
+    from fleet import Fleet
+
+    reason = unavailable_reason()
+    if reason:
+        pytest.skip(f"cannot build the test's network: {reason}")
+    fleet = Fleet(log_dir)
+    net = Topology(hosts).build()
+    try:
+        yield fleet, net
+    finally:
+        try:
+            fleet.close()  # the processes first: a namespace with a process inside outlives its name
+        finally:
+            net.close()
+
+
 def remove_stale() -> None:
     """Delete topologies of earlier runs whose process is gone."""
     listed = _ip("netns", "list", check=False).stdout

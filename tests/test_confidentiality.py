@@ -11,9 +11,9 @@ import sys
 import numpy as np
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
-from fleet import TESTS_DIR, Fleet
+from fleet import TESTS_DIR
 from flwr.app import Array, ArrayRecord, Message, MetricRecord, RecordDict
-from netns import Topology, unavailable_reason
+from netns import fleet_on_network
 from rclpy.serialization import deserialize_message, serialize_message
 
 from flame_msgs import msg as ros
@@ -162,18 +162,7 @@ def test_a_sealed_global_model_reads_as_rclpy_would_send_it_and_opens_with_the_i
 
 @pytest.fixture
 def network(tmp_path):
-    reason = unavailable_reason()
-    if reason:
-        pytest.skip(f"cannot build the test's network: {reason}")
-    fleet = Fleet(tmp_path / "logs")
-    net = Topology(["robot"]).build()
-    try:
-        yield fleet, net
-    finally:
-        try:
-            fleet.close()  # the processes first: a namespace with a process inside outlives its name
-        finally:
-            net.close()
+    yield from fleet_on_network(tmp_path / "logs", ["robot"])
 
 
 def weights_bytes(run_dir, server_round: int) -> dict[str, bytes]:

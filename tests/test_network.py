@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import pytest
 from fleet import TESTS_DIR, Fleet, Process, train_replies
-from netns import Topology, shared_memory_segments, unavailable_reason
+from netns import Topology, fleet_on_network, shared_memory_segments
 
 from flame_server.run_records import RoundRecord, RunSummary
 
@@ -48,18 +48,7 @@ def logged_by(host: Process, robot: str, text: str) -> bool:
 
 @pytest.fixture
 def network(tmp_path):
-    reason = unavailable_reason()
-    if reason:
-        pytest.skip(f"cannot build the test's network: {reason}")
-    fleet = Fleet(tmp_path / "logs")
-    net = Topology(list(HOSTS)).build()
-    try:
-        yield fleet, net
-    finally:
-        try:
-            fleet.close()  # the processes first: a namespace with a process inside outlives its name
-        finally:
-            net.close()
+    yield from fleet_on_network(tmp_path / "logs", list(HOSTS))
 
 
 def wait_until(condition, timeout: float, process: Process, what: str) -> None:
