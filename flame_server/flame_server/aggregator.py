@@ -24,7 +24,6 @@ import rclpy
 import torch
 from flwr.app import Context, RecordDict
 from flwr.serverapp import ServerApp
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.validate_full_topic_name import validate_full_topic_name
 from std_msgs.msg import String
@@ -95,15 +94,15 @@ PROGRESS_PERIOD_S = 2.0
 
 class Liveness:
     """Heartbeats taken on a node and executor of their own: a fleet of hundreds beats hundreds of
-    times a second, and rclpy's executor costs per message grow with the entities it watches (the
-    aggregator's action clients, one per robot instructed). Its node is `<aggregator>/_liveness`,
-    hidden, and takes no remapping of the aggregator's."""
+    times a second, and there they neither wait behind registrations nor slow them. The executor is
+    rclpy's EventsExecutor, which costs less per message than its Python ones. Its node is
+    `<aggregator>/_liveness`, hidden, and takes no remapping of the aggregator's."""
 
     def __init__(self, owner: Node, topic: str, on_heartbeat):
         self.node = rclpy.create_node("_liveness", namespace=owner.get_fully_qualified_name(),
                                       context=owner.context, use_global_arguments=False)
         self.node.create_subscription(Heartbeat, topic, on_heartbeat, names.HEARTBEAT_QOS)
-        self._spinner = BackgroundSpinner(self.node, name="liveness")
+        self._spinner = BackgroundSpinner(self.node, name="liveness", event_driven=True)
 
     def close(self) -> None:
         self._spinner.close()
@@ -154,7 +153,6 @@ class AggregatorNode(Node):
                                       "in clear (seal_payloads is false): any node on the domain can read them"))
 
         self.registry = ClientRegistry(own["heartbeat_timeout"])
-        self.actions_group = MutuallyExclusiveCallbackGroup()  # see RosGrid: sends must not interleave
         me = self.get_fully_qualified_name()
         self.create_service(RegisterClient, names.register_service(me), self._on_register,
                             qos_profile=names.REGISTRATION_QOS)
@@ -299,6 +297,8 @@ class AggregatorNode(Node):
 
     def destroy_node(self):
         self._liveness.close()
+        if self._grid is not None:
+            self._grid.close()
         return super().destroy_node()
 
     # -- progress, for dashboards such as `flame demo` -------------------------------------
@@ -329,10 +329,12 @@ class AggregatorNode(Node):
 
     # -- hosting the ServerApp -----------------------------------------------------------
     def make_grid(self) -> RosGrid:
+        if self._grid is not None:
+            self._grid.close()
         outbox = Outbox(self.model_publisher, self.verdict_publisher,
                         signer=None if self.keys is None else self.keys.signer,
                         sealing=self.payload_key_pair is not None)
-        grid = RosGrid(self, self.registry, self.run_id, outbox, self.actions_group, limits=self.limits,
+        grid = RosGrid(self, self.registry, self.run_id, outbox, limits=self.limits,
                        keys=self.keys, flame_protocol=self.server_app_spec == DEFAULT_SERVER_APP)
         grid.on_progress = self._on_progress
         self._grid = grid

@@ -11,12 +11,13 @@ What goes out (instructions, the global model they share, verdicts) is encoded, 
 published by the grid's `Outbox` (flame_server.outbox). In an authenticated fleet (`keys`) a reply
 counts only when signed by its robot's key, for the instruction it answers, in this run, once;
 anything else on the robot's action name is dropped before rclpy takes it for the answer
-(`VerifyingActionClient`), so the robot's own answer still gets through.
+(`VerifyingActionClient`), so the robot's own answer still gets through. The action clients live on
+a node and executor of their own (flame_server.instruction_clients), whose cost per message does not
+grow with the fleet.
 """
 
 from __future__ import annotations
 
-import queue
 import threading
 import time
 import uuid
@@ -45,12 +46,11 @@ from flame_transport.validation import (
     record_signature,
 )
 
+from .instruction_clients import InstructionClients
 from .outbox import Outbox
 from .registry import ClientEntry, ClientRegistry
 from .run_records import PushStats, ReplyRecord
-from .verifying_action_client import VerifyingActionClient
 
-SERVER_POLL_S = 0.05   # how often sends waiting for a robot's instruction server are retried
 SERVER_WAIT_S = 30.0   # how long a robot's instruction server may take to be discovered
 REPLIES_REMEMBERED = 4096  # reply ids taken, to refuse a replayed reply
 GOAL_SUCCEEDED = 4     # action_msgs/GoalStatus.STATUS_SUCCEEDED
@@ -83,12 +83,12 @@ class GridLedger:
 
 
 class RosGrid(Grid):
-    def __init__(self, node: Node, registry: ClientRegistry, run_id: int, outbox: Outbox, actions_group,
+    def __init__(self, node: Node, registry: ClientRegistry, run_id: int, outbox: Outbox,
                  poll_interval: float = 0.05, limits: ReplyLimits = ReplyLimits(), keys: AggregatorKeys | None = None,
                  flame_protocol: bool = True):
         """`flame_protocol`: the FLAME ServerApp's rule, a train reply carries the sent arrays back. Other
         ServerApps' replies are checked by what they hold (SecAgg+'s stages are train messages answered
-        by config records)."""
+        by config records). `close()` stops the grid's instruction clients."""
         self._node = node
         self._flame_protocol = flame_protocol
         # Train instructions sent through send_and_receive, and the replies to them the ServerApp got as
@@ -99,19 +99,7 @@ class RosGrid(Grid):
         self._keys = keys
         self._by_goal: dict[bytes, _Pending] = {}  # goal uuid -> its pending instruction, while pending
         self._replies_taken = SeenIds(REPLIES_REMEMBERED)
-        # rclpy's ActionClient sends a request, then files its future: if the executor takes
-        # the response in between, the response is dropped ("Ignoring unexpected goal
-        # response") and the goal hangs. So every send runs on the executor, in the mutually
-        # exclusive callback group of the action clients, where no response can interleave.
-        self._dispatch_queue: queue.SimpleQueue = queue.SimpleQueue()
-        self._dispatcher = node.create_guard_condition(self._run_dispatched, callback_group=actions_group)
-        # One action client per instruction action name, made when a robot is first instructed, so a
-        # registration costs the same however large the fleet, and never destroyed while the run lives
-        # (pulling one from under the executor or a pending goal crashes rclpy).
-        self._actions_group = actions_group
-        self._action_clients: dict[str, VerifyingActionClient] = {}
-        self._awaiting_server: list[Callable[[], None]] = []  # sends waiting for a new client's discovery
-        node.create_timer(SERVER_POLL_S, self._retry_sends, callback_group=actions_group)
+        self._clients = InstructionClients(node, judge_goal=self._judge_goal, judge_result=self._judge_result)
         self._registry = registry
         self._run = empty_run(run_id)
         self._poll_interval = poll_interval
@@ -122,6 +110,9 @@ class RosGrid(Grid):
         self.ledger = GridLedger()
         # (client id, server round, feedback): the robots' progress as they report it.
         self.on_progress: Callable[[str, int, Instruction.Feedback], None] | None = None
+
+    def close(self) -> None:
+        self._clients.close()
 
     # -- Grid interface --------------------------------------------------------------
     def set_run(self, run: Run) -> None:
@@ -266,33 +257,6 @@ class RosGrid(Grid):
             raise ValueError(f"no registered client has node id {message.metadata.dst_node_id}")
         return client
 
-    def _dispatch(self, call) -> None:
-        self._dispatch_queue.put(call)
-        self._dispatcher.trigger()
-
-    def _run_dispatched(self) -> None:
-        while True:
-            try:
-                call = self._dispatch_queue.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                call()
-            except Exception as err:  # noqa: BLE001 - one failed send must not strand the others queued
-                self._node.get_logger().error(f"dispatched call failed: {type(err).__name__}: {short(err)}")
-
-    def _retry_sends(self) -> None:
-        waiting, self._awaiting_server = self._awaiting_server, []
-        for send in waiting:
-            send()
-
-    def _action_client(self, action: str) -> VerifyingActionClient:
-        if action not in self._action_clients:
-            self._action_clients[action] = VerifyingActionClient(
-                self._node, Instruction, action, judge_goal=self._judge_goal, judge_result=self._judge_result,
-                callback_group=self._actions_group)
-        return self._action_clients[action]
-
     def _judge_goal(self, response) -> str:
         if self._keys is not None and not response.accepted:
             return "a refusal cannot be authenticated (another action server may be answering for the robot)"
@@ -330,13 +294,13 @@ class RosGrid(Grid):
                 if pending.expectation.instruction_id not in self._pending:
                     return  # given up on while its robot's instruction server was being discovered
             try:
-                client = self._action_client(pending.client.instruction_action)
+                client = self._clients.client(pending.client.instruction_action)
                 if not client.server_is_ready():
                     if time.monotonic() - pending.sent_at > SERVER_WAIT_S:
                         self._fail(pending, NodeUnavailable.CODE, f"no instruction server answers "
                                    f"{pending.client.instruction_action} within {SERVER_WAIT_S:g} s")
                     else:
-                        self._awaiting_server.append(send)
+                        self._clients.retry_later(send)
                     return
                 goal_uuid = UUID(uuid=list(uuid.uuid4().bytes))
                 with self._cond:
@@ -349,7 +313,7 @@ class RosGrid(Grid):
                 return
             future.add_done_callback(lambda f, p=pending: self._on_goal_response(p, f))
 
-        self._dispatch(send)
+        self._clients.call_soon(send)
 
     def _feedback(self, pending: _Pending, feedback_msg) -> None:
         if self._keys is None:  # feedback is a sign of life too, where it cannot be forged for free
@@ -368,7 +332,7 @@ class RosGrid(Grid):
                        f"'{pending.client.client_id}' refused the instruction (busy or shutting down)")
             return
         pending.goal_handle = goal_handle
-        self._dispatch(lambda: goal_handle.get_result_async().add_done_callback(
+        self._clients.call_soon(lambda: goal_handle.get_result_async().add_done_callback(
             lambda f, p=pending: self._on_result(p, f)))
 
     def _on_result(self, pending: _Pending, future) -> None:
@@ -490,4 +454,4 @@ class RosGrid(Grid):
                 self._node.get_logger().warning(f"could not cancel the instruction to '{pending.client.client_id}': "
                                                 f"{type(err).__name__}: {err}")
 
-        self._dispatch(cancel)
+        self._clients.call_soon(cancel)

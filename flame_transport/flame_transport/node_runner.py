@@ -104,11 +104,13 @@ class BackgroundSpinner:
     """`node` spun on a thread of its own, for code whose main thread waits on what the node receives
     (a driver check, a policy driving a robot over ROS). `close()` ends the thread's loop and joins it
     before the executor and the node go: destroyed under a waiting executor, they can abort the process
-    at exit ("terminate called without an active exception")."""
+    at exit ("terminate called without an active exception"). `event_driven` spins rclpy's EventsExecutor,
+    whose cost per message does not grow with the node's entities (it takes no guard conditions)."""
 
-    def __init__(self, node: Node, name: str | None = None):
+    def __init__(self, node: Node, name: str | None = None, event_driven: bool = False):
         self.node = node
-        self.executor = SingleThreadedExecutor(context=node.context)
+        self.executor = (EventsExecutor(context=node.context) if event_driven
+                         else SingleThreadedExecutor(context=node.context))
         self.executor.add_node(node)
         self._stopping = threading.Event()
         self._thread = threading.Thread(target=spin_serving, args=(self.executor, node, self._stopping), daemon=True,
