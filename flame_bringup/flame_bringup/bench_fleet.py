@@ -7,7 +7,9 @@ training: the global model nudged, so costs are the federation's own), the real 
 and ROS grid in this process, authenticated, driving FedAvg rounds that sample 20 robots (the
 paper's 20 of 400). Measured: registration time, idle CPU and RSS per robot (fleet hosts) and of
 the aggregator, round wall time and its overhead beyond the slowest robot's training, and the
-payload bytes a round puts on the wire. The smallest fleet is the baseline of the ratios.
+payload bytes a round puts on the wire. The smallest fleet is the baseline of the ratios. First, what
+one executor wake-up costs with as many idle action clients as each fleet has robots, under rclpy's
+Python executor and under the EventsExecutor the aggregator's instruction clients spin on.
 """
 
 from __future__ import annotations
@@ -23,14 +25,49 @@ from pathlib import Path
 import rclpy
 from flwr.app import ArrayRecord
 from flwr.serverapp.strategy import FedAvg
+from rclpy.action import ActionClient
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.experimental import EventsExecutor
 
 from flame_bringup.bench_transport import BenchAggregator, ProcessUsage
 from flame_bringup.processes import start_node, stop_all
 from flame_learning.policy import make_policy
+from flame_msgs.action import Instruction
 from flame_transport.trust import generate_keys, robot_parameters
 
 SAMPLED = 20          # robots per round, as in the paper
 IDLE_WINDOW_S = 10.0  # how long idle CPU is measured
+WAKEUP_WINDOW_S = 2.0  # how long each executor's wake-ups are counted
+WAKEUP_TIMER_S = 0.0005  # a timer asking for more wake-ups than any executor here manages
+
+
+def wakeup_ms(action_clients: int, event_driven: bool) -> float:
+    """Milliseconds one executor wake-up takes on a node holding `action_clients` idle instruction action
+    clients (the aggregator's, one per robot instructed): a fast timer's callbacks are counted."""
+    node = rclpy.create_node(f"wakeup_{action_clients}_{int(event_driven)}")
+    clients = [ActionClient(node, Instruction, f"/bench_wakeup/robot_{i}/instruction") for i in range(action_clients)]
+    calls = [0]
+    node.create_timer(WAKEUP_TIMER_S, lambda: calls.__setitem__(0, calls[0] + 1))
+    executor = EventsExecutor() if event_driven else SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        started = time.monotonic()
+        while time.monotonic() - started < WAKEUP_WINDOW_S:
+            executor.spin_once(timeout_sec=0.1)
+        return 1e3 * (time.monotonic() - started) / max(calls[0], 1)
+    finally:
+        executor.shutdown()
+        for client in clients:
+            client.destroy()
+        node.destroy_node()
+
+
+def wakeup_table(sizes: list[int]) -> str:
+    """Python executor against EventsExecutor (the aggregator's instruction clients' own), per fleet size."""
+    rows = [(n, wakeup_ms(n, False), wakeup_ms(n, True)) for n in [0, *sizes]]
+    lines = ["  idle action clients  SingleThreadedExecutor (ms/wake-up)  EventsExecutor (ms/wake-up)  ratio"]
+    lines += [f"  {n:>19}  {py:>35.2f}  {ev:>27.2f}  {py / ev:>5.1f}x" for n, py, ev in rows]
+    return "\n".join(lines)
 @dataclass
 class FleetFigures:
     robots: int
@@ -143,11 +180,14 @@ def run_fleet_benchmark(args) -> int:
     rclpy.init()
     figures = []
     try:
+        print("executor wake-up cost with the action clients of a fleet of each size ...", flush=True)
+        wakeups = wakeup_table(sizes)
         for robots in sizes:
             print(f"[{len(figures) + 1}/{len(sizes)}] {robots} robots ...", flush=True)
             figures.append(measure(robots, args.per_host, args.rounds, arrays, model_mb, work, env))
     finally:
         rclpy.try_shutdown()
+    print(wakeups)
     print(table(figures))
     print(f"(logs in {work})")
     return 0

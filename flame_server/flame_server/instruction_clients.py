@@ -5,8 +5,8 @@ fleet of hundreds means hundreds of them. rclpy's Python executors rebuild their
 every entity of their nodes at each wake-up and look each ready waitable up in a list, so every
 message pays for every client: measured on 2 cores, one wake-up took 1.0 ms with no action
 client, 2.5 ms with 100 and 17.6 ms with 400, and a round is hundreds of messages. rclpy's
-EventsExecutor (C++) reacts to each entity's own events: 0.5 ms at 400 (`tests/test_instruction_clients.py`
-checks the clients' cost stays flat). So the clients live on the hidden node `<aggregator>/_instructions`,
+EventsExecutor (C++) reacts to each entity's own events: 0.5 ms at 400 (`./flame bench fleet` prints
+both). So the clients live on the hidden node `<aggregator>/_instructions`,
 spun by an EventsExecutor on a thread of its own, and take no remapping of the aggregator's
 (robots' action names are absolute, from their registrations).
 
@@ -37,8 +37,11 @@ class InstructionClients:
                                       context=owner.context, use_global_arguments=False)
         self._log = owner.get_logger()
         self._judge_goal, self._judge_result = judge_goal, judge_result
-        # Made when a robot is first instructed, so a registration costs the same however large the
-        # fleet; never destroyed while the run lives (pulling one from under a pending goal crashes rclpy).
+        # Made when a robot is first instructed, not at its registration: idle clients cost nothing per
+        # message here, but DDS keeps matching and heartbeating their endpoints, and 400 made at registration
+        # (2,000 endpoints) slowed registration from 25 to 47 s and rounds from 3 to 8 s (`./flame bench
+        # fleet --robots 20 400`). Never destroyed while the run lives (pulling one from under a pending
+        # goal crashes rclpy).
         self._clients: dict[str, VerifyingActionClient] = {}
         self._retrying: list[Callable[[], None]] = []  # calls waiting for a new client's discovery
         self.node.create_timer(RETRY_PERIOD_S, self._retry)
@@ -63,7 +66,11 @@ class InstructionClients:
         return len(self._clients)
 
     def close(self) -> None:
-        self._spinner.close()
+        self._spinner.stop()
+        # rclpy's destroy_node leaves a node's action clients, and with them the node itself, alive.
+        for client in self._clients.values():
+            client.destroy()
+        self.node.destroy_node()
 
     def _guarded(self, call: Callable[[], None]) -> None:
         try:

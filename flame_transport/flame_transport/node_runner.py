@@ -117,10 +117,14 @@ class BackgroundSpinner:
                                         name=name)
         self._thread.start()
 
-    def close(self) -> None:
+    def stop(self) -> None:
+        """End the spinning: no callback of the node runs after this (its entities may then go)."""
         self._stopping.set()
         self._thread.join(timeout=SPINNER_STOP_S)
         self.executor.shutdown()
+
+    def close(self) -> None:
+        self.stop()
         self.node.destroy_node()
 
 
