@@ -7,7 +7,7 @@ training: the global model nudged, so costs are the federation's own), the real 
 and ROS grid in this process, authenticated, driving FedAvg rounds that sample 20 robots (the
 paper's 20 of 400). Measured: registration time, idle CPU and RSS per robot (fleet hosts) and of
 the aggregator, round wall time and its overhead beyond the slowest robot's training, and the
-payload bytes a round puts on the wire. The smallest fleet is the baseline of the ratios. First, what
+payload bytes a round puts on the wire. The smallest fleet is the baseline of the ratios. Last, what
 one executor wake-up costs with as many idle action clients as each fleet has robots, under rclpy's
 Python executor and under the EventsExecutor the aggregator's instruction clients spin on.
 """
@@ -180,11 +180,13 @@ def run_fleet_benchmark(args) -> int:
     rclpy.init()
     figures = []
     try:
-        print("executor wake-up cost with the action clients of a fleet of each size ...", flush=True)
-        wakeups = wakeup_table(sizes)
         for robots in sizes:
             print(f"[{len(figures) + 1}/{len(sizes)}] {robots} robots ...", flush=True)
             figures.append(measure(robots, args.per_host, args.rounds, arrays, model_mb, work, env))
+        # Last: making and dropping hundreds of action clients keeps DDS discovery busy for a while after,
+        # which slowed the next fleet's rounds three-fold.
+        print("executor wake-up cost with the action clients of a fleet of each size ...", flush=True)
+        wakeups = wakeup_table(sizes)
     finally:
         rclpy.try_shutdown()
     print(wakeups)
