@@ -103,6 +103,23 @@ def test_the_policy_config_travels_with_the_model_and_lies_are_refused(tmp_path)
     assert MODEL_ARGS_KEY == "model-args"
 
 
+def test_results_rewritten_in_docs_do_not_make_the_code_uncommitted(monkeypatch, tmp_path):
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "table.md").write_text("old\n")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "first")
+    monkeypatch.setenv("FLAME_ROOT", str(tmp_path))
+    (tmp_path / "docs" / "table.md").write_text("a grid's new cell\n")
+    assert provenance()["dirty"] is False
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert provenance()["dirty"] is True
+
+
 def test_a_run_names_the_code_that_made_it(monkeypatch):
     monkeypatch.setenv("FLAME_COMMAND", "./flame demo --preset smoke")
     code = provenance()

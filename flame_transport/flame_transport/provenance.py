@@ -13,6 +13,7 @@ from pathlib import Path
 
 # Set by `./flame` for the processes it starts, so a run records the command a person typed.
 COMMAND_ENV = "FLAME_COMMAND"
+NOT_CODE = "docs"  # the design and the results: a change there is not a change of the code
 
 
 def _git(root: Path, *args: str) -> str | None:
@@ -25,10 +26,12 @@ def _git(root: Path, *args: str) -> str | None:
 
 def provenance() -> dict:
     """The code a run is made by: the git revision of the checkout this process runs from, whether its
-    tracked files had changes, and the command line (`./flame`'s, else this process's)."""
+    tracked files had changes, and the command line (`./flame`'s, else this process's). docs/ holds no
+    code, and a grid run from a checkout rewrites its tracked results there: changes under it do not count."""
     root = Path(os.environ.get("FLAME_ROOT") or Path(__file__).resolve().parent)
     revision = _git(root, "rev-parse", "HEAD")
-    dirty = None if revision is None else bool(_git(root, "status", "--porcelain", "--untracked-files=no"))
+    dirty = None if revision is None else bool(
+        _git(root, "status", "--porcelain", "--untracked-files=no", "--", ":(top)", f":(exclude,top){NOT_CODE}"))
     command = os.environ.get(COMMAND_ENV) or " ".join(shlex.quote(a) for a in sys.argv)
     return {"revision": revision, "dirty": dirty, "command": command}
 
