@@ -12,6 +12,10 @@
    against the checksum every message is verified with anyway and against the round trip; and what
    sealing the weights adds (AES-256-GCM, flame_transport.confidentiality) to encoding and decoding a
    model-carrying message, against the same message in clear.
+4. Flower's own deployment engine (SuperLink + SuperNodes over gRPC/HTTP, insecure, loopback;
+   flame_bringup.flower_deployment) running the same FedAvg rounds of the same ServerApp logic, toy
+   ClientApp and payload, for each of `--flower-clients` (default: 2 and 10), each Flower round
+   interleaved with a FLAME-ROS round of as many robots and a raw TCP exchange of the same bytes.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from flwr.serverapp.strategy import FedAvg
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 
+from flame_bringup.flower_deployment import FlowerDeployment
 from flame_bringup.processes import start_robot_client, stop_all
 from flame_learning.policy import BCPolicy, num_parameters
 from flame_msgs.msg import Heartbeat
@@ -215,10 +220,16 @@ def bench_round_trip(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, pa
                 transport_s=transport)
 
 
+FLOWER_RUN_TIMEOUT_S = 3600.0  # one Flower round; at 20 clients on 2 cores it has taken 8 minutes
+
+
 def bench_round(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload: bytes, clients: int,
-                robot_pids: list[int]) -> dict:
+                robot_pids: list[int], sampled: int | None = None) -> dict:
+    """One FedAvg round over `sampled` of the `clients` robots (all by default)."""
+    sampled = sampled or clients
     strategy, aggregation = observe_aggregation(
-        FedAvg(fraction_evaluate=0.0, min_available_nodes=clients, min_train_nodes=clients))
+        FedAvg(fraction_train=sampled / clients, fraction_evaluate=0.0, min_available_nodes=clients,
+               min_train_nodes=sampled))
     agg.grid.ledger.drain()
     arrays = _new_model(arrays)
     before = ProcessUsage.of([os.getpid()]), ProcessUsage.of(robot_pids)
@@ -239,6 +250,27 @@ def bench_round(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload
                 overhead_s=overhead, tcp_s=tcp_s, server_usage=server_usage, robot_usage=robot_usage,
                 referenced=sum(p.referenced_records for p in pushes),
                 published_mb=sum(p.bytes_published for p in pushes) / 1e6)
+
+
+def bench_flower(agg: BenchAggregator, arrays: ArrayRecord, payload: bytes, robot_pids: list[int], clients: int,
+                 repeats: int, work: Path, env: dict) -> dict:
+    """Rounds of `clients` under Flower's deployment engine, each after a FLAME-ROS round of as many of the
+    robots, and a raw TCP exchange of the same bytes: interleaved, so that both see the same machine."""
+    deployment = FlowerDeployment(clients, work / f"flower_{clients}", env)
+    tcp = TcpEcho(len(payload), clients)
+    flame, flower, tcp_times = [], [], []
+    try:
+        for i in range(repeats):
+            flame.append(bench_round(agg, tcp, arrays, payload, len(robot_pids), robot_pids, sampled=clients)["wall_s"])
+            flower += deployment.run_rounds(1, timeout_s=FLOWER_RUN_TIMEOUT_S)
+            tcp_times.append(tcp.round_trip(payload))
+            print(f"  {clients} clients, pass {i + 1}/{repeats}: FLAME-ROS {flame[-1]:.2f} s, "
+                  f"Flower {flower[-1]:.2f} s", flush=True)
+    finally:
+        tcp.close()
+        deployment.close()
+    return dict(clients=clients, flame_s=statistics.median(flame), flower_s=statistics.median(flower),
+                tcp_s=statistics.median(tcp_times))
 
 
 def _best_of(repeats: int, work) -> float:
@@ -301,6 +333,9 @@ def shared_memory_mb(pid: int) -> float:
 
 
 def run_transport_benchmark(args) -> int:
+    if args.flower_clients and not 1 <= min(args.flower_clients) <= max(args.flower_clients) <= args.clients:
+        raise SystemExit(f"flame bench transport: --flower-clients must be between 1 and --clients ({args.clients}), "
+                         f"got {args.flower_clients}")
     env = dict(os.environ)
     env.setdefault("ROS_DOMAIN_ID", "77")
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -315,7 +350,7 @@ def run_transport_benchmark(args) -> int:
     procs: list[subprocess.Popen] = []
     agg = BenchAggregator(work / "run")
     try:
-        print("[1/3] round trip aggregator -> client -> aggregator (1 client) ...", flush=True)
+        print("[1/4] round trip aggregator -> client -> aggregator (1 client) ...", flush=True)
         procs.append(start_robot_client("bench_0", "flame_client.apps.toy:app", work / "logs", env=env))
         agg.wait_for_clients(1)
         shipped_node, = agg.grid.get_node_ids()
@@ -343,7 +378,7 @@ def run_transport_benchmark(args) -> int:
             ("  shared memory it maps, sized vs shipped", f"{shared_memory_mb(procs[1].pid):8.0f} MB  vs "
              f"{shared_memory_mb(procs[0].pid):.0f} MB ({sized_env[SEGMENT_ENV]} MB asked)"),
         ]))
-        print(f"[2/3] one FedAvg round with {args.clients} clients (trivial training); "
+        print(f"[2/4] one FedAvg round with {args.clients} clients (trivial training); "
               "starting clients ...", flush=True)
         for i in range(2, args.clients):
             procs.append(start_robot_client(f"bench_{i}", "flame_client.apps.toy:app", work / "logs", env=sized_env,
@@ -371,7 +406,7 @@ def run_transport_benchmark(args) -> int:
              f"peak {rd['robot_usage'].peak_mb:.0f} MB)"),
             ("  CPUs of this machine", f"{os.cpu_count():7d}"),
         ]))
-        print("[3/3] authentication (Ed25519) and sealing (AES-256-GCM) per message ...", flush=True)
+        print("[3/4] authentication (Ed25519) and sealing (AES-256-GCM) per message ...", flush=True)
         sg = bench_signing(arrays, work, args.repeats)
         per_exchange = 2 * (sg["sign_s"] + sg["verify_s"])  # instruction and reply, each signed and checked
         print(_table([
@@ -392,6 +427,17 @@ def run_transport_benchmark(args) -> int:
             ("added to the 1-client round trip, per exchange", f"{added * 1e3:8.1f} ms "
              f"({100 * added / rt['ros_s']:.1f} % of it)"),
         ]))
+        flower_clients = sorted(set(args.flower_clients))
+        if not flower_clients:
+            return 0
+        print(f"[4/4] Flower's deployment engine, {', '.join(map(str, flower_clients))} clients, interleaved with "
+              "FLAME-ROS rounds ...", flush=True)
+        robot_pids = [p.pid for p in procs]
+        fl = [bench_flower(agg, arrays, payload, robot_pids, n, args.repeats, work, env) for n in flower_clients]
+        print(_table([(f"{f['clients']} clients: round, FLAME-ROS / Flower deployment / raw TCP",
+                       f"{f['flame_s']:7.2f} s / {f['flower_s']:7.2f} s / {f['tcp_s']:5.2f} s  (Flower / FLAME-ROS "
+                       f"{f['flower_s'] / f['flame_s']:5.1f} x, FLAME-ROS / TCP {f['flame_s'] / f['tcp_s']:5.1f} x)")
+                      for f in fl]))
     finally:
         stop_all(procs)
         agg.close()

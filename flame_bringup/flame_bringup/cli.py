@@ -278,6 +278,9 @@ def _add_bench(sub) -> None:
     bench.add_argument("suite", choices=["transport", "fleet", "sim", "train", "rollout", "record"])
     bench.add_argument("--clients", type=int, default=20, help="clients in the FedAvg round benchmark")
     bench.add_argument("--repeats", type=int, default=5)
+    bench.add_argument("--flower-clients", type=int, nargs="*", default=[2, 10],
+                       help="client counts to run under Flower's deployment engine beside FLAME-ROS (transport; "
+                            "none: skip it)")
     bench.add_argument("--robots", type=int, nargs="+", default=[20, 100, 400], help="fleet sizes (fleet)")
     bench.add_argument("--per-host", type=int, default=100, help="robots per fleet host process (fleet)")
     bench.add_argument("--rounds", type=int, default=2, help="rounds per fleet size (fleet)")
