@@ -13,10 +13,14 @@ from flame_transport import robot_contract as contract
 TASK = "close_box"
 TOPICS = {t.name: t for t in bags.RECORDED_TOPICS}
 # Env 0's first demonstration as the close_box expert of revision 2 (gripper kept open) records it, its
-# commands' padding zeroed (rclpy leaves that uninitialised); revision 1 gave 3056340c78e95520. A change here
-# is a change of the demonstration: the robot's scene, the expert, the sim node's messages, or the renderer
-# (llvmpipe) drawing other pixels.
-ENV_0_FIRST_DEMO = "d59253af723fcecf"
+# commands' padding zeroed (rclpy leaves that uninitialised), without the camera's pixels. A change here is a
+# change of the demonstration: the robot's scene, the expert or the sim node's messages. The pixels are left
+# out because they are the host's as much as ours: Mesa's llvmpipe draws them, and on the machine this project
+# was moved to on 2026-12-23 (an AVX-512 Xeon) the whole demonstration's digest changed from d59253af723fcecf to
+# 5dd20564a3f1bfd3 with the code unchanged (81d4e07, whose CI passed on the machine before, gave the new one).
+# That the pixels are the same wherever on one machine they are rendered, the pairs' comparison checks.
+ENV_0_FIRST_DEMO = "df248c6c3511ed66"
+IMAGE_TOPIC = "camera/front/image_raw"
 
 
 def test_environments_are_shared_out_by_the_work_left_and_never_split():
@@ -56,9 +60,13 @@ def _demonstrations(root, env_ids) -> dict[str, list[bags.RecordedMessage]]:
 
 
 def _digest(messages: list[bags.RecordedMessage]) -> str:
-    """Over the topics, log times and bytes, the commands' padding zeroed (as older bags did not)."""
+    """Over the topics, log times and bytes, the commands' padding zeroed (as older bags did not); of the
+    camera's images, only when each was logged."""
     h = hashlib.sha256()
     for m in messages:
+        if m.topic == IMAGE_TOPIC:
+            h.update(repr((m.topic, m.log_time)).encode())
+            continue
         data = bags.canonical_cdr(TOPICS[m.topic], m.data) if m.topic in ("forward_velocity_controller/commands",
                                                                            "gripper/command") else m.data
         h.update(repr((m.topic, m.log_time, len(data))).encode() + data)
