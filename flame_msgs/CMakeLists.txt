@@ -19,6 +19,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Error.msg"
   "msg/FlowerMessage.msg"
   "msg/GlobalModel.msg"
+  "msg/Update.msg"
   "msg/Heartbeat.msg"
   "msg/UpdateVerdict.msg"
   "msg/Timing.msg"

@@ -14,14 +14,14 @@ from flame_transport.codec import (
     array_specs,
     config_digest,
     decode_config,
-    decode_global_model_cdr,
     decode_message,
+    decode_record_cdr,
     encode_array_record,
     encode_config,
     encode_message,
     error_reply,
-    global_model_cdr,
-    read_global_model_cdr,
+    read_record_cdr,
+    record_cdr,
     reference_to,
     seal,
     wire_record,
@@ -249,7 +249,7 @@ def model_header(sha256: str):
 def cdr_model():
     record = sample_message().content["arrays"]
     wire = wire_record(record)
-    return record, wire, global_model_cdr(model_header(wire.sha256), "arrays", wire)
+    return record, wire, record_cdr(model_header(wire.sha256), "arrays", wire)
 
 
 def test_views_serialize_as_copies_do_and_share_the_flower_bytes():
@@ -282,11 +282,11 @@ def test_a_pre_serialized_global_model_is_what_rclpy_serializes():
     wire = wire_record(record)
     header = model_header(wire.sha256)
     header.signature = bytes(range(64))
-    raw = global_model_cdr(header, "arrays", wire)
+    raw = record_cdr(header, "arrays", wire)
     typed = GlobalModel(header=header, arrays=encode_array_record("arrays", record))
     assert deserialize_message(raw, GlobalModel) == typed  # typed subscribers read it
     for data in (raw, serialize_message(typed)):  # and raw subscribers read what typed publishers send
-        envelope, arrays = decode_global_model_cdr(data)
+        envelope, arrays = decode_record_cdr(data)
         assert envelope.header == header and not envelope.arrays.tensors
         assert (envelope.arrays.key, envelope.arrays.sha256) == ("arrays", wire.sha256)
         assert list(arrays.keys()) == list(record.keys())
@@ -300,9 +300,9 @@ def test_a_flipped_weight_byte_in_a_pre_serialized_model_is_a_checksum_mismatch(
     _record, wire, raw = cdr_model()
     corrupted = bytearray(raw)
     corrupted[raw.index(bytes(wire.tensors[0].data)) + 5] ^= 0x01
-    received = read_global_model_cdr(bytes(corrupted))  # parsing alone does not hash
+    received = read_record_cdr(bytes(corrupted))  # parsing alone does not hash
     assert received.envelope.arrays.sha256 == wire.sha256
-    for decode in (received.decode, lambda: decode_global_model_cdr(bytes(corrupted))):
+    for decode in (received.decode, lambda: decode_record_cdr(bytes(corrupted))):
         with pytest.raises(PayloadError, match="checksum mismatch in array record 'arrays'") as err:
             decode()
         assert err.value.code == PayloadError.CHECKSUM_MISMATCH
@@ -313,7 +313,7 @@ def test_the_envelope_of_a_pre_serialized_model_carries_its_signature():
     _record, wire, _raw = cdr_model()
     envelope = GlobalModel(header=model_header(wire.sha256), arrays=ros.ArrayRecord(key="arrays", sha256=wire.sha256))
     sign_model(signer, envelope)
-    received = read_global_model_cdr(global_model_cdr(envelope.header, "arrays", wire))
+    received = read_record_cdr(record_cdr(envelope.header, "arrays", wire))
     assert model_refusal(signer.public_key, received.envelope) == ""
     other = Signer(Ed25519PrivateKey.generate())
     assert "does not verify" in model_refusal(other.public_key, received.envelope)
@@ -322,24 +322,24 @@ def test_the_envelope_of_a_pre_serialized_model_carries_its_signature():
 def test_a_reference_on_the_model_topic_is_refused():
     record = encode_array_record("arrays", sample_message().content["arrays"])
     with pytest.raises(PayloadError, match="is a reference"):
-        decode_global_model_cdr(serialize_message(GlobalModel(arrays=reference_to(record))))
+        decode_record_cdr(serialize_message(GlobalModel(arrays=reference_to(record))))
 
 
 def test_malformed_cdr_is_refused_as_malformed_and_nothing_else():
     _record, _wire, raw = cdr_model()
     for cut in (0, 3, 4, 11, 100, len(raw) // 2, len(raw) - 1):
         with pytest.raises(PayloadError) as err:
-            decode_global_model_cdr(raw[:cut])
+            decode_record_cdr(raw[:cut])
         assert err.value.code == PayloadError.MALFORMED
     with pytest.raises(PayloadError, match="not little-endian CDR"):
-        decode_global_model_cdr(b"\x00\x00\x00\x00" + raw[4:])
+        decode_record_cdr(b"\x00\x00\x00\x00" + raw[4:])
     with pytest.raises(PayloadError, match="bytes after the message"):
-        decode_global_model_cdr(raw + bytes(8))
+        decode_record_cdr(raw + bytes(8))
     rng = np.random.default_rng(1)
     for _ in range(300):  # any byte, any value: a refusal, or a model whose checks all passed
         damaged = bytearray(raw)
         damaged[int(rng.integers(4, len(raw)))] = int(rng.integers(256))
         try:
-            decode_global_model_cdr(bytes(damaged))
+            decode_record_cdr(bytes(damaged))
         except PayloadError:
             pass

@@ -22,9 +22,9 @@ from flame_transport.codec import (
     Route,
     decode_message,
     encode_message,
-    global_model_cdr,
-    global_model_envelope,
-    read_global_model_cdr,
+    read_record_cdr,
+    record_cdr,
+    record_envelope,
     seal,
     seal_record,
     sealed_array_records,
@@ -134,10 +134,10 @@ def test_a_sealed_global_model_reads_as_rclpy_would_send_it_and_opens_with_the_i
     record = update().content["arrays"]
     sealed = seal_record(wire_record(record).tensors)
     signer = Signer(Ed25519PrivateKey.generate())
-    envelope = global_model_envelope("arrays", sealed.wire, run_id=RUN_ID, server_round=2, sender="aggregator",
-                                     cipher=CIPHER)
+    envelope = record_envelope(ros.GlobalModel, "arrays", sealed.wire, run_id=RUN_ID, server_round=2,
+                               sender="aggregator", cipher=CIPHER)
     sign_model(signer, envelope)
-    data = global_model_cdr(envelope.header, "arrays", sealed.wire, CIPHER)
+    data = record_cdr(envelope.header, "arrays", sealed.wire, CIPHER)
     typed = ros.GlobalModel(header=envelope.header, arrays=ros.ArrayRecord(
         key="arrays", sha256=sealed.wire.sha256, cipher=CIPHER,
         tensors=[ros.Tensor(name=t.name, dtype=t.dtype, shape=list(t.shape), data=bytes(t.data))
@@ -145,12 +145,12 @@ def test_a_sealed_global_model_reads_as_rclpy_would_send_it_and_opens_with_the_i
     assert deserialize_message(data, ros.GlobalModel) == typed  # ROS tools read it as any GlobalModel
     assert record["w"].numpy().tobytes() not in data
 
-    received = read_global_model_cdr(data)
+    received = read_record_cdr(data)
     assert received.sealed and model_refusal(signer.public_key, received.envelope) == ""
     received.envelope.arrays.cipher = ""  # the signature covers the cipher: a model cannot be declared clear
     assert "does not verify" in model_refusal(signer.public_key, received.envelope)
-    received = read_global_model_cdr(data)
-    with pytest.raises(PayloadError, match="its key comes with an instruction"):
+    received = read_record_cdr(data)
+    with pytest.raises(PayloadError, match="its key comes with the message naming it"):
         received.decode()
     with pytest.raises(PayloadError, match="array 'w' does not open with the record's key"):
         received.decode(seal_record(wire_record(record).tensors).content_key)  # another record's key

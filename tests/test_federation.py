@@ -57,6 +57,8 @@ def test_a_federation_runs_its_rounds_and_writes_every_round(honest):
         replies = train_replies(run_dir, r)
         assert sorted(replies) == ["robot_0", "robot_1", "robot_2"]
         assert all(reply.accepted for reply in replies.values())
+        # Each update came on its robot's update topic, named by its reply, not inside it.
+        assert all(reply.by_reference for reply in replies.values())
         assert round_record(run_dir, r).train_metrics["train_loss"] > 0
     # The global weights went once per round on the latched model topic, not once per client.
     pushes = round_record(run_dir, 1).pushes

@@ -14,7 +14,7 @@ from rclpy.executors import SingleThreadedExecutor
 from flame_msgs.msg import GlobalModel, UpdateVerdict
 from flame_server.outbox import Outbox
 from flame_transport import names
-from flame_transport.codec import Route, decode_message, read_global_model_cdr, wire_record
+from flame_transport.codec import Route, decode_message, read_record_cdr, wire_record
 from flame_transport.errors import PayloadError
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
 from flame_transport.trust import Signer, instruction_refusal, model_refusal, verdict_refusal
@@ -92,7 +92,7 @@ def test_a_shared_model_is_published_once_and_named_by_every_instruction(ends):
     assert "does not verify" in instruction_refusal(signer.public_key, sent[0], ROBOTS[1])
 
     # The robots' end: the model from the topic, then the instruction that names it.
-    received = read_global_model_cdr(ends.models[0])
+    received = read_record_cdr(ends.models[0])
     assert model_refusal(signer.public_key, received.envelope) == ""
     assert (received.envelope.header.run_id, received.envelope.header.round) == (RUN_ID, 2)
     model = received.decode()
@@ -147,7 +147,7 @@ def test_a_sealing_outbox_publishes_the_model_sealed_once_and_gives_each_robot_i
                                       payload_keys=payload_keys)
     assert (stats.referenced_records, stats.inline_records) == (1, 0)
     assert ends.spin_until(lambda: ends.models)
-    received = read_global_model_cdr(ends.models[0])
+    received = read_record_cdr(ends.models[0])
     assert received.sealed and record["w"].numpy().tobytes() not in ends.models[0]
     assert model_refusal(signer.public_key, received.envelope) == ""
     sealed_keys = {bytes(i.content.array_records[0].sealed_key) for i in sent}

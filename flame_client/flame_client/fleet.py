@@ -81,7 +81,7 @@ class FleetHostNode(Node):
             raise StartupError(str(err)) from None
         self.host = RobotHost(self, aggregator=p["aggregator"], aggregator_key=aggregator_key,
                               heartbeat_period=p["heartbeat_period"], reference_timeout=p["reference_timeout"],
-                              max_running=p["max_running"])
+                              max_running=p["max_running"], robots=len(rows))
         specs = [self._spec(row, p["aggregator_key"]) for row in rows]
         for spec in specs:
             try:

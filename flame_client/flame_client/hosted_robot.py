@@ -24,7 +24,7 @@ from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 
 from flame_msgs.action import Instruction
-from flame_msgs.msg import FlowerMessage, Heartbeat, Timing, UpdateVerdict
+from flame_msgs.msg import FlowerMessage, Header, Heartbeat, Timing, Update, UpdateVerdict
 from flame_msgs.srv import RegisterClient
 from flame_transport.codec import (
     Route,
@@ -32,9 +32,16 @@ from flame_transport.codec import (
     decode_message,
     encode_message,
     error_reply,
+    record_cdr,
+    record_envelope,
+    reference,
+    seal_record,
     sealed_array_records,
+    sealed_reference,
+    wire_record,
+    wire_tensors,
 )
-from flame_transport.confidentiality import PayloadKeyPair, SealError
+from flame_transport.confidentiality import CIPHER, PayloadKeyPair, SealError
 from flame_transport.errors import PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
 from flame_transport.throttled_log import ThrottledLog
@@ -46,6 +53,7 @@ from flame_transport.trust import (
     sign_heartbeat,
     sign_registration,
     sign_reply,
+    sign_update,
     verdict_refusal,
 )
 
@@ -137,7 +145,8 @@ class HostedRobot:
         spec = self.spec
         request = RegisterClient.Request(client_id=spec.client_id, task=spec.task, env_id=spec.env_id,
                                          num_samples=spec.num_samples, instruction_action=spec.instruction_action,
-                                         incarnation=self.incarnation, challenge=challenge)
+                                         update_topic=self.host.updates.topic, incarnation=self.incarnation,
+                                         challenge=challenge)
         if self._payload_key_pair is not None:
             request.encryption_key = self._payload_key_pair.public_bytes
         if self.keys is not None and challenge:
@@ -315,12 +324,7 @@ class HostedRobot:
         feedback(Progress(stage="replying", fraction=1.0))
         t0 = time.perf_counter()
         try:
-            # Views of the ClientApp's arrays (or of their sealed bytes), unless a last look may edit the reply.
-            copy = self._finalize_reply is not None
-            sealed = (sealed_array_records(reply.content, payload_key, copy)
-                      if payload_key is not None and reply.has_content() else None)
-            encoded = encode_message(reply, sender=self.client_id, server_round=header.round, array_records=sealed,
-                                     copy=copy)
+            encoded = self._encode_reply(reply, header, payload_key)
         except PayloadError as err:
             self.log.error(f"cannot send the ClientApp's reply: {err.reason}")
             return error_reply(header, sender=self.client_id, code=err.code, reason=err.reason), timing
@@ -328,6 +332,37 @@ class HostedRobot:
         self.log.info(f"round {header.round}: served '{header.message_type}' in "
                       f"{timing.decode_s + timing.compute_s + timing.encode_s:.2f} s")
         return encoded, timing
+
+    def _encode_reply(self, reply: Message, instruction: Header, payload_key: bytes | None) -> FlowerMessage:
+        """The reply in its wire form. Its arrays go ahead of it on the host's update topic, pre-serialized from
+        the ClientApp's own bytes (or their sealed ones), and the reply names them by sha256. A last look that
+        may edit the reply (`finalize_reply`) gets them inline, as copies."""
+        if self._finalize_reply is not None or not reply.has_content() or not reply.content.array_records:
+            copy = self._finalize_reply is not None
+            sealed = (sealed_array_records(reply.content, payload_key, copy)
+                      if payload_key is not None and reply.has_content() else None)
+            return encode_message(reply, sender=self.client_id, server_round=instruction.round, array_records=sealed,
+                                  copy=copy)
+        updates, references = [], []
+        for key, record in reply.content.array_records.items():
+            if payload_key is None:
+                wire, cipher = wire_record(record), ""
+                references.append(reference(key, wire.sha256))
+            else:
+                sealed = seal_record(wire_tensors(record))
+                wire, cipher = sealed.wire, CIPHER
+                references.append(sealed_reference(key, sealed, payload_key))
+            updates.append((key, wire, cipher))
+        encoded = encode_message(reply, sender=self.client_id, server_round=instruction.round,
+                                 array_records=references)
+        for key, wire, cipher in updates:
+            update = record_envelope(Update, key, wire, run_id=encoded.header.run_id, server_round=instruction.round,
+                                     sender=self.client_id, cipher=cipher, message_id=encoded.header.message_id,
+                                     reply_to=encoded.header.reply_to)
+            if self.keys is not None:
+                sign_update(self.keys.signer, update)
+            self.host.updates.publish(record_cdr(update.header, key, wire, cipher), self.host.closing)
+        return encoded
 
     def _run_app(self, message: Message, header, goal_handle, feedback) -> Message:
         """The ClientApp, in a worker thread of its own once the host has a free slot: when the

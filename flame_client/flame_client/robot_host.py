@@ -2,7 +2,8 @@
 
 A `RobotHost` hosts `HostedRobot`s (flame_client.hosted_robot) on one rclpy node and one
 executor: one registration client, one heartbeat publisher beating for every robot on one
-timer, one subscription each to the aggregator's global models (each model checked and decoded
+timer, one publisher of the robots' updates (`<node>/updates`, pre-serialized, named by the
+replies), one subscription each to the aggregator's global models (each model checked and decoded
 once for all robots), verdicts and epoch, and a bound on how many ClientApps run at once. Each
 robot keeps its own id, keys, registration, signed heartbeats and Instruction action server.
 """
@@ -19,10 +20,10 @@ from flwr.app import ArrayRecord
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from std_msgs.msg import String
 
-from flame_msgs.msg import GlobalModel, Heartbeat, UpdateVerdict
+from flame_msgs.msg import GlobalModel, Heartbeat, Update, UpdateVerdict
 from flame_msgs.srv import RegisterClient
 from flame_transport import names
-from flame_transport.codec import ReceivedModel, read_global_model_cdr
+from flame_transport.codec import ReceivedRecord, read_record_cdr
 from flame_transport.errors import PayloadError, short
 from flame_transport.parameters import ParameterSpec
 from flame_transport.throttled_log import ThrottledLog
@@ -63,6 +64,7 @@ CLOSE_WAIT_S = 3.0  # for the instructions in flight when the process stops
 REGISTRATION_PERIOD_S = 1.0  # how often robots not yet registered try again
 HEARTBEAT_SLICES = 10  # a host's robots beat a slice at a time, spread over the period, not in one burst
 REGISTERING_AT_ONCE = 16  # registrations in flight per host: a fleet's burst must not swamp the aggregator
+READER_POLL_S = 0.01  # how often an update waiting for the aggregator's reader looks again
 
 
 class Slot:
@@ -130,8 +132,8 @@ class ModelCache:
         self._reference_timeout = reference_timeout
         self._our_runs = our_runs
         self._newest_round: dict[int, int] = {}  # of the models received, per run of ours
-        self._ours: OrderedDict[str, ArrayRecord | ReceivedModel | OpenedModel] = OrderedDict()
-        self._others: OrderedDict[str, ArrayRecord | ReceivedModel | OpenedModel] = OrderedDict()
+        self._ours: OrderedDict[str, ArrayRecord | ReceivedRecord | OpenedModel] = OrderedDict()
+        self._others: OrderedDict[str, ArrayRecord | ReceivedRecord | OpenedModel] = OrderedDict()
         self._changed = threading.Condition()
 
     def forget_rounds(self, run_id: int) -> None:
@@ -140,9 +142,9 @@ class ModelCache:
             self._newest_round.pop(run_id, None)
 
     def on_model(self, data: bytes) -> None:
-        """A model as CDR bytes, read straight into its arrays (flame_transport.codec.read_global_model_cdr)."""
+        """A model as CDR bytes, read straight into its arrays (flame_transport.codec.read_record_cdr)."""
         try:
-            received = read_global_model_cdr(data)
+            received = read_record_cdr(data)
         except PayloadError as err:
             self._refusals.error(f"refused a global model from the model topic: {err.reason}")
             return
@@ -197,14 +199,35 @@ class ModelCache:
             if content_key is None:
                 raise PayloadError(PayloadError.UNSEALED, f"model {short(sha256, 12)}… is sealed and the "
                                    "instruction naming it carries no key")
-            if isinstance(entry, ReceivedModel):  # opened once, for every robot of the host
+            if isinstance(entry, ReceivedRecord):  # opened once, for every robot of the host
                 entry = found[sha256] = OpenedModel(entry.decode(content_key))
             return entry.record
 
 
+class UpdatePublisher:
+    """The host's updates topic: each update goes out pre-serialized once a reader is there to take it (the
+    topic is volatile, so that an update leaves the writer's history once read)."""
+
+    def __init__(self, node, robots: int, reader_timeout: float):
+        self.topic = names.update_topic(node.get_fully_qualified_name())
+        self._publisher = node.create_publisher(Update, self.topic, names.update_qos(robots))
+        self._reader_timeout = reader_timeout
+
+    def publish(self, cdr: bytes, closing: threading.Event) -> None:
+        """Send one update (raises PayloadError when no reader matched within the timeout)."""
+        deadline = time.monotonic() + self._reader_timeout
+        while self._publisher.get_subscription_count() == 0:
+            if time.monotonic() > deadline or closing.is_set():
+                raise PayloadError(PayloadError.UNKNOWN_REFERENCE, f"no reader of {self.topic} (the aggregator's) "
+                                   f"matched within {self._reader_timeout:g} s; the update was not sent")
+            time.sleep(READER_POLL_S)
+        self._publisher.publish(cdr)
+
+
 class RobotHost:
     def __init__(self, node, *, aggregator: str, aggregator_key, heartbeat_period: float,
-                 reference_timeout: float, max_running: int = 0):
+                 reference_timeout: float, max_running: int = 0, robots: int = 1):
+        """`robots`: how many robots the host will have (sizes the update topic's history)."""
         self.node = node
         self.aggregator = aggregator
         self.closing = threading.Event()
@@ -218,6 +241,7 @@ class RobotHost:
         self.register_client = node.create_client(RegisterClient, names.register_service(aggregator),
                                                   qos_profile=names.REGISTRATION_QOS, callback_group=joining)
         self._heartbeat = node.create_publisher(Heartbeat, names.heartbeat_topic(aggregator), names.HEARTBEAT_QOS)
+        self.updates = UpdatePublisher(node, robots, reference_timeout)
         # Models are decoded off the executor's other callbacks: a big one takes a while.
         node.create_subscription(GlobalModel, names.model_topic(aggregator), self.models.on_model,
                                  names.MODEL_READER_QOS, callback_group=MutuallyExclusiveCallbackGroup(), raw=True)

@@ -213,7 +213,7 @@ class AggregatorNode(Node):
         self.registry.add(ClientEntry(
             client_id=request.client_id, node_id=node_id, task=request.task, env_id=request.env_id,
             num_samples=request.num_samples, instruction_action=request.instruction_action,
-            incarnation=request.incarnation, payload_key=payload_key))
+            update_topic=request.update_topic, incarnation=request.incarnation, payload_key=payload_key))
         restarted = previous is not None and previous.incarnation != request.incarnation
         if restarted and self._grid is not None:
             self._grid.client_restarted(request.client_id)
@@ -259,14 +259,18 @@ class AggregatorNode(Node):
         limit = self.limits.max_string_chars
         if not request.client_id:
             return "client_id is empty"
-        for name in ("client_id", "task", "instruction_action"):
+        for name in ("client_id", "task", "instruction_action", "update_topic"):
             if len(getattr(request, name)) > limit:
                 return f"{name} holds {len(getattr(request, name))} characters (at most {limit})"
-        try:
-            validate_full_topic_name(request.instruction_action)
-        except Exception as err:  # noqa: BLE001 - rclpy raises its own types for a bad name
-            return short(f"instruction action '{request.instruction_action}' is not a valid ROS action name: "
-                         f"{type(err).__name__}: {err}")
+        for name, what in (("instruction_action", "action"), ("update_topic", "topic")):
+            value = getattr(request, name)
+            if not value and name == "update_topic":
+                continue  # a robot whose replies carry their arrays inline
+            try:
+                validate_full_topic_name(value)
+            except Exception as err:  # noqa: BLE001 - rclpy raises its own types for a bad name
+                return short(f"{name.replace('_', ' ')} '{value}' is not a valid ROS {what} name: "
+                             f"{type(err).__name__}: {err}")
         if not 0 <= request.num_samples <= self.limits.max_num_examples:
             return (f"'{request.client_id}' declares {request.num_samples} samples; at most "
                     f"{self.limits.max_num_examples} (max_num_examples) are believed")

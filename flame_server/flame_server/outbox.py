@@ -5,7 +5,7 @@ the robots' end. A push of instructions is encoded here in one pass, before any 
 record is hashed once (`codec.WireRecords` remembers the records last sent, so the model of a train
 push is not hashed again for the evaluate push); a record that several instructions share (the global
 model every sampled robot gets) is published once, pre-serialized, on the latched model topic
-(`codec.global_model_cdr`) and the instructions name it by its sha256; a record only one instruction
+(`codec.record_cdr`) and the instructions name it by its sha256; a record only one instruction
 carries goes inline, as views of the Flower Arrays' bytes. In an authenticated fleet every instruction
 (for its robot), model and verdict is signed, and in a sealing one every record is sealed
 (flame_transport.confidentiality): the global model once per round, its content key in each instruction
@@ -34,8 +34,8 @@ from flame_transport.codec import (
     WireRecords,
     encode_array_record,
     encode_message,
-    global_model_cdr,
-    global_model_envelope,
+    record_cdr,
+    record_envelope,
     reference,
     seal_record,
     sealed_array_record,
@@ -172,10 +172,10 @@ class Outbox:
         if wire.sha256 == self._latched_sha256:
             return 0
         cipher = confidentiality.CIPHER if sealed else ""
-        envelope = global_model_envelope(key, wire, run_id=run_id, server_round=server_round,
-                                         sender=AGGREGATOR_SENDER, cipher=cipher)
+        envelope = record_envelope(ros.GlobalModel, key, wire, run_id=run_id, server_round=server_round,
+                                   sender=AGGREGATOR_SENDER, cipher=cipher)
         if self._signer is not None:
             sign_model(self._signer, envelope)
-        self._model_publisher.publish(global_model_cdr(envelope.header, key, wire, cipher))
+        self._model_publisher.publish(record_cdr(envelope.header, key, wire, cipher))
         self._latched_sha256 = wire.sha256
         return wire.nbytes

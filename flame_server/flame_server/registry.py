@@ -24,6 +24,7 @@ class ClientEntry:
     env_id: int
     num_samples: int
     instruction_action: str
+    update_topic: str = ""  # where its process publishes its updates; "": its replies carry them inline
     incarnation: str = ""  # the robot process's own id: a new one means the robot restarted
     payload_key: bytes | None = None  # agreed with that process when the aggregator seals (confidentiality)
     last_sequence: int = 0  # of the newest heartbeat taken

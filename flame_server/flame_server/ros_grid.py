@@ -13,7 +13,8 @@ counts only when signed by its robot's key, for the instruction it answers, in t
 anything else on the robot's action name is dropped before rclpy takes it for the answer
 (`VerifyingActionClient`), so the robot's own answer still gets through. The action clients live on
 a node and executor of their own (flame_server.instruction_clients), whose cost per message does not
-grow with the fleet.
+grow with the fleet. A reply's arrays come by reference, on its robot host's update topic
+(flame_server.update_inbox), checked and hashed there before the reply is decoded.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from rclpy.node import Node
 from unique_identifier_msgs.msg import UUID
 
 from flame_msgs.action import Instruction
-from flame_transport.codec import Route, array_specs, decode_message
+from flame_transport.codec import ReceivedRecord, Route, array_specs, decode_message
 from flame_transport.errors import NodeUnavailable, PayloadError, short
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, Run, empty_run
 from flame_transport.trust import AggregatorKeys, SeenIds, reply_refusal
@@ -50,6 +51,7 @@ from .instruction_clients import InstructionClients
 from .outbox import Outbox
 from .registry import ClientEntry, ClientRegistry
 from .run_records import PushStats, ReplyRecord
+from .update_inbox import UpdateInbox
 
 SERVER_WAIT_S = 30.0   # how long a robot's instruction server may take to be discovered
 REPLIES_REMEMBERED = 4096  # reply ids taken, to refuse a replayed reply
@@ -100,6 +102,7 @@ class RosGrid(Grid):
         self._by_goal: dict[bytes, _Pending] = {}  # goal uuid -> its pending instruction, while pending
         self._replies_taken = SeenIds(REPLIES_REMEMBERED)
         self._clients = InstructionClients(node, judge_goal=self._judge_goal, judge_result=self._judge_result)
+        self._inbox = UpdateInbox(node, limits=limits, keys=keys)
         self._registry = registry
         self._run = empty_run(run_id)
         self._poll_interval = poll_interval
@@ -113,6 +116,7 @@ class RosGrid(Grid):
 
     def close(self) -> None:
         self._clients.close()
+        self._inbox.close()
 
     # -- Grid interface --------------------------------------------------------------
     def set_run(self, run: Run) -> None:
@@ -152,6 +156,7 @@ class RosGrid(Grid):
             )
             with self._cond:
                 self._pending[message.metadata.message_id] = pending
+            self._inbox.expect(client, pending.expectation, self._run.run_id)
             self._send_goal(pending, Instruction.Goal(message=instruction))
         return [message.metadata.message_id for message in messages]
 
@@ -362,26 +367,52 @@ class RosGrid(Grid):
         t0 = time.perf_counter()
         header = result.reply.header
         try:
-            if response.status != 4:  # GoalStatus.STATUS_SUCCEEDED
+            if response.status != GOAL_SUCCEEDED:
                 raise PayloadError(PayloadError.MALFORMED,
                                    f"instruction ended with action status {response.status}")
             check_sizes(pending.expectation, result.reply, self._limits)
             check_routing(pending.expectation, sender=header.sender, reply_to=header.reply_to,
                           server_round=header.round,
                           registered=self._registry.get(header.sender) is not None)
-            reply = decode_message(result.reply, Route(src_node_id=pending.client.node_id,
-                                                       dst_node_id=SUPERLINK_NODE_ID),
-                                   payload_key=pending.client.payload_key)
+            named = {r.sha256 for r in result.reply.content.array_records if r.by_reference}
+        except Exception as err:  # noqa: BLE001 - any reply that cannot be checked is a refused reply
+            if not isinstance(err, PayloadError):
+                err = PayloadError(PayloadError.MALFORMED, f"unreadable reply: {type(err).__name__}: {err}")
+            self._refuse_reply(pending, err, time.perf_counter() - t0)
+            return
+        if not named:
+            self._decode_reply(pending, result.reply, {}, time.perf_counter() - t0)
+            return
+        checks_s = time.perf_counter() - t0
+        pending.record.by_reference = True
+        self._inbox.claim(
+            pending.expectation.instruction_id, named,
+            then=lambda updates, verify_s: self._decode_reply(pending, result.reply, updates, checks_s + verify_s),
+            missing=lambda reason: self._refuse_reply(pending, PayloadError(PayloadError.UNKNOWN_REFERENCE, reason),
+                                                      checks_s))
+
+    def _decode_reply(self, pending: _Pending, reply_msg, updates: dict[str, ReceivedRecord], spent_s: float) -> None:
+        """Decode a checked reply, its arrays from the updates it names, and hand it on (or refuse it)."""
+        t0 = time.perf_counter()
+
+        def resolve(sha256: str, content_key: bytes | None):
+            update = updates[sha256]
+            if content_key is not None and not update.sealed:
+                raise PayloadError(PayloadError.UNSEALED, f"update {short(sha256, 12)}… came in clear, but the reply "
+                                   "naming it says it is sealed")
+            return update.decode(content_key, verified=True)
+
+        try:
+            reply = decode_message(reply_msg, Route(src_node_id=pending.client.node_id, dst_node_id=SUPERLINK_NODE_ID),
+                                   resolve_reference=resolve, payload_key=pending.client.payload_key)
             check_arrays(pending.expectation, reply)
             check_metrics(pending.expectation, reply)
-        except Exception as err:  # noqa: BLE001 - any undecodable reply is a rejected reply
+        except Exception as err:  # noqa: BLE001 - any undecodable reply is a refused reply
             if not isinstance(err, PayloadError):
                 err = PayloadError(PayloadError.MALFORMED, f"undecodable reply: {type(err).__name__}: {err}")
-            pending.record.server_decode_s = time.perf_counter() - t0
-            self._reject(pending, err)
-            self._deliver(pending, Message(Error(code=err.code, reason=err.reason), reply_to=pending.instruction))
+            self._refuse_reply(pending, err, spent_s + time.perf_counter() - t0)
             return
-        pending.record.server_decode_s = time.perf_counter() - t0
+        pending.record.server_decode_s = spent_s + time.perf_counter() - t0
         pending.record.accepted = not reply.has_error()
         if reply.has_error():
             pending.record.reason = short(reply.error.reason)
@@ -391,6 +422,11 @@ class RosGrid(Grid):
         with self._cond:
             self._answered[pending.expectation.instruction_id] = pending
         self._deliver(pending, reply)
+
+    def _refuse_reply(self, pending: _Pending, err: PayloadError, spent_s: float) -> None:
+        pending.record.server_decode_s = spent_s
+        self._reject(pending, err)
+        self._deliver(pending, Message(Error(code=err.code, reason=err.reason), reply_to=pending.instruction))
 
     def _reject(self, pending: _Pending, err: PayloadError) -> None:
         pending.record.accepted, pending.record.reason = False, err.reason
@@ -406,6 +442,7 @@ class RosGrid(Grid):
                                      reason=reason)
 
     def _deliver(self, pending: _Pending, reply: Message) -> None:
+        self._inbox.forget(pending.expectation.instruction_id)
         with self._cond:
             self._by_goal.pop(pending.goal_uuid, None)
             if self._pending.pop(pending.expectation.instruction_id, None) is None:

@@ -100,6 +100,7 @@ class ReplyRecord:
     client_encode_s: float = 0.0
     server_decode_s: float = 0.0
     timeouts_in_a_row: int = 0     # rounds this robot let run out, this one included
+    by_reference: bool = False     # its arrays came on its host's update topic, not in the reply
 
     @property
     def is_train(self) -> bool:

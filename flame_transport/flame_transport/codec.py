@@ -8,8 +8,8 @@ recomputes both and raises `PayloadError` naming what does not match.
 The weights are the only large part, and they are touched as few times as the checks allow:
 `wire_record` views a Flower Array's .npy bytes as the raw bytes that travel and hashes them
 once (`WireRecords` remembers the records last sent); a typed message may carry those views
-instead of copies (`copy=False`); the global model goes out pre-serialized (`global_model_cdr`)
-and comes in from CDR bytes (`read_global_model_cdr`), one copy from the wire into each Array.
+instead of copies (`copy=False`); the global model and the robots' updates go out pre-serialized
+(`record_cdr`) and come in from CDR bytes (`read_record_cdr`), one copy from the wire into each Array.
 
 In a confidential fleet a record's tensors travel sealed (flame_transport.confidentiality): `seal_record`
 seals a wire record under a fresh content key, `sealed_array_record` and `sealed_reference` carry it to one
@@ -238,7 +238,8 @@ def sealed_array_records(content: RecordDict, payload_key: bytes, copy: bool = F
 
 
 def sealed_reference(key: str, sealed: SealedRecord, payload_key: bytes) -> ros.ArrayRecord:
-    """A sealed record on the model topic, named by its sha256, its content key sealed for one receiver."""
+    """A sealed record on a topic of its own (model, update), named by its sha256, its content key sealed for one
+    receiver."""
     return _for_receiver(reference(key, sealed.wire.sha256), sealed, payload_key)
 
 
@@ -572,8 +573,8 @@ def array_specs(content: RecordDict) -> dict[str, list[tuple[str, str, tuple[int
 # ----------------------------------------------------------------------------- pre-serialized messages
 #
 # rclpy publishes CDR bytes as they are (`Publisher.publish(bytes)`) and hands a raw subscription the
-# CDR bytes it received (`create_subscription(..., raw=True)`). For a GlobalModel that saves the typed
-# message's copies of the weights (into array.array, into the C message, out of it); the bytes are the
+# CDR bytes it received (`create_subscription(..., raw=True)`). For a GlobalModel or an Update that saves the
+# typed message's copies of the weights (into array.array, into the C message, out of it); the bytes are the
 # same as rclpy's own serialization, so typed publishers and subscribers interoperate. The layout is
 # plain CDR (XCDR1) as Fast DDS writes it: a 4-byte encapsulation header, then the fields in order,
 # each primitive aligned to its size (8 at most) from the end of that header, strings as a uint32
@@ -729,20 +730,24 @@ def _read_header(r: _CdrReader) -> ros.Header:
     return h
 
 
-def global_model_envelope(key: str, wire: WireRecord, *, run_id: int, server_round: int,
-                          sender: str, cipher: str = "") -> ros.GlobalModel:
-    """A GlobalModel announcing `wire` under `key` (its tensors sealed with `cipher`, or in clear), without
-    its tensors: what is signed (`trust.sign_model`) before its header goes out with the tensors
-    (`global_model_cdr`)."""
-    header = ros.Header(run_id=run_id, round=server_round, sender=sender, message_id=str(uuid.uuid4()),
-                        created_at=time.time(), checksum=wire.sha256)
-    return ros.GlobalModel(header=header, arrays=ros.ArrayRecord(key=key, sha256=wire.sha256, cipher=cipher))
+_RECORD_KINDS = {ros.GlobalModel: "global model", ros.Update: "update"}  # one CDR layout: a Header, an ArrayRecord
 
 
-def global_model_cdr(header: ros.Header, key: str, wire: WireRecord, cipher: str = "") -> bytes:
-    """A flame_msgs/GlobalModel carrying `wire` under `key`, serialized: what rclpy would send for the
-    typed message, built from the arrays' bytes in one copy. `header` is sent as it is (signed or not);
-    `cipher` says how the tensors are sealed ("": in clear)."""
+def record_envelope(kind: type, key: str, wire: WireRecord, *, run_id: int, server_round: int, sender: str,
+                    cipher: str = "", message_id: str = "", reply_to: str = ""):
+    """A GlobalModel or an Update (`kind`) announcing `wire` under `key` (its tensors sealed with `cipher`, or
+    in clear), without its tensors: what is signed (`trust.sign_model`, `trust.sign_update`) before its header
+    goes out with the tensors (`record_cdr`). An update names its reply (`message_id`) and the instruction
+    that reply answers (`reply_to`)."""
+    header = ros.Header(run_id=run_id, round=server_round, sender=sender, message_id=message_id or str(uuid.uuid4()),
+                        reply_to=reply_to, created_at=time.time(), checksum=wire.sha256)
+    return kind(header=header, arrays=ros.ArrayRecord(key=key, sha256=wire.sha256, cipher=cipher))
+
+
+def record_cdr(header: ros.Header, key: str, wire: WireRecord, cipher: str = "") -> bytes:
+    """A flame_msgs/GlobalModel or flame_msgs/Update (the same layout) carrying `wire` under `key`,
+    serialized: what rclpy would send for the typed message, built from the arrays' bytes in one copy.
+    `header` is sent as it is (signed or not); `cipher` says how the tensors are sealed ("": in clear)."""
     w = _CdrWriter()
     _write_header(w, header)
     w.string(key)
@@ -755,50 +760,56 @@ def global_model_cdr(header: ros.Header, key: str, wire: WireRecord, cipher: str
     w.string(wire.sha256)
     w.boolean(False)
     w.string(cipher)
-    w.octets(b"")  # no sealed key on the topic: each instruction carries it for its robot
+    w.octets(b"")  # no sealed key on the topic: each message naming the record carries it for its receiver
     return w.getvalue()
 
 
 @dataclass(frozen=True)
-class ReceivedModel:
-    """A GlobalModel read from CDR bytes, before its arrays are verified. `envelope` is the typed message
-    without its tensors (header, record key, declared sha256), for the checks that come first (the
-    signature, `trust.model_refusal`, and the run and round); `decode()` then verifies and rebuilds
-    the arrays."""
+class ReceivedRecord:
+    """A GlobalModel or an Update read from CDR bytes, before its arrays are verified. `envelope` is the
+    typed message without its tensors (header, record key, declared sha256), for the checks that come first
+    (the signature, `trust.model_refusal` or `trust.update_refusal`, the run and round, the sizes); `verify()`
+    then hashes the tensors and `decode()` rebuilds the arrays."""
 
-    envelope: ros.GlobalModel
+    envelope: ros.GlobalModel | ros.Update
     tensors: tuple[WireTensor, ...]
 
     @property
     def sealed(self) -> bool:
         return bool(self.envelope.arrays.cipher)
 
+    @property
+    def nbytes(self) -> int:
+        return sum(len(t.data) for t in self.tensors)
+
     def verify(self) -> None:
         """Check the record's sha256 over the tensors as they came (sealed or in clear)."""
         record = self.envelope.arrays
         if record.by_reference:
             raise PayloadError(PayloadError.MALFORMED,
-                               f"array record '{record.key}' is a reference; resolve it instead")
+                               f"array record '{short(record.key, 80)}' is a reference; resolve it instead")
         if record.cipher and record.cipher != confidentiality.CIPHER:
-            raise PayloadError(PayloadError.UNSEALED, f"the model is sealed with '{short(record.cipher, 40)}'; "
+            raise PayloadError(PayloadError.UNSEALED, f"the record is sealed with '{short(record.cipher, 40)}'; "
                                f"only {confidentiality.CIPHER} is known")
         _verify(record.key, [(t.name, t.dtype, t.shape, t.data) for t in self.tensors], record.sha256)
 
-    def decode(self, content_key: bytes | None = None) -> ArrayRecord:
-        """The Flower ArrayRecord (one copy of the data), after `verify`; a sealed model opens with the content
-        key an instruction naming it carried."""
-        self.verify()
+    def decode(self, content_key: bytes | None = None, *, verified: bool = False) -> ArrayRecord:
+        """The Flower ArrayRecord (one copy of the data), verified unless `verified` says that was done; a
+        sealed record opens with the content key the message naming it carried."""
+        if not verified:
+            self.verify()
         if self.sealed and content_key is None:
-            raise PayloadError(PayloadError.UNSEALED, "the model is sealed; its key comes with an instruction")
+            raise PayloadError(PayloadError.UNSEALED, "the record is sealed; its key comes with the message naming it")
         tensors = [(t.name, t.dtype, t.shape, t.data) for t in self.tensors]
         return _flower_record(self.envelope.arrays.key,
                               _opened(self.envelope.arrays.key, tensors, content_key if self.sealed else None))
 
 
-def read_global_model_cdr(data: bytes) -> ReceivedModel:
-    """Parse a serialized flame_msgs/GlobalModel (raises PayloadError); its arrays stay views of `data`."""
-    r = _CdrReader(data, "global model")
-    envelope = ros.GlobalModel(header=_read_header(r), arrays=ros.ArrayRecord(key=r.string()))
+def read_record_cdr(data: bytes, kind: type = ros.GlobalModel) -> ReceivedRecord:
+    """Parse a serialized flame_msgs/GlobalModel or flame_msgs/Update (raises PayloadError); its arrays stay
+    views of `data`."""
+    r = _CdrReader(data, _RECORD_KINDS[kind])
+    envelope = kind(header=_read_header(r), arrays=ros.ArrayRecord(key=r.string()))
     tensors = []
     for _ in range(r.count(_MAX_TENSORS, "arrays")):
         name, dtype = r.string(), r.string()
@@ -809,10 +820,10 @@ def read_global_model_cdr(data: bytes) -> ReceivedModel:
     envelope.arrays.cipher = r.string()
     envelope.arrays.sealed_key = array_module.array("B", bytes(r.octets()))
     r.end()
-    return ReceivedModel(envelope=envelope, tensors=tuple(tensors))
+    return ReceivedRecord(envelope=envelope, tensors=tuple(tensors))
 
 
-def decode_global_model_cdr(data: bytes) -> tuple[ros.GlobalModel, ArrayRecord]:
-    """A serialized GlobalModel's envelope (see ReceivedModel) and its verified arrays."""
-    received = read_global_model_cdr(data)
+def decode_record_cdr(data: bytes, kind: type = ros.GlobalModel):
+    """A serialized GlobalModel's (or Update's) envelope (see ReceivedRecord) and its verified arrays."""
+    received = read_record_cdr(data, kind)
     return received.envelope, received.decode()

@@ -223,6 +223,11 @@ def _model_fields(msg) -> tuple:
     return msg.arrays.sha256, h.run_id, h.round, h.sender, h.message_id, msg.arrays.cipher
 
 
+def _update_fields(msg) -> tuple:
+    h = msg.header
+    return msg.arrays.sha256, h.run_id, h.round, h.sender, h.message_id, h.reply_to, msg.arrays.cipher
+
+
 def _verdict_fields(msg) -> tuple:
     h = msg.header
     return (h.run_id, h.round, h.sender, h.message_id, msg.client_id, msg.reply_message_id, msg.instruction_id,
@@ -235,7 +240,8 @@ def _heartbeat_fields(msg) -> tuple:
 
 def registration_fields(request) -> tuple:
     return (request.challenge, request.client_id, request.task, request.env_id, request.num_samples,
-            request.instruction_action, request.incarnation, bytes(request.encryption_key).hex())
+            request.instruction_action, request.update_topic, request.incarnation,
+            bytes(request.encryption_key).hex())
 
 
 def registration_answer_fields(request, response) -> tuple:
@@ -254,6 +260,10 @@ def sign_reply(signer: Signer, message) -> None:
 
 def sign_model(signer: Signer, msg) -> None:
     msg.header.signature = signer.sign("model", *_model_fields(msg))
+
+
+def sign_update(signer: Signer, msg) -> None:
+    msg.header.signature = signer.sign("update", *_update_fields(msg))
 
 
 def sign_verdict(signer: Signer, msg) -> None:
@@ -295,6 +305,13 @@ def model_refusal(key: Ed25519PublicKey, msg) -> str:
         return ""
     return _unsigned_or_forged(msg.header.signature, f"global model of round {msg.header.round}") + \
         " by the aggregator's key"
+
+
+def update_refusal(key: Ed25519PublicKey, msg, client_id: str) -> str:
+    if verify(key, msg.header.signature, "update", *_update_fields(msg)):
+        return ""
+    return _unsigned_or_forged(msg.header.signature, f"update of round {msg.header.round}") + \
+        f" by the key of '{client_id}'"
 
 
 def verdict_refusal(key: Ed25519PublicKey, msg) -> str:

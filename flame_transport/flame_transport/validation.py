@@ -58,30 +58,39 @@ class Expectation:
 def check_sizes(expect: Expectation, reply: ros.FlowerMessage, limits: ReplyLimits) -> None:
     """Before decoding: strings, entries and array bytes within bounds (a liar's 50 MiB string
     must cost nothing beyond its own arrival)."""
-    header = reply.header
-    for name in ("sender", "message_id", "reply_to", "message_type", "group_id", "checksum"):
-        if len(getattr(header, name)) > limits.max_string_chars:
-            raise PayloadError(PayloadError.OVERSIZED, f"reply header '{name}' holds {len(getattr(header, name))} "
-                               f"characters (at most {limits.max_string_chars})")
+    check_header_strings(reply.header, limits, "reply")
     content = reply.content
     entries = sum(len(r.entries) for r in list(content.metric_records) + list(content.config_records))
     if entries > limits.max_entries:
         raise PayloadError(PayloadError.OVERSIZED, f"reply holds {entries} metric/config entries "
                            f"(at most {limits.max_entries})")
-    tensors = [t for record in content.array_records for t in record.tensors]
-    got = sum(len(t.data) for t in tensors)
+    check_array_bytes(expect, [len(t.data) for record in content.array_records for t in record.tensors], limits,
+                      "reply")
+
+
+def check_header_strings(header: ros.Header, limits: ReplyLimits, what: str) -> None:
+    for name in ("sender", "message_id", "reply_to", "message_type", "group_id", "checksum"):
+        if len(getattr(header, name)) > limits.max_string_chars:
+            raise PayloadError(PayloadError.OVERSIZED, f"{what} header '{name}' holds {len(getattr(header, name))} "
+                               f"characters (at most {limits.max_string_chars})")
+
+
+def check_array_bytes(expect: Expectation, sizes: list[int], limits: ReplyLimits, what: str) -> None:
+    """The arrays of a reply (or of an update it names), by their byte sizes, within what the reply may carry:
+    under the FLAME protocol no more arrays and values than were sent."""
+    got = sum(sizes)
     if not expect.mirrors_arrays:
         if got > limits.max_array_bytes:
-            raise PayloadError(PayloadError.OVERSIZED, f"reply holds {got} bytes of arrays (at most "
+            raise PayloadError(PayloadError.OVERSIZED, f"{what} holds {got} bytes of arrays (at most "
                                f"{limits.max_array_bytes})")
         return
-    if len(tensors) > sum(len(specs) for specs in expect.arrays.values()):
-        raise PayloadError(PayloadError.OVERSIZED, f"reply holds {len(tensors)} arrays, more than the "
-                           f"{sum(len(s) for s in expect.arrays.values())} sent")
+    sent = sum(len(specs) for specs in expect.arrays.values())
+    if len(sizes) > sent:
+        raise PayloadError(PayloadError.OVERSIZED, f"{what} holds {len(sizes)} arrays, more than the {sent} sent")
     # A wrong dtype is named later, by check_arrays; a sealed tensor carries its tag besides its values.
-    bound = expect.array_elements * MAX_ITEMSIZE + len(tensors) * TAG_BYTES
+    bound = expect.array_elements * MAX_ITEMSIZE + len(sizes) * TAG_BYTES
     if got > bound:
-        raise PayloadError(PayloadError.OVERSIZED, f"reply holds {got} bytes of arrays; the {expect.array_elements} "
+        raise PayloadError(PayloadError.OVERSIZED, f"{what} holds {got} bytes of arrays; the {expect.array_elements} "
                            f"values sent fit in {bound} in any dtype")
 
 
