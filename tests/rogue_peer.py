@@ -9,6 +9,7 @@ Authenticated fleets, speaking for others:
     python rogue_peer.py goals ROBOT RUN_ID AGGREGATOR_KEY  # forged and replayed instructions to ROBOT
     python rogue_peer.py heartbeats ROBOT             # forged and replayed heartbeats for ROBOT
     python rogue_peer.py verdicts                     # every verdict echoed with its outcome flipped
+    python rogue_peer.py updates ROBOT                # forgeries of each of ROBOT's updates, on its topic
     python rogue_peer.py sybils N                     # N registrations under ids nobody listed
 
 It prints what it did, one line per attempt; servers and publishers run until stopped. KEY and
@@ -30,10 +31,20 @@ from rclpy.action import ActionClient, ActionServer, GoalResponse
 
 from flame_msgs.action import Instruction
 from flame_msgs.msg import ArrayRecord as RosArrayRecord
-from flame_msgs.msg import GlobalModel, Header, Heartbeat, Tensor, UpdateVerdict
+from flame_msgs.msg import GlobalModel, Header, Heartbeat, Tensor, Update, UpdateVerdict
 from flame_msgs.srv import RegisterClient
 from flame_transport import names
-from flame_transport.codec import decode_array_record, encode_message, seal, tensors_digest
+from flame_transport.codec import (
+    WireRecord,
+    WireTensor,
+    decode_array_record,
+    encode_message,
+    read_record_cdr,
+    record_cdr,
+    seal,
+    tensors_digest,
+)
+from flame_transport.errors import PayloadError
 from flame_transport.flower_compat import set_task_identity
 from flame_transport.trust import (
     Signer,
@@ -316,13 +327,74 @@ def sybils(node, count: str) -> None:
             print(f"sybil_{i}: accepted={response.accepted} reason={response.reason[:160]}", flush=True)
 
 
+def _update_topic(node, robot: str) -> str:
+    while True:
+        for name, types in node.get_topic_names_and_types():
+            if name.startswith(f"/{robot}/") and "flame_msgs/msg/Update" in types:
+                return name
+        rclpy.spin_once(node, timeout_sec=0.1)
+
+
+def updates(node, robot: str) -> None:
+    """Reads ROBOT's updates off its host's topic, as any peer may, and answers each on the same topic with
+    forgeries: its header over corrupted arrays declaring their own checksum, its bytes cut short, its arrays
+    a thousand times over, its header claiming another sender, and one for an instruction nobody sent."""
+    topic = _update_topic(node, robot)
+    publisher = node.create_publisher(Update, topic, names.update_qos(4))
+    seen: set[str] = set()  # message ids answered, or forged: the rogue reads its own forgeries too
+
+    def forge(data: bytes) -> None:
+        received = read_record_cdr(data, Update)
+        header, key = received.envelope.header, received.envelope.arrays.key
+        first = received.tensors[0]
+        flipped = bytearray(first.data)
+        flipped[0] ^= 0xFF
+        tensors = (WireTensor(first.name, first.dtype, first.shape, memoryview(bytes(flipped))),) + received.tensors[1:]
+        forgeries = {
+            "corrupted": record_cdr(header, key, WireRecord(tensors, "0" * 64)),
+            "cut short": data[:len(data) // 2],
+            "a thousand times the arrays": record_cdr(header, key, WireRecord(received.tensors * 1000,
+                                                                              received.envelope.arrays.sha256)),
+        }
+        other = Header(run_id=header.run_id, round=header.round, sender="robot_0", message_id=header.message_id,
+                       reply_to=header.reply_to, checksum=header.checksum, signature=header.signature)
+        forgeries["another sender"] = record_cdr(other, key, WireRecord(received.tensors,
+                                                                        received.envelope.arrays.sha256))
+        other = Header(run_id=header.run_id, round=header.round, sender=robot, message_id=str(uuid.uuid4()),
+                       reply_to=str(uuid.uuid4()), checksum=header.checksum)
+        seen.add(other.message_id)
+        forgeries["no such instruction"] = record_cdr(other, key, WireRecord(received.tensors,
+                                                                             received.envelope.arrays.sha256))
+        for what, cdr in forgeries.items():
+            publisher.publish(cdr)
+            print(f"forged an update of {robot} for {header.reply_to}: {what}", flush=True)
+
+    def on_update(data: bytes) -> None:
+        try:
+            header = read_record_cdr(data, Update).envelope.header
+        except PayloadError:
+            return  # its own forgery, cut short
+        if header.sender != robot or header.message_id in seen:
+            return
+        seen.add(header.message_id)
+        try:
+            forge(data)
+        except Exception:  # an attacker's bug must show in the test's failure, not vanish in rclpy
+            traceback.print_exc()
+
+    node.create_subscription(Update, topic, on_update, names.UPDATE_READER_QOS, raw=True)
+    print(f"reading {topic}", flush=True)
+    _spin_forever(node)
+
+
 def main() -> int:
     rclpy.init()
     set_task_identity(1, 1)  # Flower's Message wants a run and node; every header field is overwritten anyway
     node = rclpy.create_node("rogue_peer")
     mode, *args = sys.argv[1:]
     modes = {"registrations": registrations, "models": models, "burst": burst, "action_server": action_server,
-             "goals": goals, "heartbeats": heartbeats, "verdicts": verdicts, "sybils": sybils}
+             "goals": goals, "heartbeats": heartbeats, "verdicts": verdicts, "sybils": sybils,
+             "updates": updates}
     try:
         modes[mode](node, *args)
     except KeyboardInterrupt:

@@ -1,6 +1,7 @@
 """Real federations: an aggregator and robot clients as separate processes over DDS."""
 
 import json
+import re
 import subprocess
 import sys
 import time
@@ -176,6 +177,29 @@ def test_bad_updates_are_rejected_logged_on_both_sides_and_never_aggregated(flee
     expected, got = final_weights(honest_dir, 2), final_weights(tmp_path / "run", 2)
     for name in expected:
         np.testing.assert_allclose(got[name], expected[name], rtol=1e-6)
+
+
+@pytest.mark.slow
+def test_forged_updates_on_a_robots_topic_are_dropped_and_its_own_is_taken(fleet, tmp_path, honest):
+    """Anyone on an open fleet's domain may publish on a robot's update topic."""
+    honest_dir, _, _ = honest
+    aggregator = start_federation(fleet, tmp_path / "run")
+    for i in range(3):  # training takes long enough for the rogue to read the first round's updates
+        fleet.client(f"robot_{i}", partition=i, node_config="train-delay=2.0")
+    rogue = fleet.rogue("updates", "robot_1")
+    rogue.wait_for_log("reading /robot_1/", timeout=60)
+    assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
+    assert "forged an update of robot_1" in rogue.log, "the rogue never saw an update"
+    dropped = re.findall(r"dropped an update on /robot_1/\S+: (.*)", aggregator.log)
+    # Forged after the robot's own was taken (the checks a forgery racing it meets: tests/test_update_inbox.py).
+    for reason in ("malformed update", "it answers no pending instruction"):
+        assert any(re.search(reason, d) for d in dropped), (reason, dropped)
+    for server_round in (1, 2):
+        replies = train_replies(tmp_path / "run", server_round)
+        assert all(r.accepted and r.by_reference for r in replies.values()), replies
+    expected, got = final_weights(honest_dir, 2), final_weights(tmp_path / "run", 2)
+    for name in expected:
+        np.testing.assert_allclose(got[name], expected[name], rtol=1e-6, err_msg=name)
 
 
 QUICKSTART_CONFIG = "num-server-rounds=3 fraction-train=1.0 local-epochs=2 batch-size=8 lr=0.05"

@@ -227,6 +227,23 @@ def test_a_rogue_action_server_for_a_robot_gets_no_update_in(secure_fleet, tmp_p
 
 
 @pytest.mark.slow
+def test_forged_updates_on_a_robots_topic_are_dropped_and_its_own_is_taken(secure_fleet, tmp_path, clean):
+    fleet = secure_fleet
+    aggregator = authenticated_aggregator(fleet, tmp_path / "run")
+    slow_robots(fleet)
+    rogue = fleet.rogue("updates", "robot_1")
+    rogue.wait_for_log("reading /robot_1/", timeout=60)
+    assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
+    assert "forged an update of robot_1" in rogue.log, "the rogue never saw an update"
+    dropped = re.findall(r"dropped an update on /robot_1/\S+: (.*)", aggregator.log)
+    # Forged after the robot's own was taken (the checks a forgery racing it meets: tests/test_update_inbox.py).
+    for reason in ("malformed update", "it answers no pending instruction"):
+        assert any(re.search(reason, d) for d in dropped), (reason, dropped)
+    assert_every_reply_accepted(tmp_path / "run")
+    assert_same_weights(tmp_path / "run", clean)
+
+
+@pytest.mark.slow
 def test_a_replayed_reply_signed_by_the_robot_is_dropped(secure_fleet, tmp_path, clean):
     # The attacker holds a reply robot_1 really signed, and offers it for another instruction and run.
     fleet = secure_fleet

@@ -95,8 +95,8 @@ class UpdateInbox:
 
     def claim(self, instruction_id: str, sha256s: set[str], then: Claimed, missing: Callable[[str], None]) -> None:
         """Hand the updates a reply names to `then`, now or, when they come later, on the inbox's thread; or,
-        when they do not come within UPDATE_WAIT_S (or the robot's process does not send updates), say why
-        to `missing`."""
+        when they do not come within UPDATE_WAIT_S (or none are expected for the instruction), say why to
+        `missing`."""
         with self._lock:
             expected = self._expected.get(instruction_id)
             if expected is not None and not sha256s <= expected.arrived.keys():
@@ -104,7 +104,8 @@ class UpdateInbox:
                 expected.waiting_since = time.monotonic()
                 return
         if expected is None:
-            missing("the reply names its arrays by reference, but its robot registered no update topic")
+            missing("the reply names its arrays by reference, but no update is expected for its instruction (its "
+                    "robot registered no update topic, or the instruction is settled)")
             return
         then({sha: expected.arrived[sha] for sha in sha256s}, expected.verify_s)
 
@@ -162,7 +163,7 @@ class UpdateInbox:
                                "already")
         taken = [len(t.data) for r in expected.arrived.values() for t in r.tensors]
         check_array_bytes(expectation, taken + [len(t.data) for t in received.tensors], self._limits,
-                          "the reply's updates")
+                          "the updates of the reply")
         if self._keys is not None:
             key = self._keys.robots.get(client.client_id)
             refusal = (f"'{client.client_id}' is not on the allow-list" if key is None

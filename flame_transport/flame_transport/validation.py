@@ -81,16 +81,16 @@ def check_array_bytes(expect: Expectation, sizes: list[int], limits: ReplyLimits
     got = sum(sizes)
     if not expect.mirrors_arrays:
         if got > limits.max_array_bytes:
-            raise PayloadError(PayloadError.OVERSIZED, f"{what} holds {got} bytes of arrays (at most "
+            raise PayloadError(PayloadError.OVERSIZED, f"{what}: {got} bytes of arrays (at most "
                                f"{limits.max_array_bytes})")
         return
     sent = sum(len(specs) for specs in expect.arrays.values())
     if len(sizes) > sent:
-        raise PayloadError(PayloadError.OVERSIZED, f"{what} holds {len(sizes)} arrays, more than the {sent} sent")
+        raise PayloadError(PayloadError.OVERSIZED, f"{what}: {len(sizes)} arrays, more than the {sent} sent")
     # A wrong dtype is named later, by check_arrays; a sealed tensor carries its tag besides its values.
     bound = expect.array_elements * MAX_ITEMSIZE + len(sizes) * TAG_BYTES
     if got > bound:
-        raise PayloadError(PayloadError.OVERSIZED, f"{what} holds {got} bytes of arrays; the {expect.array_elements} "
+        raise PayloadError(PayloadError.OVERSIZED, f"{what}: {got} bytes of arrays; the {expect.array_elements} "
                            f"values sent fit in {bound} in any dtype")
 
 
