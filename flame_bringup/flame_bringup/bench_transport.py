@@ -32,23 +32,30 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import rclpy
-from flwr.app import Array, ArrayRecord, ConfigRecord, Message, RecordDict
+from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
 from flwr.serverapp.strategy import FedAvg
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
+from rclpy.serialization import deserialize_message, serialize_message
 
 from flame_bringup.flower_deployment import FlowerDeployment
 from flame_bringup.processes import start_robot_client, stop_all
 from flame_learning.policy import BCPolicy, num_parameters
-from flame_msgs.msg import Heartbeat
+from flame_msgs.action import Instruction
+from flame_msgs.msg import Heartbeat, Update
 from flame_server.aggregator import AggregatorNode
 from flame_transport.codec import (
     Route,
     decode_message,
     encode_message,
     message_checksum,
+    read_record_cdr,
+    record_cdr,
+    record_envelope,
+    reference,
     sealed_array_records,
     tensors_digest,
+    wire_record,
 )
 from flame_transport.dds_shared_memory import SEGMENT_ENV, segment_env
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, observe_aggregation, set_task_identity
@@ -324,6 +331,37 @@ def bench_sealing(arrays: ArrayRecord, repeats: int) -> dict:
     return dict(clear_s=_best_of(repeats, clear), sealed_s=_best_of(repeats, sealed))
 
 
+def bench_reply_path(arrays: ArrayRecord, repeats: int) -> dict:
+    """Seconds of one thread to send and take a reply carrying the whole model, both ends, transport left out:
+    inline in the typed action result (encoded, converted and serialized by rclpy at the robot; deserialized,
+    converted and decoded at the aggregator), and by reference, as robots send it (the arrays pre-serialized
+    as an Update from their own bytes, read straight from the CDR, hashed once and decoded; the small result
+    through rclpy as before)."""
+    message = Message(RecordDict({"arrays": arrays, "metrics": MetricRecord({"num-examples": 1})}), 0, "train")
+    route = Route(src_node_id=2, dst_node_id=SUPERLINK_NODE_ID)
+    Response = Instruction.Impl.GetResultService.Response
+
+    def through_rclpy(reply):
+        data = serialize_message(Response(status=4, result=Instruction.Result(reply=reply)))
+        return deserialize_message(data, Response).result.reply
+
+    def inline():
+        decode_message(through_rclpy(encode_message(message, sender="bench_0", server_round=1, copy=False)), route)
+
+    def by_reference():
+        wire = wire_record(message.content["arrays"])
+        reply = encode_message(message, sender="bench_0", server_round=1,
+                               array_records=[reference("arrays", wire.sha256)])
+        update = record_envelope(Update, "arrays", wire, run_id=0, server_round=1, sender="bench_0",
+                                 message_id=reply.header.message_id, reply_to=reply.header.reply_to)
+        received = read_record_cdr(record_cdr(update.header, "arrays", wire), Update)
+        received.verify()
+        decode_message(through_rclpy(reply), route,
+                       resolve_reference=lambda _sha256, key: received.decode(key, verified=True))
+
+    return dict(inline_s=_best_of(repeats, inline), by_reference_s=_best_of(repeats, by_reference))
+
+
 def shared_memory_mb(pid: int) -> float:
     """The shared memory a process has resident (its own Fast DDS segment, and the pages of peers' it read)."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
@@ -406,7 +444,8 @@ def run_transport_benchmark(args) -> int:
              f"peak {rd['robot_usage'].peak_mb:.0f} MB)"),
             ("  CPUs of this machine", f"{os.cpu_count():7d}"),
         ]))
-        print("[3/4] authentication (Ed25519) and sealing (AES-256-GCM) per message ...", flush=True)
+        print("[3/4] per message: authentication (Ed25519), sealing (AES-256-GCM), a reply inline or by reference ...",
+              flush=True)
         sg = bench_signing(arrays, work, args.repeats)
         per_exchange = 2 * (sg["sign_s"] + sg["verify_s"])  # instruction and reply, each signed and checked
         print(_table([
@@ -426,6 +465,12 @@ def run_transport_benchmark(args) -> int:
             ("ratio sealed / clear", f"{sl['sealed_s'] / sl['clear_s']:8.2f} x"),
             ("added to the 1-client round trip, per exchange", f"{added * 1e3:8.1f} ms "
              f"({100 * added / rt['ros_s']:.1f} % of it)"),
+        ]))
+        rp = bench_reply_path(arrays, args.repeats)
+        print(_table([
+            ("a reply, sent and taken: inline in the action result", f"{rp['inline_s'] * 1e3:8.1f} ms"),
+            ("  by reference, its arrays an Update (robots' way)", f"{rp['by_reference_s'] * 1e3:8.1f} ms"),
+            ("ratio inline / by reference", f"{rp['inline_s'] / rp['by_reference_s']:8.2f} x"),
         ]))
         flower_clients = sorted(set(args.flower_clients))
         if not flower_clients:
