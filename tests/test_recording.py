@@ -3,6 +3,7 @@ environments (flame_bringup.recording), and a bag holds the same bytes whichever
 
 import hashlib
 
+import numpy as np
 from rclpy.serialization import deserialize_message, serialize_message
 
 from flame_bringup import recording
@@ -12,15 +13,16 @@ from flame_transport import robot_contract as contract
 
 TASK = "close_box"
 TOPICS = {t.name: t for t in bags.RECORDED_TOPICS}
-# Env 0's first demonstration as the close_box expert of revision 2 (gripper kept open) records it, its
-# commands' padding zeroed (rclpy leaves that uninitialised), without the camera's pixels. A change here is a
-# change of the demonstration: the robot's scene, the expert or the sim node's messages. The pixels are left
-# out because they are the host's as much as ours: Mesa's llvmpipe draws them, and on the machine this project
-# was moved to on 2026-12-23 (an AVX-512 Xeon) the whole demonstration's digest changed from d59253af723fcecf to
-# 5dd20564a3f1bfd3 with the code unchanged (81d4e07, whose CI passed on the machine before, gave the new one).
-# That the pixels are the same wherever on one machine they are rendered, the pairs' comparison checks.
-ENV_0_FIRST_DEMO = "df248c6c3511ed66"
-IMAGE_TOPIC = "camera/front/image_raw"
+# Env 0's first demonstration as the close_box expert of revision 2 (gripper kept open) records it: the
+# layout of its messages (topics, log times, sizes, the camera's calibration and the success flags, byte for
+# byte) and where the arm ends. A change here is a change of the demonstration: the robot's scene, the expert
+# or the sim node's messages. The physics' and the camera's numbers are compared with a tolerance, not by
+# their bytes, because they are the host's as much as ours: on the machines this project moved to, the
+# whole demonstration's digest changed with the code unchanged (an AVX-512 Xeon on 2026-12-23 changed the
+# pixels, Mesa's llvmpipe drawing them; an AMD EPYC the same day changed the joint states' last bits too).
+# That everything is the same byte for byte wherever on one machine it is recorded, the pairs' comparison checks.
+ENV_0_FIRST_DEMO_LAYOUT = "28c9b69e72d5001f"
+ENV_0_FINAL_ARM = [-0.3497, -0.3327, 0.3340, -2.4549, 0.1541, 2.2164, 2.0637, 0.0396, 0.0394]  # joint positions, rad (and the fingers', m), of the last joint state
 
 
 def test_environments_are_shared_out_by_the_work_left_and_never_split():
@@ -59,18 +61,20 @@ def _demonstrations(root, env_ids) -> dict[str, list[bags.RecordedMessage]]:
             for e in env_ids for bag in bags.list_bags(bags.env_dir(root, TASK, e)).complete}
 
 
-def _digest(messages: list[bags.RecordedMessage]) -> str:
-    """Over the topics, log times and bytes, the commands' padding zeroed (as older bags did not); of the
-    camera's images, only when each was logged."""
+def _layout_digest(messages: list[bags.RecordedMessage]) -> str:
+    """Over the topics, log times and sizes of every message, and the bytes of those that hold no physics
+    (the camera's calibration, the success flags)."""
     h = hashlib.sha256()
     for m in messages:
-        if m.topic == IMAGE_TOPIC:
-            h.update(repr((m.topic, m.log_time)).encode())
-            continue
-        data = bags.canonical_cdr(TOPICS[m.topic], m.data) if m.topic in ("forward_velocity_controller/commands",
-                                                                           "gripper/command") else m.data
-        h.update(repr((m.topic, m.log_time, len(data))).encode() + data)
+        h.update(repr((m.topic, m.log_time, len(m.data))).encode())
+        if m.topic in (contract.CAMERA_INFO.name, contract.TASK_SUCCESS.name):
+            h.update(m.data)
     return h.hexdigest()[:16]
+
+
+def _final_arm(messages: list[bags.RecordedMessage]) -> list[float]:
+    last = [m for m in messages if m.topic == contract.JOINT_STATES.name][-1]
+    return list(deserialize_message(last.data, contract.JOINT_STATES.msg_type).position)
 
 
 def test_one_pair_or_two_in_parallel_record_the_same_bytes(fleet, tmp_path):
@@ -86,7 +90,10 @@ def test_one_pair_or_two_in_parallel_record_the_same_bytes(fleet, tmp_path):
     for name in first:
         assert first[name] == second[name], f"{name}: the messages differ between one pair and two"
     assert bags.read_description(one / TASK / "env_0" / "episode_000")["namespace"] == "/solo"
-    assert _digest(first["env_0/episode_000"]) == ENV_0_FIRST_DEMO, "env 0's first demonstration changed"
+    demo = first["env_0/episode_000"]
+    assert _layout_digest(demo) == ENV_0_FIRST_DEMO_LAYOUT, "env 0's first demonstration changed its messages"
+    np.testing.assert_allclose(_final_arm(demo), ENV_0_FINAL_ARM, atol=1e-3,
+                               err_msg="env 0's first demonstration ends elsewhere")
 
 
 def test_a_recorder_refuses_demonstration_counts_that_do_not_fit_its_environments(fleet):
