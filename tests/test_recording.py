@@ -22,7 +22,8 @@ TOPICS = {t.name: t for t in bags.RECORDED_TOPICS}
 # pixels, Mesa's llvmpipe drawing them; an AMD EPYC the same day changed the joint states' last bits too).
 # That everything is the same byte for byte wherever on one machine it is recorded, the pairs' comparison checks.
 ENV_0_FIRST_DEMO_LAYOUT = "28c9b69e72d5001f"
-ENV_0_FINAL_ARM = [-0.3497, -0.3327, 0.3340, -2.4549, 0.1541, 2.2164, 2.0637, 0.0396, 0.0394]  # joint positions, rad (and the fingers', m), of the last joint state
+# The last joint state's positions: the arm's 7 joints (rad) and the 2 fingers (m).
+ENV_0_FINAL_ARM = [-0.3497, -0.3327, 0.3340, -2.4549, 0.1541, 2.2164, 2.0637, 0.0396, 0.0394]
 
 
 def test_environments_are_shared_out_by_the_work_left_and_never_split():
