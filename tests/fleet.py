@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -159,6 +160,16 @@ class Fleet:
     def close(self) -> None:
         for process in self.processes:
             process.stop()
+
+
+def assert_forged_updates_dropped(rogue: Process, aggregator: Process, robot: str = "robot_1") -> None:
+    """A rogue forging on `robot`'s update topic (rogue_peer.py updates) saw its updates, and the aggregator
+    dropped the forgeries, naming why. They come after the robot's own was taken; the checks a forgery racing
+    it meets are tests/test_update_inbox.py's."""
+    assert f"forged an update of {robot}" in rogue.log, "the rogue never saw an update"
+    dropped = re.findall(rf"dropped an update on /{robot}/\S+: (.*)", aggregator.log)
+    for reason in ("malformed update", "it answers no pending instruction"):
+        assert any(re.search(reason, d) for d in dropped), (reason, dropped)
 
 
 def train_replies(run_dir: Path, server_round: int):

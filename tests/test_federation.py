@@ -1,7 +1,6 @@
 """Real federations: an aggregator and robot clients as separate processes over DDS."""
 
 import json
-import re
 import subprocess
 import sys
 import time
@@ -11,7 +10,7 @@ import numpy as np
 import pytest
 import secagg_app
 import torch
-from fleet import TESTS_DIR, Fleet, train_replies
+from fleet import TESTS_DIR, Fleet, assert_forged_updates_dropped, train_replies
 from quickstart_app import make_net
 
 from flame_client.apps import toy
@@ -189,11 +188,7 @@ def test_forged_updates_on_a_robots_topic_are_dropped_and_its_own_is_taken(fleet
     rogue = fleet.rogue("updates", "robot_1")
     rogue.wait_for_log("reading /robot_1/", timeout=60)
     assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
-    assert "forged an update of robot_1" in rogue.log, "the rogue never saw an update"
-    dropped = re.findall(r"dropped an update on /robot_1/\S+: (.*)", aggregator.log)
-    # Forged after the robot's own was taken (the checks a forgery racing it meets: tests/test_update_inbox.py).
-    for reason in ("malformed update", "it answers no pending instruction"):
-        assert any(re.search(reason, d) for d in dropped), (reason, dropped)
+    assert_forged_updates_dropped(rogue, aggregator)
     for server_round in (1, 2):
         replies = train_replies(tmp_path / "run", server_round)
         assert all(r.accepted and r.by_reference for r in replies.values()), replies

@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 import yaml
-from fleet import Fleet, train_replies
+from fleet import Fleet, assert_forged_updates_dropped, train_replies
 
 from flame_client.apps import toy
 from flame_msgs.msg import Heartbeat
@@ -234,11 +234,7 @@ def test_forged_updates_on_a_robots_topic_are_dropped_and_its_own_is_taken(secur
     rogue = fleet.rogue("updates", "robot_1")
     rogue.wait_for_log("reading /robot_1/", timeout=60)
     assert aggregator.wait(timeout=120) == 0, aggregator.log[-3000:]
-    assert "forged an update of robot_1" in rogue.log, "the rogue never saw an update"
-    dropped = re.findall(r"dropped an update on /robot_1/\S+: (.*)", aggregator.log)
-    # Forged after the robot's own was taken (the checks a forgery racing it meets: tests/test_update_inbox.py).
-    for reason in ("malformed update", "it answers no pending instruction"):
-        assert any(re.search(reason, d) for d in dropped), (reason, dropped)
+    assert_forged_updates_dropped(rogue, aggregator)
     assert_every_reply_accepted(tmp_path / "run")
     assert_same_weights(tmp_path / "run", clean)
 
