@@ -111,8 +111,11 @@ class UpdateInbox:
 
     # -- on the inbox's thread -----------------------------------------------------------
     def _subscribe(self, topic: str) -> None:
-        self.node.create_subscription(Update, topic, lambda data, t=topic: self._on_update(t, data),
-                                      names.UPDATE_READER_QOS, raw=True)
+        try:
+            self.node.create_subscription(Update, topic, lambda data, t=topic: self._on_update(t, data),
+                                          names.UPDATE_READER_QOS, raw=True)
+        except Exception as err:  # noqa: BLE001 - a task's failure would go unseen: the replies then wait in vain
+            self._refusals.error(f"cannot read updates on {short(topic, 120)}: {type(err).__name__}: {short(err)}")
 
     def _on_update(self, topic: str, data: bytes) -> None:
         expected = None
@@ -190,4 +193,8 @@ class UpdateInbox:
                       f"{e.client.update_topic} within {UPDATE_WAIT_S:g} s")
             if e.refusal:
                 reason += f" (the last one refused: {short(e.refusal)})"
-            e.missing(reason)
+            try:
+                e.missing(reason)
+            except Exception as err:  # noqa: BLE001 - the other overdue replies are still to be settled
+                self._refusals.error(f"settling a reply whose updates did not come failed: {type(err).__name__}: "
+                                     f"{short(err)}")
