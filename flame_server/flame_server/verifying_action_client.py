@@ -6,6 +6,15 @@ get every request and both answer; rclpy takes the first answer to a request and
 answer before rclpy files it turns that round: a forged answer is dropped, and the robot's own
 signed answer, arriving after it, is the one taken.
 
+Two servers may also both answer a goal in full view of the judge (both accepting). rclpy forgets a
+goal's request only once the executor has run its future's callbacks, so a second answer taken before
+then is filed over the first, or, both accepting, makes `execute` raise ("Two goals were accepted with
+the same ID"); it is dropped here as the repeat it is.
+
+`execute` never raises: under rclpy's EventsExecutor, which spins the aggregator's instruction clients,
+an exception out of an action client's `execute` kills the process (a segmentation fault, rclpy 7.1),
+so one forged answer would take the aggregator down. What goes wrong is logged and the client goes on.
+
 This leans on how rclpy hands a ready action client its data (`execute(taken_data)`, a dict with
 'goal' and 'result' entries of (sequence number, response)); this module is the one place that does.
 """
@@ -34,8 +43,16 @@ class VerifyingActionClient(ActionClient):
         self._name = action_name
 
     async def execute(self, taken_data):
+        try:
+            self._judge(taken_data)
+            await super().execute(taken_data)
+        except Exception as err:  # noqa: BLE001 - see the module's docstring: it would end the process
+            self._refusals.error(f"answers on {self._name} could not be filed: {type(err).__name__}: {err}")
+
+    def _judge(self, taken_data: dict) -> None:
         if "goal" in taken_data:
-            refusal = self._judged(self._judge_goal, taken_data["goal"][1])
+            sequence_number, response = taken_data["goal"]
+            refusal = self._judged(self._judge_goal, response) or self._repeated_answer(sequence_number)
             if refusal:
                 self._drop("goal", taken_data, refusal)
         if "result" in taken_data:
@@ -44,7 +61,12 @@ class VerifyingActionClient(ActionClient):
             refusal = self._judged(self._judge_result, bytes(goal_id.uuid), response) if goal_id is not None else ""
             if refusal:
                 self._drop("result", taken_data, refusal)
-        await super().execute(taken_data)
+
+    def _repeated_answer(self, sequence_number: int) -> str:
+        answered = self._pending_goal_requests.get(sequence_number)
+        if answered is not None and answered.done():
+            return "the goal was answered already (another action server may be answering for the robot)"
+        return ""
 
     @staticmethod
     def _judged(judge, *answer) -> str:
