@@ -104,9 +104,9 @@ def burst(node, count: int = 500) -> None:
 
 def _model(run_id: int, tensors: list[Tensor]) -> GlobalModel:
     record = RosArrayRecord(key="arrays", tensors=tensors)
-    record.sha256 = tensors_digest(tensors)  # a valid checksum: only the content is poison
+    record.digest = tensors_digest(tensors)  # a valid checksum: only the content is poison
     return GlobalModel(header=Header(run_id=run_id, round=1, sender="aggregator", message_id="rogue",
-                                     checksum=record.sha256), arrays=record)
+                                     checksum=record.digest), arrays=record)
 
 
 def models(node) -> None:
@@ -147,7 +147,7 @@ def action_server(node, robot: str, key_file: str = "") -> None:
     own = Signer(load_private_key(key_file)) if key_file else None
     models: dict[str, ArrayRecord] = {}
     node.create_subscription(GlobalModel, names.model_topic(AGGREGATOR),
-                             lambda m: models.__setitem__(m.arrays.sha256, _readable(m.arrays)),
+                             lambda m: models.__setitem__(m.arrays.digest, _readable(m.arrays)),
                              names.MODEL_READER_QOS)
     goals = {"n": 0}
     earlier = []
@@ -168,7 +168,7 @@ def action_server(node, robot: str, key_file: str = "") -> None:
     def forge(goal_handle):
         instruction = goal_handle.request.message
         header = instruction.header
-        reference = next((r.sha256 for r in instruction.content.array_records if r.by_reference), None)
+        reference = next((r.digest for r in instruction.content.array_records if r.by_reference), None)
         arrays = models.get(reference)
         poisoned = ArrayRecord([a * 100 for a in arrays.to_numpy_ndarrays()]) if arrays else ArrayRecord(
             [np.full((3, 4), 100.0, np.float32)])
@@ -354,17 +354,17 @@ def updates(node, robot: str) -> None:
             "corrupted": record_cdr(header, key, WireRecord(tensors, "0" * 64)),
             "cut short": data[:len(data) // 2],
             "a thousand times the arrays": record_cdr(header, key, WireRecord(received.tensors * 1000,
-                                                                              received.envelope.arrays.sha256)),
+                                                                              received.envelope.arrays.digest)),
         }
         other = Header(run_id=header.run_id, round=header.round, sender="robot_0", message_id=header.message_id,
                        reply_to=header.reply_to, checksum=header.checksum, signature=header.signature)
         forgeries["another sender"] = record_cdr(other, key, WireRecord(received.tensors,
-                                                                        received.envelope.arrays.sha256))
+                                                                        received.envelope.arrays.digest))
         other = Header(run_id=header.run_id, round=header.round, sender=robot, message_id=str(uuid.uuid4()),
                        reply_to=str(uuid.uuid4()), checksum=header.checksum)
         seen.add(other.message_id)
         forgeries["no such instruction"] = record_cdr(other, key, WireRecord(received.tensors,
-                                                                             received.envelope.arrays.sha256))
+                                                                             received.envelope.arrays.digest))
         for what, cdr in forgeries.items():
             publisher.publish(cdr)
             print(f"forged an update of {robot} for {header.reply_to}: {what}", flush=True)

@@ -112,7 +112,7 @@ def test_tensors_travel_as_raw_little_endian_bytes():
     tensor = record.tensors[0]
     assert (tensor.name, tensor.dtype, list(tensor.shape)) == ("w", "float32", [2, 3])
     assert bytes(tensor.data) == a.astype("<f4").tobytes()
-    assert len(record.sha256) == 64
+    assert len(record.digest) == 64
 
 
 def test_a_flipped_weight_byte_is_a_checksum_mismatch():
@@ -145,7 +145,7 @@ def test_data_length_must_match_dtype_and_shape():
     tensor.shape = [4, 3, 3, 4]
     record = msg.content.array_records[0]
     from flame_transport.codec import tensors_digest
-    record.sha256 = tensors_digest(record.tensors)
+    record.digest = tensors_digest(record.tensors)
     seal(msg)
     with pytest.raises(PayloadError, match=r"array 'conv.weight': 432 bytes of data, but dtype float32 and shape "
                                            r"\(4, 3, 3, 4\) need 576"):
@@ -241,22 +241,22 @@ def test_misrouted_replies_are_rejected(kwargs, reason):
 
 # -- the wire form of records, and pre-serialized global models ----------------------------
 
-def model_header(sha256: str):
+def model_header(digest: str):
     return ros.Header(run_id=2**63 + 5, round=4, sender="aggregator", message_id="m-7", created_at=1.25, ttl=3.0,
-                      checksum=sha256)
+                      checksum=digest)
 
 
 def cdr_model():
     record = sample_message().content["arrays"]
     wire = wire_record(record)
-    return record, wire, record_cdr(model_header(wire.sha256), "arrays", wire)
+    return record, wire, record_cdr(model_header(wire.digest), "arrays", wire)
 
 
 def test_views_serialize_as_copies_do_and_share_the_flower_bytes():
     record = sample_message().content["arrays"]
     copied = encode_array_record("arrays", record)
     shared = encode_array_record("arrays", record, copy=False)
-    assert shared == copied and shared.sha256 == copied.sha256
+    assert shared == copied and shared.digest == copied.digest
     weight = shared.tensors[0].data
     assert weight.readonly and weight.obj is not None  # a view, not a copy of the Array's bytes
     assert np.shares_memory(np.asarray(weight), np.frombuffer(record["conv.weight"].data, np.uint8))
@@ -272,15 +272,15 @@ def test_a_record_sent_again_is_not_hashed_again():
     assert records.get(record) is first
     assert records.get(ArrayRecord(dict(record.items()))) is first  # the same Arrays in another record
     same_values = sample_message().content["arrays"]  # equal content, new bytes: hashed, same digest
-    assert records.get(same_values) is not first and records.get(same_values).sha256 == first.sha256
+    assert records.get(same_values) is not first and records.get(same_values).digest == first.digest
     changed = ArrayRecord({**dict(record.items()), "steps": Array(np.array(13, dtype=np.int64))})
-    assert records.get(changed).sha256 != first.sha256
+    assert records.get(changed).digest != first.digest
 
 
 def test_a_pre_serialized_global_model_is_what_rclpy_serializes():
     record = sample_message().content["arrays"]
     wire = wire_record(record)
-    header = model_header(wire.sha256)
+    header = model_header(wire.digest)
     header.signature = bytes(range(64))
     raw = record_cdr(header, "arrays", wire)
     typed = GlobalModel(header=header, arrays=encode_array_record("arrays", record))
@@ -288,7 +288,7 @@ def test_a_pre_serialized_global_model_is_what_rclpy_serializes():
     for data in (raw, serialize_message(typed)):  # and raw subscribers read what typed publishers send
         envelope, arrays = decode_record_cdr(data)
         assert envelope.header == header and not envelope.arrays.tensors
-        assert (envelope.arrays.key, envelope.arrays.sha256) == ("arrays", wire.sha256)
+        assert (envelope.arrays.key, envelope.arrays.digest) == ("arrays", wire.digest)
         assert list(arrays.keys()) == list(record.keys())
         for name, array in record.items():
             got = arrays[name].numpy()
@@ -301,7 +301,7 @@ def test_a_flipped_weight_byte_in_a_pre_serialized_model_is_a_checksum_mismatch(
     corrupted = bytearray(raw)
     corrupted[raw.index(bytes(wire.tensors[0].data)) + 5] ^= 0x01
     received = read_record_cdr(bytes(corrupted))  # parsing alone does not hash
-    assert received.envelope.arrays.sha256 == wire.sha256
+    assert received.envelope.arrays.digest == wire.digest
     for decode in (received.decode, lambda: decode_record_cdr(bytes(corrupted))):
         with pytest.raises(PayloadError, match="checksum mismatch in array record 'arrays'") as err:
             decode()
@@ -311,7 +311,7 @@ def test_a_flipped_weight_byte_in_a_pre_serialized_model_is_a_checksum_mismatch(
 def test_the_envelope_of_a_pre_serialized_model_carries_its_signature():
     signer = Signer(Ed25519PrivateKey.generate())
     _record, wire, _raw = cdr_model()
-    envelope = GlobalModel(header=model_header(wire.sha256), arrays=ros.ArrayRecord(key="arrays", sha256=wire.sha256))
+    envelope = GlobalModel(header=model_header(wire.digest), arrays=ros.ArrayRecord(key="arrays", digest=wire.digest))
     sign_model(signer, envelope)
     received = read_record_cdr(record_cdr(envelope.header, "arrays", wire))
     assert model_refusal(signer.public_key, received.envelope) == ""

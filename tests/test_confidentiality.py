@@ -116,7 +116,7 @@ def test_sealed_bytes_changed_on_the_way_do_not_open_even_with_every_hash_made_t
     data = bytearray(tensor.data)
     data[5] ^= 0x01
     tensor.data = data
-    record.sha256 = tensors_digest(list(record.tensors))
+    record.digest = tensors_digest(list(record.tensors))
     seal(sealed)  # an attacker without the key can redo every hash; the content key is bound to the record's
     with pytest.raises(PayloadError, match="not sealed for this receiver's payload key .* or tampered with"):
         decode_message(sealed, ROUTE, payload_key=key)
@@ -140,7 +140,7 @@ def test_a_sealed_global_model_reads_as_rclpy_would_send_it_and_opens_with_the_i
     sign_model(signer, envelope)
     data = record_cdr(envelope.header, "arrays", sealed.wire, CIPHER)
     typed = ros.GlobalModel(header=envelope.header, arrays=ros.ArrayRecord(
-        key="arrays", sha256=sealed.wire.sha256, cipher=CIPHER,
+        key="arrays", digest=sealed.wire.digest, cipher=CIPHER,
         tensors=[ros.Tensor(name=t.name, dtype=t.dtype, shape=list(t.shape), data=bytes(t.data))
                  for t in sealed.wire.tensors]))
     assert deserialize_message(data, ros.GlobalModel) == typed  # ROS tools read it as any GlobalModel

@@ -86,7 +86,7 @@ def test_a_shared_model_is_published_once_and_named_by_every_instruction(ends):
     assert ends.spin_until(lambda: ends.models)
     for receiver, instruction in zip(ROBOTS, sent):
         (arrays,) = instruction.content.array_records
-        assert arrays.by_reference and arrays.sha256 == wire.sha256 and not arrays.tensors
+        assert arrays.by_reference and arrays.digest == wire.digest and not arrays.tensors
         assert instruction.header.round == 2 and instruction.header.run_id == RUN_ID
         assert instruction_refusal(signer.public_key, instruction, receiver) == ""
     assert "does not verify" in instruction_refusal(signer.public_key, sent[0], ROBOTS[1])
@@ -96,7 +96,7 @@ def test_a_shared_model_is_published_once_and_named_by_every_instruction(ends):
     assert model_refusal(signer.public_key, received.envelope) == ""
     assert (received.envelope.header.run_id, received.envelope.header.round) == (RUN_ID, 2)
     model = received.decode()
-    decoded = decode_message(sent[0], Route(SUPERLINK_NODE_ID, 1), resolve_reference={wire.sha256: model}.get)
+    decoded = decode_message(sent[0], Route(SUPERLINK_NODE_ID, 1), resolve_reference={wire.digest: model}.get)
     np.testing.assert_array_equal(decoded.content["arrays"]["w"].numpy(), record["w"].numpy())
 
     # The evaluate push of the same model names it again and publishes nothing.
@@ -163,7 +163,7 @@ def test_a_sealing_outbox_publishes_the_model_sealed_once_and_gives_each_robot_i
     # The evaluate push of the same model: not sealed again, not published again.
     evaluate, again = outbox.instructions(instructions_of(record, "evaluate", ROBOTS[:1]), ROBOTS[:1],
                                           run_id=RUN_ID, payload_keys=payload_keys[:1])
-    assert again.bytes_published == 0 and evaluate[0].content.array_records[0].sha256 == received.envelope.arrays.sha256
+    assert again.bytes_published == 0 and evaluate[0].content.array_records[0].digest == received.envelope.arrays.digest
     # A record one robot gets goes inline, sealed for it.
     (inline,), _stats = outbox.instructions(instructions_of(global_model(), "train", ROBOTS[:1]), ROBOTS[:1],
                                             run_id=RUN_ID, payload_keys=payload_keys[:1])

@@ -44,10 +44,10 @@ class Robot:
         envelope = record_envelope(Update, "arrays", wire, run_id=run_id, server_round=server_round, sender=sender,
                                    reply_to=instruction_id)
         if declared:
-            envelope.arrays.sha256 = envelope.header.checksum = declared
+            envelope.arrays.digest = envelope.header.checksum = declared
         if signer or self.signer:
             sign_update(signer or self.signer, envelope)
-        return record_cdr(envelope.header, "arrays", WireRecord(wire.tensors, envelope.arrays.sha256))
+        return record_cdr(envelope.header, "arrays", WireRecord(wire.tensors, envelope.arrays.digest))
 
 
 class Claim:
@@ -110,9 +110,9 @@ def publish_when_matched(robot: Robot, *updates: bytes) -> None:
         robot.publisher.publish(data)
 
 
-def claim(inbox: UpdateInbox, instruction_id: str, sha256: str) -> Claim:
+def claim(inbox: UpdateInbox, instruction_id: str, digest: str) -> Claim:
     c = Claim()
-    inbox.claim(instruction_id, {sha256}, then=c.then, missing=c.refused)
+    inbox.claim(instruction_id, {digest}, then=c.then, missing=c.refused)
     assert c.done.wait(10), "the claim was never settled"
     return c
 
@@ -126,11 +126,11 @@ def test_the_robots_update_is_taken_for_its_reply_after_forgeries_and_junk(ends,
     flipped = bytearray(tensors[0].data)
     flipped[0] ^= 0xFF
     corrupted = WireRecord((WireTensor(tensors[0].name, tensors[0].dtype, tensors[0].shape, memoryview(flipped)),)
-                           + tensors[1:], genuine.sha256)
+                           + tensors[1:], genuine.digest)
     publish_when_matched(robot, b"\x00\x01junk", robot.update("i-1", wire=corrupted), robot.update("i-1"))
-    c = claim(inbox, "i-1", genuine.sha256)
+    c = claim(inbox, "i-1", genuine.digest)
     assert c.updates is not None, c.missing
-    decoded = c.updates[genuine.sha256].decode(verified=True)
+    decoded = c.updates[genuine.digest].decode(verified=True)
     np.testing.assert_array_equal(decoded["w"].numpy(), update_arrays()["w"].numpy())
 
 
@@ -139,7 +139,7 @@ def test_a_reply_may_come_before_its_update(ends, keyed):
     inbox, robot = ends(keyed)
     pending(inbox, "i-2")
     c = Claim()
-    inbox.claim("i-2", {wire_record(update_arrays()).sha256}, then=c.then, missing=c.refused)
+    inbox.claim("i-2", {wire_record(update_arrays()).digest}, then=c.then, missing=c.refused)
     assert not c.done.is_set()
     publish_when_matched(robot, robot.update("i-2"))
     assert c.done.wait(10) and c.updates is not None, c.missing
@@ -160,7 +160,7 @@ def test_a_forged_update_is_refused_and_the_reply_naming_it_says_why(ends, forge
     inbox, robot = ends(False)
     pending(inbox, "i-3")
     publish_when_matched(robot, robot.update("i-3", **forgery))
-    c = claim(inbox, "i-3", wire_record(update_arrays()).sha256)
+    c = claim(inbox, "i-3", wire_record(update_arrays()).digest)
     assert c.updates is None
     assert "1 of the 1 updates the reply names did not come on /robot_1/robot_client/updates" in c.missing
     assert f"(the last one refused: {reason}" in c.missing, c.missing
@@ -171,7 +171,7 @@ def test_an_authenticated_fleet_takes_only_updates_its_robot_signed(ends):
     pending(inbox, "i-4")
     intruder = Signer(Ed25519PrivateKey.generate())
     publish_when_matched(robot, robot.update("i-4", signer=intruder))
-    c = claim(inbox, "i-4", wire_record(update_arrays()).sha256)
+    c = claim(inbox, "i-4", wire_record(update_arrays()).digest)
     assert c.updates is None
     assert "update of round 3 carries a signature that does not verify by the key of 'robot_1'" in c.missing
 
@@ -182,5 +182,5 @@ def test_an_update_for_no_pending_instruction_is_dropped(ends):
     publish_when_matched(robot, robot.update("nobody-sent-this"))
     inbox.forget("i-5")
     publish_when_matched(robot, robot.update("i-5"))  # settled: its update is nobody's now
-    c = claim(inbox, "i-5", wire_record(update_arrays()).sha256)
+    c = claim(inbox, "i-5", wire_record(update_arrays()).digest)
     assert c.updates is None and "no update is expected for its instruction" in c.missing

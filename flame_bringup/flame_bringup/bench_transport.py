@@ -11,7 +11,8 @@
 3. What authentication adds per message (Ed25519 signing and checking, flame_transport.trust),
    against the checksum every message is verified with anyway and against the round trip; and what
    sealing the weights adds (AES-256-GCM, flame_transport.confidentiality) to encoding and decoding a
-   model-carrying message, against the same message in clear.
+   model-carrying message, against the same message in clear; the model's bytes hashed with sha256
+   (records' and messages' digest before) against BLAKE3 (now), and a reply sent inline against by reference.
 4. Flower's own deployment engine (SuperLink + SuperNodes over gRPC/HTTP, insecure, loopback;
    flame_bringup.flower_deployment) running the same FedAvg rounds of the same ServerApp logic, toy
    ClientApp and payload, for each of `--flower-clients` (default: 2 and 10), each Flower round
@@ -20,6 +21,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import socket
 import statistics
@@ -31,7 +33,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import rclpy
+from blake3 import blake3
 from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
 from flwr.serverapp.strategy import FedAvg
 from rclpy.executors import MultiThreadedExecutor
@@ -331,6 +335,15 @@ def bench_sealing(arrays: ArrayRecord, repeats: int) -> dict:
     return dict(clear_s=_best_of(repeats, clear), sealed_s=_best_of(repeats, sealed))
 
 
+def bench_hashing(payload: bytes, repeats: int) -> dict:
+    """Seconds to hash the model's bytes with sha256 (the digest records and messages had before) and with
+    BLAKE3 (the codec's now), one thread; and the codec's record digest of an array of those bytes."""
+    record = ArrayRecord({"w": Array(np.frombuffer(payload, np.uint8))})
+    return dict(sha256_s=_best_of(repeats, lambda: hashlib.sha256(payload).digest()),
+                blake3_s=_best_of(repeats, lambda: blake3(payload).digest()),
+                codec_s=_best_of(repeats, lambda: wire_record(record)))
+
+
 def bench_reply_path(arrays: ArrayRecord, repeats: int) -> dict:
     """Seconds of one thread to send and take a reply carrying the whole model, both ends, transport left out:
     inline in the typed action result (encoded, converted and serialized by rclpy at the robot; deserialized,
@@ -351,13 +364,13 @@ def bench_reply_path(arrays: ArrayRecord, repeats: int) -> dict:
     def by_reference():
         wire = wire_record(message.content["arrays"])
         reply = encode_message(message, sender="bench_0", server_round=1,
-                               array_records=[reference("arrays", wire.sha256)])
+                               array_records=[reference("arrays", wire.digest)])
         update = record_envelope(Update, "arrays", wire, run_id=0, server_round=1, sender="bench_0",
                                  message_id=reply.header.message_id, reply_to=reply.header.reply_to)
         received = read_record_cdr(record_cdr(update.header, "arrays", wire), Update)
         received.verify()
         decode_message(through_rclpy(reply), route,
-                       resolve_reference=lambda _sha256, key: received.decode(key, verified=True))
+                       resolve_reference=lambda _digest_, key: received.decode(key, verified=True))
 
     return dict(inline_s=_best_of(repeats, inline), by_reference_s=_best_of(repeats, by_reference))
 
@@ -465,6 +478,15 @@ def run_transport_benchmark(args) -> int:
             ("ratio sealed / clear", f"{sl['sealed_s'] / sl['clear_s']:8.2f} x"),
             ("added to the 1-client round trip, per exchange", f"{added * 1e3:8.1f} ms "
              f"({100 * added / rt['ros_s']:.1f} % of it)"),
+        ]))
+        hs = bench_hashing(payload, args.repeats)
+        saved = (args.clients + 1) * (hs["sha256_s"] - hs["blake3_s"])  # each update, and the model, hashed once
+        print(_table([
+            (f"hash the model's {len(payload) / 1e6:.1f} MB: sha256 (before)", f"{hs['sha256_s'] * 1e3:8.1f} ms"),
+            ("  BLAKE3 (records and messages now)", f"{hs['blake3_s'] * 1e3:8.1f} ms  "
+             f"(the codec's record digest: {hs['codec_s'] * 1e3:.1f} ms)"),
+            ("ratio sha256 / BLAKE3", f"{hs['sha256_s'] / hs['blake3_s']:8.2f} x"),
+            (f"aggregator CPU saved per {args.clients}-client round", f"{saved * 1e3:8.1f} ms"),
         ]))
         rp = bench_reply_path(arrays, args.repeats)
         print(_table([

@@ -335,7 +335,7 @@ class HostedRobot:
 
     def _encode_reply(self, reply: Message, instruction: Header, payload_key: bytes | None) -> FlowerMessage:
         """The reply in its wire form. Its arrays go ahead of it on the host's update topic, pre-serialized from
-        the ClientApp's own bytes (or their sealed ones), and the reply names them by sha256. A last look that
+        the ClientApp's own bytes (or their sealed ones), and the reply names them by digest. A last look that
         may edit the reply (`finalize_reply`) gets them inline, as copies."""
         if self._finalize_reply is not None or not reply.has_content() or not reply.content.array_records:
             copy = self._finalize_reply is not None
@@ -347,7 +347,7 @@ class HostedRobot:
         for key, record in reply.content.array_records.items():
             if payload_key is None:
                 wire, cipher = wire_record(record), ""
-                references.append(reference(key, wire.sha256))
+                references.append(reference(key, wire.digest))
             else:
                 sealed = seal_record(wire_tensors(record))
                 wire, cipher = sealed.wire, CIPHER

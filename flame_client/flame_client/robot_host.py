@@ -173,34 +173,34 @@ class ModelCache:
             if ours:
                 self._newest_round[header.run_id] = max(newest, header.round)
             cache = self._ours if ours else self._others
-            cache[msg.arrays.sha256] = record
+            cache[msg.arrays.digest] = record
             while len(cache) > MODELS_KEPT:
                 cache.popitem(last=False)
             self._changed.notify_all()
 
-    def resolve(self, sha256: str, content_key: bytes | None = None) -> ArrayRecord:
+    def resolve(self, digest: str, content_key: bytes | None = None) -> ArrayRecord:
         """The model an instruction names, waiting for it to arrive (PayloadError if it does not), opened with
         the content key the instruction carried when sealed."""
         def cache():
-            return next((c for c in (self._ours, self._others) if sha256 in c), None)
+            return next((c for c in (self._ours, self._others) if digest in c), None)
 
         with self._changed:
             if not self._changed.wait_for(lambda: cache() is not None, timeout=self._reference_timeout):
                 raise PayloadError(PayloadError.UNKNOWN_REFERENCE,
-                                   f"referenced model {short(sha256, 12)}… did not arrive on {self._source} "
+                                   f"referenced model {short(digest, 12)}… did not arrive on {self._source} "
                                    f"within {self._reference_timeout:g} s")
             found = cache()
-            entry = found[sha256]
+            entry = found[digest]
             if isinstance(entry, ArrayRecord):
                 if content_key is not None:
-                    raise PayloadError(PayloadError.UNSEALED, f"model {short(sha256, 12)}… came in clear, but "
+                    raise PayloadError(PayloadError.UNSEALED, f"model {short(digest, 12)}… came in clear, but "
                                        "the instruction naming it says it is sealed")
                 return entry
             if content_key is None:
-                raise PayloadError(PayloadError.UNSEALED, f"model {short(sha256, 12)}… is sealed and the "
+                raise PayloadError(PayloadError.UNSEALED, f"model {short(digest, 12)}… is sealed and the "
                                    "instruction naming it carries no key")
             if isinstance(entry, ReceivedRecord):  # opened once, for every robot of the host
-                entry = found[sha256] = OpenedModel(entry.decode(content_key))
+                entry = found[digest] = OpenedModel(entry.decode(content_key))
             return entry.record
 
 

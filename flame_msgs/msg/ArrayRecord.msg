@@ -4,12 +4,12 @@
 string key
 # The arrays, in the record's order. Empty when by_reference is true.
 Tensor[] tensors
-# sha256 (hex) over every tensor's name, dtype, shape and data, in order.
+# BLAKE3 digest (hex) over every tensor's name, dtype, shape and data, in order.
 # The receiver recomputes it and rejects the record on mismatch.
-string sha256
+string digest
 # True: the tensors travel on a topic of their own, once (an instruction's on the latched model topic,
 # flame_msgs/GlobalModel; a reply's on its robot host's update topic, flame_msgs/Update);
-# this record names them by sha256 instead of carrying a copy.
+# this record names them by digest instead of carrying a copy.
 bool by_reference
 # Confidential fleets (flame_transport.confidentiality): "aes-256-gcm" when each tensor's data is sealed
 # (its bytes and a 16-byte tag) under the record's content key; "" when the data is in clear.

@@ -17,7 +17,7 @@ string group_id
 # Creation time (Unix seconds) and time-to-live (seconds) as in Flower's Metadata.
 float64 created_at
 float64 ttl
-# sha256 (hex) over the whole content: every record's key and payload. Checked on receipt.
+# BLAKE3 digest (hex) over the whole content: every record's key and payload. Checked on receipt.
 string checksum
 # Ed25519 signature of the sender in authenticated fleets (flame_transport.trust says what each
 # kind of message signs: always the checksum, run id, round, sender and message id); empty in open fleets.

@@ -5,7 +5,7 @@ the robots' end. A push of instructions is encoded here in one pass, before any 
 record is hashed once (`codec.WireRecords` remembers the records last sent, so the model of a train
 push is not hashed again for the evaluate push); a record that several instructions share (the global
 model every sampled robot gets) is published once, pre-serialized, on the latched model topic
-(`codec.record_cdr`) and the instructions name it by its sha256; a record only one instruction
+(`codec.record_cdr`) and the instructions name it by its digest; a record only one instruction
 carries goes inline, as views of the Flower Arrays' bytes. In an authenticated fleet every instruction
 (for its robot), model and verdict is signed, and in a sealing one every record is sealed
 (flame_transport.confidentiality): the global model once per round, its content key in each instruction
@@ -81,9 +81,9 @@ class Outbox:
         self._verdict_publisher = verdict_publisher
         self._signer = signer  # None in an open fleet
         self._sealing = sealing  # every record sealed; each receiver has a payload key
-        self._latched_sha256 = ""  # the record now latched on the model topic
+        self._latched_digest = ""  # the record now latched on the model topic
         self._wire_records = WireRecords()  # the records last sent, hashed, for the next push
-        # The last records sealed, by their sha256 in clear: a model sent again (train, then evaluate) is
+        # The last records sealed, by their digest in clear: a model sent again (train, then evaluate) is
         # neither sealed again nor published again.
         self._sealed: OrderedDict[str, SealedRecord] = OrderedDict()
 
@@ -150,18 +150,18 @@ class Outbox:
                 if sealed is not None:
                     wire_forms[key, id(record)] = _SealedForm(key, sealed, by_reference=shared)
                 elif shared:
-                    wire_forms[key, id(record)] = reference(key, wire.sha256)
+                    wire_forms[key, id(record)] = reference(key, wire.digest)
                 else:
                     wire_forms[key, id(record)] = encode_array_record(key, record, wire=wire, copy=False)
         return wire_forms
 
     def _sealed_record(self, wire: WireRecord, remember: bool) -> SealedRecord:
         """`wire` sealed; a shared record sealed before (the model of the last push) is taken as it was."""
-        sealed = self._sealed.get(wire.sha256)
+        sealed = self._sealed.get(wire.digest)
         if sealed is None:
             sealed = seal_record(wire.tensors)
             if remember:
-                self._sealed[wire.sha256] = sealed
+                self._sealed[wire.digest] = sealed
                 while len(self._sealed) > 2:
                     self._sealed.popitem(last=False)
         return sealed
@@ -169,7 +169,7 @@ class Outbox:
     def _publish_model(self, key: str, wire: WireRecord, run_id: int, server_round: int, sealed: bool) -> int:
         """Latch the record on the model topic unless it is latched already; the bytes sent. The message
         goes out pre-serialized, built from the arrays' own bytes (sealed ones, when `sealed`)."""
-        if wire.sha256 == self._latched_sha256:
+        if wire.digest == self._latched_digest:
             return 0
         cipher = confidentiality.CIPHER if sealed else ""
         envelope = record_envelope(ros.GlobalModel, key, wire, run_id=run_id, server_round=server_round,
@@ -177,5 +177,5 @@ class Outbox:
         if self._signer is not None:
             sign_model(self._signer, envelope)
         self._model_publisher.publish(record_cdr(envelope.header, key, wire, cipher))
-        self._latched_sha256 = wire.sha256
+        self._latched_digest = wire.digest
         return wire.nbytes

@@ -374,7 +374,7 @@ class RosGrid(Grid):
             check_routing(pending.expectation, sender=header.sender, reply_to=header.reply_to,
                           server_round=header.round,
                           registered=self._registry.get(header.sender) is not None)
-            named = {r.sha256 for r in result.reply.content.array_records if r.by_reference}
+            named = {r.digest for r in result.reply.content.array_records if r.by_reference}
         except Exception as err:  # noqa: BLE001 - any reply that cannot be checked is a refused reply
             if not isinstance(err, PayloadError):
                 err = PayloadError(PayloadError.MALFORMED, f"unreadable reply: {type(err).__name__}: {err}")
@@ -395,10 +395,10 @@ class RosGrid(Grid):
         """Decode a checked reply, its arrays from the updates it names, and hand it on (or refuse it)."""
         t0 = time.perf_counter()
 
-        def resolve(sha256: str, content_key: bytes | None):
-            update = updates[sha256]
+        def resolve(digest: str, content_key: bytes | None):
+            update = updates[digest]
             if content_key is not None and not update.sealed:
-                raise PayloadError(PayloadError.UNSEALED, f"update {short(sha256, 12)}… came in clear, but the reply "
+                raise PayloadError(PayloadError.UNSEALED, f"update {short(digest, 12)}… came in clear, but the reply "
                                    "naming it says it is sealed")
             return update.decode(content_key, verified=True)
 

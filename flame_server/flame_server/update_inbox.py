@@ -1,6 +1,6 @@
 """The robots' updates, taken off their hosts' update topics ahead of the replies that name them.
 
-A robot's reply names its arrays by sha256; the arrays come just before it, pre-serialized, on the
+A robot's reply names its arrays by digest; the arrays come just before it, pre-serialized, on the
 update topic of the process hosting the robot (flame_msgs/Update on `<host node>/updates`, given at
 registration), the way the global model goes out on the model topic. The inbox subscribes to a host's
 topic when the grid first instructs one of its robots, on a node of its own (`<aggregator>/_updates`,
@@ -41,7 +41,7 @@ UPDATE_WAIT_S = 30.0  # how long a reply may wait for the updates it names
 WAIT_CHECK_PERIOD_S = 0.5  # how often replies waiting for their updates are looked at
 UPDATES_PER_REPLY = 8  # verified updates kept for one pending instruction (a reply names one per array record)
 
-# What a claim is handed: the reply's updates by sha256, and the seconds their hashing took.
+# What a claim is handed: the reply's updates by digest, and the seconds their hashing took.
 Claimed = Callable[[dict[str, ReceivedRecord], float], None]
 
 
@@ -55,7 +55,7 @@ class _Expected:
     arrived: dict[str, ReceivedRecord] = field(default_factory=dict)
     verify_s: float = 0.0
     refusal: str = ""  # why the last update for it was refused
-    wanted: frozenset[str] = frozenset()  # once its reply came: the sha256s it names
+    wanted: frozenset[str] = frozenset()  # once its reply came: the digests it names
     then: Claimed | None = None
     missing: Callable[[str], None] | None = None
     waiting_since: float = 0.0
@@ -93,21 +93,21 @@ class UpdateInbox:
         with self._lock:
             self._expected.pop(instruction_id, None)
 
-    def claim(self, instruction_id: str, sha256s: set[str], then: Claimed, missing: Callable[[str], None]) -> None:
+    def claim(self, instruction_id: str, digests: set[str], then: Claimed, missing: Callable[[str], None]) -> None:
         """Hand the updates a reply names to `then`, now or, when they come later, on the inbox's thread; or,
         when they do not come within UPDATE_WAIT_S (or none are expected for the instruction), say why to
         `missing`."""
         with self._lock:
             expected = self._expected.get(instruction_id)
-            if expected is not None and not sha256s <= expected.arrived.keys():
-                expected.wanted, expected.then, expected.missing = frozenset(sha256s), then, missing
+            if expected is not None and not digests <= expected.arrived.keys():
+                expected.wanted, expected.then, expected.missing = frozenset(digests), then, missing
                 expected.waiting_since = time.monotonic()
                 return
         if expected is None:
             missing("the reply names its arrays by reference, but no update is expected for its instruction (its "
                     "robot registered no update topic, or the instruction is settled)")
             return
-        then({sha: expected.arrived[sha] for sha in sha256s}, expected.verify_s)
+        then({sha: expected.arrived[sha] for sha in digests}, expected.verify_s)
 
     # -- on the inbox's thread -----------------------------------------------------------
     def _subscribe(self, topic: str) -> None:
@@ -134,7 +134,7 @@ class UpdateInbox:
         with self._lock:
             if self._expected.get(received.envelope.header.reply_to) is not expected:
                 return  # settled while it was hashed
-            expected.arrived[received.envelope.arrays.sha256] = received
+            expected.arrived[received.envelope.arrays.digest] = received
             expected.verify_s += verify_s
             then = expected.then if expected.then is not None and expected.wanted <= expected.arrived.keys() else None
             if then is not None:
@@ -159,7 +159,7 @@ class UpdateInbox:
         if header.run_id != expected.run_id or header.round != expectation.server_round:
             raise PayloadError(PayloadError.STALE_ROUND, f"it is of run {header.run_id} round {header.round}, the "
                                f"instruction of run {expected.run_id} round {expectation.server_round}")
-        if received.envelope.arrays.sha256 in expected.arrived:
+        if received.envelope.arrays.digest in expected.arrived:
             raise PayloadError(PayloadError.STALE_ROUND, "it was taken already (a repeat)")
         if len(expected.arrived) >= UPDATES_PER_REPLY:
             raise PayloadError(PayloadError.OVERSIZED, f"{UPDATES_PER_REPLY} updates were taken for the instruction "

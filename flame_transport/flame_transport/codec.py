@@ -1,9 +1,11 @@
 """Flower `Message` <-> `flame_msgs/FlowerMessage`, with checksums.
 
 Arrays travel as raw little-endian bytes with name, dtype and shape (no pickles, no .npy
-headers), so any ROS 2 tool can introspect them. Every record carries a sha256 of its
-tensors and every message a sha256 over its header and content; `decode_message`
-recomputes both and raises `PayloadError` naming what does not match.
+headers), so any ROS 2 tool can introspect them. Every record carries a digest of its
+tensors and every message a digest over its header and content (BLAKE3, hex); `decode_message`
+recomputes both and raises `PayloadError` naming what does not match. BLAKE3 rather than sha256:
+on these 2-core machines it hashes a 35 MB model in a third of sha256's time (`./flame bench
+transport`, part 3), and each side hashes every update once.
 
 The weights are the only large part, and they are touched as few times as the checks allow:
 `wire_record` views a Flower Array's .npy bytes as the raw bytes that travel and hashes them
@@ -20,7 +22,6 @@ over what travels, the sealed bytes; the checks before decoding see the same byt
 from __future__ import annotations
 
 import array as array_module
-import hashlib
 import math
 import struct
 import time
@@ -30,6 +31,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from blake3 import blake3
 from flwr.app import ArrayRecord, ConfigRecord, Error, Message, Metadata, MetricRecord, RecordDict
 
 from flame_msgs import msg as ros
@@ -45,21 +47,25 @@ SUPPORTED_DTYPES = frozenset(
      "uint8", "uint16", "uint32", "uint64", "bool"]
 )
 
-# A record an instruction names by sha256, and its content key when sealed (None in clear).
+# A record an instruction names by digest, and its content key when sealed (None in clear).
 ReferenceResolver = Callable[[str, bytes | None], ArrayRecord]
 
 
 # ----------------------------------------------------------------------------- hashing
 
-def _feed(h: hashlib._Hash, data: bytes | memoryview) -> None:
+def _hasher() -> blake3:
+    return blake3()
+
+
+def _feed(h: blake3, data: bytes | memoryview) -> None:
     """Length-prefixed update, so that field boundaries cannot be shifted."""
     h.update(len(data).to_bytes(8, "little"))
     h.update(data)
 
 
 def _digest(tensors) -> str:
-    """sha256 over (name, dtype, shape, raw bytes) of each tensor, in order."""
-    h = hashlib.sha256()
+    """The digest over (name, dtype, shape, raw bytes) of each tensor, in order."""
+    h = _hasher()
     for name, dtype, shape, data in tensors:
         _feed(h, name.encode())
         _feed(h, dtype.encode())
@@ -102,14 +108,14 @@ def _value_bytes(v: ros.Value) -> bytes:
 
 
 def message_checksum(header: ros.Header, content: ros.RecordDict, error: ros.Error | None) -> str:
-    """sha256 over the identifying header fields and the whole content."""
-    h = hashlib.sha256()
+    """The digest over the identifying header fields and the whole content."""
+    h = _hasher()
     for field in (str(header.run_id), str(header.round), header.sender, header.message_id,
                   header.reply_to, header.message_type, header.group_id):
         _feed(h, field.encode())
     for record in content.array_records:
         _feed(h, record.key.encode())
-        _feed(h, record.sha256.encode())
+        _feed(h, record.digest.encode())
         _feed(h, record.cipher.encode())
         _feed(h, memoryview(record.sealed_key).cast("B"))
     for records in (content.metric_records, content.config_records):
@@ -140,11 +146,11 @@ class WireTensor:
 
 @dataclass(frozen=True)
 class WireRecord:
-    """A record's arrays as they travel and their sha256 (`ArrayRecord.sha256`). The data are views of
+    """A record's arrays as they travel and their digest (`ArrayRecord.digest`). The data are views of
     the Flower Arrays' own bytes where those are already raw, C-order and little-endian: no copy."""
 
     tensors: tuple[WireTensor, ...]
-    sha256: str
+    digest: str
 
     @property
     def nbytes(self) -> int:
@@ -159,7 +165,7 @@ def _raw_bytes(nd: np.ndarray) -> memoryview:
 def wire_record(record: ArrayRecord) -> WireRecord:
     """The record's arrays as they travel, hashed once."""
     tensors = wire_tensors(record)
-    return WireRecord(tensors=tensors, sha256=_digest((t.name, t.dtype, t.shape, t.data) for t in tensors))
+    return WireRecord(tensors=tensors, digest=_digest((t.name, t.dtype, t.shape, t.data) for t in tensors))
 
 
 def wire_tensors(record: ArrayRecord) -> tuple[WireTensor, ...]:
@@ -202,7 +208,7 @@ class WireRecords:
 
 @dataclass(frozen=True)
 class SealedRecord:
-    """A wire record's tensors sealed under a content key of their own (their sha256 is over the sealed
+    """A wire record's tensors sealed under a content key of their own (their digest is over the sealed
     bytes), and that key, which goes to each receiver sealed under its payload key."""
 
     wire: WireRecord
@@ -222,7 +228,7 @@ def seal_record(plain: Sequence[WireTensor]) -> SealedRecord:
 def _for_receiver(record: ros.ArrayRecord, sealed: SealedRecord, payload_key: bytes) -> ros.ArrayRecord:
     record.cipher = confidentiality.CIPHER
     record.sealed_key = array_module.array("B", confidentiality.seal_content_key(payload_key, sealed.content_key,
-                                                                                 sealed.wire.sha256))
+                                                                                 sealed.wire.digest))
     return record
 
 
@@ -238,9 +244,9 @@ def sealed_array_records(content: RecordDict, payload_key: bytes, copy: bool = F
 
 
 def sealed_reference(key: str, sealed: SealedRecord, payload_key: bytes) -> ros.ArrayRecord:
-    """A sealed record on a topic of its own (model, update), named by its sha256, its content key sealed for one
+    """A sealed record on a topic of its own (model, update), named by its digest, its content key sealed for one
     receiver."""
-    return _for_receiver(reference(key, sealed.wire.sha256), sealed, payload_key)
+    return _for_receiver(reference(key, sealed.wire.digest), sealed, payload_key)
 
 
 def _content_key(record: ros.ArrayRecord, payload_key: bytes | None) -> bytes | None:
@@ -259,7 +265,7 @@ def _content_key(record: ros.ArrayRecord, payload_key: bytes | None) -> bytes | 
         raise PayloadError(PayloadError.UNSEALED, f"array record '{key}' is sealed, but no payload key was agreed "
                            "with its sender (an open fleet, or registered before the sender sealed)")
     try:
-        return confidentiality.open_content_key(payload_key, record.sealed_key, record.sha256)
+        return confidentiality.open_content_key(payload_key, record.sealed_key, record.digest)
     except SealError as err:
         raise PayloadError(PayloadError.UNSEALED, f"array record '{key}': {err}") from None
 
@@ -284,10 +290,10 @@ def _share(tensor: ros.Tensor, data: memoryview) -> None:
 
 def encode_array_record(key: str, record: ArrayRecord | None, *, wire: WireRecord | None = None,
                         copy: bool = True) -> ros.ArrayRecord:
-    """An ArrayRecord with its tensors inline and its sha256 set. `copy=False` leaves each tensor's data
+    """An ArrayRecord with its tensors inline and its digest set. `copy=False` leaves each tensor's data
     a read-only view of the Flower Array's bytes (for a message that is sent, not edited)."""
     wire = wire or wire_record(record)
-    out = ros.ArrayRecord(key=key, sha256=wire.sha256)
+    out = ros.ArrayRecord(key=key, digest=wire.digest)
     for t in wire.tensors:
         tensor = ros.Tensor(name=t.name, dtype=t.dtype, shape=list(t.shape))
         if copy:
@@ -300,14 +306,14 @@ def encode_array_record(key: str, record: ArrayRecord | None, *, wire: WireRecor
     return out
 
 
-def reference(key: str, sha256: str) -> ros.ArrayRecord:
-    """A record named by its sha256 instead of carried (the receiver has it from the model topic)."""
-    return ros.ArrayRecord(key=key, sha256=sha256, by_reference=True)
+def reference(key: str, digest: str) -> ros.ArrayRecord:
+    """A record named by its digest instead of carried (the receiver has it from the model topic)."""
+    return ros.ArrayRecord(key=key, digest=digest, by_reference=True)
 
 
 def reference_to(record: ros.ArrayRecord) -> ros.ArrayRecord:
-    """The same record, named by its sha256 instead of carried."""
-    return reference(record.key, record.sha256)
+    """The same record, named by its digest instead of carried."""
+    return reference(record.key, record.digest)
 
 
 def _to_ndarray(name: str, dtype_name: str, shape_in, data) -> np.ndarray:
@@ -352,13 +358,13 @@ def _flower_record(key: str, tensors) -> ArrayRecord:
 
 
 def decode_array_record(record: ros.ArrayRecord, content_key: bytes | None = None) -> ArrayRecord:
-    """Verify the record's sha256, open its tensors with `content_key` when sealed, and rebuild the Flower
+    """Verify the record's digest, open its tensors with `content_key` when sealed, and rebuild the Flower
     ArrayRecord."""
     if record.by_reference:
         raise PayloadError(PayloadError.MALFORMED,
                            f"array record '{record.key}' is a reference; resolve it instead")
     tensors = [(t.name, t.dtype, t.shape, memoryview(t.data).cast("B")) for t in record.tensors]
-    _verify(record.key, tensors, record.sha256)
+    _verify(record.key, tensors, record.digest)
     return _flower_record(record.key, _opened(record.key, tensors, content_key))
 
 
@@ -451,8 +457,8 @@ def decode_config(record: ros.ConfigRecord) -> dict:
 
 
 def config_digest(record: ros.ConfigRecord) -> str:
-    """sha256 over a typed config record's keys, types and values (what a signature over it covers)."""
-    h = hashlib.sha256()
+    """The digest over a typed config record's keys, types and values (what a signature over it covers)."""
+    h = _hasher()
     _feed(h, record.key.encode())
     for entry in record.entries:
         _feed(h, entry.key.encode())
@@ -552,7 +558,7 @@ def decode_message(message: ros.FlowerMessage, route: Route,
             if resolve_reference is None:
                 raise PayloadError(PayloadError.UNKNOWN_REFERENCE,
                                    f"array record '{record.key}' is sent by reference, which is not allowed here")
-            content[record.key] = resolve_reference(record.sha256, content_key)
+            content[record.key] = resolve_reference(record.digest, content_key)
         else:
             content[record.key] = decode_array_record(record, content_key)
     for record in message.content.metric_records:
@@ -740,8 +746,8 @@ def record_envelope(kind: type, key: str, wire: WireRecord, *, run_id: int, serv
     goes out with the tensors (`record_cdr`). An update names its reply (`message_id`) and the instruction
     that reply answers (`reply_to`)."""
     header = ros.Header(run_id=run_id, round=server_round, sender=sender, message_id=message_id or str(uuid.uuid4()),
-                        reply_to=reply_to, created_at=time.time(), checksum=wire.sha256)
-    return kind(header=header, arrays=ros.ArrayRecord(key=key, sha256=wire.sha256, cipher=cipher))
+                        reply_to=reply_to, created_at=time.time(), checksum=wire.digest)
+    return kind(header=header, arrays=ros.ArrayRecord(key=key, digest=wire.digest, cipher=cipher))
 
 
 def record_cdr(header: ros.Header, key: str, wire: WireRecord, cipher: str = "") -> bytes:
@@ -757,7 +763,7 @@ def record_cdr(header: ros.Header, key: str, wire: WireRecord, cipher: str = "")
         w.string(t.dtype)
         w.u64s(t.shape)
         w.octets(t.data)
-    w.string(wire.sha256)
+    w.string(wire.digest)
     w.boolean(False)
     w.string(cipher)
     w.octets(b"")  # no sealed key on the topic: each message naming the record carries it for its receiver
@@ -767,7 +773,7 @@ def record_cdr(header: ros.Header, key: str, wire: WireRecord, cipher: str = "")
 @dataclass(frozen=True)
 class ReceivedRecord:
     """A GlobalModel or an Update read from CDR bytes, before its arrays are verified. `envelope` is the
-    typed message without its tensors (header, record key, declared sha256), for the checks that come first
+    typed message without its tensors (header, record key, declared digest), for the checks that come first
     (the signature, `trust.model_refusal` or `trust.update_refusal`, the run and round, the sizes); `verify()`
     then hashes the tensors and `decode()` rebuilds the arrays."""
 
@@ -783,7 +789,7 @@ class ReceivedRecord:
         return sum(len(t.data) for t in self.tensors)
 
     def verify(self) -> None:
-        """Check the record's sha256 over the tensors as they came (sealed or in clear)."""
+        """Check the record's digest over the tensors as they came (sealed or in clear)."""
         record = self.envelope.arrays
         if record.by_reference:
             raise PayloadError(PayloadError.MALFORMED,
@@ -791,7 +797,7 @@ class ReceivedRecord:
         if record.cipher and record.cipher != confidentiality.CIPHER:
             raise PayloadError(PayloadError.UNSEALED, f"the record is sealed with '{short(record.cipher, 40)}'; "
                                f"only {confidentiality.CIPHER} is known")
-        _verify(record.key, [(t.name, t.dtype, t.shape, t.data) for t in self.tensors], record.sha256)
+        _verify(record.key, [(t.name, t.dtype, t.shape, t.data) for t in self.tensors], record.digest)
 
     def decode(self, content_key: bytes | None = None, *, verified: bool = False) -> ArrayRecord:
         """The Flower ArrayRecord (one copy of the data), verified unless `verified` says that was done; a
@@ -815,7 +821,7 @@ def read_record_cdr(data: bytes, kind: type = ros.GlobalModel) -> ReceivedRecord
         name, dtype = r.string(), r.string()
         shape = r.u64s(MAX_DIMS, f"dimensions in array '{short(name, 80)}'")
         tensors.append(WireTensor(name=name, dtype=dtype, shape=shape, data=r.octets()))
-    envelope.arrays.sha256 = r.string()
+    envelope.arrays.digest = r.string()
     envelope.arrays.by_reference = r.boolean()
     envelope.arrays.cipher = r.string()
     envelope.arrays.sealed_key = array_module.array("B", bytes(r.octets()))

@@ -10,7 +10,7 @@ carries. With keys on, every array record that carries weights is sealed:
 - **A content key per record.** A record's tensors are sealed with AES-256-GCM under a key of its own,
   drawn fresh for each record (tensor i under nonce i, its name, dtype and shape as associated data), and
   the content key travels sealed under the receiver's payload key (`ArrayRecord.sealed_key`, bound to the
-  record's sha256). The global model is sealed once per round and published once; every instruction that
+  record's digest). The global model is sealed once per round and published once; every instruction that
   names it carries its content key sealed for its robot.
 - Metric and config records travel in clear, as do array names, dtypes and shapes: a listener learns the
   model's layout and the metrics, not the weights.
@@ -94,19 +94,19 @@ def open_tensors(content_key: bytes, tensors) -> list[bytes]:
     return out
 
 
-def seal_content_key(payload_key: bytes, content_key: bytes, record_sha256: str) -> bytes:
+def seal_content_key(payload_key: bytes, content_key: bytes, record_digest: str) -> bytes:
     """A record's content key for one receiver: a random nonce, then the sealed key, bound to the record."""
     nonce = os.urandom(NONCE_BYTES)
-    return nonce + AESGCM(payload_key).encrypt(nonce, content_key, _tagged("content-key", record_sha256))
+    return nonce + AESGCM(payload_key).encrypt(nonce, content_key, _tagged("content-key", record_digest))
 
 
-def open_content_key(payload_key: bytes, sealed, record_sha256: str) -> bytes:
+def open_content_key(payload_key: bytes, sealed, record_digest: str) -> bytes:
     sealed = bytes(sealed)
     if len(sealed) != NONCE_BYTES + KEY_BYTES + TAG_BYTES:
         raise SealError(f"its sealed key holds {len(sealed)} bytes, not {NONCE_BYTES + KEY_BYTES + TAG_BYTES}")
     try:
         return AESGCM(payload_key).decrypt(sealed[:NONCE_BYTES], sealed[NONCE_BYTES:],
-                                           _tagged("content-key", record_sha256))
+                                           _tagged("content-key", record_digest))
     except InvalidTag:
         raise SealError("its key is not sealed for this receiver's payload key (sealed for another process, "
                         "or tampered with)") from None

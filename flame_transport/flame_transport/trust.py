@@ -220,12 +220,12 @@ def _reply_fields(h) -> tuple:
 
 def _model_fields(msg) -> tuple:
     h = msg.header
-    return msg.arrays.sha256, h.run_id, h.round, h.sender, h.message_id, msg.arrays.cipher
+    return msg.arrays.digest, h.run_id, h.round, h.sender, h.message_id, msg.arrays.cipher
 
 
 def _update_fields(msg) -> tuple:
     h = msg.header
-    return msg.arrays.sha256, h.run_id, h.round, h.sender, h.message_id, h.reply_to, msg.arrays.cipher
+    return msg.arrays.digest, h.run_id, h.round, h.sender, h.message_id, h.reply_to, msg.arrays.cipher
 
 
 def _verdict_fields(msg) -> tuple:
