@@ -4,7 +4,7 @@ Arrays travel as raw little-endian bytes with name, dtype and shape (no pickles,
 headers), so any ROS 2 tool can introspect them. Every record carries a digest of its
 tensors and every message a digest over its header and content (BLAKE3, hex); `decode_message`
 recomputes both and raises `PayloadError` naming what does not match. BLAKE3 rather than sha256:
-on these 2-core machines it hashes a 35 MB model in a third of sha256's time (`./flame bench
+on these 2-core machines it hashes a 35 MB model in 40 % of sha256's time (`./flame bench
 transport`, part 3), and each side hashes every update once.
 
 The weights are the only large part, and they are touched as few times as the checks allow:
