@@ -6,8 +6,9 @@
    the goal and the result), against a raw loopback TCP echo of the same bytes, same run; then
    the same with a client whose Fast DDS segment is sized to the model (FLAME_DDS_SEGMENT_MB, as
    `./flame demo` starts robots) against the shipped profile's 256 MB, and the RAM each maps.
-2. One FedAvg round with N clients (segments sized) whose training is trivial, split into
-   serialization, transport and aggregation, against raw TCP moving the same bytes to and from N peers.
+2. FedAvg rounds with N clients (segments sized) whose training is trivial: the first (where the aggregator
+   meets each robot), then the median of `--repeats` more, split into serialization, transport and
+   aggregation, against raw TCP moving the same bytes to and from N peers.
 3. What authentication adds per message (Ed25519 signing and checking, flame_transport.trust),
    against the checksum every message is verified with anyway and against the round trip; and what
    sealing the weights adds (AES-256-GCM, flame_transport.confidentiality) to encoding and decoding a
@@ -22,6 +23,7 @@
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 import socket
 import statistics
@@ -189,11 +191,21 @@ class ProcessUsage:
         return ProcessUsage(self.cpu_s - earlier.cpu_s, self.faults - earlier.faults, self.rss_mb, self.peak_mb)
 
 
+_models_made = itertools.count(1)
+
+
 def _new_model(arrays: ArrayRecord) -> ArrayRecord:
-    """The same weights in new Arrays, as a new round's model is: nothing about it is known yet (a model
-    sent again would cost no hash, see flame_transport.codec.WireRecords)."""
-    return ArrayRecord({name: Array(dtype=a.dtype, shape=tuple(a.shape), stype=a.stype, data=bytes(bytearray(a.data)))
-                        for name, a in arrays.items()})
+    """The weights in new Arrays, the last one's lowest byte changed, as a new round's model is: nothing
+    about it is known yet (a model sent again would cost no hash, see flame_transport.codec.WireRecords, and
+    robots would not receive it again)."""
+    made = next(_models_made)
+    out = {}
+    for i, (name, a) in enumerate(arrays.items()):
+        data = bytearray(a.data)
+        if i == len(arrays) - 1 and len(data) > 128:  # past the .npy header: the last element's least significant byte
+            data[-np.dtype(a.dtype).itemsize] ^= made & 0xFF or 1
+        out[name] = Array(dtype=a.dtype, shape=tuple(a.shape), stype=a.stype, data=bytes(data))
+    return ArrayRecord(out)
 
 
 def _payload_bytes(arrays: ArrayRecord) -> bytes:
@@ -429,17 +441,27 @@ def run_transport_benchmark(args) -> int:
             ("  shared memory it maps, sized vs shipped", f"{shared_memory_mb(procs[1].pid):8.0f} MB  vs "
              f"{shared_memory_mb(procs[0].pid):.0f} MB ({sized_env[SEGMENT_ENV]} MB asked)"),
         ]))
-        print(f"[2/4] one FedAvg round with {args.clients} clients (trivial training); "
+        print(f"[2/4] FedAvg rounds with {args.clients} clients (trivial training); "
               "starting clients ...", flush=True)
         for i in range(2, args.clients):
             procs.append(start_robot_client(f"bench_{i}", "flame_client.apps.toy:app", work / "logs", env=sized_env,
                                             node_config=f"partition-id={i}"))
         agg.wait_for_clients(args.clients)
         tcp = TcpEcho(len(payload), args.clients)
-        rd = bench_round(agg, tcp, arrays, payload, args.clients, [p.pid for p in procs])
+        robot_pids = [p.pid for p in procs]
+        # The first round also makes the aggregator's action client and update subscription of every robot and
+        # waits for their discovery, once a run; the rounds after it are what the run's other rounds cost.
+        first = bench_round(agg, tcp, arrays, payload, args.clients, robot_pids)
+        rounds = sorted((bench_round(agg, tcp, arrays, payload, args.clients, robot_pids) for _ in range(args.repeats)),
+                        key=lambda r: r["wall_s"])
+        rd = rounds[len(rounds) // 2]
         tcp.close()
         print(_table([
-            ("round wall time", f"{rd['wall_s']:7.2f} s  ({rd['accepted']}/{args.clients} updates aggregated)"),
+            ("first round (each robot's first instruction)", f"{first['wall_s']:7.2f} s  "
+             f"(overhead beyond training {first['overhead_s']:.2f} s)"),
+            (f"round wall time, median of the {len(rounds)} after it", f"{rd['wall_s']:7.2f} s  "
+             f"({rd['accepted']}/{args.clients} updates aggregated; all: "
+             f"{', '.join(format(r['wall_s'], '.2f') for r in rounds)} s)"),
             ("  global model published", f"{rd['referenced']} time(s), {rd['published_mb']:.1f} MB "
              "(not once per client)"),
             ("  serialization, aggregator (encode + decode/verify all)",
