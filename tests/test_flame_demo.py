@@ -232,6 +232,22 @@ def test_over_a_seed_axis_the_table_gives_the_mean_and_its_95_percent_interval(t
     assert "- s0, s1, s2" not in table and "s0" in table.split("## Code")[1]  # provenance per run
 
 
+def test_over_a_seed_axis_a_task_run_with_one_seed_gives_its_figure_alone(tmp_path):
+    from flame_bringup.experiment import write_table
+
+    def cell(task, seed, success):
+        return {"task": task, "strategy": "fedavg", "knobs": {"seed": seed}, "run": f"{task}-s{seed}",
+                "rmse": (5.0, 0.5), "mse_raw": (2.0, 0.1), "success": (success, 0.3),
+                "success_episodes": (success, 0.49), "best_round": 1, "episodes": 50, "envs": 10}
+
+    results = [cell("close_box", seed, 0.5) for seed in (0, 1, 2)] + [cell("insert_onto_square_peg", 0, 0.02)]
+    table = write_table(tmp_path, results, "default", {"seed": [0, 1, 2]}).read_text()
+    ours = table.split("## Our metrics")[1]
+    row = next(line for line in ours.splitlines() if line.startswith("| FedAvg |"))
+    assert row == "| FedAvg | 5.00 ± 0.00 | 5.00 (one seed) | 0.50 ± 0.00 | 0.02 (one seed) |", row
+    assert "A cell run with one seed gives its figure alone" in table
+
+
 def test_a_run_seed_draws_other_rollouts_of_the_same_environments():
     from flame_learning.evaluation import CentralEvaluator, EvaluationConfig
 

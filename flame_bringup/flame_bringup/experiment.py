@@ -211,7 +211,8 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
         lines += [f"Seeds: {', '.join(str(s) for s in dict.fromkeys(r['knobs'][SEED_AXIS] for r in runs))}. Our "
                   "figures are the mean over seeds of each seed's figure (a seed's success: over its test episodes) "
                   "± the half-width of its 95 % Student-t confidence interval over seeds; the paper's rows keep "
-                  "their ± (the std of the test episodes pooled).", ""]
+                  "their ± (the std of the test episodes pooled). A cell run with one seed gives its figure alone "
+                  "(\"(one seed)\"): one seed has no interval.", ""]
     lines += ["## The paper's metrics", ""]
     lines += _table(results, tasks, axes, [("MSE ×1e−2 (ELSA)", "mse_raw"), ("√MSE ×1e−2 (ELSA)", "rmse_raw")],
                     ("success ± episodes", "success_episodes"),
@@ -246,8 +247,8 @@ def _table(results: list[dict], tasks: list[str], axes: dict, offline: list[tupl
             if not cells:
                 continue
             row = ([method_name(strategy), *_knob_cells(knobs, next(iter(cells.values())))]
-                   + [fmt_pair(cells[t].get(key)) if t in cells else "—" for _label, key in offline for t in tasks]
-                   + [fmt_pair(cells[t].get(online[1])) if t in cells else "—" for t in tasks])
+                   + [_seeded_pair(cells[t].get(key)) if t in cells else "—" for _label, key in offline for t in tasks]
+                   + [_seeded_pair(cells[t].get(online[1])) if t in cells else "—" for t in tasks])
             if attacked:
                 row += [_vs_clean(results, cells[t]) if t in cells else "—" for t in tasks]
             lines.append("| " + " | ".join(row) + " |")
@@ -257,6 +258,13 @@ def _table(results: list[dict], tasks: list[str], axes: dict, offline: list[tupl
                                            + [p[0] for _reading in offline for p in paper] + [p[1] for p in paper])
                          + " |")
     return lines
+
+
+def _seeded_pair(pair) -> str:
+    """A figure ± its spread; over seeds, a cell of one seed has a mean and no interval (NaN)."""
+    if pair is not None and pair[0] == pair[0] and pair[1] != pair[1]:
+        return f"{pair[0]:.2f} (one seed)"
+    return fmt_pair(pair)
 
 
 def plot_table(out: Path, results: list[dict], tasks: list[str]) -> Path:
