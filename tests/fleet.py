@@ -37,11 +37,22 @@ class Process:
 
     def wait(self, timeout: float) -> int:
         try:
-            return self.popen.wait(timeout=timeout)
+            code = self.popen.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             os.kill(self.popen.pid, signal.SIGUSR1)  # a FLAME node prints every thread's stack (node_runner)
             time.sleep(1.0)
             raise AssertionError(f"{self.name} still running after {timeout} s; log:\n{self.log[-6000:]}") from None
+        self._report_crash()
+        return code
+
+    def _report_crash(self) -> None:
+        """A process that crashed (faulthandler's report in its log) has the report shown with the test's failure:
+        the crashing thread comes first in it, and the log's tail that assertions quote may have cut it off."""
+        log = self.log
+        start = log.find("Fatal Python error")
+        if start >= 0:
+            print(f"{self.name} crashed (exit {self.popen.returncode}); its fatal error report:\n"
+                  f"{log[start:start + 8000]}", file=sys.stderr)
 
     def wait_for_log(self, text: str, timeout: float) -> None:
         deadline = time.monotonic() + timeout
