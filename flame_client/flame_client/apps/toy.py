@@ -40,6 +40,21 @@ def _num_examples(partition: int) -> int:
     return 10 * (partition + 1)
 
 
+def _step_towards(a: np.ndarray, target: float) -> float:
+    """Move `a` (the toy's own copy) LEARNING_RATE of the way to `target`, in place; the mean squared distance
+    before the step. Float arrays in two passes and one scratch array, as the transport benchmark's trivial
+    training should be: its 20 robots share 2 cores, and every pass over a 35 MB model shows in the round."""
+    if not np.issubdtype(a.dtype, np.floating) or a.size == 0:
+        loss = float(np.mean((target - a) ** 2))
+        a[...] = (a + LEARNING_RATE * (target - a)).astype(a.dtype, copy=False)
+        return loss
+    offset = np.subtract(a, a.dtype.type(target)).reshape(-1)
+    loss = float(np.dot(offset, offset)) / offset.size
+    offset *= LEARNING_RATE
+    a -= offset.reshape(a.shape)
+    return loss
+
+
 @app.train()
 def train(msg: Message, context: Context) -> Message:
     partition = _partition(context)
@@ -48,15 +63,13 @@ def train(msg: Message, context: Context) -> Message:
     time.sleep(float(context.node_config.get("train-delay", 0.0)))
     report(stage="running", epoch=1, total_epochs=1, fraction=1.0)
     arrays = msg.content["arrays"].to_numpy_ndarrays()
-    updated = [
-        (a + LEARNING_RATE * (target - a)).astype(a.dtype, copy=False) for a in arrays
-    ]
-    loss = float(np.mean([np.mean((target - a) ** 2) for a in arrays])) if arrays else 0.0
+    losses = [_step_towards(a, target) for a in arrays]
+    loss = float(np.mean(losses)) if arrays else 0.0
     metrics = MetricRecord({"num-examples": _num_examples(partition), "train_loss": loss})
     content = RecordDict(
         {
             "arrays": ArrayRecord(
-                {k: Array(a) for k, a in zip(msg.content["arrays"].keys(), updated)}
+                {k: Array(a) for k, a in zip(msg.content["arrays"].keys(), arrays)}
             ),
             "metrics": metrics,
         }
