@@ -67,6 +67,12 @@ def rollout_seed(env_seed: int, episode: int, run_seed: int = 0) -> int:
     return _hashed_seed(f"rollout/{env_seed}/{run}{episode}")
 
 
+def scene_seed(env_seed: int, scene: int) -> int:
+    """The seed of an environment's extra scene, rendered and labelled for training its perception
+    (flame_learning.objects): never a demonstration's or a rollout's placement."""
+    return _hashed_seed(f"scene/{env_seed}/{scene}")
+
+
 def make_env(task: str, env_id: int, index_seed: int = 0, count: int = FLAME_ENVS_PER_TASK) -> EnvSpec:
     if env_id < 0:
         raise ValueError(f"env id must be non-negative, got {env_id}")

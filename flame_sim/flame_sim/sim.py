@@ -96,6 +96,20 @@ class FlameSim:
             mujoco.mj_step(self.model, self.data)
         self.steps = 0
 
+    def pose_arm(self, arm_positions, gripper: float) -> None:
+        """Put the arm at `arm_positions` (7 joint angles) and the fingers open (gripper 1) or closed (0), the
+        objects left where they are, without stepping the physics: a scene to render and label, not an episode
+        to go on with (the arm may overlap an object)."""
+        q = np.asarray(arm_positions, dtype=float)
+        if q.shape != (7,) or not np.all(np.isfinite(q)):
+            raise CommandError(f"expected 7 finite joint angles, got {q!r}")
+        self.data.qpos[self._arm_qpos] = q
+        self.data.act[self.model.actuator_actadr[self._arm_act]] = q
+        self.gripper_command = 1.0 if gripper >= 0.5 else 0.0
+        self.data.qpos[self._finger_qpos] = FINGER_OPEN * self.gripper_command
+        self.data.ctrl[self._gripper_act] = FINGER_OPEN * self.gripper_command
+        mujoco.mj_forward(self.model, self.data)
+
     def step(self, joint_velocities, gripper: float) -> None:
         """One control step. Rendering is left to `observation()`: experts and physics-only
         loops need no image, and a frame costs more than the physics."""

@@ -36,19 +36,15 @@ from flame_sim.tasks import make_task
 
 from .common import AUGMENT, SCOOP, id_range, range_label, table_head, table_row
 
-# What a grasp has to find, per task: (name, where it lies on the table in a reset sim).
-TARGETS = {
-    SCOOP: (("handle", lambda sim: sim.data.geom("handle").xpos[:2]),
-            ("blade", lambda sim: sim.data.geom("blade").xpos[:2])),
-    "insert_onto_square_peg": (("ring", lambda sim: sim.body_pos("ring")[:2]),
-                               ("target peg", lambda sim: sim.data.geom(f"peg_{sim.task.target_peg}").xpos[:2])),
-}
+# The tasks whose grasp has to find an object precisely; what it has to find is the task's key objects
+# (`Task.key_objects`), located here on the table (x, y).
+TASKS_LOCATED = (SCOOP, "insert_onto_square_peg")
 BATCH = 32
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run_dir", type=Path, help="a run's folder; its round_000.pt gives the encoder's architecture")
-    parser.add_argument("--task", choices=sorted(TARGETS), default=SCOOP, help="default %(default)s")
+    parser.add_argument("--task", choices=sorted(TASKS_LOCATED), default=SCOOP, help="default %(default)s")
     parser.add_argument("--envs", type=id_range, default=[0],
                         help="training environments: one id or a range, e.g. 0-7 (default 0)")
     parser.add_argument("--test-env", type=int, default=None,
@@ -63,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def scenes(task: str, env_id: int, seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """First frames (N, 128, 128, 3) and where the task's targets lie, (N, 4) metres."""
+    """First frames (N, 128, 128, 3) and where the task's key objects lie on the table, (N, 4) metres."""
     spec = make_env(task, env_id)
     sim = FlameSim(make_task(task), spec.factors)
     frames, where = [], []
@@ -71,10 +67,19 @@ def scenes(task: str, env_id: int, seeds: list[int]) -> tuple[np.ndarray, np.nda
         for seed in seeds:
             sim.reset(seed)
             frames.append(sim.render())
-            where.append(np.concatenate([where_is(sim) for _, where_is in TARGETS[task]]))
+            where.append(np.concatenate([position[:2] for position in sim.task.key_objects(sim).values()]))
     finally:
         sim.close()
     return np.stack(frames), np.stack(where).astype(np.float32)
+
+
+def key_object_names(task: str) -> list[str]:
+    sim = FlameSim(make_task(task), make_env(task, 0).factors)
+    try:
+        sim.reset_scene(0)
+        return list(sim.task.key_objects(sim))
+    finally:
+        sim.close()
 
 
 class Locator(nn.Module):
@@ -155,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
     images = prepare_images(train_frames, config.image_size)
     test_images = prepare_images(test_frames, config.image_size)
     where, test = torch.from_numpy(train_where), torch.from_numpy(test_where)
-    names = [name for name, _ in TARGETS[task]]
+    names = key_object_names(task)
     print("\n" + table_head("training scenes", f"{names[0]}: median error (cm)", "90th percentile",
                             f"{names[1]}: median", "90th percentile"))
     print(error_row("0 (guess the mean place)", error_cm(MeanPlace(where.mean(0)), test_images, test)), flush=True)

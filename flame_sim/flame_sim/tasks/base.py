@@ -82,6 +82,11 @@ class Task(ABC):
         ...
 
     @abstractmethod
+    def key_objects(self, sim) -> dict[str, np.ndarray]:
+        """What a policy has to find in the image to do the task: two objects by name, each one's world
+        position now (flame_learning.objects labels scenes with them, relative to the gripper)."""
+
+    @abstractmethod
     def expert_waypoints(self, sim) -> list[Waypoint]:
         """The scripted expert's plan for the scene as it is at the start of the episode."""
 

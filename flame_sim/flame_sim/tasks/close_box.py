@@ -69,6 +69,10 @@ class CloseBox(Task):
     def hinge_angle(self, sim) -> float:
         return float(sim.data.qpos[sim.model.joint("lid_hinge").qposadr[0]])
 
+    def key_objects(self, sim) -> dict[str, np.ndarray]:
+        # The box, not the lid's handle: the handle is on the open lid's far face, out of the camera's view.
+        return {"lid": sim.data.geom("lid").xpos.copy(), "box": sim.data.geom("box_bottom").xpos.copy()}
+
     def success(self, sim) -> bool:
         return self.hinge_angle(sim) < SHUT_BELOW
 

@@ -117,6 +117,9 @@ class InsertOntoSquarePeg(Task):
         sim.set_free_pose("ring_joint", [*xy, RING_HEIGHT * sim.factors.object_scale / 2],
                           sim.base_yaw + rng.uniform(-math.pi, math.pi))
 
+    def key_objects(self, sim) -> dict[str, np.ndarray]:
+        return {"ring": sim.body_pos("ring"), "target peg": sim.data.geom(f"peg_{self.target_peg}").xpos.copy()}
+
     def success(self, sim) -> bool:
         ring = sim.body_pos("ring")
         local = world_to_base_xy(sim, ring[:2]) - np.array([PEG_X[self.target_peg], 0.0])

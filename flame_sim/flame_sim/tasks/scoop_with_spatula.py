@@ -120,6 +120,9 @@ class ScoopWithSpatula(Task):
     def _held(self, sim) -> bool:
         return sim.fingers_touching(sim.model.body("spatula").id)
 
+    def key_objects(self, sim) -> dict[str, np.ndarray]:
+        return {"handle": sim.data.geom("handle").xpos.copy(), "blade": sim.data.geom("blade").xpos.copy()}
+
     def success(self, sim) -> bool:
         return bool(sim.body_pos("cube")[2] - CUBE_HALF >= LIFTED and self._held(sim))
 

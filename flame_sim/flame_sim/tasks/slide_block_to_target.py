@@ -36,6 +36,9 @@ class SlideBlockToTarget(Task):
         xy = sim.base_pos[:2] + rotate_z(BLOCK_START, sim.base_yaw)
         sim.set_free_pose("block_joint", [*xy, BLOCK_HALF], sim.base_yaw)
 
+    def key_objects(self, sim) -> dict[str, np.ndarray]:
+        return {"block": sim.body_pos("block"), "target": sim.data.geom("target").xpos.copy()}
+
     def success(self, sim) -> bool:
         pos = sim.body_pos("block")
         block = world_to_base_xy(sim, pos[:2])
