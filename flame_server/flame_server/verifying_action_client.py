@@ -25,6 +25,7 @@ from collections.abc import Callable
 
 from rclpy.action import ActionClient
 
+from flame_transport.errors import short
 from flame_transport.throttled_log import ThrottledLog
 
 # (goal uuid bytes, result response) -> why it is refused, or ""
@@ -47,7 +48,7 @@ class VerifyingActionClient(ActionClient):
             self._judge(taken_data)
             await super().execute(taken_data)
         except Exception as err:  # noqa: BLE001 - see the module's docstring: it would end the process
-            self._refusals.error(f"answers on {self._name} could not be filed: {type(err).__name__}: {err}")
+            self._refusals.error(f"answers on {self._name} could not be filed: {type(err).__name__}: {short(err)}")
 
     def _judge(self, taken_data: dict) -> None:
         if "goal" in taken_data:
@@ -74,8 +75,9 @@ class VerifyingActionClient(ActionClient):
         try:
             return judge(*answer)
         except Exception as err:  # noqa: BLE001 - whatever a peer sent, the client keeps serving
-            return f"the answer could not be judged: {type(err).__name__}: {err}"
+            return f"the answer could not be judged: {type(err).__name__}: {short(err)}"
 
     def _drop(self, what: str, taken_data: dict, refusal: str) -> None:
         del taken_data[what]
-        self._refusals.warning(f"dropped a {what} answer on {self._name}: {refusal}; waiting for the robot's own")
+        self._refusals.warning(f"dropped a {what} answer on {self._name}: {short(refusal)}; "
+                               "waiting for the robot's own")

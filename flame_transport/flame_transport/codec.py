@@ -53,10 +53,6 @@ ReferenceResolver = Callable[[str, bytes | None], ArrayRecord]
 
 # ----------------------------------------------------------------------------- hashing
 
-def _hasher() -> blake3:
-    return blake3()
-
-
 def _feed(h: blake3, data: bytes | memoryview) -> None:
     """Length-prefixed update, so that field boundaries cannot be shifted."""
     h.update(len(data).to_bytes(8, "little"))
@@ -65,7 +61,7 @@ def _feed(h: blake3, data: bytes | memoryview) -> None:
 
 def _digest(tensors) -> str:
     """The digest over (name, dtype, shape, raw bytes) of each tensor, in order."""
-    h = _hasher()
+    h = blake3()
     for name, dtype, shape, data in tensors:
         _feed(h, name.encode())
         _feed(h, dtype.encode())
@@ -109,7 +105,7 @@ def _value_bytes(v: ros.Value) -> bytes:
 
 def message_checksum(header: ros.Header, content: ros.RecordDict, error: ros.Error | None) -> str:
     """The digest over the identifying header fields and the whole content."""
-    h = _hasher()
+    h = blake3()
     for field in (str(header.run_id), str(header.round), header.sender, header.message_id,
                   header.reply_to, header.message_type, header.group_id):
         _feed(h, field.encode())
@@ -458,7 +454,7 @@ def decode_config(record: ros.ConfigRecord) -> dict:
 
 def config_digest(record: ros.ConfigRecord) -> str:
     """The digest over a typed config record's keys, types and values (what a signature over it covers)."""
-    h = _hasher()
+    h = blake3()
     _feed(h, record.key.encode())
     for entry in record.entries:
         _feed(h, entry.key.encode())
