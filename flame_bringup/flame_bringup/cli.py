@@ -336,4 +336,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    from flame_transport.memory import restart_with_huge_pages
+
+    restart_with_huge_pages()  # the benchmarks' aggregators run in this process; every node it starts inherits it
     sys.exit(main())

@@ -1,4 +1,5 @@
-"""A node executable's first lines: a stop that arrives before the node serves ends it quietly.
+"""A node executable's first lines: glibc's heap in huge pages (`memory.restart_with_huge_pages`), and
+a stop that arrives before the node serves ends it quietly.
 
 Importing a node's module takes seconds (torch, MuJoCo, rclpy). Python's default SIGINT handler
 would end those seconds in a KeyboardInterrupt traceback, and SIGTERM in a kill by signal; a node
@@ -13,6 +14,8 @@ import importlib
 import os
 import signal
 
+from .memory import restart_with_huge_pages
+
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
@@ -22,6 +25,7 @@ def _exit_quietly(_signum, _frame):
 
 def start(module: str) -> int:
     """Import `module` with a stop meaning a quiet exit, then run its `main()`."""
+    restart_with_huge_pages()  # before the imports, which would otherwise run twice
     for signum in STOP_SIGNALS:
         signal.signal(signum, _exit_quietly)
     return importlib.import_module(module).main()
