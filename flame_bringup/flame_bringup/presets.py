@@ -16,7 +16,7 @@ from flame_client.attacks import ATTACKS, NO_ATTACK, Attack
 from flame_learning.devices import DEVICES
 from flame_learning.evaluation import VALIDATION_START, EvaluationProtocol
 from flame_learning.knobs import Knob, at_least, check_knobs, knob, knob_values, knobs, non_negative_finite
-from flame_learning.policy import PolicyConfig
+from flame_learning.policy import NO_OBJECTS, PolicyConfig
 from flame_learning.training import TrainConfig
 
 # The methods as the paper describes them, where Flower's defaults would run another method: a strategy
@@ -222,6 +222,10 @@ def _bad_settings(settings: dict) -> list[str]:
             bad.append(f"attack_scale ({err})")
     elif settings["attack_scale"] is not None:
         bad.append("attack_scale (given without an attack)")
+    if settings["aux_scenes"] and settings["aux_objects"] == NO_OBJECTS:
+        bad.append("aux_scenes (0 without an object head; --aux-objects tcp_offset trains one on them)")
+    if settings["aux_objects"] != NO_OBJECTS and not settings["aux_scenes"]:
+        bad.append("aux_scenes (at least 1 with an object head: the head learns from them)")
     if settings["secure_aggregation"] == "on":
         if settings["strategy"] != "fedavg":
             bad.append("strategy (fedavg with secure aggregation: the aggregator sees only the sum of the updates)")

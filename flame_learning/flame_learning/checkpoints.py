@@ -13,10 +13,13 @@ from .policy import (
     CHANNELS,
     GRIPPER_INPUTS,
     IMAGE_NORMS,
+    NO_OBJECTS,
+    OBJECT_HEAD_KEY,
     PAPER_GRIPPER_INPUT,
     PAPER_IMAGE_POOL,
     SPATIAL_SOFTMAX,
     STATE_ENCODER_KEY,
+    TCP_OFFSET,
     BCPolicy,
     PolicyConfig,
     dense_weight_key,
@@ -98,7 +101,8 @@ def policy_config_of(state_dict: dict) -> PolicyConfig:
     state_dim = None if state_weight is None else state_weight.shape[1]
     # A missing or misshapen array is named when the arrays are loaded (load_policy).
     return PolicyConfig(image_size=8 * side, image_norm=image_norm, image_pool=image_pool,
-                        gripper_input=_GRIPPER_INPUT_OF_STATE_DIM.get(state_dim, PAPER_GRIPPER_INPUT))
+                        gripper_input=_GRIPPER_INPUT_OF_STATE_DIM.get(state_dim, PAPER_GRIPPER_INPUT),
+                        aux_objects=TCP_OFFSET if OBJECT_HEAD_KEY in state_dict else NO_OBJECTS)
 
 
 def _matrix(state_dict: dict, key: str) -> torch.Tensor | None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -36,10 +36,16 @@ class Episode:
     def steps(self) -> int:
         return len(self.velocities)
 
-    def states(self) -> np.ndarray:
-        """State before each command: the gripper flag is the command in force (open at the start)."""
+    def poses(self) -> np.ndarray:
+        """(T, 8): the arm's joint positions before each command and the gripper flag then in force (the
+        command before it; open at the start)."""
         in_force = np.concatenate([[1.0], self.gripper[:-1]]) if self.steps else np.ones(0)
-        return normalize_state(self.arm_positions[:self.steps], in_force)
+        return np.column_stack([self.arm_positions[:self.steps], in_force])
+
+    def states(self) -> np.ndarray:
+        """The policy's state input before each command (poses, normalised)."""
+        poses = self.poses()
+        return normalize_state(poses[:, :7], poses[:, 7])
 
     def actions(self, labels: str = "commanded") -> np.ndarray:
         """The training targets (normalization.label_actions)."""
@@ -237,6 +243,9 @@ class ClientData:
     validation: Samples
     train_episodes: int
     validation_episodes: int
+    environment: dict = field(default_factory=dict)  # the training episodes' FLAME description ({}: stock bags)
+    poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 8)))  # (N, 8) of the training frames
+    frame_size: int = 0  # the side of the bags' frames, in pixels, before resampling
 
 
 def split_episodes(episodes: list[Episode], validation_fraction: float, seed: int) -> tuple[list, list]:
@@ -254,4 +263,6 @@ def load_client_data(directory: Path, image_size: int, train_fraction: float = 0
                      labels: str = "commanded") -> ClientData:
     train, validation = split_episodes(load_episodes(directory, demos, topics), 1.0 - train_fraction, seed)
     return ClientData(samples_from(train, image_size, labels), samples_from(validation, image_size, labels),
-                      len(train), len(validation))
+                      len(train), len(validation), environment=train[0].description if train else {},
+                      poses=np.concatenate([e.poses() for e in train]) if train else np.zeros((0, 8)),
+                      frame_size=train[0].images.shape[1] if train else 0)

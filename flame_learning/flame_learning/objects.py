@@ -15,12 +15,16 @@ demonstrations (at its home pose every offset would be the object's position shi
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+import torch
 
-from flame_sim.envs import EnvSpec, scene_seed
-from flame_sim.sim import FlameSim
-from flame_sim.tasks import make_task
+from .normalization import prepare_images
+
+if TYPE_CHECKING:  # the policy imports OBJECT_DIM from here, and a policy needs no simulator
+    from flame_sim.envs import EnvSpec
+    from flame_sim.sim import FlameSim
 
 OBJECTS_PER_TASK = 2  # every task names two, so one head serves every task
 OBJECT_DIM = 3 * OBJECTS_PER_TASK
@@ -44,6 +48,21 @@ class LabelledScenes:
     offsets: np.ndarray  # (N, OBJECT_DIM) float32, object_offsets of each
 
 
+@dataclass(frozen=True)
+class ObjectSamples:
+    """Labelled scenes as training takes them (flame_learning.training.train's `scenes`)."""
+
+    images: torch.Tensor   # (N, 3, S, S) uint8 at the policy's image size (normalization.prepare_images)
+    offsets: torch.Tensor  # (N, OBJECT_DIM) float32
+
+    def __len__(self) -> int:
+        return len(self.offsets)
+
+    @classmethod
+    def of(cls, scenes: LabelledScenes, image_size: int) -> ObjectSamples:
+        return cls(prepare_images(scenes.images, image_size), torch.from_numpy(scenes.offsets))
+
+
 def render_scenes(spec: EnvSpec, count: int, poses: np.ndarray, seed: int = 0,
                   image_size: int = 128) -> LabelledScenes:
     """`count` scenes of the environment `spec`: objects placed as a new episode of it would place them
@@ -51,6 +70,10 @@ def render_scenes(spec: EnvSpec, count: int, poses: np.ndarray, seed: int = 0,
     from `poses` ((M, 8): 7 joint angles and the gripper, 1 open), rendered by the front camera at
     `image_size` pixels. `seed` decides which pose goes with which scene. The sim is made and closed here,
     on the calling thread (a renderer's GL context is bound to the thread that made it)."""
+    from flame_sim.envs import scene_seed
+    from flame_sim.sim import FlameSim
+    from flame_sim.tasks import make_task
+
     if not 0 < count <= MAX_SCENES:
         raise ValueError(f"scenes: {count}; between 1 and {MAX_SCENES}")
     poses = np.asarray(poses, dtype=float)

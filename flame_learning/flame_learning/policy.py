@@ -12,6 +12,7 @@ from flame_transport.panda_spec import ARM_JOINTS
 
 from .knobs import check_knobs, knob
 from .normalization import LABELS
+from .objects import OBJECT_DIM
 
 # How the image encoder normalises its activations. "none" is the paper's encoder. "group" puts a
 # GroupNorm (8 groups) after each convolution and a LayerNorm on the 256 image features, each before
@@ -42,6 +43,16 @@ SPATIAL_SOFTMAX = "spatial_softmax"
 IMAGE_POOLS = (PAPER_IMAGE_POOL, SPATIAL_SOFTMAX)
 CHANNELS = (32, 64, 128)
 
+# Whether the policy also says where the task's objects are (flame_learning.objects), beyond the paper.
+# "tcp_offset" adds a linear head on the image features alone predicting each key object's offset from
+# the gripper, trained on labelled scenes of the robot's own environment (TrainConfig.aux_scenes): the
+# encoder is then taught to find the objects directly, not only through the actions. "none" is the
+# paper's network, key for key.
+NO_OBJECTS = "none"
+TCP_OFFSET = "tcp_offset"
+AUX_OBJECTS = (NO_OBJECTS, TCP_OFFSET)
+OBJECT_HEAD_KEY = "object_head.weight"
+
 
 @dataclass(frozen=True)
 class PolicyConfig:
@@ -64,6 +75,10 @@ class PolicyConfig:
                        "the Panda's velocity limits, the gripper ±1) or elsa (ELSA's: the measured joint velocities "
                        "in rad/s and the next gripper state 0/1, unscaled; at rollout the joints clamped to ±1 "
                        "rad/s, the gripper open where (p+1)/2 > 0.5)", choices=LABELS, axis=True)
+    aux_objects: str = knob(NO_OBJECTS, "beyond the paper: tcp_offset adds a head predicting the task's key objects' "
+                            "offsets from the gripper from the image features, trained on rendered scenes of the "
+                            "robot's own environment (--aux-scenes); none (the paper's) has no such head",
+                            choices=AUX_OBJECTS, axis=True)
 
     def __post_init__(self):
         check_knobs(self)
@@ -109,12 +124,25 @@ class BCPolicy(nn.Module):
             nn.Linear(config.state_dim, 256), nn.ReLU(), nn.Linear(256, 128), nn.ReLU(),
         )
         self.head = nn.Sequential(nn.Linear(256 + 128, 512), nn.ReLU(), nn.Linear(512, config.action_dim), nn.Tanh())
+        if config.aux_objects != NO_OBJECTS:
+            self.object_head = nn.Linear(256, OBJECT_DIM)
 
     def forward(self, image: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """image: (B, 3, H, W) in [-1, 1] (see normalization.pixels); state: (B, 8) normalised, of which
         the policy reads the first `config.state_dim`."""
+        return self.act(self.image_encoder(image), state)
+
+    def act(self, image_features: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The action from the image encoder's features and the state (forward, in two steps)."""
         state = state[:, :self.config.state_dim]
-        return self.head(torch.cat([self.image_encoder(image), self.state_encoder(state)], dim=1))
+        return self.head(torch.cat([image_features, self.state_encoder(state)], dim=1))
+
+    def locate(self, image_features: torch.Tensor) -> torch.Tensor:
+        """(B, OBJECT_DIM): where the key objects are relative to the gripper (flame_learning.objects'
+        units), from the image features alone; only with `config.aux_objects`."""
+        if self.config.aux_objects == NO_OBJECTS:
+            raise ValueError("this policy has no object head (aux_objects 'none')")
+        return self.object_head(image_features)
 
 
 def _image_encoder(config: PolicyConfig) -> nn.Sequential:
@@ -184,11 +212,12 @@ def _layer_key(config: PolicyConfig, kind: type, name: str) -> str:
 
 def make_policy(image_size: int = 128, image_norm: str = PAPER_IMAGE_NORM,
                 gripper_input: str = PAPER_GRIPPER_INPUT, image_pool: str = PAPER_IMAGE_POOL,
-                action_dim: int = 8, labels: str = "commanded") -> BCPolicy:
+                action_dim: int = 8, labels: str = "commanded", aux_objects: str = NO_OBJECTS) -> BCPolicy:
     """The policy at `image_size`, seeded so every process builds the same initial weights; its
     keyword arguments are PolicyConfig's fields (the aggregator's `model_args`)."""
     return policy_from(PolicyConfig(image_size=image_size, image_norm=image_norm, gripper_input=gripper_input,
-                                    image_pool=image_pool, action_dim=action_dim, labels=labels))
+                                    image_pool=image_pool, action_dim=action_dim, labels=labels,
+                                    aux_objects=aux_objects))
 
 
 def policy_from(config: PolicyConfig) -> BCPolicy:

@@ -13,6 +13,8 @@ from .augmentation import AUGMENTATIONS, COMBINE, NO_AUGMENTATION, augment, is_a
 from .dataset import Samples
 from .knobs import at_least, check_knobs, knob, knobs, non_negative_finite, positive_finite
 from .normalization import pixels, raw_actions, scaled_actions
+from .objects import MAX_SCENES, ObjectSamples
+from .policy import NO_OBJECTS
 
 
 @dataclass(frozen=True)
@@ -34,6 +36,14 @@ class TrainConfig:
     state_dropout: float = knob(0.0, "beyond the paper: the fraction of training frames whose state is blanked, "
                                 "so the policy has to read the action from the image on them (0: the paper's)",
                                 valid=lambda v: 0 <= v < 1, expect="at least 0, below 1", axis=True)
+    # Beyond the paper, with a policy that has an object head (PolicyConfig.aux_objects): each batch of
+    # demonstration frames comes with as many of these scenes, and the head's error on them is added to
+    # the behaviour-cloning loss.
+    aux_scenes: int = knob(0, "beyond the paper: labelled scenes each robot renders of its own environment (a "
+                           "reset and a render each, about 10 ms) to train the object head on (0: none)",
+                           valid=lambda v: 0 <= v <= MAX_SCENES, expect=f"0 to {MAX_SCENES}", axis=True)
+    aux_weight: float = knob(1.0, "the object head's loss weight beside the behaviour-cloning loss",
+                             **non_negative_finite(), axis=True)
 
     def __post_init__(self):
         # Checked on the robot too: the train config comes from an aggregator that may lie (NaN, inf).
@@ -51,40 +61,62 @@ class TrainConfig:
         return cls(**values, seed=seed)
 
 
+@dataclass(frozen=True)
+class TrainLosses:
+    """The last epoch's mean losses: behaviour cloning's (the paper's train loss) and, with scenes, the
+    object head's (flame_learning.objects' units, squared)."""
+
+    behaviour: float
+    objects: float | None = None
+
+
 def train(model: nn.Module, data: Samples, config: TrainConfig,
-          on_epoch: Callable[[int, float], None] | None = None, *, fused_adam: bool = True) -> float:
-    """Train in place, on the device the model's parameters are on; returns the mean loss of the last epoch.
+          on_epoch: Callable[[int, float], None] | None = None, *, scenes: ObjectSamples | None = None,
+          fused_adam: bool = True) -> TrainLosses:
+    """Train in place, on the device the model's parameters are on; returns the last epoch's mean losses.
 
     Each batch is drawn and prepared on the CPU, where the seeded generator draws its order, augmentation
     and blanked states (so a device changes no random number), then moved to the model's device.
     `fused_adam` False takes torch's per-parameter Adam: the reference that tests and `./flame bench train`
-    compare the fused kernel against (same update, rounded differently; 1.2-1.5x faster epochs on CPU)."""
+    compare the fused kernel against (same update, rounded differently; 1.2-1.5x faster epochs on CPU).
+    `scenes` (labelled scenes, for a policy with an object head) adds the head's loss, weighted by
+    `config.aux_weight`, on as many scenes as each batch has frames, drawn after everything else a
+    batch draws: without scenes, training is what it was, number for number."""
     if len(data) == 0:
         raise ValueError("no training samples")
+    if scenes is not None and (model.config.aux_objects == NO_OBJECTS or not len(scenes)):
+        raise ValueError("scenes to train on need a policy with an object head (aux_objects) and at least one "
+                         "scene")
     device = model_device(model)
     generator = torch.Generator().manual_seed(config.seed)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay,
                                  fused=fused_adam)
     loss_fn = nn.MSELoss()
     model.train()
-    epoch_loss = float("nan")
+    losses = TrainLosses(float("nan"))
     for epoch in range(config.local_epochs):
         order = torch.randperm(len(data), generator=generator)
-        total, seen = 0.0, 0
+        total, object_total, seen = 0.0, 0.0, 0
         for start in range(0, len(data), config.batch_size):
             batch = order[start:start + config.batch_size]
             images = augment(pixels(data.images[batch]), config.augment, generator).to(device)
             states = blank_states(data.states[batch], config.state_dropout, generator).to(device)
             loss = loss_fn(model(images, states), data.actions[batch].to(device))
+            total += loss.item() * len(batch)
+            if scenes is not None:
+                drawn = torch.randint(len(scenes), (len(batch),), generator=generator)
+                views = augment(pixels(scenes.images[drawn]), config.augment, generator).to(device)
+                object_loss = loss_fn(model.locate(model.image_encoder(views)), scenes.offsets[drawn].to(device))
+                object_total += object_loss.item() * len(batch)
+                loss = loss + config.aux_weight * object_loss
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
-            total += loss.item() * len(batch)
             seen += len(batch)
-        epoch_loss = total / seen
+        losses = TrainLosses(total / seen, object_total / seen if scenes is not None else None)
         if on_epoch is not None:
-            on_epoch(epoch + 1, epoch_loss)
-    return epoch_loss
+            on_epoch(epoch + 1, losses.behaviour)
+    return losses
 
 
 def model_device(model: nn.Module) -> torch.device:

@@ -7,7 +7,7 @@ Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
                   where a stock bag holds the robot contract's streams (default: the contract's
                   names under any namespace)
   demos           how many of them to use, the first ones (default: all)
-  image-size, image-norm, gripper-input, image-pool
+  image-size, image-norm, gripper-input, image-pool, aux-objects
                   the policy's shape (flame_learning.policy.PolicyConfig), only for instructions that do
                   not carry it: the FLAME ServerApp sends its model's arguments with every instruction
                   (config key `model-args`, a JSON object), and those win; bags are resampled to the
@@ -18,7 +18,10 @@ Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
   device          where the robot trains: auto (CUDA where torch sees it, else the CPU), cpu or cuda
                   (flame_learning.devices; default auto)
 Train config from the strategy: local-epochs, batch-size, learning-rate, weight-decay, augment,
-state-dropout (flame_learning.training.TrainConfig).
+state-dropout, aux-scenes, aux-weight (flame_learning.training.TrainConfig). With aux-scenes and a policy
+with an object head, the robot renders that many labelled scenes of its own environment once (its bags
+say which environment; the arm in poses from its training frames) and trains the head on them: nothing
+of them leaves the robot but the weights.
 
 `flame_client.apps.byzantine` wraps `train_reply` and `robot_setup` for its attacks, and
 `flame_client.apps.bc_secagg` serves `train_weights` and `evaluate_weights` through Flower's legacy client
@@ -40,7 +43,9 @@ from flame_client.progress import report
 from flame_learning.checkpoints import MODEL_ARGS_KEY
 from flame_learning.dataset import BagTopics, ClientData, Samples, load_client_data
 from flame_learning.devices import resolve_device
+from flame_learning.objects import ObjectSamples, render_scenes
 from flame_learning.policy import (
+    NO_OBJECTS,
     PAPER_GRIPPER_INPUT,
     PAPER_IMAGE_NORM,
     PAPER_IMAGE_POOL,
@@ -59,6 +64,32 @@ MAX_IMAGE_SIZE = 512  # 4x the paper's; its policy has ~135 M parameters
 def _client_data(bag_dir: str, image_size: int, train_fraction: float, seed: int, demos: int | None,
                  topics: BagTopics, labels: str) -> ClientData:
     return load_client_data(bag_dir, image_size, train_fraction, seed, demos, topics, labels)
+
+
+@functools.lru_cache(maxsize=2)
+def _scenes(bag_dir: str, environment: str, count: int, seed: int, frame_size: int, image_size: int,
+            poses: bytes) -> ObjectSamples:
+    """Labelled scenes of the robot's own environment, rendered once per process (about 10 ms each)."""
+    from flame_sim.envs import EnvSpec
+
+    report(stage=f"rendering {count} labelled scenes")
+    spec = EnvSpec.from_json(json.loads(environment))
+    scenes = render_scenes(spec, count, np.frombuffer(poses).reshape(-1, 8), seed, image_size=frame_size)
+    return ObjectSamples.of(scenes, image_size)
+
+
+def scenes_for(data: ClientData, config: TrainConfig, policy: PolicyConfig, bag_dir: str,
+               seed: int) -> ObjectSamples | None:
+    """The scenes the train config asks for (None where it asks for none)."""
+    if not config.aux_scenes:
+        return None
+    if policy.aux_objects == NO_OBJECTS:
+        raise ValueError(f"the train config asks for {config.aux_scenes} aux-scenes, but the policy has no "
+                         "object head (aux_objects 'none')")
+    if not data.environment:
+        raise ValueError(f"aux-scenes need FLAME bags, which say their environment; {bag_dir} holds stock bags")
+    return _scenes(bag_dir, json.dumps(data.environment, sort_keys=True), config.aux_scenes, seed,
+                   data.frame_size, policy.image_size, np.ascontiguousarray(data.poses, dtype=float).tobytes())
 
 
 def _flower_config(msg: Message) -> Mapping:
@@ -115,7 +146,8 @@ def _policy_config(flower_config: Mapping, node_config) -> PolicyConfig:
     return PolicyConfig(image_size=int(node_config.get("image-size", 128)),
                         image_norm=str(node_config.get("image-norm", PAPER_IMAGE_NORM)),
                         gripper_input=str(node_config.get("gripper-input", PAPER_GRIPPER_INPUT)),
-                        image_pool=str(node_config.get("image-pool", PAPER_IMAGE_POOL)))
+                        image_pool=str(node_config.get("image-pool", PAPER_IMAGE_POOL)),
+                        aux_objects=str(node_config.get("aux-objects", NO_OBJECTS)))
 
 
 def train_reply(msg: Message, context: Context,
@@ -134,10 +166,14 @@ def train_weights(weights: ArrayRecord | Sequence[np.ndarray], flower_config: Ma
     server_round = int(flower_config.get("server-round", 0))
     config = TrainConfig.from_flower(flower_config, seed=seed * 100_003 + server_round)
     samples = data.train if poison is None else poison(data.train, config.seed)
-    loss = train(model, samples, config, on_epoch=lambda epoch, loss: report(
+    scenes = scenes_for(data, config, model.config, str(context.node_config["bag-dir"]), seed)
+    losses = train(model, samples, config, scenes=scenes, on_epoch=lambda epoch, loss: report(
         stage="training", epoch=epoch, total_epochs=config.local_epochs, loss=loss,
         fraction=epoch / config.local_epochs))
-    return model.cpu().state_dict(), {"num-examples": len(samples), "train_loss": loss}
+    metrics = {"num-examples": len(samples), "train_loss": losses.behaviour}
+    if losses.objects is not None:
+        metrics["aux_loss"] = losses.objects
+    return model.cpu().state_dict(), metrics
 
 
 @app.train()
