@@ -64,3 +64,27 @@ def test_the_final_evaluation_summary_and_progress_read_back(tmp_path):
     progress = Progress(time=1.0, round=4, clients={"robot_0": ClientProgress("training", 2, 5, 0.3, 0.4)})
     progress.save(tmp_path)
     assert Progress.load(tmp_path) == progress
+
+
+def test_a_run_begun_before_a_knob_existed_resumes_with_it_at_its_default_and_not_under_another_value(tmp_path):
+    from dataclasses import asdict, replace
+
+    from flame_learning.policy import PolicyConfig
+    from flame_learning.training import TrainConfig
+    from flame_server.apps.flame import APP, NOT_IDENTITY, _run_to_resume
+    from flame_server.flame_config import FlameConfig
+    from flame_server.run_records import RunIdentity
+    from flame_transport.node_runner import StartupError
+
+    # What the benchmark gives an aggregator: every knob of the policy and of the train config. A run folder
+    # of before the object head holds them without aux_objects, aux-scenes and aux-weight.
+    config = FlameConfig(run_dir=str(tmp_path), model_args=PolicyConfig(image_size=64, labels="elsa").to_json(),
+                         train_config=TrainConfig(local_epochs=2).to_flower())
+    older = {k: v for k, v in asdict(config).items() if k not in NOT_IDENTITY}
+    older["model_args"] = {k: v for k, v in older["model_args"].items() if k != "aux_objects"}
+    older["train_config"] = {k: v for k, v in older["train_config"].items() if not k.startswith("aux-")}
+    RunIdentity(APP, older, run_id=7).save(tmp_path)
+    assert _run_to_resume(config, run_id=9) == (None, 7)
+    other = replace(config, model_args={**config.model_args, "aux_objects": "tcp_offset"})
+    with pytest.raises(StartupError, match="holds another run.*model_args"):
+        _run_to_resume(other, run_id=9)

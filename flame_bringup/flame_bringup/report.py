@@ -17,6 +17,7 @@ from matplotlib.ticker import MaxNLocator  # noqa: E402
 from flame_bringup.paper import method_name, paper_cell  # noqa: E402
 from flame_learning.evaluation import mean_std  # noqa: E402
 from flame_learning.knobs import knob_values  # noqa: E402
+from flame_learning.policy import NO_OBJECTS  # noqa: E402
 from flame_server import privacy  # noqa: E402
 from flame_server.run_records import FinalEvaluation, RoundRecord, RunIdentity, load_rounds  # noqa: E402
 from flame_transport.provenance import describe_code  # noqa: E402
@@ -31,6 +32,14 @@ def byzantine_record(preset) -> dict:
     byzantine = preset.byzantine
     return {"attack": byzantine.attack, "scale": None if byzantine.spec is None else byzantine.spec.scale,
             "attackers": byzantine.attackers, "robots": [f"robot_{e}" for e in preset.attacker_envs]}
+
+
+def _object_head_words(preset) -> str:
+    """Beyond the paper: the object head and the scenes it learns from, where the policy has one."""
+    if preset.policy.aux_objects == NO_OBJECTS:
+        return ""
+    return (f", object head {preset.policy.aux_objects} on {preset.train.aux_scenes} rendered scenes per robot "
+            f"(loss weight {preset.train.aux_weight:g})")
 
 
 def byzantine_line(preset) -> str:
@@ -185,7 +194,7 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         f"{fleet.clients} robots ({fleet.clients_per_round} per round) × {fleet.demos_per_client} demonstrations, "
         f"{fleet.rounds} rounds × {train.local_epochs} local epochs, {size}×{size} images, "
         f"lr {train.learning_rate:g}, weight decay {train.weight_decay:g}, augmentation {train.augment}, "
-        f"state dropout {train.state_dropout:g}. Validation envs "
+        f"state dropout {train.state_dropout:g}{_object_head_words(preset)}. Validation envs "
         f"{protocol.validation_env_ids[0]}–{protocol.validation_env_ids[-1]}, test envs {protocol.test_env_ids[0]}–"
         f"{protocol.test_env_ids[-1]}, {protocol.rollouts_per_env} rollout(s) per environment "
         f"({evaluation.mode}).", "",

@@ -28,8 +28,10 @@ from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import DifferentialPrivacyClientSideFixedClipping
 from rclpy.logging import get_logger
 
-from flame_learning.checkpoints import MODEL_ARGS_KEY, model_path, model_spec
+from flame_learning.checkpoints import MODEL_ARGS_KEY, POLICY_FACTORY, model_path, model_spec
 from flame_learning.evaluation import CentralEvaluator
+from flame_learning.policy import PolicyConfig
+from flame_learning.training import TrainConfig
 from flame_server import privacy, secure_aggregation
 from flame_server.flame_config import FlameConfig
 from flame_server.run_records import (
@@ -93,6 +95,7 @@ def _run_to_resume(config: FlameConfig, run_id: int) -> tuple[ResumeState | None
                                f"{START_OVER}")
         identity.save(run_dir)
         return None, run_id
+    found.config = _with_knob_defaults(found.config)
     differences = found.differences(identity, defaults=_identity_settings(FlameConfig()))
     if differences:
         raise StartupError(f"run_dir {run_dir} holds another run ({'; '.join(differences)}); "
@@ -118,7 +121,20 @@ def _run_to_resume(config: FlameConfig, run_id: int) -> tuple[ResumeState | None
 
 
 def _identity_settings(config: FlameConfig) -> dict:
-    return json.loads(json.dumps({k: v for k, v in asdict(config).items() if k not in NOT_IDENTITY}))
+    return _with_knob_defaults(json.loads(json.dumps({k: v for k, v in asdict(config).items()
+                                                      if k not in NOT_IDENTITY})))
+
+
+def _with_knob_defaults(settings: dict) -> dict:
+    """The settings with every knob of the BC policy and of the train config that they do not name at its
+    default: a run begun before a knob existed goes on after it, and a run naming a default is the run
+    leaving it out."""
+    settings = dict(settings)
+    if settings.get("model") == POLICY_FACTORY and isinstance(settings.get("model_args"), dict):
+        settings["model_args"] = {**PolicyConfig().to_json(), **settings["model_args"]}
+    if isinstance(settings.get("train_config"), dict):
+        settings["train_config"] = {**TrainConfig().to_flower(), **settings["train_config"]}
+    return settings
 
 
 def _recorded_rounds(run_dir: Path) -> list[int]:
