@@ -41,7 +41,7 @@ def table_rows(text: str) -> list[list[str]]:
 
 LEAST_ARGUMENTS = {"grasp": ["x.pt"], "image-reliance": ["run", "bags"], "local-round": ["run", "bags"],
                    "solo": ["run", "bags"], "localisation": ["run"], "localisation-plot": ["folder"],
-                   "actuation": ["run"]}
+                   "actuation": ["run"], "objects": []}
 
 
 def test_the_command_line_has_a_subcommand_per_probe():
@@ -129,6 +129,35 @@ def test_localisation_probe_and_its_plot(run_dir, tmp_path, capsys):
     (tmp_path / "locate_envs0-1_on_env2.txt").write_text(out)
     assert probes.main(["localisation-plot", str(tmp_path)]) == 0
     assert (tmp_path / "localisation.png").stat().st_size > 0
+
+
+def test_the_objects_probe_fits_heads_on_scenes_and_measures_a_runs_own_head_on_unseen_envs(task_dir, tmp_path,
+                                                                                            capsys):
+    from flame_learning.policy import TCP_OFFSET
+
+    head_run = tmp_path / "head_run"
+    head_run.mkdir()
+    torch.save(make_policy(SIZE, aux_objects=TCP_OFFSET).state_dict(), model_path(head_run, 0))
+    out_dir = tmp_path / "out"
+    assert probes.main(["objects", "--task", TASK, "--bags", str(task_dir.parent), "--train-envs", "0-1",
+                        "--test-envs", "400-401", "--scenes", "2", "4", "--test-scenes", "3", "--epochs", "1",
+                        "--image-size", str(SIZE), "--runs", str(head_run), "--out", str(out_dir)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"{TASK}: fitted on envs 0-1, measured on 6 scenes of unseen envs 400-401, {SIZE} px")
+    rows = table_rows(out)
+    assert [row[0] for row in rows] == ["0 (the mean offset, no image)", "2", "4", "head_run (round_000, federated)"]
+    assert all(len(row) == 5 and all(float(cell) >= 0 for cell in row[1:]) for row in rows)
+    assert (out_dir / f"objects_{TASK}.md").read_text().count("\n| ") == 5
+    assert (out_dir / f"objects_{TASK}.png").stat().st_size > 0
+    no_head = tmp_path / "no_head"
+    no_head.mkdir()
+    torch.save(make_policy(SIZE).state_dict(), model_path(no_head, 0))
+    with pytest.raises(SystemExit, match="without an object head"):
+        probes.main(["objects", "--task", TASK, "--bags", str(task_dir.parent), "--train-envs", "0", "--test-envs",
+                     "400", "--scenes", "2", "--test-scenes", "1", "--epochs", "1", "--image-size", str(SIZE),
+                     "--runs", str(no_head), "--out", str(out_dir)])
+    with pytest.raises(SystemExit, match="no demonstration folder"):
+        probes.main(["objects", "--task", TASK, "--bags", str(tmp_path), "--train-envs", "0", "--out", str(out_dir)])
 
 
 def _finished_run(folder, labels: str):

@@ -17,6 +17,7 @@ PROBES = {
     "local-round": ("local_round", "one federated round by hand: the robots' training or the averaging?"),
     "solo": ("solo", "a policy trained without federation on one robot or several pooled, then grasp-probed"),
     "localisation": ("localisation", "how many scenes the image encoder needs to find the objects a grasp needs"),
+    "objects": ("objects", "how well the image encoder finds the objects relative to the gripper in unseen envs"),
     "localisation-plot": ("localisation_plot", "draws the localisation probe's tables as error against scenes"),
     "actuation": ("actuation", "a run's best round on test with ELSA's velocity clamp and gripper threshold or not"),
 }
