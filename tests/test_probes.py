@@ -156,7 +156,7 @@ def test_the_objects_probe_fits_heads_on_scenes_and_measures_a_runs_own_head_on_
         probes.main(["objects", "--task", TASK, "--bags", str(task_dir.parent), "--train-envs", "0", "--test-envs",
                      "400", "--scenes", "2", "--test-scenes", "1", "--epochs", "1", "--image-size", str(SIZE),
                      "--runs", str(no_head), "--out", str(out_dir)])
-    with pytest.raises(SystemExit, match="no demonstration folder"):
+    with pytest.raises(SystemExit, match="no demonstration bags of scoop_with_spatula envs 0"):
         probes.main(["objects", "--task", TASK, "--bags", str(tmp_path), "--train-envs", "0", "--out", str(out_dir)])
 
 

@@ -2,7 +2,8 @@
 saw, and from how many labelled scenes? The object head's probe (flame_learning.objects; issue: beyond the paper).
 
 Labelled scenes are rendered as a robot renders them for its object head (`objects.render_scenes`: a fresh
-placement, the arm in a pose of the training environments' demonstrations, the front camera); a label is each
+placement, the arm in a pose of the training environments' demonstrations — those with bags lend theirs to those
+without — the front camera); a label is each
 key object's offset from the gripper. A policy with an object head (the architecture of `--image-size` and
 `--image-norm`/`--image-pool`, freshly initialised) learns the offsets from N scenes spread evenly over the
 training environments, for each N asked, with the probe's augmentation; its error is measured in 3-D, in cm,
@@ -67,13 +68,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("docs/results/beyond_paper/objects"))
 
 
-def training_poses(root: Path, task: str, env_id: int) -> np.ndarray:
-    """(M, 8) arm poses of an environment's demonstrations (every frame)."""
-    try:
-        return np.concatenate([e.poses() for e in load_episodes(bags.env_dir(root, task, env_id))])
-    except bags.BagError as err:
-        raise SystemExit(f"flame probe objects: {err}; the arm's poses come from the training environments' "
-                         f"demonstrations (./flame demo records them under {root})") from None
+def training_poses(root: Path, task: str, envs: list[int]) -> dict[int, np.ndarray]:
+    """(M, 8) arm poses of each training environment's demonstrations (every frame); an environment without
+    bags takes those of the ones with them (a pose is the task's, whatever the looks)."""
+    found = {env: np.concatenate([e.poses() for e in load_episodes(bags.env_dir(root, task, env))])
+             for env in envs if bags.list_bags(bags.env_dir(root, task, env)).complete}
+    if not found:
+        raise SystemExit(f"flame probe objects: no demonstration bags of {task} envs {range_label(envs)} under "
+                         f"{root}; the arm's poses come from them (./flame demo records them)")
+    pooled = np.concatenate(list(found.values()))
+    return {env: found.get(env, pooled) for env in envs}
 
 
 def training_scenes(args, poses: dict[int, np.ndarray], count: int, image_size: int) -> ObjectSamples:
@@ -171,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
                           aux_objects=TCP_OFFSET)
     started = time.monotonic()
     trained_runs = [last_policy(run_dir, config.image_size) for run_dir in args.runs]  # refused before rendering
-    poses = {env: training_poses(args.bags, args.task, env) for env in args.train_envs}
+    poses = training_poses(args.bags, args.task, args.train_envs)
     train = training_scenes(args, poses, max(args.scene_counts), config.image_size)
     test = held_out_scenes(args, np.concatenate(list(poses.values())), config.image_size)
     setting = (f"{args.task}: fitted on envs {range_label(args.train_envs)}, measured on {len(test)} scenes of unseen "
