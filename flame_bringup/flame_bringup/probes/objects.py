@@ -10,7 +10,7 @@ training environments, for each N asked, with the probe's augmentation; its erro
 on scenes of unseen environments (default the 10 validation environments: looks, lights and camera pose no
 training scene shows), median and 90th percentile per object. Each `--runs` folder adds a row for its trained
 policy's own head (a run with `--aux-objects tcp_offset`), measured on the same scenes without any fitting.
-Writes objects_<task>.md (the table) and objects_<task>.png (error against scenes) into --out.
+Writes objects_<task>[_<tag>].md (the table) and .png (error against scenes) into --out.
 
     ./flame probe objects [--task T] [--bags bags] [--train-envs 0-7] [--test-envs 400-409]
         [--scenes 240 2000 8000] [--test-scenes 20] [--epochs 30] [--image-size 64] [--runs RUN_DIR …]
@@ -66,6 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs", type=Path, nargs="*", default=[],
                         help="run folders whose last round's policy has an object head: rows for their heads")
     parser.add_argument("--out", type=Path, default=Path("docs/results/beyond_paper/objects"))
+    parser.add_argument("--tag", default="", help="added to the output files' names: objects_<task>_<tag>.md")
 
 
 def training_poses(root: Path, task: str, envs: list[int]) -> dict[int, np.ndarray]:
@@ -202,7 +203,8 @@ def run(args: argparse.Namespace) -> int:
         runs.append((label, head_errors_cm(model, test)))
         row(label, runs[-1][1])
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"objects_{args.task}.md").write_text("\n".join(lines) + f"\n\n({time.monotonic() - started:.0f} s)\n")
-    plot(args.out / f"objects_{args.task}.png", args.task, names, fitted, guess, runs, setting)
-    print(f"\nwrote {args.out / f'objects_{args.task}.md'} and .png ({time.monotonic() - started:.0f} s)")
+    stem = args.out / "_".join(filter(None, ["objects", args.task, args.tag]))
+    Path(f"{stem}.md").write_text("\n".join(lines) + f"\n\n({time.monotonic() - started:.0f} s)\n")
+    plot(Path(f"{stem}.png"), args.task, names, fitted, guess, runs, setting)
+    print(f"\nwrote {stem}.md and .png ({time.monotonic() - started:.0f} s)")
     return 0
