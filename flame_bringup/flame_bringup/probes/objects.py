@@ -42,6 +42,7 @@ from .localisation import key_object_names
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import NullFormatter  # noqa: E402
 
 BATCH = 32
 TEST_SEED = 1_000_003  # which pose goes with which test scene: apart from every training environment's
@@ -160,6 +161,8 @@ def plot(path: Path, task: str, names: list[str], fitted: list[tuple[int, np.nda
         for i, (label, miss) in enumerate(runs):
             ax.axhline(np.median(miss[:, k]), color=f"C{i + 2}", linestyle="--", linewidth=1, label=f"{label}: median")
         ax.set_xscale("log")
+        ax.set_xticks(counts, [str(c) for c in counts])
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("training scenes")
         ax.set_title(f"{task}: {name}, offset from the gripper", fontsize=10)
         ax.grid(alpha=0.3)
