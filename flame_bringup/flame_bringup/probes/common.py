@@ -38,6 +38,13 @@ def id_range(text: str) -> list[int]:
     return ids
 
 
+def in_turn(envs: int, count: int) -> list[tuple[int, int]]:
+    """(scene k, environment i) pairs taking `count` scenes from `envs` environments in turn, so the first N
+    of them are spread evenly for every N; each environment gives at most ceil(count / envs)."""
+    each = -(-count // envs)  # ceiling
+    return [(k, i) for k in range(each) for i in range(envs)][:count]
+
+
 def range_label(ids: list[int]) -> str:
     """What `id_range` read: "3" or "0-7"."""
     return f"{ids[0]}-{ids[-1]}" if len(ids) > 1 else str(ids[0])

@@ -34,7 +34,7 @@ from flame_sim.envs import demo_seed, make_env, rollout_seed
 from flame_sim.sim import FlameSim
 from flame_sim.tasks import make_task
 
-from .common import AUGMENT, SCOOP, id_range, range_label, table_head, table_row
+from .common import AUGMENT, SCOOP, id_range, in_turn, range_label, table_head, table_row
 
 # The tasks whose grasp has to find an object precisely; what it has to find is the task's key objects
 # (`Task.key_objects`), located here on the table (x, y).
@@ -134,9 +134,9 @@ def error_cm(model: nn.Module, images: torch.Tensor, where: torch.Tensor) -> np.
 def spread_over(task: str, envs: list[int], count: int) -> tuple[np.ndarray, np.ndarray]:
     """`count` demonstration scenes, taken from the environments in turn (the first N of them spread
     evenly for every N)."""
-    each = -(-count // len(envs))  # ceiling
+    order = in_turn(len(envs), count)
+    each = max(k for k, _ in order) + 1
     per_env = [scenes(task, env, [demo_seed(make_env(task, env).seed, k) for k in range(each)]) for env in envs]
-    order = [(k, i) for k in range(each) for i in range(len(envs))][:count]
     return (np.stack([per_env[i][0][k] for k, i in order]), np.stack([per_env[i][1][k] for k, i in order]))
 
 

@@ -37,7 +37,7 @@ from flame_learning.policy import IMAGE_NORMS, IMAGE_POOLS, TCP_OFFSET, BCPolicy
 from flame_sim.envs import make_env
 from flame_sim.tasks import TASKS
 
-from .common import AUGMENT, SCOOP, id_range, range_label, table_head, table_row
+from .common import AUGMENT, SCOOP, id_range, in_turn, range_label, table_head, table_row
 from .localisation import key_object_names
 
 matplotlib.use("Agg")  # files only, no display
@@ -86,10 +86,10 @@ def training_scenes(args, poses: dict[int, np.ndarray], count: int, image_size: 
     """`count` scenes spread evenly over the training environments, in turn (the first N of them are spread
     evenly for every N)."""
     envs = args.train_envs
-    each = -(-count // len(envs))  # ceiling
+    order = in_turn(len(envs), count)
+    each = max(k for k, _ in order) + 1
     per_env = [ObjectSamples.of(render_scenes(make_env(args.task, env), each, poses[env], seed=env), image_size)
                for env in envs]
-    order = [(k, i) for k in range(each) for i in range(len(envs))][:count]
     return ObjectSamples(torch.stack([per_env[i].images[k] for k, i in order]),
                          torch.stack([per_env[i].offsets[k] for k, i in order]))
 
