@@ -104,8 +104,8 @@ def test_a_stock_bag_of_a_realtime_robot_is_aligned_by_time_and_trains(realtime_
     assert episode.images.shape == (episode.steps + 1, 64, 64, 3)
     # It trains like any robot's demonstrations.
     data = load_client_data(bag.parent, image_size=64, train_fraction=1.0)
-    loss = train(make_policy(64), data.train, TrainConfig(local_epochs=1, batch_size=16))
-    assert np.isfinite(loss) and len(data.train) == episode.steps
+    losses = train(make_policy(64), data.train, TrainConfig(local_epochs=1, batch_size=16))
+    assert np.isfinite(losses.behaviour) and losses.objects is None and len(data.train) == episode.steps
 
 
 def test_a_stock_bag_names_its_own_topics(realtime_robot, fleet, monkeypatch, tmp_path):
