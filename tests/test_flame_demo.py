@@ -169,17 +169,23 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
 
 @pytest.mark.slow
 @pytest.mark.timeout(600)  # a whole smoke run: the flame call's own timeout governs
-def test_a_run_with_a_normalised_encoder_keypoints_no_flag_elsa_labels_dropout_and_object_head_federates_that_policy(
+def test_a_run_with_a_normalised_encoder_keypoints_no_flag_elsa_labels_dropout_object_head_and_wrist_camera(
         smoke_run):
+    """Every beyond-paper option of the policy at once federates that policy; the wrist camera's demonstrations
+    are recorded apart from the paper's."""
+    from flame_learning import bags
     from flame_learning.checkpoints import load_policy
     from flame_learning.policy import SpatialSoftmax
 
     tmp = _one_round_after_the_smoke_run(smoke_run, "grouped", "--image-norm", "group", "--gripper-input", "none",
                                          "--image-pool", "spatial_softmax", "--labels", "elsa",
-                                         "--state-dropout", "0.5", "--aux-objects", "tcp_offset", "--aux-scenes", "20")
+                                         "--state-dropout", "0.5", "--aux-objects", "tcp_offset", "--aux-scenes", "20",
+                                         "--cameras", "front_wrist")
     report = (tmp / "grouped" / "report.md").read_text()
     assert ("make_policy(image_size=64, image_norm='group', gripper_input='none', "
-            "image_pool='spatial_softmax', labels='elsa', aux_objects='tcp_offset')") in report
+            "image_pool='spatial_softmax', labels='elsa', aux_objects='tcp_offset', cameras='front_wrist')") in report
+    wrist_bags = bags.list_bags(bags.env_dir(tmp / "bags" / "cameras-front_wrist", "close_box", 0)).complete
+    assert wrist_bags and bags.read_description(wrist_bags[0])[bags.CAMERAS_KEY] == ["front", "wrist"]
     assert ("augmentation none, state dropout 0.5, object head tcp_offset on 20 rendered scenes per robot (loss "
             "weight 1).") in report
     trained, initial = (load_policy(tmp / "grouped" / f"round_00{k}.pt") for k in (1, 0))
@@ -189,6 +195,8 @@ def test_a_run_with_a_normalised_encoder_keypoints_no_flag_elsa_labels_dropout_a
     assert trained.config.image_pool == "spatial_softmax" and isinstance(trained.image_encoder[9], SpatialSoftmax)
     assert trained.config.aux_objects == "tcp_offset"
     assert not torch.equal(trained.object_head.weight, initial.object_head.weight)
+    assert trained.config.cameras == "front_wrist"
+    assert not torch.equal(trained.wrist_encoder[0].weight, initial.wrist_encoder[0].weight)
     assert any(not torch.equal(a, b) for a, b in zip(trained.state_dict().values(), initial.state_dict().values()))
 
 

@@ -59,7 +59,7 @@ def test_without_scenes_a_policy_with_the_head_trains_as_the_papers_does_number_
 def _object_error(model, held_out: ObjectSamples) -> float:
     with torch.no_grad():
         model.eval()
-        return float(((model.locate(model.image_encoder(pixels(held_out.images))) - held_out.offsets) ** 2).mean())
+        return float(((model.locate(model.encode(pixels(held_out.images))) - held_out.offsets) ** 2).mean())
 
 
 def test_the_head_learns_where_the_objects_are_from_scenes_it_never_saw(env_dir, scenes):
@@ -83,7 +83,7 @@ def test_a_checkpoint_with_the_head_loads_as_such(tmp_path):
     loaded = load_policy(tmp_path / "head.pt")
     assert loaded.config.aux_objects == TCP_OFFSET
     image = torch.rand(2, 3, SIZE, SIZE) * 2 - 1
-    assert torch.equal(loaded.locate(loaded.image_encoder(image)), model.eval().locate(model.image_encoder(image)))
+    assert torch.equal(loaded.locate(loaded.encode(image)), model.eval().locate(model.encode(image)))
 
 
 def _message(model, config: dict) -> Message:

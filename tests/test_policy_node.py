@@ -17,22 +17,21 @@ from std_srvs.srv import SetBool
 from flame_bringup.processes import resolve_executable, ros_params
 from flame_client.bag_player import DISCOVERY_SETTLE_S
 from flame_learning.controller import PolicyController
-from flame_learning.policy import make_policy
+from flame_learning.policy import FRONT_AND_WRIST, FRONT_VIEW, make_policy
 from flame_learning.rollout import SimRobot, run_episode
 from flame_transport import robot_contract as contract
 from flame_transport.panda_spec import VELOCITY_LIMITS
 
-# Slow tier: the policy node driving sim nodes (~56 s).
+# Slow tier: the policy node driving sim nodes (~70 s).
 pytestmark = pytest.mark.slow
 
 TASK, ENV, SEED, STEPS, CAMERA = "close_box", 410, 11, 25, 64
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
+def _moving_policy(tmp_path_factory, cameras: str = FRONT_VIEW):
     """A policy that moves: larger output weights than at initialisation (as test_learning's)."""
     torch.manual_seed(7)
-    model = make_policy(32)
+    model = make_policy(32, cameras=cameras)
     with torch.no_grad():
         model.head[-2].weight.mul_(30.0)
     path = tmp_path_factory.mktemp("run") / "round_001.pt"
@@ -40,10 +39,21 @@ def checkpoint(tmp_path_factory):
     return path, model
 
 
-def _sim(fleet, namespace: str, mode: str):
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return _moving_policy(tmp_path_factory)
+
+
+@pytest.fixture(scope="module", params=[FRONT_VIEW, FRONT_AND_WRIST])
+def any_checkpoint(request, tmp_path_factory):
+    """The moving policy seeing the front camera (the paper's), and one seeing the wrist camera too."""
+    return _moving_policy(tmp_path_factory, request.param)
+
+
+def _sim(fleet, namespace: str, mode: str, wrist_camera: bool = False):
     sim = fleet.start(f"sim{namespace.replace('/', '_')}", [
         str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r", f"__ns:={namespace}",
-        *ros_params(task=TASK, env_id=ENV, mode=mode, image_size=CAMERA)])
+        *ros_params(task=TASK, env_id=ENV, mode=mode, image_size=CAMERA, wrist_camera=wrist_camera)])
     sim.wait_for_log("commands on", timeout=120)
     return sim
 
@@ -75,12 +85,13 @@ class _Ros:
         rclpy.spin_until_future_complete(self.node, future, timeout_sec=timeout)
         return future.result()
 
-    def wait_for_the_policy_to_listen(self, timeout: float = 30.0) -> None:
+    def wait_for_the_policy_to_listen(self, timeout: float = 30.0, wrist_camera: bool = False) -> None:
         """Until the policy node's subscriptions to the robot's state are seen (the observer's and its own),
         and a moment more for the sim node's side of discovery: in lockstep the state after the reset is
         published once, and a policy that has not matched the sim's publishers yet misses it and waits forever."""
         listening = lambda: (self.node.count_subscribers(contract.JOINT_STATES.name) >= 2  # noqa: E731
-                             and self.node.count_subscribers(contract.IMAGE.name) >= 1)
+                             and self.node.count_subscribers(contract.IMAGE.name) >= 1
+                             and (not wrist_camera or self.node.count_subscribers(contract.WRIST_IMAGE.name) >= 1))
         self.spin_until(listening, timeout)
         assert listening(), "the policy node's subscriptions were not discovered"
         time.sleep(DISCOVERY_SETTLE_S)
@@ -99,19 +110,20 @@ class _Ros:
 # (the observer sees that one state, the policy no first forward) even after its subscriptions are
 # discovered. Not explained yet (tracked in the closing note of issue 24); retried so it cannot turn CI red.
 @pytest.mark.flaky(reruns=2)
-def test_in_lockstep_it_drives_the_episode_the_evaluator_drives(fleet, monkeypatch, checkpoint):
-    path, model = checkpoint
-    robot = SimRobot(TASK, camera_size=CAMERA)
+def test_in_lockstep_it_drives_the_episode_the_evaluator_drives(fleet, monkeypatch, any_checkpoint):
+    path, model = any_checkpoint
+    wrist = "wrist" in model.config.views
+    robot = SimRobot(TASK, camera_size=CAMERA, views=model.config.views)
     success, steps = run_episode(robot, PolicyController(model), ENV, SEED, max_steps=STEPS)
     expected = robot.sim.arm_positions().copy()
     robot.close()
     assert (success, steps) == (False, STEPS)
-    _sim(fleet, "/pn", "lockstep")
+    _sim(fleet, "/pn", "lockstep", wrist_camera=wrist)
     _policy(fleet, "/pn", checkpoint=str(path), mode="lockstep", max_speed_scale=1.0)
     ros = _Ros(fleet, monkeypatch, "/pn")
     try:
         assert ros.call(SetBool, "policy_node/enable", SetBool.Request(data=True)).success
-        ros.wait_for_the_policy_to_listen()
+        ros.wait_for_the_policy_to_listen(wrist_camera=wrist)
         reset = ros.call(contract.RESET_TYPE, contract.RESET_SERVICE, contract.RESET_TYPE.Request(env_id=ENV,
                                                                                                   seed=SEED))
         assert reset.success, reset.message

@@ -30,13 +30,22 @@ from flame_bringup.report import (
     round_cells,
     write_report,
 )
-from flame_learning.bags import BagError, env_dir, list_bags, read_description, refuse_another_scene
+from flame_learning.bags import (
+    BagError,
+    camera_root,
+    env_dir,
+    list_bags,
+    read_description,
+    refuse_another_scene,
+    refuse_other_cameras,
+)
 from flame_learning.devices import usable_cores
 from flame_learning.policy import policy_from, weight_bytes
 from flame_server import privacy, secure_aggregation
 from flame_server.run_records import FinalEvaluation, Progress, RoundRecord, RunSummary
 from flame_sim.envs import make_env
 from flame_sim.scene import scene_digest
+from flame_sim.sim import WRIST
 from flame_sim.tasks import make_task
 from flame_transport.dds_shared_memory import segment_env
 from flame_transport.trust import aggregator_parameters, ensure_keys, robot_parameters
@@ -73,11 +82,12 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
     wanted = {e: preset.fleet.demos_per_client for e in preset.train_envs}
     protocol = preset.evaluation
     wanted.update({e: protocol.eval_demos for e in protocol.validation_env_ids + protocol.test_env_ids})
-    task = make_task(preset.task)
+    task, views = make_task(preset.task), preset.policy.views
     for env_id in wanted:
         try:
             refuse_another_scene(env_dir(bag_root, preset.task, env_id),
                                  scene_digest(task, make_env(preset.task, env_id).factors))
+            refuse_other_cameras(env_dir(bag_root, preset.task, env_id), list(views))
         except BagError as err:
             raise RuntimeError(str(err)) from None
     missing = {e: n for e, n in wanted.items() if _complete(bag_root, preset.task, e) < n}
@@ -101,7 +111,8 @@ def record_demos(preset: Preset, bag_root: Path, logs: Path, env: dict) -> float
                       f"({time.monotonic() - started:.0f} s; recording: {', '.join(running)})")
 
     try:
-        recording.run_pairs(preset.task, jobs, bag_root, logs, env, pairs, progress, poll_s=0.5)
+        recording.run_pairs(preset.task, jobs, bag_root, logs, env, pairs, progress, poll_s=0.5,
+                            wrist_camera=WRIST in views)
     except recording.RecordingFailed as err:
         raise RuntimeError(str(err)) from None
     elapsed = time.monotonic() - started
@@ -264,7 +275,8 @@ def federate(preset: Preset, bag_root: Path, out: Path, logs: Path, env: dict, s
         if preset.evaluation.eval_mode == "ros":
             processes.append(start_node("flame_sim", "sim_node", logs / "evaluator_sim.log", env=small_env,
                                         namespace="/evaluator", task=preset.task,
-                                        env_id=preset.evaluation.validation_env_ids[0]))
+                                        env_id=preset.evaluation.validation_env_ids[0],
+                                        wrist_camera=WRIST in preset.policy.views))
         aggregator = start_node(
             "flame_server", "aggregator", logs / "aggregator.log", env=aggregator_env, strategy=preset.strategy,
             num_rounds=preset.fleet.rounds, min_clients=preset.fleet.clients, fraction_train=fraction,
@@ -324,8 +336,9 @@ def run_flame(preset: Preset, out: Path, bag_root: Path, seed: int = 0) -> Final
     (out / BYZANTINE_FILE).write_text(json.dumps(byzantine_record(preset), indent=1) + "\n")
     print(f"[{_now()}] FLAME {preset.name}: {preset.task}, {preset.strategy}; run folder {out}")
     started = time.monotonic()
-    record_s = record_demos(preset, bag_root.resolve(), logs, env)
-    federate_s = federate(preset, bag_root.resolve(), out, logs, env, seed)
+    bag_root = camera_root(bag_root, preset.policy.views).resolve()
+    record_s = record_demos(preset, bag_root, logs, env)
+    federate_s = federate(preset, bag_root, out, logs, env, seed)
     timings = {"record_s": record_s, "federate_s": federate_s, "total_s": time.monotonic() - started}
     report = write_report(out, preset, timings)
     print(f"[{_now()}] report: {report}")

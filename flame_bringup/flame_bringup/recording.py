@@ -75,10 +75,11 @@ class _Pair:
 
 
 def run_pairs(task: str, jobs: list[RecorderJob], bag_root: Path, logs: Path, env: dict, pairs: int,
-              on_progress: Callable[[list[str]], None] = lambda running: None, poll_s: float = 0.2) -> None:
+              on_progress: Callable[[list[str]], None] = lambda running: None, poll_s: float = 0.2,
+              wrist_camera: bool = False) -> None:
     """Record `jobs`, at most `pairs` pairs of processes at a time, each pair through one job;
-    `on_progress` gets the names of the running jobs between polls. Every process started is
-    stopped on the way out, a signal between two starts included."""
+    `on_progress` gets the names of the running jobs between polls; `wrist_camera` records the wrist
+    camera too. Every process started is stopped on the way out, a signal between two starts included."""
     queue, running, processes = list(jobs), [], []
     env = {**env, **segment_env(0)}  # camera images and actions: small messages only
     try:
@@ -87,11 +88,12 @@ def run_pairs(task: str, jobs: list[RecorderJob], bag_root: Path, logs: Path, en
                 job = queue.pop(0)
                 env_ids = list(job.demos)
                 sim = start_node("flame_sim", "sim_node", logs / f"{job.name}_sim.log", env=env,
-                                 namespace=job.namespace, task=task, env_id=env_ids[0])
+                                 namespace=job.namespace, task=task, env_id=env_ids[0], wrist_camera=wrist_camera)
                 processes.append(sim)
                 recorder = start_node("flame_client", "demo_recorder", logs / f"{job.name}_recorder.log", env=env,
                                       namespace=job.namespace, task=task, env_ids=env_ids,
-                                      env_demos=list(job.demos.values()), bag_root=str(bag_root))
+                                      env_demos=list(job.demos.values()), bag_root=str(bag_root),
+                                      wrist_camera=wrist_camera)
                 processes.append(recorder)
                 running.append(_Pair(job, sim, recorder))
             for pair in list(running):

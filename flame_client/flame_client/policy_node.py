@@ -5,13 +5,14 @@
     # it starts disabled; then, with ros2cli:  ros2 service call /robot_1/policy_node/enable \
     #     std_srvs/srv/SetBool "{data: true}"
 
-It reads the robot's camera and joint states and sends velocity and gripper commands: in
-`realtime` mode at `rate` Hz with the latest observation, in `lockstep` mode one command per state
-the robot publishes (as the evaluator drives a lockstep sim node). Between the policy and the arm
-sits a safety layer: velocities clamped to the Panda's limits times `max_speed_scale`, zero
-velocity once the observations are older than `stale_timeout`, and `~/enable` (std_srvs/SetBool),
-off at start, without which nothing is sent. An episode starts when the robot's clock goes back
-(a lockstep robot's reset); the gripper state the policy sees then starts open, as in training.
+It reads the robot's camera (with the wrist camera too for a policy of `cameras` front_wrist) and
+joint states and sends velocity and gripper commands: in `realtime` mode at `rate` Hz with the
+latest observation, in `lockstep` mode one command per state the robot publishes (as the evaluator
+drives a lockstep sim node). Between the policy and the arm sits a safety layer: velocities clamped
+to the Panda's limits times `max_speed_scale`, zero velocity once the observations are older than
+`stale_timeout`, and `~/enable` (std_srvs/SetBool), off at start, without which nothing is sent. An
+episode starts when the robot's clock goes back (a lockstep robot's reset); the gripper state the
+policy sees then starts open, as in training.
 """
 
 from __future__ import annotations
@@ -50,13 +51,20 @@ PARAMETERS = [
 ]
 
 
-def _observation(image_msg, joints_msg) -> tuple[np.ndarray, np.ndarray]:
-    """The camera frame (H, W, 3) RGB and the 7 arm positions; ValueError naming what cannot be used."""
-    image = contract.image_pixels(image_msg)
-    positions = np.asarray(joints_msg.position[:7], dtype=float)
+JOINTS = "joints"  # a step's part beside its cameras' images
+
+
+def _observation(step: dict, views: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The cameras' frames (H, W, 3 × views) RGB, stacked as the policy reads them, and the 7 arm
+    positions; ValueError naming what cannot be used."""
+    frames = [contract.image_pixels(step[camera]) for camera in views]
+    if any(f.shape != frames[0].shape for f in frames):
+        raise ValueError(f"camera frames of different sizes {', '.join(str(f.shape[:2]) for f in frames)}")
+    joints = step[JOINTS]
+    positions = np.asarray(joints.position[:7], dtype=float)
     if len(positions) < 7 or not np.isfinite(positions).all():
-        raise ValueError(f"joint_states with {len(joints_msg.position)} positions, 7 finite wanted")
-    return image, positions
+        raise ValueError(f"joint_states with {len(joints.position)} positions, 7 finite wanted")
+    return (frames[0] if len(frames) == 1 else np.concatenate(frames, axis=2)), positions
 
 
 class PolicyNode(Node):
@@ -75,8 +83,8 @@ class PolicyNode(Node):
         self.limits = VELOCITY_LIMITS * p["max_speed_scale"]
         self.enabled = False
         self._lock = threading.Lock()  # observations arrive on executor threads; the timer reads them
-        self._image = self._joints = None
-        self._image_at = self._joints_at = 0.0
+        self.views = self.model.config.views
+        self._latest: dict[str, tuple[object, float]] = {}  # each part's latest message and when it came
         self._last_stamp = None
         self._pending: dict[tuple[int, int], dict] = {}  # lockstep: a step's messages by stamp
         self._stale = ThrottledLog(self.get_logger())
@@ -84,13 +92,17 @@ class PolicyNode(Node):
                                                   contract.QOS)
         self.gripper_pub = self.create_publisher(contract.GRIPPER_COMMAND.msg_type, contract.GRIPPER_COMMAND.name,
                                                  contract.QOS)
-        self.create_subscription(contract.IMAGE.msg_type, contract.IMAGE.name, self._on_image, contract.QOS)
-        self.create_subscription(contract.JOINT_STATES.msg_type, contract.JOINT_STATES.name, self._on_joints,
-                                 contract.QOS)
+        for camera in self.views:
+            topic = contract.IMAGE_OF_CAMERA[camera]
+            self.create_subscription(topic.msg_type, topic.name, lambda msg, c=camera: self._on_part(msg, c),
+                                     contract.QOS)
+        self.create_subscription(contract.JOINT_STATES.msg_type, contract.JOINT_STATES.name,
+                                 lambda msg: self._on_part(msg, JOINTS), contract.QOS)
         self.create_service(SetBool, "~/enable", self._on_enable)
         if self.mode == "realtime":
             self.create_timer(1.0 / p["rate"], self._tick)
-        self.get_logger().info(f"policy {path} ({self.model.config.image_size}x{self.model.config.image_size}), "
+        self.get_logger().info(f"policy {path} ({self.model.config.image_size}x{self.model.config.image_size}, "
+                               f"camera(s) {' + '.join(self.views)}), "
                                f"{self.mode}, speed at most {p['max_speed_scale']:g} of the limits; disabled until "
                                f"{self.resolve_service_name('~/enable')} is called with true")
 
@@ -121,15 +133,15 @@ class PolicyNode(Node):
         clamped = np.clip(velocity, -self.limits, self.limits)
         self.velocity_pub.publish(contract.VELOCITY_COMMAND.msg_type(data=[float(v) for v in clamped]))
 
-    def _act(self, image_msg, joints_msg) -> None:
+    def _act(self, step: dict) -> None:
         try:
-            image, positions = _observation(image_msg, joints_msg)
+            image, positions = _observation(step, self.views)
         except ValueError as problem:  # any peer may publish on the robot's topics: named, and the arm held still
             self._stale.warning(f"observation refused: {problem}; the arm is stopped")
             if self.mode == "realtime":
                 self._send(np.zeros(7), None)
             return
-        stamp = (joints_msg.header.stamp.sec, joints_msg.header.stamp.nanosec)
+        stamp = (step[JOINTS].header.stamp.sec, step[JOINTS].header.stamp.nanosec)
         if self._last_stamp is None or stamp < self._last_stamp:
             self.controller.reset()  # the robot's clock went back: a new episode
         self._last_stamp = stamp
@@ -137,45 +149,42 @@ class PolicyNode(Node):
         self._send(velocity, gripper)
 
     # -- observations ----------------------------------------------------------------------
-    def _on_image(self, msg) -> None:
+    def _on_part(self, msg, part: str) -> None:
         with self._lock:
-            self._image, self._image_at = msg, time.monotonic()
-        self._on_step_part(msg, "image")
-
-    def _on_joints(self, msg) -> None:
-        with self._lock:
-            self._joints, self._joints_at = msg, time.monotonic()
-        self._on_step_part(msg, "joints")
+            self._latest[part] = msg, time.monotonic()
+        self._on_step_part(msg, part)
 
     def _on_step_part(self, msg, part: str) -> None:
-        """Lockstep: act once both the image and the joint state of a step are in (same stamp)."""
+        """Lockstep: act once every camera's image and the joint state of a step are in (same stamp)."""
         if self.mode != "lockstep":
             return
         stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
         with self._lock:
             step = self._pending.setdefault(stamp, {})
             step[part] = msg
-            if len(step) < 2:
+            if len(step) < len(self.views) + 1:
                 return
             del self._pending[stamp]
             for old in [s for s in self._pending if s < stamp]:  # parts of steps that will not complete
                 del self._pending[old]
         if self.enabled:
-            self._act(step["image"], step["joints"])
+            self._act(step)
 
     def _tick(self) -> None:
         if not self.enabled:
             return
         now = time.monotonic()
         with self._lock:
-            image, joints = self._image, self._joints
-            age = now - min(self._image_at, self._joints_at)
-        if image is None or joints is None or age > self.stale_timeout:
-            self._stale.warning(f"observations {age:.2f} s old (more than {self.stale_timeout:g}): the arm is "
-                                "stopped")
+            latest = dict(self._latest)
+        missing = [part for part in (*self.views, JOINTS) if part not in latest]
+        age = now - min((at for _msg, at in latest.values()), default=now)
+        if missing or age > self.stale_timeout:
+            self._stale.warning((f"no {', '.join(missing)} observation yet" if missing else
+                                 f"observations {age:.2f} s old (more than {self.stale_timeout:g})")
+                                + ": the arm is stopped")
             self._send(np.zeros(7), None)
             return
-        self._act(image, joints)
+        self._act({part: msg for part, (msg, _at) in latest.items()})
 
 
 def main() -> int:

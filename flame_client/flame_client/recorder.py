@@ -4,6 +4,7 @@ topics are recorded, as they travel, into one rosbag2 (MCAP) bag per successful 
     ./flame run flame_client demo_recorder --ros-args -r __ns:=/robot_3 \
         -p task:=close_box -p env_ids:=[3] -p demos:=10 -p bag_root:=bags
 
+With `-p wrist_camera:=true` (a sim node with wrist_camera) the wrist camera's topics are recorded too.
 It drives the robot of its namespace through the robot contract (the sim node, or a real
 robot's driver with the same contract). The expert plans in its own copy of the scene (a physics-only
 FlameSim of the same environment and seed): the scene is deterministic, so the copy tracks the robot exactly, and
@@ -27,7 +28,7 @@ from flame_learning import bags
 from flame_sim.envs import EnvSpec, demo_seed, load_index, make_env
 from flame_sim.expert import WaypointExpert
 from flame_sim.scene import scene_digest
-from flame_sim.sim import FlameSim
+from flame_sim.sim import CAMERAS, FRONT, WRIST, FlameSim
 from flame_sim.tasks import TASKS, make_task
 from flame_transport import robot_contract as contract
 from flame_transport.node_runner import StartupError, run_node
@@ -66,6 +67,8 @@ PARAMETERS = [
                   low=1),
     ParameterSpec("step_timeout", 10.0, "seconds to wait for the robot's state after a command", low=0.001),
     ParameterSpec("max_steps", 0, "control steps per episode; 0: the task's own step limit", low=0),
+    ParameterSpec("wrist_camera", False, "also record the robot's wrist camera (camera/wrist/*: a sim node with "
+                  "wrist_camera, beyond the paper); an environment's bags all have it or all lack it"),
 ]
 
 
@@ -76,6 +79,7 @@ class DemoRecorder(Node):
         self.task, self.env_ids = p["task"], p["env_ids"]
         self.bag_root, self.index_seed, index_path = Path(p["bag_root"]), p["index_seed"], p["env_index"]
         self.max_attempts, self.step_timeout, self.max_steps = p["max_attempts"], p["step_timeout"], p["max_steps"]
+        self.cameras = list(CAMERAS) if p["wrist_camera"] else [FRONT]
         if self.task not in TASKS:
             raise StartupError(f"unknown task '{self.task}'; known: {', '.join(TASKS)}")
         if not self.env_ids or min(self.env_ids) < 0:
@@ -87,7 +91,8 @@ class DemoRecorder(Node):
             raise StartupError(str(err)) from None
 
         # Raw: the robot's state is recorded as the bytes that travelled.
-        self.robot = contract.LockstepDriver(self, raw=True, timeout=self.step_timeout)
+        self.robot = contract.LockstepDriver(self, raw=True, timeout=self.step_timeout,
+                                             topics=contract.state_topics(p["wrist_camera"]))
         self.namespace = self.get_namespace()
 
     # -- the whole job ---------------------------------------------------------------------
@@ -125,6 +130,7 @@ class DemoRecorder(Node):
         scene = scene_digest(make_task(spec.task), spec.factors)
         try:
             bags.refuse_another_scene(directory, scene)
+            bags.refuse_other_cameras(directory, self.cameras)
         except bags.BagError as err:
             raise RecordingError(str(err)) from None
         have = len(listing.complete)
@@ -161,8 +167,8 @@ class DemoRecorder(Node):
         bag = bags.EpisodeBag(directory, episode, {
             **spec.to_json(), "index_seed": self.index_seed, "episode": episode, "attempt": attempt,
             "episode_seed": seed, "scene": scene, "namespace": self.namespace,
-            "expert": "flame_sim.expert.WaypointExpert"},
-            namespace=self.namespace)
+            "expert": "flame_sim.expert.WaypointExpert", bags.CAMERAS_KEY: self.cameras},
+            namespace=self.namespace, topics=bags.recorded_topics(WRIST in self.cameras))
         try:
             step, success, state = 0, False, first_state
             expected = self._expect(shadow, expert, step)

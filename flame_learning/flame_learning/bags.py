@@ -27,6 +27,11 @@ METADATA_KEY = "flame"  # custom_data key holding the episode's JSON description
 
 # Every bag holds the robot's state and the commands it was sent, under their full graph names.
 RECORDED_TOPICS = contract.STATE_TOPICS + contract.COMMAND_TOPICS
+CAMERAS_KEY = "cameras"  # the description's list of the cameras recorded; absent: the front one alone
+
+
+def recorded_topics(wrist_camera: bool = False) -> tuple[contract.Topic, ...]:
+    return contract.state_topics(wrist_camera) + contract.COMMAND_TOPICS
 
 
 class BagError(ValueError):
@@ -59,6 +64,29 @@ def list_bags(directory: Path) -> BagListing:
     if partial.is_dir():
         half += sorted(p for p in partial.iterdir())
     return BagListing(complete, half)
+
+
+def camera_root(bag_root: Path, views: tuple[str, ...]) -> Path:
+    """Where demonstrations with the cameras `views` live under `bag_root`: the front camera's at the
+    root itself (every bag before the wrist camera), others in a folder of their own
+    (`<bag_root>/cameras-front_wrist/<task>/env_<id>/`), so neither kind is ever mixed with the other."""
+    return Path(bag_root) if tuple(views) == ("front",) else Path(bag_root) / f"cameras-{'_'.join(views)}"
+
+
+def recorded_cameras(description: dict) -> list[str]:
+    """The cameras a bag's description says it holds (bags from before the wrist camera: the front one)."""
+    return list(description.get(CAMERAS_KEY, ["front"]))
+
+
+def refuse_other_cameras(directory: Path, cameras: list[str]) -> None:
+    """An environment's demonstrations all hold the same cameras, so a policy that sees the wrist finds it
+    in every one: a folder recorded with other cameras is named, not added to."""
+    other = [(bag, seen) for bag in list_bags(directory).complete
+             if (seen := recorded_cameras(read_description(bag))) != cameras]
+    if other:
+        bag, seen = other[0]
+        raise BagError(f"{len(other)} demonstration(s) in {directory} hold the camera(s) {', '.join(seen)} "
+                       f"({bag.name}), not {', '.join(cameras)}; record into another bag folder or remove them")
 
 
 def refuse_another_scene(directory: Path, scene: str) -> None:
@@ -113,7 +141,10 @@ def recorded_messages(bag: Path) -> list[RecordedMessage]:
 class EpisodeBag:
     """Writes one episode; `commit()` publishes it, `discard()` (or an exception) removes it."""
 
-    def __init__(self, directory: Path, episode: int, description: dict, namespace: str = ""):
+    def __init__(self, directory: Path, episode: int, description: dict, namespace: str = "",
+                 topics: tuple[contract.Topic, ...] = RECORDED_TOPICS):
+        """`topics`: the topics the bag records (RECORDED_TOPICS, and `recorded_topics(True)` with the
+        wrist camera's)."""
         self.final = Path(directory) / episode_name(episode)
         if self.final.exists():
             raise BagError(f"{self.final} already exists; not overwriting a recorded demonstration")
@@ -128,7 +159,7 @@ class EpisodeBag:
         prefix = namespace.rstrip("/")
         self._connections = {topic: self._writer.add_connection(f"{prefix}/{topic.name}", topic.type_name,
                                                                 typestore=TYPESTORE)
-                             for topic in RECORDED_TOPICS}
+                             for topic in topics}
         self.messages = 0
 
     def write(self, topic: contract.Topic, stamp_ns: int, serialized: bytes) -> None:

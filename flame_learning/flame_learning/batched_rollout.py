@@ -21,7 +21,7 @@ import torch
 from .controller import BatchController
 from .devices import resolve_device, usable_cores
 from .policy import PolicyConfig, policy_from
-from .rollout import SimRobot
+from .rollout import FRONT_ONLY, SimRobot
 
 
 @dataclass(frozen=True)
@@ -55,14 +55,14 @@ class LockstepRollouts:
     """One process's rollouts: a SimRobot per concurrent episode (kept between calls, so a round's episodes
     reuse the sims the last round built), all stepped together."""
 
-    def __init__(self, task: str, index_seed: int = 0, camera_size: int = 64):
-        self.task, self.index_seed, self.camera_size = task, index_seed, camera_size
+    def __init__(self, task: str, index_seed: int = 0, camera_size: int = 64, views: tuple[str, ...] = FRONT_ONLY):
+        self.task, self.index_seed, self.camera_size, self.views = task, index_seed, camera_size, views
         self._robots: list[SimRobot] = []
         self.last_times = StepTimes()  # of the last call
 
     def run(self, model: torch.nn.Module, episodes: list[Episode], max_steps: int) -> list[Outcome]:
         while len(self._robots) < len(episodes):
-            self._robots.append(SimRobot(self.task, self.index_seed, self.camera_size))
+            self._robots.append(SimRobot(self.task, self.index_seed, self.camera_size, views=self.views))
         robots = self._robots[:len(episodes)]
         controller = BatchController(model, len(episodes))
         frames = [robot.reset(e.env_id, e.seed) for robot, e in zip(robots, episodes)]
@@ -109,11 +109,11 @@ class RolloutPool:
     and live until `close`, keeping their sims; each call sends them the policy (its config and weights)."""
 
     def __init__(self, task: str, index_seed: int = 0, camera_size: int = 64, workers: int = 0,
-                 device: str = "cpu"):
-        self.task, self.index_seed, self.camera_size = task, index_seed, camera_size
+                 device: str = "cpu", views: tuple[str, ...] = FRONT_ONLY):
+        self.task, self.index_seed, self.camera_size, self.views = task, index_seed, camera_size, views
         self.workers = workers or default_workers()
         self.device = device
-        self._local = LockstepRollouts(task, index_seed, camera_size) if self.workers == 1 else None
+        self._local = LockstepRollouts(task, index_seed, camera_size, views) if self.workers == 1 else None
         self._pool: list[_Worker] = []
         self.times = StepTimes()
 
@@ -145,7 +145,8 @@ class RolloutPool:
         for k in range(self.workers):
             parent, child = context.Pipe()
             process = context.Process(target=_serve, name=f"rollout-worker-{k}", daemon=True,
-                                      args=(child, self.task, self.index_seed, self.camera_size, self.device))
+                                      args=(child, self.task, self.index_seed, self.camera_size, self.device,
+                                            self.views))
             process.start()
             child.close()
             self._pool.append(_Worker(process, parent))
@@ -190,11 +191,11 @@ class RolloutPool:
             self._local.close()
 
 
-def _serve(connection, task: str, index_seed: int, camera_size: int, device: str) -> None:
+def _serve(connection, task: str, index_seed: int, camera_size: int, device: str, views: tuple[str, ...]) -> None:
     """A worker's loop: (policy, episodes, max_steps) in, ("ok", (outcomes, times)) or ("error", traceback)
     out, until told to stop (None) or the parent is gone."""
     torch.set_num_threads(1)  # a worker per core
-    rollouts = LockstepRollouts(task, index_seed, camera_size)
+    rollouts = LockstepRollouts(task, index_seed, camera_size, views)
     try:
         while True:
             try:

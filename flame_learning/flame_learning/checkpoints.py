@@ -11,6 +11,8 @@ import torch
 
 from .policy import (
     CHANNELS,
+    FRONT_AND_WRIST,
+    FRONT_VIEW,
     GRIPPER_INPUTS,
     IMAGE_NORMS,
     NO_OBJECTS,
@@ -20,6 +22,7 @@ from .policy import (
     SPATIAL_SOFTMAX,
     STATE_ENCODER_KEY,
     TCP_OFFSET,
+    WRIST_ENCODER_PREFIX,
     BCPolicy,
     PolicyConfig,
     dense_weight_key,
@@ -102,7 +105,9 @@ def policy_config_of(state_dict: dict) -> PolicyConfig:
     # A missing or misshapen array is named when the arrays are loaded (load_policy).
     return PolicyConfig(image_size=8 * side, image_norm=image_norm, image_pool=image_pool,
                         gripper_input=_GRIPPER_INPUT_OF_STATE_DIM.get(state_dim, PAPER_GRIPPER_INPUT),
-                        aux_objects=TCP_OFFSET if OBJECT_HEAD_KEY in state_dict else NO_OBJECTS)
+                        aux_objects=TCP_OFFSET if OBJECT_HEAD_KEY in state_dict else NO_OBJECTS,
+                        cameras=FRONT_AND_WRIST if any(k.startswith(WRIST_ENCODER_PREFIX) for k in state_dict)
+                        else FRONT_VIEW)
 
 
 def _matrix(state_dict: dict, key: str) -> torch.Tensor | None:

@@ -31,10 +31,21 @@ class Episode:
     description: dict
     measured_velocities: np.ndarray | None = None  # (T+1, 7) rad/s, from joint_states (None: the bag has none)
     source: str = ""                                 # the bag it was decoded from
+    wrist_images: np.ndarray | None = None          # (T+1, H, W, 3) uint8 (None: no wrist camera recorded)
 
     @property
     def steps(self) -> int:
         return len(self.velocities)
+
+    def frames(self, views: tuple[str, ...] = ("front",)) -> np.ndarray:
+        """(T+1, H, W, 3 × views): each step's frames of the cameras `views` (a policy's
+        PolicyConfig.views), stacked on the channel axis in that order."""
+        by_camera = {"front": self.images, "wrist": self.wrist_images}
+        missing = [v for v in views if by_camera.get(v) is None]
+        if missing:
+            raise bags.BagError(f"{self.source or 'an episode'} holds no {', '.join(missing)} camera frames "
+                                f"(record with the wrist camera on: the sim node's and recorder's wrist_camera)")
+        return by_camera[views[0]] if len(views) == 1 else np.concatenate([by_camera[v] for v in views], axis=3)
 
     def poses(self) -> np.ndarray:
         """(T, 8): the arm's joint positions before each command and the gripper flag then in force (the
@@ -56,7 +67,8 @@ class Episode:
         return label_actions(labels, measured, self.velocities, self.gripper)
 
 
-STREAMS = (contract.IMAGE, contract.JOINT_STATES, contract.VELOCITY_COMMAND, contract.GRIPPER_COMMAND)
+STREAMS = (contract.IMAGE, contract.JOINT_STATES, contract.VELOCITY_COMMAND, contract.GRIPPER_COMMAND,
+           contract.WRIST_IMAGE)  # the last only in bags with the wrist camera
 GRIPPER_AT_START = 1.0  # open, until a bag's first gripper command (ELSA's convention: 1 open)
 
 
@@ -70,9 +82,11 @@ class BagTopics:
     joint_states: str = ""
     velocity_command: str = ""
     gripper_command: str = ""
+    wrist_image: str = ""
 
     def stream_of(self, recorded_name: str) -> contract.Topic | None:
-        for topic, given in zip(STREAMS, (self.image, self.joint_states, self.velocity_command, self.gripper_command)):
+        given_names = (self.image, self.joint_states, self.velocity_command, self.gripper_command, self.wrist_image)
+        for topic, given in zip(STREAMS, given_names):
             if recorded_name == given if given else (recorded_name == topic.name
                                                     or recorded_name.endswith("/" + topic.name)):
                 return topic
@@ -80,10 +94,12 @@ class BagTopics:
 
     @classmethod
     def from_node_config(cls, config) -> BagTopics:
-        """From a ClientApp's node config: topic-image, topic-joint-states, topic-velocity, topic-gripper."""
+        """From a ClientApp's node config: topic-image, topic-joint-states, topic-velocity, topic-gripper,
+        topic-wrist-image."""
         get = lambda key: str(config[key]) if key in config else ""  # noqa: E731
         return cls(image=get("topic-image"), joint_states=get("topic-joint-states"),
-                   velocity_command=get("topic-velocity"), gripper_command=get("topic-gripper"))
+                   velocity_command=get("topic-velocity"), gripper_command=get("topic-gripper"),
+                   wrist_image=get("topic-wrist-image"))
 
 
 def _frame(msg, bag) -> np.ndarray:
@@ -123,7 +139,7 @@ def _decode_cached(bag: str, _mtime_ns: int, topics: BagTopics) -> Episode:
                 if topic is None:
                     continue
                 msg = bags.TYPESTORE.deserialize_cdr(raw, connection.msgtype)
-                if topic == contract.IMAGE:
+                if topic in (contract.IMAGE, contract.WRIST_IMAGE):
                     value = _frame(msg, bag)
                 elif topic == contract.JOINT_STATES:
                     value = _arm_state(msg, bag)
@@ -149,34 +165,42 @@ def _decode_cached(bag: str, _mtime_ns: int, topics: BagTopics) -> Episode:
 
 def _by_step(streams: dict, description: dict, bag) -> Episode:
     """A lockstep robot's bag (ours): the k-th state of each topic is the state after k commands."""
-    frames, joints, velocities, gripper = ([v for _t, v in streams[t]] for t in STREAMS)
+    frames, joints, velocities, gripper, wrist = ([v for _t, v in streams[t]] for t in STREAMS)
     steps = len(velocities)
     if not frames or len(frames) != steps + 1 or len(joints) != steps + 1 or len(gripper) != steps:
         raise bags.BagError(f"bag {bag} is inconsistent: {len(frames)} images, {len(joints)} joint states, "
                             f"{steps} velocity and {len(gripper)} gripper commands (expected T+1, T+1, T, T)")
+    if wrist and len(wrist) != steps + 1:
+        raise bags.BagError(f"bag {bag} is inconsistent: {len(wrist)} wrist images for {steps} steps (expected T+1)")
     return Episode(np.stack(frames), np.stack([p for p, _v in joints]), np.stack(velocities).reshape(steps, 7),
-                   np.asarray(gripper), description, _measured(joints), str(bag))
+                   np.asarray(gripper), description, _measured(joints), str(bag),
+                   np.stack(wrist) if wrist else None)
 
 
 def _by_time(streams: dict, bag) -> Episode:
     """A real-time robot's bag: streams at their own rates, aligned by the time they were logged. Each
     velocity command is a step; its observation is the latest image and joint state logged before it,
-    its gripper command the latest one before it (open before the first)."""
-    images, joints, commands, grips = (streams[t] for t in STREAMS)
+    its gripper command the latest one before it (open before the first), its wrist frame (where there
+    are any) the latest one before it."""
+    images, joints, commands, grips, wrist = (streams[t] for t in STREAMS)
     if not images or not joints or not commands:
         raise bags.BagError(f"bag {bag} holds {len(images)} images, {len(joints)} joint states and "
                             f"{len(commands)} velocity commands: it needs all three")
     image_times, joint_times = np.array([t for t, _ in images]), np.array([t for t, _ in joints])
     grip_times = np.array([t for t, _ in grips])
-    usable = [(t, v) for t, v in commands if t >= image_times[0] and t >= joint_times[0]]
+    wrist_times = np.array([t for t, _ in wrist])
+    usable = [(t, v) for t, v in commands
+              if t >= image_times[0] and t >= joint_times[0] and (not wrist or t >= wrist_times[0])]
     if not usable:
         raise bags.BagError(f"bag {bag}: every velocity command comes before the first image or joint state")
     latest = lambda times, t: int(np.searchsorted(times, t, side="right")) - 1  # noqa: E731
     frames = [images[latest(image_times, t)][1] for t, _ in usable] + [images[-1][1]]
     states = [joints[latest(joint_times, t)][1] for t, _ in usable] + [joints[-1][1]]
     gripper = [grips[k][1] if (k := latest(grip_times, t)) >= 0 else GRIPPER_AT_START for t, _ in usable]
+    wrist_frames = [wrist[latest(wrist_times, t)][1] for t, _ in usable] + [wrist[-1][1]] if wrist else None
     return Episode(np.stack(frames), np.stack([p for p, _v in states]), np.stack([v for _, v in usable]),
-                   np.asarray(gripper), {"aligned": "by time", "steps": len(usable)}, _measured(states), str(bag))
+                   np.asarray(gripper), {"aligned": "by time", "steps": len(usable)}, _measured(states), str(bag),
+                   np.stack(wrist_frames) if wrist else None)
 
 
 def _measured(joint_states: list) -> np.ndarray | None:
@@ -199,7 +223,7 @@ def decode_bag(bag: Path, topics: BagTopics = BagTopics()) -> Episode:
 
 @dataclass(frozen=True)
 class Samples:
-    images: torch.Tensor    # (N, 3, S, S) uint8
+    images: torch.Tensor    # (N, 3 × views, S, S) uint8
     states: torch.Tensor    # (N, 8) float32
     actions: torch.Tensor   # (N, 8) float32
 
@@ -207,12 +231,14 @@ class Samples:
         return len(self.actions)
 
 
-def samples_from(episodes: list[Episode], image_size: int, labels: str = "commanded") -> Samples:
+def samples_from(episodes: list[Episode], image_size: int, labels: str = "commanded",
+                 views: tuple[str, ...] = ("front",)) -> Samples:
+    """Each step's frames of the cameras `views` (Episode.frames), state and action label."""
     if not episodes:
-        return Samples(torch.zeros(0, 3, image_size, image_size, dtype=torch.uint8), torch.zeros(0, 8),
+        return Samples(torch.zeros(0, 3 * len(views), image_size, image_size, dtype=torch.uint8), torch.zeros(0, 8),
                        torch.zeros(0, 8))
     return Samples(
-        images=torch.cat([prepare_images(e.images[:e.steps], image_size) for e in episodes]),
+        images=torch.cat([prepare_images(e.frames(views)[:e.steps], image_size) for e in episodes]),
         states=torch.from_numpy(np.concatenate([e.states() for e in episodes])),
         actions=torch.from_numpy(np.concatenate([e.actions(labels) for e in episodes])),
     )
@@ -260,9 +286,10 @@ def split_episodes(episodes: list[Episode], validation_fraction: float, seed: in
 
 def load_client_data(directory: Path, image_size: int, train_fraction: float = 0.9, seed: int = 0,
                      demos: int | None = None, topics: BagTopics = BagTopics(),
-                     labels: str = "commanded") -> ClientData:
+                     labels: str = "commanded", views: tuple[str, ...] = ("front",)) -> ClientData:
     train, validation = split_episodes(load_episodes(directory, demos, topics), 1.0 - train_fraction, seed)
-    return ClientData(samples_from(train, image_size, labels), samples_from(validation, image_size, labels),
+    return ClientData(samples_from(train, image_size, labels, views),
+                      samples_from(validation, image_size, labels, views),
                       len(train), len(validation), environment=train[0].description if train else {},
                       poses=np.concatenate([e.poses() for e in train]) if train else np.zeros((0, 8)),
                       frame_size=train[0].images.shape[1] if train else 0)

@@ -235,17 +235,17 @@ class CentralEvaluator:
     def __init__(self, config: EvaluationConfig, make_model, log=print):
         self.config, self.make_model, self.log = config, make_model, log
         self.device = resolve_device(config.device)
-        self._samples: dict[tuple[int, int], Samples] = {}
-        self._robot = None
-        self._pools: dict[int, RolloutPool] = {}  # by camera size
+        self._samples: dict[tuple, Samples] = {}
+        self._robot: RosRobot | None = None
+        self._pools: dict[tuple[int, tuple[str, ...]], RolloutPool] = {}  # by camera size and views
 
     # -- offline ---------------------------------------------------------------------------
     def _held_out_samples(self, env_id: int, policy: PolicyConfig) -> Samples:
-        key = (env_id, policy.image_size, policy.labels)
+        key = (env_id, policy.image_size, policy.labels, policy.views)
         if key not in self._samples:  # decoded once per run
             directory = bags.env_dir(Path(self.config.bag_root), self.config.task, env_id)
             samples = samples_from(load_episodes(directory, self.config.demos_per_env or None), policy.image_size,
-                                   policy.labels)
+                                   policy.labels, policy.views)
             self._samples[key] = Samples(*(tensor.to(self.device) for tensor in
                                            (samples.images, samples.states, samples.actions)))
         return self._samples[key]
@@ -270,7 +270,8 @@ class CentralEvaluator:
             controller = PolicyController(model)
             return {env: [self._ros_rollout(controller, env, k) for k in range(per_env)] for env in envs}
         episodes = [Episode(env, self._seed(env, k)) for env in envs for k in range(per_env)]
-        outcomes = iter(self._pool(self.camera_size(model)).run(model, episodes, self.config.max_steps))
+        outcomes = iter(self._pool(self.camera_size(model), model.config.views).run(model, episodes,
+                                                                                   self.config.max_steps))
         return {env: [next(outcomes).success for _ in range(per_env)] for env in envs}
 
     def _seed(self, env: int, episode: int) -> int:
@@ -279,16 +280,23 @@ class CentralEvaluator:
     def _cores(self) -> int:
         return self.config.workers or default_workers()
 
-    def _pool(self, camera_size: int) -> RolloutPool:
-        if camera_size not in self._pools:
-            self._pools[camera_size] = RolloutPool(self.config.task, self.config.index_seed, camera_size,
-                                                   self.config.workers, self.config.device)
-        return self._pools[camera_size]
+    def _pool(self, camera_size: int, views: tuple[str, ...]) -> RolloutPool:
+        if (camera_size, views) not in self._pools:
+            self._pools[camera_size, views] = RolloutPool(self.config.task, self.config.index_seed, camera_size,
+                                                          self.config.workers, self.config.device, views)
+        return self._pools[camera_size, views]
+
+    def _ros_robot(self, views: tuple[str, ...]) -> RosRobot:
+        """The sim node's driver, kept between rollouts (one per set of cameras)."""
+        if self._robot is None or self._robot.views != views:
+            if self._robot is not None:
+                self._robot.close()
+            self._robot = RosRobot(self.config.sim_namespace, views=views)
+        return self._robot
 
     def _ros_rollout(self, controller: PolicyController, env: int, episode: int) -> bool:
-        if self._robot is None:
-            self._robot = RosRobot(self.config.sim_namespace)
-        return run_episode(self._robot, controller, env, self._seed(env, episode), self.config.max_steps)[0]
+        return run_episode(self._ros_robot(controller.model.config.views), controller, env, self._seed(env, episode),
+                           self.config.max_steps)[0]
 
     def replay(self, model: torch.nn.Module, env: int, episode: int) -> RolloutFrames:
         """One rollout again, with its frames to look at (rendered at GIF_SIZE). In process, it is the
@@ -296,10 +304,10 @@ class CentralEvaluator:
         forward); through ROS 2, the sim node's camera frames."""
         frames: list = []
         if self.config.mode == "ros":
-            robot = self._robot or RosRobot(self.config.sim_namespace)
-            self._robot = robot
+            robot = self._ros_robot(model.config.views)
         else:
-            robot = SimRobot(self.config.task, self.config.index_seed, self.camera_size(model), display_size=GIF_SIZE)
+            robot = SimRobot(self.config.task, self.config.index_seed, self.camera_size(model), display_size=GIF_SIZE,
+                             views=model.config.views)
         try:
             success, steps = run_episode(robot, PolicyController(model), env, self._seed(env, episode),
                                          self.config.max_steps, frames)
@@ -313,7 +321,7 @@ class CentralEvaluator:
         model = self._model(arrays)
         started = time.perf_counter()
         if server_round == 0 and self.config.online_validation and self.config.mode == "inprocess":
-            self._pool(self.camera_size(model)).start()  # its workers start while the bags are decoded
+            self._pool(self.camera_size(model), model.config.views).start()  # workers start while bags decode
         report = EvaluationReport(self.offline(model, "validation"), self.offline(model, "test"))
         # Round 0 is the untrained model: its rollouts would only run out the clock.
         if self.config.online_validation and server_round > 0:

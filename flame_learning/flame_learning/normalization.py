@@ -80,7 +80,8 @@ def scaled_actions(actions: torch.Tensor, labels: str = "commanded") -> torch.Te
 
 
 def prepare_images(images: np.ndarray, size: int) -> torch.Tensor:
-    """(N, H, W, 3) uint8 frames -> (N, 3, size, size) uint8, area-resampled when sizes differ.
+    """(N, H, W, C) uint8 frames -> (N, C, size, size) uint8, area-resampled when sizes differ (C: 3 for
+    each camera view, stacked).
     Kept as uint8 (a quarter of the memory) until a batch enters the policy (`pixels`)."""
     tensor = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2)
     if tensor.shape[-1] != size or tensor.shape[-2] != size:

@@ -64,12 +64,13 @@ class ObjectSamples:
 
 
 def render_scenes(spec: EnvSpec, count: int, poses: np.ndarray, seed: int = 0,
-                  image_size: int = 128) -> LabelledScenes:
+                  image_size: int = 128, cameras: tuple[str, ...] = ("front",)) -> LabelledScenes:
     """`count` scenes of the environment `spec`: objects placed as a new episode of it would place them
     (flame_sim.envs.scene_seed: never a demonstration's or a rollout's placement), the arm in a pose drawn
-    from `poses` ((M, 8): 7 joint angles and the gripper, 1 open), rendered by the front camera at
-    `image_size` pixels. `seed` decides which pose goes with which scene. The sim is made and closed here,
-    on the calling thread (a renderer's GL context is bound to the thread that made it)."""
+    from `poses` ((M, 8): 7 joint angles and the gripper, 1 open), rendered by each of `cameras` (a policy's
+    `PolicyConfig.views`, stacked on the channel axis) at `image_size` pixels. `seed` decides which pose goes
+    with which scene. The sim is made and closed here, on the calling thread (a renderer's GL context is bound
+    to the thread that made it)."""
     from flame_sim.envs import scene_seed
     from flame_sim.sim import FlameSim
     from flame_sim.tasks import make_task
@@ -82,13 +83,13 @@ def render_scenes(spec: EnvSpec, count: int, poses: np.ndarray, seed: int = 0,
     rng = np.random.default_rng(seed)
     drawn = rng.integers(len(poses), size=count)
     sim = FlameSim(make_task(spec.task), spec.factors, image_size=image_size)
-    images = np.empty((count, image_size, image_size, 3), np.uint8)
+    images = np.empty((count, image_size, image_size, 3 * len(cameras)), np.uint8)
     offsets = np.empty((count, OBJECT_DIM), np.float32)
     try:
         for k in range(count):
             sim.reset_scene(scene_seed(spec.seed, k))
             sim.pose_arm(poses[drawn[k], :7], poses[drawn[k], 7])
-            images[k] = sim.render()
+            images[k] = np.concatenate([sim.render(camera) for camera in cameras], axis=2)
             offsets[k] = object_offsets(sim)
     finally:
         sim.close()

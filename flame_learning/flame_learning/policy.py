@@ -53,6 +53,15 @@ TCP_OFFSET = "tcp_offset"
 AUX_OBJECTS = (NO_OBJECTS, TCP_OFFSET)
 OBJECT_HEAD_KEY = "object_head.weight"
 
+# Which cameras the policy sees, beyond the paper (FLAME's policy sees the front camera only). Each view
+# has its own image encoder; their features are concatenated. Images carry the views stacked on the
+# channel axis, 3 channels each, in this order.
+FRONT_VIEW = "front"
+FRONT_AND_WRIST = "front_wrist"
+CAMERA_VIEWS = {FRONT_VIEW: ("front",), FRONT_AND_WRIST: ("front", "wrist")}
+WRIST_ENCODER_PREFIX = "wrist_encoder."
+IMAGE_FEATURES = 256  # what each view's encoder gives
+
 
 @dataclass(frozen=True)
 class PolicyConfig:
@@ -79,6 +88,9 @@ class PolicyConfig:
                             "offsets from the gripper from the image features, trained on rendered scenes of the "
                             "robot's own environment (--aux-scenes); none (the paper's) has no such head",
                             choices=AUX_OBJECTS, axis=True)
+    cameras: str = knob(FRONT_VIEW, "beyond the paper: front_wrist adds the wrist camera's view, with its own image "
+                        "encoder, to the front one (bags and robots must carry camera/wrist); front is the paper's",
+                        choices=tuple(CAMERA_VIEWS), axis=True)
 
     def __post_init__(self):
         check_knobs(self)
@@ -102,6 +114,11 @@ class PolicyConfig:
         return cls(**data)
 
     @property
+    def views(self) -> tuple[str, ...]:
+        """The cameras whose frames the policy reads, in the order their channels are stacked."""
+        return CAMERA_VIEWS[self.cameras]
+
+    @property
     def state_dim(self) -> int:
         """How many of the robot's state numbers (normalization.normalize_state) the policy reads."""
         return ARM_JOINTS + (self.gripper_input == PAPER_GRIPPER_INPUT)
@@ -114,23 +131,38 @@ class BCPolicy(nn.Module):
     (beyond the paper; the paper's encoder keeps its layer indices, so its checkpoints load), and
     `config.gripper_input` "none" leaves the gripper flag out of the state it reads, and
     `config.image_pool` SPATIAL_SOFTMAX feeds keypoints instead of flattened maps to the dense
-    layer (both beyond the paper)."""
+    layer (both beyond the paper). `config.cameras` front_wrist gives the wrist view an encoder of its
+    own (wrist_encoder, the front one's architecture) and the head both views' features."""
 
     def __init__(self, config: PolicyConfig = PolicyConfig()):
         super().__init__()
         self.config = config
         self.image_encoder = _image_encoder(config)
+        if config.cameras == FRONT_AND_WRIST:
+            self.wrist_encoder = _image_encoder(config)
+        features = IMAGE_FEATURES * len(config.views)
         self.state_encoder = nn.Sequential(
             nn.Linear(config.state_dim, 256), nn.ReLU(), nn.Linear(256, 128), nn.ReLU(),
         )
-        self.head = nn.Sequential(nn.Linear(256 + 128, 512), nn.ReLU(), nn.Linear(512, config.action_dim), nn.Tanh())
+        self.head = nn.Sequential(nn.Linear(features + 128, 512), nn.ReLU(), nn.Linear(512, config.action_dim),
+                                  nn.Tanh())
         if config.aux_objects != NO_OBJECTS:
-            self.object_head = nn.Linear(256, OBJECT_DIM)
+            self.object_head = nn.Linear(features, OBJECT_DIM)
 
     def forward(self, image: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """image: (B, 3, H, W) in [-1, 1] (see normalization.pixels); state: (B, 8) normalised, of which
-        the policy reads the first `config.state_dim`."""
-        return self.act(self.image_encoder(image), state)
+        """image: (B, 3 × views, H, W) in [-1, 1] (see normalization.pixels), the views of
+        `config.views` stacked on the channel axis; state: (B, 8) normalised, of which the policy reads
+        the first `config.state_dim`."""
+        return self.act(self.encode(image), state)
+
+    def encode(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, IMAGE_FEATURES × views): the image features, each view's from its own encoder."""
+        if image.shape[1] != 3 * len(self.config.views):
+            raise ValueError(f"images of {image.shape[1]} channels for a policy of the camera(s) "
+                             f"{', '.join(self.config.views)} ({3 * len(self.config.views)} channels)")
+        if self.config.cameras == FRONT_VIEW:
+            return self.image_encoder(image)
+        return torch.cat([self.image_encoder(image[:, :3]), self.wrist_encoder(image[:, 3:])], dim=1)
 
     def act(self, image_features: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """The action from the image encoder's features and the state (forward, in two steps)."""
@@ -212,12 +244,13 @@ def _layer_key(config: PolicyConfig, kind: type, name: str) -> str:
 
 def make_policy(image_size: int = 128, image_norm: str = PAPER_IMAGE_NORM,
                 gripper_input: str = PAPER_GRIPPER_INPUT, image_pool: str = PAPER_IMAGE_POOL,
-                action_dim: int = 8, labels: str = "commanded", aux_objects: str = NO_OBJECTS) -> BCPolicy:
+                action_dim: int = 8, labels: str = "commanded", aux_objects: str = NO_OBJECTS,
+                cameras: str = FRONT_VIEW) -> BCPolicy:
     """The policy at `image_size`, seeded so every process builds the same initial weights; its
     keyword arguments are PolicyConfig's fields (the aggregator's `model_args`)."""
     return policy_from(PolicyConfig(image_size=image_size, image_norm=image_norm, gripper_input=gripper_input,
                                     image_pool=image_pool, action_dim=action_dim, labels=labels,
-                                    aux_objects=aux_objects))
+                                    aux_objects=aux_objects, cameras=cameras))
 
 
 def policy_from(config: PolicyConfig) -> BCPolicy:

@@ -106,7 +106,7 @@ def train(model: nn.Module, data: Samples, config: TrainConfig,
             if scenes is not None:
                 drawn = torch.randint(len(scenes), (len(batch),), generator=generator)
                 views = augment(pixels(scenes.images[drawn]), config.augment, generator).to(device)
-                object_loss = loss_fn(model.locate(model.image_encoder(views)), scenes.offsets[drawn].to(device))
+                object_loss = loss_fn(model.locate(model.encode(views)), scenes.offsets[drawn].to(device))
                 object_total += object_loss.item() * len(batch)
                 loss = loss + config.aux_weight * object_loss
             optimizer.zero_grad(set_to_none=True)

@@ -36,6 +36,13 @@ FLANGE = (0.0, 0.107, 0.0)
 # Hand mounted -45 degrees about the flange's z; fingertip centre 0.1034 m below the flange.
 HAND_YAW = -math.pi / 4
 TCP_OFFSET = 0.1034
+# The wrist camera (beyond the paper, as RLBench's `wrist` and robomimic's `eye_in_hand`): on the hand's
+# side that faces away from the base at the home pose (on the other side the arm's own base fills the
+# view), 6 cm off the fingers' plane, aimed past the fingertips: the fingertips sit at the frame's foot
+# with what they are about to grasp in front of them.
+WRIST_CAMERA_POS = (-0.06, 0.0, 0.04)
+WRIST_CAMERA_AIM = (0.0, 0.0, 0.2)
+WRIST_CAMERA_FOVY = 75
 
 HOME = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4])
 
@@ -58,6 +65,10 @@ class PandaNames(PandaJoints):
     def tcp_site(self) -> str:
         return f"{self.prefix}tcp"
 
+    @property
+    def wrist_camera(self) -> str:
+        return f"{self.prefix}wrist"
+
 
 def _rot_x_quat(alpha: float) -> str:
     return f"{math.cos(alpha / 2):.12g} {math.sin(alpha / 2):.12g} 0 0"
@@ -67,6 +78,18 @@ def _body_frame(a: float, d: float, alpha: float) -> tuple[str, str]:
     """Position and orientation of a modified-DH frame in its parent, before the joint turns."""
     pos = (a, -d * math.sin(alpha), d * math.cos(alpha))
     return " ".join(f"{v:.12g}" for v in pos), _rot_x_quat(alpha)
+
+
+def _wrist_camera(names: PandaNames) -> str:
+    # A MuJoCo camera looks down its -z axis with +y up in the frame: -z toward the aim, x along the
+    # fingers' opening (the hand's -y, which puts the fingertips at the foot of the frame).
+    pos, aim = np.array(WRIST_CAMERA_POS), np.array(WRIST_CAMERA_AIM)
+    back = (pos - aim) / np.linalg.norm(pos - aim)
+    x = np.array([0.0, -1.0, 0.0])
+    y = np.cross(back, x)
+    axes = " ".join(f"{v:.12g}" for v in (*x, *y))
+    return (f'<camera name="{names.wrist_camera}" pos="{" ".join(map(str, pos))}" xyaxes="{axes}" '
+            f'fovy="{WRIST_CAMERA_FOVY}"/>')
 
 
 def look(value: str | None = None) -> str:
@@ -100,8 +123,10 @@ def mjcf_assets(appearance: str | None = None) -> str:
         f'<mesh name="panda_mesh_{p.link}_{p.colour}" file="{p.path}" inertia="shell"/>' for p in mesh_parts())
 
 
-def mjcf(names: PandaNames = PandaNames(), base_pos=(0.0, 0.0, 0.0), appearance: str | None = None) -> tuple[str, str]:
-    """(worldbody XML, actuator XML) of the arm and gripper, to be placed in a scene."""
+def mjcf(names: PandaNames = PandaNames(), base_pos=(0.0, 0.0, 0.0), appearance: str | None = None,
+         wrist_camera: bool = True) -> tuple[str, str]:
+    """(worldbody XML, actuator XML) of the arm and gripper, to be placed in a scene; `wrist_camera` mounts
+    the camera `names.wrist_camera` on the hand."""
     appearance = look(appearance)
     meshes = _mesh_geoms(appearance)
     capsules = appearance == "capsules"
@@ -144,6 +169,7 @@ def mjcf(names: PandaNames = PandaNames(), base_pos=(0.0, 0.0, 0.0), appearance:
         f'<geom type="box" pos="0 0 0.03" size="0.025 0.1 0.03" rgba="{_WHITE}" class="hand"/>{flange}'
         f'{finger(1, 1)}{finger(2, -1)}'
         f'<site name="{names.tcp_site}" pos="0 0 {TCP_OFFSET}" size="0.005" rgba="1 0 0 0"/>'
+        f'{_wrist_camera(names) if wrist_camera else ""}'
         "</body></body>")
     base_visual = (f'<geom type="cylinder" pos="0 0 0.05" size="0.09 0.05" rgba="{_WHITE}" class="arm_visual"/>'
                    if capsules else meshes("link0"))

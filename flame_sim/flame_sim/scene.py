@@ -56,12 +56,12 @@ def _rotation(rx, ry, rz) -> np.ndarray:
     return z @ y @ x
 
 
-def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames) -> str:
+def build_mjcf(task, factors: Factors, image_size: int, names: panda.PandaNames, wrist_camera: bool = True) -> str:
     if not (isinstance(factors.variation, int) and 0 <= factors.variation < task.variations):
         raise ValueError(f"{task.name} has {task.variations} variation(s), 0..{task.variations - 1}: "
                          f"got variation {factors.variation!r}")
     appearance = panda.look()
-    arm, actuators = panda.mjcf(names, base_pos=ROBOT_BASE, appearance=appearance)
+    arm, actuators = panda.mjcf(names, base_pos=ROBOT_BASE, appearance=appearance, wrist_camera=wrist_camera)
     background, table_tex, object_tex = (texture(i) for i in
                                          (factors.background_texture, factors.table_texture, factors.object_texture))
     cam_pos, cam_axes = camera_xyaxes(factors.camera_offset, factors.camera_rotation)
@@ -116,8 +116,9 @@ def scene_digest(task, factors: Factors) -> str:
     """A fingerprint of an environment's scene as this code builds it: the same on every machine
     (files are named, not located), another once the camera, the objects, the lights or the textures
     change, or the task's expert (`Task.expert_revision`). Recordings keep it, so demonstrations of an
-    older scene are never mixed with new ones."""
-    xml = build_mjcf(task, factors, 128, panda.PandaNames("panda_"))
+    older scene are never mixed with new ones. The wrist camera is left out: a camera moves no body and
+    shows in no other camera's frame, so bags recorded before it was mounted hold the same scene."""
+    xml = build_mjcf(task, factors, 128, panda.PandaNames("panda_"), wrist_camera=False)
     xml = re.sub(r'file="[^"]*/([^"/]*)"', r'file="\1"', xml)
     if task.expert_revision != 1:  # revision 1 is every bag recorded before experts had revisions
         xml += f"<!-- expert revision {task.expert_revision} -->"

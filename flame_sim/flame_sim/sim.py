@@ -32,16 +32,24 @@ class CommandError(ValueError):
     """A command the sim cannot execute (wrong length, NaN, out of range)."""
 
 
+# The cameras a sim renders: the paper's front view, and the wrist view on the hand (beyond the paper).
+FRONT, WRIST = "front", "wrist"
+CAMERAS = (FRONT, WRIST)
+
+
 @dataclass
 class Observation:
-    image: np.ndarray          # (H, W, 3) uint8
+    image: np.ndarray          # (H, W, 3) uint8, the front camera's
     joint_positions: np.ndarray   # (9,) arm + fingers
     joint_velocities: np.ndarray  # (9,)
+    wrist_image: np.ndarray | None = None  # (H, W, 3) uint8, where the sim renders the wrist view
 
 
 class FlameSim:
-    def __init__(self, task: Task, factors: Factors, image_size: int = 128, prefix: str = "panda_"):
-        self.task, self.factors, self.image_size = task, factors, image_size
+    def __init__(self, task: Task, factors: Factors, image_size: int = 128, prefix: str = "panda_",
+                 wrist_camera: bool = False):
+        """`wrist_camera`: every observation carries the wrist view too (any sim renders it on request)."""
+        self.task, self.factors, self.image_size, self.wrist_camera = task, factors, image_size, wrist_camera
         self.names = panda.PandaNames(prefix)
         self.model = mujoco.MjModel.from_xml_string(build_mjcf(task, factors, image_size, self.names))
         self.data = mujoco.MjData(self.model)
@@ -164,11 +172,14 @@ class FlameSim:
             image=self.render(),
             joint_positions=np.concatenate([self.data.qpos[self._arm_qpos], self.data.qpos[self._finger_qpos]]),
             joint_velocities=np.concatenate([self.data.qvel[self._arm_dof], self.data.qvel[self._finger_dof]]),
+            wrist_image=self.render(WRIST) if self.wrist_camera else None,
         )
 
-    def render(self, camera: str = "front", size: int | None = None) -> np.ndarray:
-        """The camera's frame at `size` pixels (None: the sim's image size, what the robot publishes)."""
+    def render(self, camera: str = FRONT, size: int | None = None) -> np.ndarray:
+        """The camera's frame at `size` pixels (None: the sim's image size, what the robot publishes);
+        `camera` one of CAMERAS or any camera of the model by name."""
         size = size or self.image_size
+        camera = self.names.wrist_camera if camera == WRIST else camera
         if size not in self._renderers:
             # The offscreen buffer is sized when a renderer's context is made: grow it for a larger view.
             buffer = self.model.vis.global_

@@ -3,7 +3,8 @@
     ./flame run flame_sim sim_node --ros-args -r __ns:=/robot_1 -p env_id:=3 -p task:=slide_block_to_target
 
 It speaks the robot contract (flame_transport/robot_contract.py), relative to its namespace:
-joint_states, camera/front/image_raw, camera/front/camera_info and task_success out;
+joint_states, camera/front/image_raw, camera/front/camera_info and task_success out (and, with
+wrist_camera, camera/wrist/image_raw and camera/wrist/camera_info: the camera on the hand);
 forward_velocity_controller/commands (7 joint velocities, rad/s) and gripper/command (1 open,
 0 closed) in; the reset_episode service. Beyond the contract it reports refused commands on
 ~/errors (std_msgs/String). In lockstep mode each velocity command advances the physics by
@@ -50,6 +51,7 @@ PARAMETERS = [
                   "published; realtime: a timer steps at the control rate with the latest command"),
     ParameterSpec("joint_prefix", "panda_", "prefix of the joint names in joint_states (panda_ or fr3_)"),
     ParameterSpec("seed", 0, "episode seed of the scene loaded at start-up"),
+    ParameterSpec("wrist_camera", False, "also publish the camera on the hand (camera/wrist/*, beyond the paper)"),
 ]
 
 
@@ -59,7 +61,7 @@ class SimNode(Node):
         p = declare_parameters(self, PARAMETERS)
         self.task_name, env_id, index_path = p["task"], p["env_id"], p["env_index"]
         self.index_seed, self.image_size, self.mode = p["index_seed"], p["image_size"], p["mode"]
-        self.prefix, seed = p["joint_prefix"], p["seed"]
+        self.prefix, seed, self.wrist_camera = p["joint_prefix"], p["seed"], p["wrist_camera"]
         if self.task_name not in TASKS:
             raise StartupError(f"unknown task '{self.task_name}'; known: {', '.join(TASKS)}")
         if self.mode not in ("lockstep", "realtime"):
@@ -74,6 +76,8 @@ class SimNode(Node):
         publisher = lambda topic: self.create_publisher(topic.msg_type, topic.name, contract.QOS)  # noqa: E731
         self.joint_pub, self.image_pub = publisher(contract.JOINT_STATES), publisher(contract.IMAGE)
         self.info_pub, self.success_pub = publisher(contract.CAMERA_INFO), publisher(contract.TASK_SUCCESS)
+        self.wrist_pubs = ((publisher(contract.WRIST_IMAGE), publisher(contract.WRIST_CAMERA_INFO))
+                           if self.wrist_camera else None)
         self.error_pub = self.create_publisher(String, "~/errors", 10)
         self.clock_pub = self.create_publisher(Clock, "/clock", 10) if self.mode == "lockstep" else None
         # Gripper first: when both commands wait, the executor takes them in creation order, and a
@@ -113,7 +117,8 @@ class SimNode(Node):
         if self.env is None or spec.env_id != self.env.env_id or spec.task != self.env.task:
             if self.sim is not None:
                 self.sim.close()
-            self.sim = FlameSim(make_task(spec.task), spec.factors, self.image_size, self.prefix)
+            self.sim = FlameSim(make_task(spec.task), spec.factors, self.image_size, self.prefix,
+                                wrist_camera=self.wrist_camera)
             self.env = spec
         self.sim.reset(seed)
         self.gripper, self.velocity = 1.0, np.zeros(7)
@@ -183,25 +188,31 @@ class SimNode(Node):
         joints.name = self.sim.names.joint_states
         joints.position, joints.velocity = obs.joint_positions.tolist(), obs.joint_velocities.tolist()
         self.joint_pub.publish(joints)
-        image = Image(height=obs.image.shape[0], width=obs.image.shape[1], encoding="rgb8",
-                      step=obs.image.shape[1] * 3)
-        image.header.stamp, image.header.frame_id = stamp, "front_camera"
-        image.data = obs.image.tobytes()
-        self.image_pub.publish(image)
-        self.info_pub.publish(self._camera_info(stamp))
+        self.image_pub.publish(_image(obs.image, stamp, "front_camera"))
+        self.info_pub.publish(self._camera_info(stamp, "front_camera", self.sim.model.vis.global_.fovy))
+        if self.wrist_pubs is not None:
+            fovy = float(self.sim.model.camera(self.sim.names.wrist_camera).fovy[0])
+            self.wrist_pubs[0].publish(_image(obs.wrist_image, stamp, "wrist_camera"))
+            self.wrist_pubs[1].publish(self._camera_info(stamp, "wrist_camera", fovy))
         self.success_pub.publish(Bool(data=self.sim.success()))
 
-    def _camera_info(self, stamp) -> CameraInfo:
+    def _camera_info(self, stamp, frame_id: str, fovy_degrees: float) -> CameraInfo:
         size = self.image_size
-        fovy = math.radians(self.sim.model.vis.global_.fovy)
-        f = size / (2 * math.tan(fovy / 2))
+        f = size / (2 * math.tan(math.radians(fovy_degrees) / 2))
         info = CameraInfo(height=size, width=size, distortion_model="plumb_bob")
-        info.header.stamp, info.header.frame_id = stamp, "front_camera"
+        info.header.stamp, info.header.frame_id = stamp, frame_id
         info.k = [f, 0.0, size / 2, 0.0, f, size / 2, 0.0, 0.0, 1.0]
         info.p = [f, 0.0, size / 2, 0.0, 0.0, f, size / 2, 0.0, 0.0, 0.0, 1.0, 0.0]
         info.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
         info.d = [0.0] * 5
         return info
+
+
+def _image(pixels: np.ndarray, stamp, frame_id: str) -> Image:
+    image = Image(height=pixels.shape[0], width=pixels.shape[1], encoding="rgb8", step=pixels.shape[1] * 3)
+    image.header.stamp, image.header.frame_id = stamp, frame_id
+    image.data = pixels.tobytes()
+    return image
 
 
 def main() -> int:

@@ -41,6 +41,9 @@ JOINT_STATES = Topic("joint_states", JointState)          # 7 arm + 2 finger joi
 IMAGE = Topic("camera/front/image_raw", Image)             # rgb8
 CAMERA_INFO = Topic("camera/front/camera_info", CameraInfo)
 TASK_SUCCESS = Topic("task_success", Bool)                 # the current episode's success flag
+# Beyond the paper, where the robot has one: the camera on the hand (the sim node's wrist_camera).
+WRIST_IMAGE = Topic("camera/wrist/image_raw", Image)       # rgb8
+WRIST_CAMERA_INFO = Topic("camera/wrist/camera_info", CameraInfo)
 # Commands, subscribed by the robot.
 VELOCITY_COMMAND = Topic("forward_velocity_controller/commands", Float64MultiArray)  # 7 joint velocities, rad/s
 GRIPPER_COMMAND = Topic("gripper/command", Float64)        # 1 open, 0 closed
@@ -48,6 +51,14 @@ GRIPPER_COMMAND = Topic("gripper/command", Float64)        # 1 open, 0 closed
 RESET_SERVICE, RESET_TYPE = "reset_episode", ResetEpisode
 
 STATE_TOPICS = (IMAGE, CAMERA_INFO, JOINT_STATES, TASK_SUCCESS)
+WRIST_TOPICS = (WRIST_IMAGE, WRIST_CAMERA_INFO)
+# Each camera's image topic by the name policies and sims give the camera (flame_sim.sim.CAMERAS).
+IMAGE_OF_CAMERA = {"front": IMAGE, "wrist": WRIST_IMAGE}
+
+
+def state_topics(wrist_camera: bool = False) -> tuple[Topic, ...]:
+    """The state topics of a robot with or without the wrist camera."""
+    return STATE_TOPICS + (WRIST_TOPICS if wrist_camera else ())
 COMMAND_TOPICS = (VELOCITY_COMMAND, GRIPPER_COMMAND)
 
 # Lockstep traffic is one message per step and every one matters: reliable, and deep enough
@@ -128,9 +139,10 @@ class LockstepDriver:
 
     The node must be spun by an executor on another thread; the driver's calls block on it."""
 
-    def __init__(self, node, raw: bool = False, timeout: float = 10.0):
+    def __init__(self, node, raw: bool = False, timeout: float = 10.0, topics: tuple[Topic, ...] = STATE_TOPICS):
+        """`topics`: the state topics a step waits for (`state_topics`)."""
         self.timeout = timeout
-        self.inbox = StepInbox(node, STATE_TOPICS, raw=raw)
+        self.inbox = StepInbox(node, topics, raw=raw)
         self._velocity = node.create_publisher(VELOCITY_COMMAND.msg_type, VELOCITY_COMMAND.name, QOS)
         self._gripper = node.create_publisher(GRIPPER_COMMAND.msg_type, GRIPPER_COMMAND.name, QOS)
         self._reset = node.create_client(RESET_TYPE, RESET_SERVICE)

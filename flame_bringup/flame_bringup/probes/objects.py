@@ -3,7 +3,7 @@ saw, and from how many labelled scenes? The object head's probe (flame_learning.
 
 Labelled scenes are rendered as a robot renders them for its object head (`objects.render_scenes`: a fresh
 placement, the arm in a pose of the training environments' demonstrations — those with bags lend theirs to those
-without — the front camera); a label is each
+without — the front camera, and with `--cameras front_wrist` the wrist one beside it); a label is each
 key object's offset from the gripper. A policy with an object head (the architecture of `--image-size` and
 `--image-norm`/`--image-pool`, freshly initialised) learns the offsets from N scenes spread evenly over the
 training environments, for each N asked, with the probe's augmentation; its error is measured in 3-D, in cm,
@@ -13,7 +13,8 @@ policy's own head (a run with `--aux-objects tcp_offset`), measured on the same 
 Writes objects_<task>[_<tag>].md (the table) and .png (error against scenes) into --out.
 
     ./flame probe objects [--task T] [--bags bags] [--train-envs 0-7] [--test-envs 400-409]
-        [--scenes 240 2000 8000] [--test-scenes 20] [--epochs 30] [--image-size 64] [--runs RUN_DIR …]
+        [--scenes 240 2000 8000] [--test-scenes 20] [--epochs 30] [--image-size 64] [--cameras front_wrist]
+        [--runs RUN_DIR …]
 """
 
 from __future__ import annotations
@@ -33,7 +34,15 @@ from flame_learning.checkpoints import load_policy
 from flame_learning.dataset import load_episodes
 from flame_learning.normalization import pixels
 from flame_learning.objects import OBJECT_SCALE, OBJECTS_PER_TASK, ObjectSamples, render_scenes
-from flame_learning.policy import IMAGE_NORMS, IMAGE_POOLS, TCP_OFFSET, BCPolicy, PolicyConfig
+from flame_learning.policy import (
+    CAMERA_VIEWS,
+    FRONT_VIEW,
+    IMAGE_NORMS,
+    IMAGE_POOLS,
+    TCP_OFFSET,
+    BCPolicy,
+    PolicyConfig,
+)
 from flame_sim.envs import make_env
 from flame_sim.tasks import TASKS
 
@@ -64,6 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", type=int, default=64, help="the encoder's image size (default 64)")
     parser.add_argument("--image-norm", choices=IMAGE_NORMS, default="none")
     parser.add_argument("--image-pool", choices=IMAGE_POOLS, default="flatten")
+    parser.add_argument("--cameras", choices=tuple(CAMERA_VIEWS), default=FRONT_VIEW,
+                        help="the views the encoder sees: front (the paper's) or front_wrist (default %(default)s)")
     parser.add_argument("--runs", type=Path, nargs="*", default=[],
                         help="run folders whose last round's policy has an object head: rows for their heads")
     parser.add_argument("--out", type=Path, default=Path("docs/results/beyond_paper/objects"))
@@ -82,36 +93,37 @@ def training_poses(root: Path, task: str, envs: list[int]) -> dict[int, np.ndarr
     return {env: found.get(env, pooled) for env in envs}
 
 
-def training_scenes(args, poses: dict[int, np.ndarray], count: int, image_size: int) -> ObjectSamples:
+def training_scenes(args, poses: dict[int, np.ndarray], count: int, config: PolicyConfig) -> ObjectSamples:
     """`count` scenes spread evenly over the training environments, in turn (the first N of them are spread
     evenly for every N)."""
     envs = args.train_envs
     order = in_turn(len(envs), count)
     each = max(k for k, _ in order) + 1
-    per_env = [ObjectSamples.of(render_scenes(make_env(args.task, env), each, poses[env], seed=env), image_size)
-               for env in envs]
+    per_env = [ObjectSamples.of(render_scenes(make_env(args.task, env), each, poses[env], seed=env,
+                                              cameras=config.views), config.image_size) for env in envs]
     return ObjectSamples(torch.stack([per_env[i].images[k] for k, i in order]),
                          torch.stack([per_env[i].offsets[k] for k, i in order]))
 
 
-def held_out_scenes(args, poses: np.ndarray, image_size: int) -> ObjectSamples:
+def held_out_scenes(args, poses: np.ndarray, config: PolicyConfig) -> ObjectSamples:
     rendered = [ObjectSamples.of(render_scenes(make_env(args.task, env), args.test_scenes, poses,
-                                               seed=TEST_SEED + env), image_size) for env in args.test_envs]
+                                               seed=TEST_SEED + env, cameras=config.views), config.image_size)
+                for env in args.test_envs]
     return ObjectSamples(torch.cat([r.images for r in rendered]), torch.cat([r.offsets for r in rendered]))
 
 
 def fit(config: PolicyConfig, scenes: ObjectSamples, epochs: int, seed: int) -> BCPolicy:
-    """A fresh policy's image encoder and object head fitted to the scenes alone."""
+    """A fresh policy's image encoder(s) and object head fitted to the scenes alone."""
     torch.manual_seed(seed)
     model = BCPolicy(config)
-    optimiser = torch.optim.AdamW([*model.image_encoder.parameters(), *model.object_head.parameters()],
-                                  lr=1e-3, weight_decay=1e-5)
+    seeing = [p for name, p in model.named_parameters() if not name.startswith(("head.", "state_encoder."))]
+    optimiser = torch.optim.AdamW(seeing, lr=1e-3, weight_decay=1e-5)
     generator = torch.Generator().manual_seed(seed)
     model.train()
     for _ in range(max(1, epochs * len(scenes) // BATCH)):  # as many updates per scene for every N
         batch = torch.randint(len(scenes), (min(BATCH, len(scenes)),), generator=generator)
         shown = augment(pixels(scenes.images[batch]), AUGMENT, generator)
-        loss = nn.functional.mse_loss(model.locate(model.image_encoder(shown)), scenes.offsets[batch])
+        loss = nn.functional.mse_loss(model.locate(model.encode(shown)), scenes.offsets[batch])
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
@@ -127,7 +139,7 @@ def errors_cm(predicted: torch.Tensor, scenes: ObjectSamples) -> np.ndarray:
 @torch.no_grad()
 def head_errors_cm(model: BCPolicy, scenes: ObjectSamples) -> np.ndarray:
     model.eval()
-    predicted = torch.cat([model.locate(model.image_encoder(pixels(scenes.images[i:i + 256])))
+    predicted = torch.cat([model.locate(model.encode(pixels(scenes.images[i:i + 256])))
                            for i in range(0, len(scenes), 256)])
     return errors_cm(predicted, scenes)
 
@@ -137,14 +149,17 @@ def statistics_cells(miss: np.ndarray) -> list[str]:
             for statistic in (np.median, lambda e: np.percentile(e, 90))]
 
 
-def last_policy(run_dir: Path, image_size: int) -> tuple[str, BCPolicy]:
+def last_policy(run_dir: Path, config: PolicyConfig) -> tuple[str, BCPolicy]:
     rounds = sorted(run_dir.glob("round_[0-9][0-9][0-9].pt"))
     if not rounds:
         raise SystemExit(f"flame probe objects: {run_dir} holds no round_NNN.pt")
-    model = load_policy(rounds[-1], image_size)
+    model = load_policy(rounds[-1], config.image_size)
     if model.config.aux_objects != TCP_OFFSET:
         raise SystemExit(f"flame probe objects: {rounds[-1]} is a policy without an object head "
                          "(run it with --aux-objects tcp_offset --aux-scenes N)")
+    if model.config.cameras != config.cameras:
+        raise SystemExit(f"flame probe objects: {rounds[-1]} is a policy of the camera(s) {model.config.cameras}, "
+                         f"the probe's are {config.cameras} (--cameras)")
     return f"{run_dir.name} ({rounds[-1].stem}, federated)", model
 
 
@@ -176,14 +191,15 @@ def plot(path: Path, task: str, names: list[str], fitted: list[tuple[int, np.nda
 
 def run(args: argparse.Namespace) -> int:
     config = PolicyConfig(image_size=args.image_size, image_norm=args.image_norm, image_pool=args.image_pool,
-                          aux_objects=TCP_OFFSET)
+                          aux_objects=TCP_OFFSET, cameras=args.cameras)
     started = time.monotonic()
-    trained_runs = [last_policy(run_dir, config.image_size) for run_dir in args.runs]  # refused before rendering
+    trained_runs = [last_policy(run_dir, config) for run_dir in args.runs]  # refused before rendering
     poses = training_poses(args.bags, args.task, args.train_envs)
-    train = training_scenes(args, poses, max(args.scene_counts), config.image_size)
-    test = held_out_scenes(args, np.concatenate(list(poses.values())), config.image_size)
+    train = training_scenes(args, poses, max(args.scene_counts), config)
+    test = held_out_scenes(args, np.concatenate(list(poses.values())), config)
     setting = (f"{args.task}: fitted on envs {range_label(args.train_envs)}, measured on {len(test)} scenes of unseen "
-               f"envs {range_label(args.test_envs)}, {config.image_size} px, {args.epochs} epochs' worth of updates")
+               f"envs {range_label(args.test_envs)}, {config.image_size} px, camera(s) {' + '.join(config.views)}, "
+               f"{args.epochs} epochs' worth of updates")
     print(f"{setting}: rendered {len(train)} + {len(test)} scenes in {time.monotonic() - started:.0f} s", flush=True)
     names = key_object_names(args.task)
     lines = [setting, "", table_head("scenes fitted", *(f"{n}: {s} (cm)" for n in names

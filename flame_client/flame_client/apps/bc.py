@@ -3,11 +3,11 @@
 Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
   bag-dir         the robot's demonstration bags (required): a folder of rosbag2 bags (ours, or
                   stock ones of a real-time robot, MCAP or sqlite3), or one bag
-  topic-image, topic-joint-states, topic-velocity, topic-gripper
+  topic-image, topic-joint-states, topic-velocity, topic-gripper, topic-wrist-image
                   where a stock bag holds the robot contract's streams (default: the contract's
                   names under any namespace)
   demos           how many of them to use, the first ones (default: all)
-  image-size, image-norm, gripper-input, image-pool, aux-objects
+  image-size, image-norm, gripper-input, image-pool, aux-objects, cameras
                   the policy's shape (flame_learning.policy.PolicyConfig), only for instructions that do
                   not carry it: the FLAME ServerApp sends its model's arguments with every instruction
                   (config key `model-args`, a JSON object), and those win; bags are resampled to the
@@ -45,6 +45,7 @@ from flame_learning.dataset import BagTopics, ClientData, Samples, load_client_d
 from flame_learning.devices import resolve_device
 from flame_learning.objects import ObjectSamples, render_scenes
 from flame_learning.policy import (
+    FRONT_VIEW,
     NO_OBJECTS,
     PAPER_GRIPPER_INPUT,
     PAPER_IMAGE_NORM,
@@ -62,19 +63,20 @@ MAX_IMAGE_SIZE = 512  # 4x the paper's; its policy has ~135 M parameters
 
 @functools.lru_cache(maxsize=8)
 def _client_data(bag_dir: str, image_size: int, train_fraction: float, seed: int, demos: int | None,
-                 topics: BagTopics, labels: str) -> ClientData:
-    return load_client_data(bag_dir, image_size, train_fraction, seed, demos, topics, labels)
+                 topics: BagTopics, labels: str, views: tuple[str, ...]) -> ClientData:
+    return load_client_data(bag_dir, image_size, train_fraction, seed, demos, topics, labels, views)
 
 
 @functools.lru_cache(maxsize=2)
 def _scenes(bag_dir: str, environment: str, count: int, seed: int, frame_size: int, image_size: int,
-            poses: bytes) -> ObjectSamples:
+            poses: bytes, views: tuple[str, ...]) -> ObjectSamples:
     """Labelled scenes of the robot's own environment, rendered once per process (about 10 ms each)."""
     from flame_sim.envs import EnvSpec
 
     report(stage=f"rendering {count} labelled scenes")
     spec = EnvSpec.from_json(json.loads(environment))
-    scenes = render_scenes(spec, count, np.frombuffer(poses).reshape(-1, 8), seed, image_size=frame_size)
+    scenes = render_scenes(spec, count, np.frombuffer(poses).reshape(-1, 8), seed, image_size=frame_size,
+                           cameras=views)
     return ObjectSamples.of(scenes, image_size)
 
 
@@ -89,7 +91,8 @@ def scenes_for(data: ClientData, config: TrainConfig, policy: PolicyConfig, bag_
     if not data.environment:
         raise ValueError(f"aux-scenes need FLAME bags, which say their environment; {bag_dir} holds stock bags")
     return _scenes(bag_dir, json.dumps(data.environment, sort_keys=True), config.aux_scenes, seed,
-                   data.frame_size, policy.image_size, np.ascontiguousarray(data.poses, dtype=float).tobytes())
+                   data.frame_size, policy.image_size, np.ascontiguousarray(data.poses, dtype=float).tobytes(),
+                   policy.views)
 
 
 def _flower_config(msg: Message) -> Mapping:
@@ -115,7 +118,7 @@ def setup_policy(weights: ArrayRecord | Sequence[np.ndarray], flower_config: Map
     seed = int(config.get("seed", 0))
     demos = int(config["demos"]) if "demos" in config else None
     data = _client_data(str(config["bag-dir"]), policy.image_size, float(config.get("train-fraction", 0.9)), seed,
-                        demos, BagTopics.from_node_config(config), policy.labels)
+                        demos, BagTopics.from_node_config(config), policy.labels, policy.views)
     model = policy_from(policy)
     model.load_state_dict(weights.to_torch_state_dict() if isinstance(weights, ArrayRecord)
                           else _in_order(model, weights))
@@ -147,7 +150,8 @@ def _policy_config(flower_config: Mapping, node_config) -> PolicyConfig:
                         image_norm=str(node_config.get("image-norm", PAPER_IMAGE_NORM)),
                         gripper_input=str(node_config.get("gripper-input", PAPER_GRIPPER_INPUT)),
                         image_pool=str(node_config.get("image-pool", PAPER_IMAGE_POOL)),
-                        aux_objects=str(node_config.get("aux-objects", NO_OBJECTS)))
+                        aux_objects=str(node_config.get("aux-objects", NO_OBJECTS)),
+                        cameras=str(node_config.get("cameras", FRONT_VIEW)))
 
 
 def train_reply(msg: Message, context: Context,
