@@ -180,14 +180,14 @@ def test_a_run_with_a_normalised_encoder_keypoints_no_flag_elsa_labels_dropout_o
     tmp = _one_round_after_the_smoke_run(smoke_run, "grouped", "--image-norm", "group", "--gripper-input", "none",
                                          "--image-pool", "spatial_softmax", "--labels", "elsa",
                                          "--state-dropout", "0.5", "--aux-objects", "tcp_offset", "--aux-scenes", "20",
-                                         "--cameras", "front_wrist")
+                                         "--aux-pretrain-epochs", "2", "--cameras", "front_wrist")
     report = (tmp / "grouped" / "report.md").read_text()
     assert ("make_policy(image_size=64, image_norm='group', gripper_input='none', "
             "image_pool='spatial_softmax', labels='elsa', aux_objects='tcp_offset', cameras='front_wrist')") in report
     wrist_bags = bags.list_bags(bags.env_dir(tmp / "bags" / "cameras-front_wrist", "close_box", 0)).complete
     assert wrist_bags and bags.read_description(wrist_bags[0])[bags.CAMERAS_KEY] == ["front", "wrist"]
     assert ("augmentation none, state dropout 0.5, object head tcp_offset on 20 rendered scenes per robot (loss "
-            "weight 1).") in report
+            "weight 1, the encoder and head first trained on them alone for 2 epochs in round 1).") in report
     trained, initial = (load_policy(tmp / "grouped" / f"round_00{k}.pt") for k in (1, 0))
     assert trained.config.image_norm == "group" and isinstance(trained.image_encoder[1], torch.nn.GroupNorm)
     assert trained.config.labels == "elsa"

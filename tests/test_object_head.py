@@ -14,7 +14,7 @@ from flame_learning.dataset import load_client_data
 from flame_learning.normalization import pixels
 from flame_learning.objects import ObjectSamples, render_scenes
 from flame_learning.policy import OBJECT_HEAD_KEY, TCP_OFFSET, make_policy
-from flame_learning.training import TrainConfig, train
+from flame_learning.training import TrainConfig, pretrain_objects, train
 from flame_sim.envs import EnvSpec
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
 
@@ -77,6 +77,40 @@ def test_the_head_learns_where_the_objects_are_from_scenes_it_never_saw(env_dir,
     assert curve[-1] < curve[0]  # and it still learns the actions
 
 
+def test_pretraining_on_scenes_alone_teaches_the_encoder_and_head_and_leaves_the_action_path(env_dir, scenes):
+    fitted, held_out = scenes
+    model = make_policy(SIZE, aux_objects=TCP_OFFSET)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    guess = float(((fitted.offsets.mean(0) - held_out.offsets) ** 2).mean())
+    config = TrainConfig(learning_rate=1e-3, seed=3, aux_scenes=len(fitted), aux_pretrain_epochs=15)
+    curve = []
+    last = pretrain_objects(model, fitted, config, on_epoch=lambda _epoch, loss: curve.append(loss))
+    assert len(curve) == 15 and last == curve[-1] < curve[0]
+    assert _object_error(model, held_out) < 0.5 * guess
+    after = model.state_dict()
+    for name, value in before.items():  # the action head and the state encoder are BC's alone
+        assert torch.equal(value, after[name]) == name.startswith(("head.", "state_encoder.")), name
+    # BC after pretraining draws what BC without it draws: the pretrained and a fresh copy of the same
+    # weights take the same batches.
+    data = load_client_data(env_dir, SIZE)
+    twin = make_policy(SIZE, aux_objects=TCP_OFFSET)
+    twin.load_state_dict(model.state_dict())
+    bc = TrainConfig(local_epochs=1, learning_rate=1e-3, seed=3)
+    assert train(model, data.train, bc).behaviour == train(twin, data.train, bc).behaviour
+    with pytest.raises(ValueError, match="object head"):
+        pretrain_objects(make_policy(SIZE), fitted, config)
+
+
+def test_a_preset_pretrains_only_on_scenes_and_with_every_robot_in_round_1():
+    assert "aux-pretrain-epochs" in TrainConfig().to_flower()
+    with pytest.raises(ValueError, match="aux_pretrain_epochs \\(0 without scenes"):
+        PRESETS["default"].with_overrides(aux_pretrain_epochs=5)
+    with pytest.raises(ValueError, match="aux_pretrain_epochs \\(0 unless every robot trains every round"):
+        PRESETS["fleet"].with_overrides(aux_objects=TCP_OFFSET, aux_scenes=10, aux_pretrain_epochs=5)
+    both = PRESETS["default"].with_overrides(aux_objects=TCP_OFFSET, aux_scenes=10, aux_pretrain_epochs=5)
+    assert both.train.aux_pretrain_epochs == 5
+
+
 def test_a_checkpoint_with_the_head_loads_as_such(tmp_path):
     model = make_policy(SIZE, aux_objects=TCP_OFFSET)
     torch.save(model.state_dict(), tmp_path / "head.pt")
@@ -99,7 +133,12 @@ def test_a_robot_renders_scenes_of_its_own_environment_and_trains_the_head_on_th
     config = {"server-round": 1, "local-epochs": 1, "aux-scenes": 20}
     reply = bc_app(_message(model, config), context)
     assert not reply.has_error(), reply.error
-    assert reply.content["metrics"]["aux_loss"] > 0
+    assert reply.content["metrics"]["aux_loss"] > 0 and "pretrain_loss" not in reply.content["metrics"]
+    # Pretraining on the scenes comes before round 1's behaviour cloning, and only then.
+    pretraining = {**config, "aux-pretrain-epochs": 2}
+    first = bc_app(_message(model, pretraining), context).content["metrics"]
+    second = bc_app(_message(model, {**pretraining, "server-round": 2}), context).content["metrics"]
+    assert first["pretrain_loss"] > 0 and "pretrain_loss" not in second
     trained = reply.content["arrays"].to_torch_state_dict()
     assert not torch.equal(trained[OBJECT_HEAD_KEY], model.state_dict()[OBJECT_HEAD_KEY])
     with pytest.raises(ValueError, match="aux_scenes must be 0 to 20000"):

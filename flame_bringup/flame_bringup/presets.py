@@ -226,6 +226,10 @@ def _bad_settings(settings: dict) -> list[str]:
         bad.append("aux_scenes (0 without an object head; --aux-objects tcp_offset trains one on them)")
     if settings["aux_objects"] != NO_OBJECTS and not settings["aux_scenes"]:
         bad.append("aux_scenes (at least 1 with an object head: the head learns from them)")
+    if settings["aux_pretrain_epochs"] and not settings["aux_scenes"]:
+        bad.append("aux_pretrain_epochs (0 without scenes: robots pretrain on their aux_scenes)")
+    if settings["aux_pretrain_epochs"] and settings["clients_per_round"] != clients:
+        bad.append("aux_pretrain_epochs (0 unless every robot trains every round: robots pretrain in round 1)")
     if settings["secure_aggregation"] == "on":
         if settings["strategy"] != "fedavg":
             bad.append("strategy (fedavg with secure aggregation: the aggregator sees only the sum of the updates)")

@@ -38,8 +38,10 @@ def _object_head_words(preset) -> str:
     """Beyond the paper: the object head and the scenes it learns from, where the policy has one."""
     if preset.policy.aux_objects == NO_OBJECTS:
         return ""
+    pretrained = (f", the encoder and head first trained on them alone for {preset.train.aux_pretrain_epochs} "
+                  "epochs in round 1" if preset.train.aux_pretrain_epochs else "")
     return (f", object head {preset.policy.aux_objects} on {preset.train.aux_scenes} rendered scenes per robot "
-            f"(loss weight {preset.train.aux_weight:g})")
+            f"(loss weight {preset.train.aux_weight:g}{pretrained})")
 
 
 def byzantine_line(preset) -> str:

@@ -16,6 +16,9 @@ from .normalization import pixels, raw_actions, scaled_actions
 from .objects import MAX_SCENES, ObjectSamples
 from .policy import NO_OBJECTS
 
+MAX_PRETRAIN_EPOCHS = 1000
+PRETRAIN_SEED_SALT = 0x5CE7E  # pretraining draws from a generator of its own: BC's draws stay what they were
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -44,6 +47,12 @@ class TrainConfig:
                            valid=lambda v: 0 <= v <= MAX_SCENES, expect=f"0 to {MAX_SCENES}", axis=True)
     aux_weight: float = knob(1.0, "the object head's loss weight beside the behaviour-cloning loss",
                              **non_negative_finite(), axis=True)
+    # Beyond the paper: before its first round's behaviour cloning, each robot trains the image encoder and the
+    # object head on its scenes alone (pretrain_objects), so BC starts from an encoder that finds the objects.
+    aux_pretrain_epochs: int = knob(0, "beyond the paper: epochs over its labelled scenes that each robot trains "
+                                    "the image encoder and object head on, alone, before its round-1 behaviour "
+                                    "cloning (0: none)", valid=lambda v: 0 <= v <= MAX_PRETRAIN_EPOCHS,
+                                    expect=f"0 to {MAX_PRETRAIN_EPOCHS}", axis=True)
 
     def __post_init__(self):
         # Checked on the robot too: the train config comes from an aggregator that may lie (NaN, inf).
@@ -117,6 +126,37 @@ def train(model: nn.Module, data: Samples, config: TrainConfig,
         if on_epoch is not None:
             on_epoch(epoch + 1, losses.behaviour)
     return losses
+
+
+def pretrain_objects(model: nn.Module, scenes: ObjectSamples, config: TrainConfig,
+                     on_epoch: Callable[[int, float], None] | None = None, fused_adam: bool = True) -> float:
+    """Train the image encoder(s) and the object head in place on the scenes alone, `config.aux_pretrain_epochs`
+    epochs in batches of `config.batch_size` (augmented as BC's frames are), with the BC optimiser's settings;
+    the last epoch's mean object loss. The action head and the state encoder are left as they are."""
+    if model.config.aux_objects == NO_OBJECTS or not len(scenes):
+        raise ValueError("pretraining needs a policy with an object head (aux_objects) and at least one scene")
+    device = model_device(model)
+    generator = torch.Generator().manual_seed(config.seed ^ PRETRAIN_SEED_SALT)
+    seeing = [p for name, p in model.named_parameters() if not name.startswith(("head.", "state_encoder."))]
+    optimizer = torch.optim.Adam(seeing, lr=config.learning_rate, weight_decay=config.weight_decay, fused=fused_adam)
+    loss_fn = nn.MSELoss()
+    model.train()
+    mean = float("nan")
+    for epoch in range(config.aux_pretrain_epochs):
+        order = torch.randperm(len(scenes), generator=generator)
+        total = 0.0
+        for start in range(0, len(scenes), config.batch_size):
+            batch = order[start:start + config.batch_size]
+            views = augment(pixels(scenes.images[batch]), config.augment, generator).to(device)
+            loss = loss_fn(model.locate(model.encode(views)), scenes.offsets[batch].to(device))
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            total += loss.item() * len(batch)
+        mean = total / len(scenes)
+        if on_epoch is not None:
+            on_epoch(epoch + 1, mean)
+    return mean
 
 
 def model_device(model: nn.Module) -> torch.device:

@@ -18,10 +18,11 @@ Node config (`-p node_config:="bag-dir='bags/close_box/env_3' image-size=64"`):
   device          where the robot trains: auto (CUDA where torch sees it, else the CPU), cpu or cuda
                   (flame_learning.devices; default auto)
 Train config from the strategy: local-epochs, batch-size, learning-rate, weight-decay, augment,
-state-dropout, aux-scenes, aux-weight (flame_learning.training.TrainConfig). With aux-scenes and a policy
-with an object head, the robot renders that many labelled scenes of its own environment once (its bags
-say which environment; the arm in poses from its training frames) and trains the head on them: nothing
-of them leaves the robot but the weights.
+state-dropout, aux-scenes, aux-weight, aux-pretrain-epochs (flame_learning.training.TrainConfig). With
+aux-scenes and a policy with an object head, the robot renders that many labelled scenes of its own
+environment once (its bags say which environment; the arm in poses from its training frames) and trains
+the head on them: nothing of them leaves the robot but the weights. With aux-pretrain-epochs it first
+trains the image encoder and the head on the scenes alone, in round 1, before that round's BC.
 
 `flame_client.apps.byzantine` wraps `train_reply` and `robot_setup` for its attacks, and
 `flame_client.apps.bc_secagg` serves `train_weights` and `evaluate_weights` through Flower's legacy client
@@ -54,7 +55,7 @@ from flame_learning.policy import (
     PolicyConfig,
     policy_from,
 )
-from flame_learning.training import TrainConfig, action_rmse, train
+from flame_learning.training import TrainConfig, action_rmse, pretrain_objects, train
 from flame_transport.errors import short
 
 app = ClientApp()
@@ -171,10 +172,15 @@ def train_weights(weights: ArrayRecord | Sequence[np.ndarray], flower_config: Ma
     config = TrainConfig.from_flower(flower_config, seed=seed * 100_003 + server_round)
     samples = data.train if poison is None else poison(data.train, config.seed)
     scenes = scenes_for(data, config, model.config, str(context.node_config["bag-dir"]), seed)
+    metrics = {}
+    if config.aux_pretrain_epochs and server_round == 1:
+        metrics["pretrain_loss"] = pretrain_objects(model, scenes, config, on_epoch=lambda epoch, loss: report(
+            stage="pretraining on scenes", epoch=epoch, total_epochs=config.aux_pretrain_epochs, loss=loss,
+            fraction=epoch / config.aux_pretrain_epochs))
     losses = train(model, samples, config, scenes=scenes, on_epoch=lambda epoch, loss: report(
         stage="training", epoch=epoch, total_epochs=config.local_epochs, loss=loss,
         fraction=epoch / config.local_epochs))
-    metrics = {"num-examples": len(samples), "train_loss": losses.behaviour}
+    metrics.update({"num-examples": len(samples), "train_loss": losses.behaviour})
     if losses.objects is not None:
         metrics["aux_loss"] = losses.objects
     return model.cpu().state_dict(), metrics
