@@ -1,6 +1,7 @@
 """The wrist camera (beyond the paper): rendered by the sim, published by the sim node, recorded into the
 bags, read by a policy of two views, and the same frames in process as through ROS 2."""
 
+import math
 import shutil
 
 import numpy as np
@@ -16,6 +17,7 @@ from flame_learning.dataset import decode_bag, load_client_data
 from flame_learning.policy import FRONT_AND_WRIST, make_policy
 from flame_learning.rollout import SimRobot, run_episode
 from flame_learning.training import TrainConfig, train
+from flame_sim import panda
 from flame_sim.envs import make_env
 from flame_sim.expert import WaypointExpert
 from flame_sim.sim import FlameSim
@@ -88,6 +90,11 @@ def test_a_wrist_recording_holds_both_cameras_frame_for_frame(wrist_bags):
         counts = {c.topic: c.msgcount for c in reader.connections}
     assert counts["/wrist_3/camera/wrist/image_raw"] == counts["/wrist_3/camera/wrist/camera_info"] == steps + 1
     assert counts["/wrist_3/camera/front/image_raw"] == steps + 1
+    with Reader(bag) as reader:
+        info = next(bags.TYPESTORE.deserialize_cdr(raw, c.msgtype) for c, _t, raw in reader.messages()
+                    if c.topic.endswith("camera/wrist/camera_info"))
+    focal = 128 / (2 * math.tan(math.radians(panda.WRIST_CAMERA_FOVY) / 2))  # its own field of view, not the front's
+    assert info.header.frame_id == "wrist_camera" and info.k[0] == pytest.approx(focal) and info.width == 128
     episode = decode_bag(bag)
     assert episode.wrist_images.shape == (steps + 1, 128, 128, 3)
     # The frames the robot published are the sim's own wrist view of that episode.
