@@ -213,6 +213,17 @@ def test_bad_updates_are_rejected_with_their_cause(corrupt, reason):
         check_arrays(expectation(), reply_with(arrays))
 
 
+def test_non_finite_values_are_counted_exactly_whatever_their_sum():
+    from flame_transport.validation import non_finite_count
+
+    huge = np.full(4, 3e38, dtype=np.float32)  # finite, but their sum overflows to inf
+    assert non_finite_count(huge) == 0
+    assert non_finite_count(np.array([np.inf, -np.inf, 1.0])) == 2  # their sum is NaN
+    assert non_finite_count(np.array([[1.0, np.nan], [np.nan, 2.0]])) == 2
+    assert non_finite_count(np.array([1 + 1j, complex(np.nan, 0)])) == 1
+    assert non_finite_count(np.zeros((3, 0))) == 0
+
+
 def test_a_positional_array_record_is_refused_with_how_to_fix_it():
     """Flower's list form (ArrayRecord of a list of arrays) names arrays '0'..'N-1'."""
     positional = ArrayRecord(list(global_arrays().values()))

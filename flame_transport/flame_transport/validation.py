@@ -129,10 +129,20 @@ def check_arrays(expect: Expectation, reply: Message) -> None:
         for name, array in record.items():
             nd = ndarray_view(array)
             if nd.dtype.kind in "fc":
-                bad = int(nd.size - np.count_nonzero(np.isfinite(nd)))
+                bad = non_finite_count(nd)
                 if bad:
                     raise PayloadError(PayloadError.NON_FINITE,
                                        f"array '{name}' holds {bad} NaN/Inf value(s)")
+
+
+def non_finite_count(values: np.ndarray) -> int:
+    """How many of the values are NaN or ±Inf. One pass where there are none: the sum of finite values is
+    finite unless it overflows, and any NaN or Inf makes it non-finite; only then are they counted."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = np.add.reduce(values, axis=None)
+    if np.isfinite(total):
+        return 0
+    return int(values.size - np.count_nonzero(np.isfinite(values)))
 
 
 def check_metrics(expect: Expectation, reply: Message) -> None:
