@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import rclpy
+import yaml
 from blake3 import blake3
 from flwr.app import Array, ArrayRecord, ConfigRecord, Message, MetricRecord, RecordDict
 from flwr.serverapp.strategy import FedAvg
@@ -45,7 +46,7 @@ from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message, serialize_message
 
 from flame_bringup.flower_deployment import FlowerDeployment
-from flame_bringup.processes import start_robot_client, stop_all
+from flame_bringup.processes import start_node, start_robot_client, stop_all
 from flame_learning.policy import BCPolicy, num_parameters
 from flame_msgs.action import Instruction
 from flame_msgs.msg import Heartbeat, Update
@@ -80,6 +81,7 @@ from flame_transport.trust import (
     sign_reply,
 )
 
+TOY_APP = "flame_client.apps.toy:app"  # trivial training: what is measured is the transport
 ECHO_SERVER = r"""
 import socket, sys
 size, peers = int(sys.argv[1]), int(sys.argv[2])
@@ -395,6 +397,32 @@ def shared_memory_mb(pid: int) -> float:
     return float("nan")
 
 
+def _start_rest_of_fleet(args, work: Path, env: dict, payload_bytes: int) -> list[subprocess.Popen]:
+    """Robots bench_2 … of the rounds: a process each, or (`--robots-per-host N`) fleet hosts of N robots
+    (bench_0 and bench_1, the round trip's, keep their own processes)."""
+    ids = list(range(2, args.clients))
+    if not args.robots_per_host:
+        sized_env = {**env, **segment_env(payload_bytes)}
+        return [start_robot_client(f"bench_{i}", TOY_APP, work / "logs", env=sized_env,
+                                   node_config=f"partition-id={i}") for i in ids]
+    hosts = []
+    for host, k in enumerate(range(0, len(ids), args.robots_per_host)):
+        hosted = ids[k:k + args.robots_per_host]
+        robots_file = work / f"fleet_{host}.yaml"
+        robots_file.write_text(yaml.safe_dump({"robots": [
+            {"client_id": f"bench_{i}", "client_app": TOY_APP, "node_config": f"partition-id={i}"} for i in hosted]}))
+        host_env = {**env, **segment_env(payload_bytes, in_flight=len(hosted))}  # its robots may reply together
+        hosts.append(start_node("flame_client", "fleet", work / "logs" / f"fleet_{host}.log", env=host_env,
+                                node_name=f"fleet_{host}", robots_file=str(robots_file)))
+    return hosts
+
+
+def _deployment(args) -> str:
+    if not args.robots_per_host:
+        return "a process per robot"
+    return f"bench_0, bench_1 in processes of their own, the rest in fleet hosts of {args.robots_per_host}"
+
+
 def run_transport_benchmark(args) -> int:
     if args.flower_clients and not 1 <= min(args.flower_clients) <= max(args.flower_clients) <= args.clients:
         raise SystemExit(f"flame bench transport: --flower-clients must be between 1 and --clients ({args.clients}), "
@@ -414,13 +442,13 @@ def run_transport_benchmark(args) -> int:
     agg = BenchAggregator(work / "run")
     try:
         print("[1/4] round trip aggregator -> client -> aggregator (1 client) ...", flush=True)
-        procs.append(start_robot_client("bench_0", "flame_client.apps.toy:app", work / "logs", env=env))
+        procs.append(start_robot_client("bench_0", TOY_APP, work / "logs", env=env))
         agg.wait_for_clients(1)
         shipped_node, = agg.grid.get_node_ids()
         tcp = TcpEcho(len(payload), 1)
         rt = bench_round_trip(agg, tcp, arrays, payload, args.repeats, shipped_node)
         sized_env = {**env, **segment_env(len(payload))}
-        procs.append(start_robot_client("bench_1", "flame_client.apps.toy:app", work / "logs", env=sized_env,
+        procs.append(start_robot_client("bench_1", TOY_APP, work / "logs", env=sized_env,
                                         node_config="partition-id=1"))
         agg.wait_for_clients(2)
         sized_node, = set(agg.grid.get_node_ids()) - {shipped_node}
@@ -443,9 +471,7 @@ def run_transport_benchmark(args) -> int:
         ]))
         print(f"[2/4] FedAvg rounds with {args.clients} clients (trivial training); "
               "starting clients ...", flush=True)
-        for i in range(2, args.clients):
-            procs.append(start_robot_client(f"bench_{i}", "flame_client.apps.toy:app", work / "logs", env=sized_env,
-                                            node_config=f"partition-id={i}"))
+        procs += _start_rest_of_fleet(args, work, env, len(payload))
         agg.wait_for_clients(args.clients)
         tcp = TcpEcho(len(payload), args.clients)
         robot_pids = [p.pid for p in procs]
@@ -474,7 +500,8 @@ def run_transport_benchmark(args) -> int:
             ("CPU time in the round: aggregator process", f"{rd['server_usage'].cpu_s:7.2f} s  "
              f"({rd['server_usage'].faults / 1e3:.0f} k page faults, {rd['server_usage'].rss_mb:.0f} MB resident, "
              f"peak {rd['server_usage'].peak_mb:.0f} MB)"),
-            (f"  all {args.clients} robot processes together", f"{rd['robot_usage'].cpu_s:7.2f} s  "
+            (f"  all {len(robot_pids)} robot processes together ({_deployment(args)})",
+             f"{rd['robot_usage'].cpu_s:7.2f} s  "
              f"({rd['robot_usage'].faults / 1e3:.0f} k page faults, {rd['robot_usage'].rss_mb:.0f} MB resident, "
              f"peak {rd['robot_usage'].peak_mb:.0f} MB)"),
             ("  CPUs of this machine", f"{os.cpu_count():7d}"),

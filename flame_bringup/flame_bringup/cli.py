@@ -281,6 +281,8 @@ def _add_bench(sub) -> None:
     bench.add_argument("--flower-clients", type=int, nargs="*", default=[2, 10],
                        help="client counts to run under Flower's deployment engine beside FLAME-ROS (transport; "
                             "none: skip it)")
+    bench.add_argument("--robots-per-host", type=int, default=0,
+                       help="robots per fleet host process in the rounds (transport; 0: a process per robot)")
     bench.add_argument("--robots", type=int, nargs="+", default=[20, 100, 400], help="fleet sizes (fleet)")
     bench.add_argument("--per-host", type=int, default=100, help="robots per fleet host process (fleet)")
     bench.add_argument("--rounds", type=int, default=2, help="rounds per fleet size (fleet)")
