@@ -149,6 +149,20 @@ def test_a_robot_renders_scenes_of_its_own_environment_and_trains_the_head_on_th
         bc_app(_message(make_policy(SIZE), config), paper)
 
 
+def test_a_hand_offset_head_learns_from_the_same_scenes_labelled_in_the_grippers_axes(env_dir):
+    from flame_client.apps.bc import scenes_for
+    from flame_learning.policy import HAND_OFFSET, PolicyConfig
+
+    data = load_client_data(env_dir, SIZE)
+    config = TrainConfig(aux_scenes=12)
+    world, hand = (scenes_for(data, config, PolicyConfig(image_size=SIZE, aux_objects=kind), str(env_dir), seed=0)
+                   for kind in (TCP_OFFSET, HAND_OFFSET))
+    assert torch.equal(world.images, hand.images)  # the same scenes
+    lengths = lambda s: s.offsets.reshape(-1, 2, 3).norm(dim=2)  # noqa: E731
+    torch.testing.assert_close(lengths(world), lengths(hand), atol=1e-5, rtol=1e-5)  # the same offsets, turned
+    assert (world.offsets - hand.offsets).abs().max() > 0.05
+
+
 def test_a_preset_asks_for_scenes_and_the_head_together():
     with pytest.raises(ValueError, match="aux_scenes \\(0 without an object head"):
         PRESETS["default"].with_overrides(aux_scenes=100)

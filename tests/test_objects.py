@@ -96,6 +96,29 @@ def test_posing_the_arm_moves_the_gripper_and_every_offset_with_it_and_nothing_e
         sim.close()
 
 
+def test_hand_axis_labels_are_the_same_offsets_turned_into_the_grippers_frame():
+    spec = make_env("insert_onto_square_peg", 2)
+    sim = FlameSim(make_task("insert_onto_square_peg"), spec.factors, image_size=SIZE)
+    try:
+        sim.reset_scene(3)
+        sim.pose_arm(sim.arm_positions() + np.array([0.4, 0.1, 0.0, -0.2, 0.6, 0.3, 0.9]), 1.0)
+        world, hand = object_offsets(sim, "world"), object_offsets(sim, "hand")
+        _tcp, rotation = sim.tcp_pose()
+        for i in range(0, OBJECT_DIM, 3):
+            np.testing.assert_allclose(rotation @ hand[i:i + 3], world[i:i + 3], atol=1e-5)  # the same vector
+        assert np.abs(hand - world).max() > 0.1  # in other axes: the hand is turned
+        # The hand's own frame moves with the hand: turning the last joint turns the labels, not their lengths.
+        sim.pose_arm(sim.arm_positions() + np.array([0, 0, 0, 0, 0, 0, 0.5]), 1.0)
+        turned = object_offsets(sim, "hand")
+        np.testing.assert_allclose(np.linalg.norm(turned.reshape(2, 3), axis=1),
+                                   np.linalg.norm(hand.reshape(2, 3), axis=1), rtol=0.05)
+        assert np.abs(turned - hand).max() > 0.05
+        with pytest.raises(ValueError, match="axes must be 'world' or 'hand'"):
+            object_offsets(sim, "camera")
+    finally:
+        sim.close()
+
+
 def test_rendered_scenes_are_deterministic_labelled_and_new_placements():
     spec = make_env("slide_block_to_target", 5)
     home = FlameSim(make_task(spec.task), spec.factors, image_size=SIZE)

@@ -83,7 +83,8 @@ def best_round(run_dir: Path) -> int:
 
 
 def policy_config_of(state_dict: dict) -> PolicyConfig:
-    """The image size, image encoder and state input a BC policy's weights were built for."""
+    """The image size, image encoder, state input, object head and cameras a BC policy's weights were built for
+    (an object head reads as tcp_offset: hand_offset's arrays are the same shapes, its model.json says which)."""
     # Only the dense layer's weight is a matrix (the grouped encoder's image_encoder.7 is a GroupNorm's).
     found = [(key, norm) for key, norm in _FIRST_DENSE.items() if _matrix(state_dict, key) is not None]
     if len(found) != 1:

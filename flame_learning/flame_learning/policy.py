@@ -50,7 +50,10 @@ CHANNELS = (32, 64, 128)
 # paper's network, key for key.
 NO_OBJECTS = "none"
 TCP_OFFSET = "tcp_offset"
-AUX_OBJECTS = (NO_OBJECTS, TCP_OFFSET)
+# The same head, its offsets in the gripper's own axes: what a wrist camera, turning with the hand, shows.
+HAND_OFFSET = "hand_offset"
+AUX_OBJECTS = (NO_OBJECTS, TCP_OFFSET, HAND_OFFSET)
+LABEL_AXES = {TCP_OFFSET: "world", HAND_OFFSET: "hand"}  # flame_learning.objects' axes of each head's labels
 OBJECT_HEAD_KEY = "object_head.weight"
 
 # Which cameras the policy sees, beyond the paper (FLAME's policy sees the front camera only). Each view
@@ -85,8 +88,9 @@ class PolicyConfig:
                        "in rad/s and the next gripper state 0/1, unscaled; at rollout the joints clamped to ±1 "
                        "rad/s, the gripper open where (p+1)/2 > 0.5)", choices=LABELS, axis=True)
     aux_objects: str = knob(NO_OBJECTS, "beyond the paper: tcp_offset adds a head predicting the task's key objects' "
-                            "offsets from the gripper from the image features, trained on rendered scenes of the "
-                            "robot's own environment (--aux-scenes); none (the paper's) has no such head",
+                            "offsets from the gripper (world axes) from the image features, trained on rendered "
+                            "scenes of the robot's own environment (--aux-scenes); hand_offset the same in the "
+                            "gripper's own axes (for the wrist camera); none (the paper's) has no such head",
                             choices=AUX_OBJECTS, axis=True)
     cameras: str = knob(FRONT_VIEW, "beyond the paper: front_wrist adds the wrist camera's view, with its own image "
                         "encoder, to the front one (bags and robots must carry camera/wrist); front is the paper's",

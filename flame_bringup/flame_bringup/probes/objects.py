@@ -37,8 +37,11 @@ from flame_learning.objects import OBJECT_SCALE, OBJECTS_PER_TASK, ObjectSamples
 from flame_learning.policy import (
     CAMERA_VIEWS,
     FRONT_VIEW,
+    HAND_OFFSET,
     IMAGE_NORMS,
     IMAGE_POOLS,
+    LABEL_AXES,
+    NO_OBJECTS,
     TCP_OFFSET,
     BCPolicy,
     PolicyConfig,
@@ -73,6 +76,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", type=int, default=64, help="the encoder's image size (default 64)")
     parser.add_argument("--image-norm", choices=IMAGE_NORMS, default="none")
     parser.add_argument("--image-pool", choices=IMAGE_POOLS, default="flatten")
+    parser.add_argument("--aux-objects", choices=(TCP_OFFSET, HAND_OFFSET), default=TCP_OFFSET,
+                        help="the head's labels: offsets in world axes (tcp_offset) or the gripper's (hand_offset); "
+                             "the errors in cm are the same distance either way (default %(default)s)")
     parser.add_argument("--cameras", choices=tuple(CAMERA_VIEWS), default=FRONT_VIEW,
                         help="the views the encoder sees: front (the paper's) or front_wrist (default %(default)s)")
     parser.add_argument("--runs", type=Path, nargs="*", default=[],
@@ -100,14 +106,16 @@ def training_scenes(args, poses: dict[int, np.ndarray], count: int, config: Poli
     order = in_turn(len(envs), count)
     each = max(k for k, _ in order) + 1
     per_env = [ObjectSamples.of(render_scenes(make_env(args.task, env), each, poses[env], seed=env,
-                                              cameras=config.views), config.image_size) for env in envs]
+                                              cameras=config.views, axes=LABEL_AXES[config.aux_objects]),
+                                config.image_size) for env in envs]
     return ObjectSamples(torch.stack([per_env[i].images[k] for k, i in order]),
                          torch.stack([per_env[i].offsets[k] for k, i in order]))
 
 
 def held_out_scenes(args, poses: np.ndarray, config: PolicyConfig) -> ObjectSamples:
     rendered = [ObjectSamples.of(render_scenes(make_env(args.task, env), args.test_scenes, poses,
-                                               seed=TEST_SEED + env, cameras=config.views), config.image_size)
+                                               seed=TEST_SEED + env, cameras=config.views,
+                                               axes=LABEL_AXES[config.aux_objects]), config.image_size)
                 for env in args.test_envs]
     return ObjectSamples(torch.cat([r.images for r in rendered]), torch.cat([r.offsets for r in rendered]))
 
@@ -154,9 +162,12 @@ def last_policy(run_dir: Path, config: PolicyConfig) -> tuple[str, BCPolicy]:
     if not rounds:
         raise SystemExit(f"flame probe objects: {run_dir} holds no round_NNN.pt")
     model = load_policy(rounds[-1], config.image_size)
-    if model.config.aux_objects != TCP_OFFSET:
+    if model.config.aux_objects == NO_OBJECTS:
         raise SystemExit(f"flame probe objects: {rounds[-1]} is a policy without an object head "
-                         "(run it with --aux-objects tcp_offset --aux-scenes N)")
+                         f"(run it with --aux-objects {config.aux_objects} --aux-scenes N)")
+    if model.config.aux_objects != config.aux_objects:
+        raise SystemExit(f"flame probe objects: {rounds[-1]}'s object head is {model.config.aux_objects}, the "
+                         f"probe's {config.aux_objects} (give the probe --aux-objects {model.config.aux_objects})")
     if model.config.cameras != config.cameras:
         raise SystemExit(f"flame probe objects: {rounds[-1]} is a policy of the camera(s) {model.config.cameras}, "
                          f"the probe's are {config.cameras} (--cameras)")
@@ -191,7 +202,7 @@ def plot(path: Path, task: str, names: list[str], fitted: list[tuple[int, np.nda
 
 def run(args: argparse.Namespace) -> int:
     config = PolicyConfig(image_size=args.image_size, image_norm=args.image_norm, image_pool=args.image_pool,
-                          aux_objects=TCP_OFFSET, cameras=args.cameras)
+                          aux_objects=args.aux_objects, cameras=args.cameras)
     started = time.monotonic()
     trained_runs = [last_policy(run_dir, config) for run_dir in args.runs]  # refused before rendering
     poses = training_poses(args.bags, args.task, args.train_envs)
@@ -199,6 +210,7 @@ def run(args: argparse.Namespace) -> int:
     test = held_out_scenes(args, np.concatenate(list(poses.values())), config)
     setting = (f"{args.task}: fitted on envs {range_label(args.train_envs)}, measured on {len(test)} scenes of unseen "
                f"envs {range_label(args.test_envs)}, {config.image_size} px, camera(s) {' + '.join(config.views)}, "
+               f"labels in {LABEL_AXES[config.aux_objects]} axes, "
                f"{args.epochs} epochs' worth of updates")
     print(f"{setting}: rendered {len(train)} + {len(test)} scenes in {time.monotonic() - started:.0f} s", flush=True)
     names = key_object_names(args.task)

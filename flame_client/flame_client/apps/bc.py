@@ -47,6 +47,7 @@ from flame_learning.devices import resolve_device
 from flame_learning.objects import ObjectSamples, render_scenes
 from flame_learning.policy import (
     FRONT_VIEW,
+    LABEL_AXES,
     NO_OBJECTS,
     PAPER_GRIPPER_INPUT,
     PAPER_IMAGE_NORM,
@@ -70,14 +71,14 @@ def _client_data(bag_dir: str, image_size: int, train_fraction: float, seed: int
 
 @functools.lru_cache(maxsize=2)
 def _scenes(bag_dir: str, environment: str, count: int, seed: int, frame_size: int, image_size: int,
-            poses: bytes, views: tuple[str, ...]) -> ObjectSamples:
+            poses: bytes, views: tuple[str, ...], axes: str) -> ObjectSamples:
     """Labelled scenes of the robot's own environment, rendered once per process (about 10 ms each)."""
     from flame_sim.envs import EnvSpec
 
     report(stage=f"rendering {count} labelled scenes")
     spec = EnvSpec.from_json(json.loads(environment))
     scenes = render_scenes(spec, count, np.frombuffer(poses).reshape(-1, 8), seed, image_size=frame_size,
-                           cameras=views)
+                           cameras=views, axes=axes)
     return ObjectSamples.of(scenes, image_size)
 
 
@@ -93,7 +94,7 @@ def scenes_for(data: ClientData, config: TrainConfig, policy: PolicyConfig, bag_
         raise ValueError(f"aux-scenes need FLAME bags, which say their environment; {bag_dir} holds stock bags")
     return _scenes(bag_dir, json.dumps(data.environment, sort_keys=True), config.aux_scenes, seed,
                    data.frame_size, policy.image_size, np.ascontiguousarray(data.poses, dtype=float).tobytes(),
-                   policy.views)
+                   policy.views, LABEL_AXES[policy.aux_objects])
 
 
 def _flower_config(msg: Message) -> Mapping:
