@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
                          "the probe varies ELSA's actuation (--labels elsa)")
     print(f"{args.run_dir}: {task}, round {best}, {len(envs)} test environments × {args.episodes} episode(s)\n")
     print(table_head("actuation", "velocity clamp", "gripper opens where", "successes", "wall"))
-    robot = SimRobot(task, config.index_seed, config.camera_size or model.config.image_size)
+    robot = SimRobot(task, config.index_seed, config.camera_size or model.config.image_size, views=model.config.views)
     for variant in args.variants:
         controller, started, wins = PolicyController(model, actuation(variant)), time.perf_counter(), 0
         for env_id in envs:

@@ -74,15 +74,16 @@ def add_training_arguments(parser: argparse.ArgumentParser, learning_rate: float
 
 def reliance(model, images: torch.Tensor, states: torch.Tensor) -> tuple[float, float, float | None]:
     """The mean change of the actions when each frame's image is swapped for another frame's (the state
-    kept), when its state is swapped (the image kept), and for a spatial-softmax encoder the keypoints'
-    spread over the frames (std of each expected image coordinate, mean over them; None otherwise)."""
+    kept), when its state is swapped (the image kept), and for a spatial-softmax encoder the front camera's
+    keypoints' spread over the frames (std of each expected image coordinate, mean over them; None otherwise)."""
     swap = torch.randperm(len(images), generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         actions = model(images, states)
         by_image = (actions - model(images[swap], states)).abs().mean().item()
         by_state = (actions - model(images, states[swap])).abs().mean().item()
         pool = next((i for i, layer in enumerate(model.image_encoder) if isinstance(layer, SpatialSoftmax)), None)
-        spread = None if pool is None else model.image_encoder[:pool + 1](images).std(0).mean().item()
+        front = images[:, :3]  # the front view's channels: image_encoder's input (a wrist view has its own)
+        spread = None if pool is None else model.image_encoder[:pool + 1](front).std(0).mean().item()
     return by_image, by_state, spread
 
 

@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
                      "keypoints' spread"))
     for path in checkpoints:
         model = load_policy(path)
-        samples = samples_from(episodes, model.config.image_size)
+        samples = samples_from(episodes, model.config.image_size, views=model.config.views)
         print(table_row(int(path.stem.split("_")[1]), *reliance_cells(model, pixels(samples.images), samples.states)),
               flush=True)
     return 0

@@ -47,7 +47,8 @@ def average(models: list, like) -> torch.nn.Module:
 def run(args: argparse.Namespace) -> int:
     initial = load_policy(args.run_dir / "round_000.pt")
     size = initial.config.image_size
-    probe = samples_from(load_episodes(args.task_dir / "env_0", args.reliance_demos), size)
+    views = initial.config.views
+    probe = samples_from(load_episodes(args.task_dir / "env_0", args.reliance_demos), size, views=views)
     images, states = pixels(probe.images), probe.states
     config = dict(local_epochs=args.epochs, augment=AUGMENT, learning_rate=args.learning_rate,
                   weight_decay=args.weight_decay, state_dropout=args.state_dropout)
@@ -58,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     trained = []
     for robot in range(args.robots):
         model = copy.deepcopy(initial)
-        data = load_client_data(args.task_dir / f"env_{robot}", size, demos=args.demos)
+        data = load_client_data(args.task_dir / f"env_{robot}", size, demos=args.demos, views=views)
         train(model, data.train, TrainConfig(seed=robot, **config))
         trained.append(model.eval())
         rows = [(f"robot {robot}", model, f"{action_rmse(model, data.validation):.4f}")]

@@ -78,7 +78,8 @@ def initial_policy(run_dir: Path, image_size: int) -> BCPolicy:
 
 def trained_alone(args: argparse.Namespace, robots: list[int]) -> torch.nn.Module:
     model = initial_policy(args.run_dir, args.image_size)
-    data = [load_client_data(args.task_dir / f"env_{robot}", model.config.image_size, demos=args.demos)
+    data = [load_client_data(args.task_dir / f"env_{robot}", model.config.image_size, demos=args.demos,
+                              views=model.config.views)
             for robot in robots]
     train_set, held_out = pooled([d.train for d in data]), pooled([d.validation for d in data])
     config = dict(learning_rate=args.learning_rate, weight_decay=args.weight_decay, state_dropout=args.state_dropout)
