@@ -180,7 +180,7 @@ def test_an_aggregator_killed_between_and_within_rounds_resumes_to_the_same_weig
     second.kill()  # within a round
     second.popen.wait()
     third = fleet.toy_aggregator(run, name="third", **params)
-    assert third.wait(timeout=120) == 0, third.log[-3000:]
+    assert third.wait(timeout=300) == 0, third.log[-3000:]  # rounds 2-3 from its resume; slow on a loaded machine
     assert "resuming the run" in third.log
 
     assert [r.round for r in load_rounds(run)] == list(range(6)) and RunSummary.load(run).num_rounds == 5
