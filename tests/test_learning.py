@@ -17,7 +17,15 @@ from flame_learning.checkpoints import load_policy
 from flame_learning.controller import PolicyController
 from flame_learning.dataset import load_client_data, load_episodes, samples_from
 from flame_learning.evaluation import CentralEvaluator, EvaluationConfig, EvaluationReport, SplitResult, best_round
-from flame_learning.policy import GRIPPER_INPUTS, IMAGE_NORMS, IMAGE_POOLS, SpatialSoftmax, make_policy
+from flame_learning.policy import (
+    FRONT_AND_WRIST,
+    FRONT_VIEW,
+    GRIPPER_INPUTS,
+    IMAGE_NORMS,
+    IMAGE_POOLS,
+    SpatialSoftmax,
+    make_policy,
+)
 from flame_learning.rollout import SimRobot, run_episode
 from flame_learning.training import TrainConfig, action_rmse, train
 from flame_transport.flower_compat import SUPERLINK_NODE_ID, set_task_identity
@@ -215,16 +223,20 @@ def test_rollouts_are_deterministic_and_end_at_the_step_limit():
     np.testing.assert_array_equal(f1, f2)
 
 
-def test_online_evaluation_over_ros_matches_the_in_process_one(fleet, monkeypatch):
-    """The same policy, environment and seed: the same episode through a sim node over ROS 2."""
+@pytest.mark.parametrize("cameras", [FRONT_VIEW, FRONT_AND_WRIST])
+def test_online_evaluation_over_ros_matches_the_in_process_one(fleet, monkeypatch, cameras):
+    """The same policy, environment and seed: the same episode through a sim node over ROS 2 (for a policy
+    seeing the wrist camera too, the sim node publishing it)."""
     import rclpy
 
     from flame_learning.rollout import RosRobot
 
     fleet.start("evaluator_sim", [str(resolve_executable("flame_sim", "sim_node")), "--ros-args", "-r",
-                                  "__ns:=/evaluator", *ros_params(task=TASK, env_id=410)])
+                                  "__ns:=/evaluator", *ros_params(task=TASK, env_id=410,
+                                                                  wrist_camera=cameras == FRONT_AND_WRIST)])
     torch.manual_seed(7)
-    model = make_policy(32)
+    model = make_policy(32, cameras=cameras)
+    views = model.config.views
     with torch.no_grad():  # a policy that moves: larger output weights than at initialisation
         model.head[-2].weight.mul_(30.0)
     monkeypatch.setenv("ROS_DOMAIN_ID", fleet.env["ROS_DOMAIN_ID"])
@@ -232,7 +244,7 @@ def test_online_evaluation_over_ros_matches_the_in_process_one(fleet, monkeypatc
     rclpy.init()
     try:
         results = {}
-        for name, robot in (("ros", RosRobot("/evaluator")), ("inprocess", SimRobot(TASK))):
+        for name, robot in (("ros", RosRobot("/evaluator", views=views)), ("inprocess", SimRobot(TASK, views=views))):
             frames = []
             success, steps = run_episode(robot, PolicyController(model), 410, seed=11, max_steps=40, frames=frames)
             results[name] = (success, steps, np.stack(frames))
@@ -240,7 +252,7 @@ def test_online_evaluation_over_ros_matches_the_in_process_one(fleet, monkeypatc
     finally:
         rclpy.shutdown()
     ros, local = results["ros"], results["inprocess"]
-    assert ros[:2] == local[:2]
+    assert ros[:2] == local[:2] and ros[2].shape[-1] == 3  # the frames kept to look at: the front camera's
     assert np.abs(ros[2][-1].astype(int) - ros[2][0].astype(int)).mean() > 0.5  # the arm moved
     np.testing.assert_array_equal(ros[2], local[2])
 

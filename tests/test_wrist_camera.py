@@ -1,5 +1,6 @@
 """The wrist camera (beyond the paper): rendered by the sim, published by the sim node, recorded into the
-bags, read by a policy of two views, and the same frames in process as through ROS 2."""
+bags and read by a policy of two views (test_learning rolls that policy out in process and through ROS 2, and
+test_policy_node drives a robot with it)."""
 
 import math
 import shutil
@@ -12,10 +13,8 @@ from rosbags.rosbag2 import Reader
 from flame_bringup.processes import resolve_executable, ros_params
 from flame_learning import bags
 from flame_learning.checkpoints import policy_config_of
-from flame_learning.controller import PolicyController
 from flame_learning.dataset import decode_bag, load_client_data
 from flame_learning.policy import FRONT_AND_WRIST, make_policy
-from flame_learning.rollout import SimRobot, run_episode
 from flame_learning.training import TrainConfig, train
 from flame_sim import panda
 from flame_sim.envs import make_env
@@ -136,31 +135,3 @@ def test_a_two_view_policy_trains_and_is_told_from_its_weights(wrist_bags):
     assert policy_config_of(make_policy(32).state_dict()).cameras == "front"
     with pytest.raises(ValueError, match="images of 3 channels for a policy of the camera"):
         model(torch.zeros(1, 3, 32, 32), torch.zeros(1, 8))
-
-
-def test_a_two_view_policy_rolls_out_the_same_in_process_and_through_ros(fleet, monkeypatch):
-    import rclpy
-
-    from flame_learning.rollout import RosRobot
-
-    _sim_node(fleet, "/evaluator", 410, wrist_camera=True)
-    torch.manual_seed(7)
-    model = make_policy(32, cameras=FRONT_AND_WRIST)
-    with torch.no_grad():  # a policy that moves: larger output weights than at initialisation
-        model.head[-2].weight.mul_(30.0)
-    monkeypatch.setenv("ROS_DOMAIN_ID", fleet.env["ROS_DOMAIN_ID"])
-    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    rclpy.init()
-    try:
-        results = {}
-        for name, robot in (("ros", RosRobot("/evaluator", views=VIEWS)), ("inprocess", SimRobot(TASK, views=VIEWS))):
-            frames = []
-            success, steps = run_episode(robot, PolicyController(model), 410, seed=11, max_steps=25, frames=frames)
-            results[name] = (success, steps, np.stack(frames))
-            robot.close()
-    finally:
-        rclpy.shutdown()
-    ros, local = results["ros"], results["inprocess"]
-    assert ros[:2] == local[:2] and ros[2].shape[-1] == 3  # the frames kept to look at: the front camera's
-    assert np.abs(ros[2][-1].astype(int) - ros[2][0].astype(int)).mean() > 0.5  # the arm moved
-    np.testing.assert_array_equal(ros[2], local[2])
