@@ -173,6 +173,11 @@ class BCPolicy(nn.Module):
         state = state[:, :self.config.state_dim]
         return self.head(torch.cat([image_features, self.state_encoder(state)], dim=1))
 
+    def perception_parameters(self) -> list[nn.Parameter]:
+        """The image encoder(s)' and the object head's parameters: what learns from labelled scenes alone
+        (the action head and the state encoder are behaviour cloning's)."""
+        return [p for name, p in self.named_parameters() if not name.startswith(("head.", "state_encoder."))]
+
     def locate(self, image_features: torch.Tensor) -> torch.Tensor:
         """(B, OBJECT_DIM): where the key objects are relative to the gripper (flame_learning.objects'
         units), from the image features alone; only with `config.aux_objects`."""

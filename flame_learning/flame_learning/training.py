@@ -137,8 +137,8 @@ def pretrain_objects(model: nn.Module, scenes: ObjectSamples, config: TrainConfi
         raise ValueError("pretraining needs a policy with an object head (aux_objects) and at least one scene")
     device = model_device(model)
     generator = torch.Generator().manual_seed(config.seed ^ PRETRAIN_SEED_SALT)
-    seeing = [p for name, p in model.named_parameters() if not name.startswith(("head.", "state_encoder."))]
-    optimizer = torch.optim.Adam(seeing, lr=config.learning_rate, weight_decay=config.weight_decay, fused=fused_adam)
+    optimizer = torch.optim.Adam(model.perception_parameters(), lr=config.learning_rate,
+                                 weight_decay=config.weight_decay, fused=fused_adam)
     loss_fn = nn.MSELoss()
     model.train()
     mean = float("nan")

@@ -70,7 +70,7 @@ QOS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=Reliabil
 def image_pixels(msg) -> np.ndarray:
     """An rgb8 or bgr8 sensor_msgs/Image as (H, W, 3) uint8 RGB; ValueError naming what does not fit."""
     if msg.encoding not in ("rgb8", "bgr8"):
-        raise ValueError(f"image encoding '{msg.encoding[:40]}', rgb8 or bgr8 wanted")
+        raise ValueError(f"image encoding {msg.encoding[:40]!r}, rgb8 or bgr8 wanted")  # a peer's string, escaped
     if not (msg.width and msg.height and msg.step >= 3 * msg.width and len(msg.data) == msg.height * msg.step):
         raise ValueError(f"image {msg.width}x{msg.height}, step {msg.step}, holds {len(msg.data)} bytes")
     rows = np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(msg.height, msg.step)[:, :3 * msg.width]

@@ -124,8 +124,7 @@ def fit(config: PolicyConfig, scenes: ObjectSamples, epochs: int, seed: int) -> 
     """A fresh policy's image encoder(s) and object head fitted to the scenes alone."""
     torch.manual_seed(seed)
     model = BCPolicy(config)
-    seeing = [p for name, p in model.named_parameters() if not name.startswith(("head.", "state_encoder."))]
-    optimiser = torch.optim.AdamW(seeing, lr=1e-3, weight_decay=1e-5)
+    optimiser = torch.optim.AdamW(model.perception_parameters(), lr=1e-3, weight_decay=1e-5)
     generator = torch.Generator().manual_seed(seed)
     model.train()
     for _ in range(max(1, epochs * len(scenes) // BATCH)):  # as many updates per scene for every N
