@@ -277,16 +277,17 @@ def bench_round(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload
                 published_mb=sum(p.bytes_published for p in pushes) / 1e6)
 
 
-def bench_flower(agg: BenchAggregator, arrays: ArrayRecord, payload: bytes, robot_pids: list[int], clients: int,
-                 repeats: int, work: Path, env: dict) -> dict:
+def bench_flower(agg: BenchAggregator, arrays: ArrayRecord, payload: bytes, fleet: int, robot_pids: list[int],
+                 clients: int, repeats: int, work: Path, env: dict) -> dict:
     """Rounds of `clients` under Flower's deployment engine, each after a FLAME-ROS round of as many of the
-    robots, and a raw TCP exchange of the same bytes: interleaved, so that both see the same machine."""
+    `fleet` robots (hosted by the processes `robot_pids`, fewer than the robots where fleet hosts hold them),
+    and a raw TCP exchange of the same bytes: interleaved, so that both see the same machine."""
     deployment = FlowerDeployment(clients, work / f"flower_{clients}", env)
     tcp = TcpEcho(len(payload), clients)
     flame, flower, tcp_times = [], [], []
     try:
         for i in range(repeats):
-            flame.append(bench_round(agg, tcp, arrays, payload, len(robot_pids), robot_pids, sampled=clients)["wall_s"])
+            flame.append(bench_round(agg, tcp, arrays, payload, fleet, robot_pids, sampled=clients)["wall_s"])
             flower += deployment.run_rounds(1, timeout_s=FLOWER_RUN_TIMEOUT_S)
             tcp_times.append(tcp.round_trip(payload))
             print(f"  {clients} clients, pass {i + 1}/{repeats}: FLAME-ROS {flame[-1]:.2f} s, "
@@ -549,7 +550,8 @@ def run_transport_benchmark(args) -> int:
         print(f"[4/4] Flower's deployment engine, {', '.join(map(str, flower_clients))} clients, interleaved with "
               "FLAME-ROS rounds ...", flush=True)
         robot_pids = [p.pid for p in procs]
-        fl = [bench_flower(agg, arrays, payload, robot_pids, n, args.repeats, work, env) for n in flower_clients]
+        fl = [bench_flower(agg, arrays, payload, args.clients, robot_pids, n, args.repeats, work, env)
+              for n in flower_clients]
         print(_table([(f"{f['clients']} clients: round, FLAME-ROS / Flower deployment / raw TCP",
                        f"{f['flame_s']:7.2f} s / {f['flower_s']:7.2f} s / {f['tcp_s']:5.2f} s  (Flower / FLAME-ROS "
                        f"{f['flower_s'] / f['flame_s']:5.1f} x, FLAME-ROS / TCP {f['flame_s'] / f['tcp_s']:5.1f} x)")
