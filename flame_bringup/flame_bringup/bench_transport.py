@@ -155,6 +155,10 @@ class BenchAggregator:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"only {len(list(self.grid.get_node_ids()))} of {count} clients joined")
             time.sleep(0.2)
+        if (joined := len(list(self.grid.get_node_ids()))) > count:
+            raise SystemExit(f"flame bench transport: {joined} robots joined where it started {count}: another "
+                             f"fleet is on ROS domain {os.environ.get('ROS_DOMAIN_ID', '0')}; stop it, or give the "
+                             "benchmark a domain of its own (ROS_DOMAIN_ID=N)")
 
     def close(self) -> None:
         self._stopping.set()
