@@ -59,6 +59,10 @@ def test_a_federation_runs_its_rounds_and_writes_every_round(honest):
         assert all(reply.accepted for reply in replies.values())
         # Each update came on its robot's update topic, named by its reply, not inside it.
         assert all(reply.by_reference for reply in replies.values())
+        # What each reply moved: its update's arrays (the model's size) and the reply itself (header, metrics).
+        model_bytes = sum(t.numel() * t.element_size() for t in load_model(run_dir, r).values())
+        assert all(model_bytes < reply.bytes_received < model_bytes + 64 * 1024 for reply in replies.values()), \
+            {c: reply.bytes_received for c, reply in replies.items()}
         assert round_record(run_dir, r).train_metrics["train_loss"] > 0
     # The global weights went once per round on the latched model topic, not once per client.
     pushes = round_record(run_dir, 1).pushes

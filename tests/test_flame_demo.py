@@ -147,10 +147,14 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     table = (tmp / "grid" / "table.md").read_text()
     papers, ours = table.split("## Our metrics")
+    ours, cost = ours.split("## Cost")
     for section, figures in ((papers, 3), (ours, 2)):  # the paper's: MSE, √MSE and success; ours: RMSE and success
         rows = [line for line in section.splitlines() if line.startswith("| FedAvg")]
         assert len(rows) == 4 and all(line.count("±") == figures for line in rows), section
     assert "*paper FedAvgM*" in papers and "11.90 ± 1.03" in papers and "*paper" not in ours
+    # What each cell cost: minutes of rounds and evaluation, and the megabytes a round moved (measured, not —).
+    costs = [line.split("|")[3:5] for line in cost.splitlines() if line.startswith("| FedAvg")]
+    assert len(costs) == 4 and all(float(minutes) > 0 and float(mb) > 0 for minutes, mb in costs), cost
     assert Image.open(tmp / "grid" / "table_ii.png").format == "PNG" and "(table_ii.png)" in table
     assert Image.open(tmp / "grid" / "ablation_rounds.png").format == "PNG"
     assert len(json.loads((tmp / "grid" / "results.json").read_text())) == 4
@@ -217,6 +221,8 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
                for c in (2, 4) for r in (1, 2)]
     table = write_table(tmp_path, results, "smoke", {"clients": [2, 4], "rounds": [1, 2]}).read_text()
     papers, ours = table.split("## Our metrics")
+    ours, cost = ours.split("## Cost")
+    assert "| FedAvg | 4 | 2 | — | — |" in cost  # runs from before their cost was kept
     rows = [line for line in ours.splitlines() if line.startswith("| FedAvg |")]
     assert len(rows) == 4 and "| FedAvg | 4 | 2 | 9.00 ± 0.50 | 0.20 ± 0.30 |" in rows
     assert "| FedAvg | 4 | 2 | — | — |" in papers  # results of runs before ELSA's metric: dashes, not zeros
@@ -232,9 +238,11 @@ def test_over_a_seed_axis_the_table_gives_the_mean_and_its_95_percent_interval(t
     assert t_interval([0.3])[1] != t_interval([0.3])[1]  # one seed: no interval (NaN)
     results = [{"task": "close_box", "strategy": "fedavg", "knobs": {"seed": seed}, "run": f"s{seed}",
                 "rmse": (5.0 + seed, 0.5), "mse_raw": (2.0, 0.1), "success": (0.4 + 0.1 * seed, 0.3),
-                "success_episodes": (0.4 + 0.1 * seed, 0.49), "best_round": 1, "episodes": 50, "envs": 10}
+                "success_episodes": (0.4 + 0.1 * seed, 0.49), "best_round": 1, "episodes": 50, "envs": 10,
+                "wall_s": 600.0 * (seed + 1), "mb_per_round": 30.0 + seed}
                for seed in (0, 1, 2)]
     table = write_table(tmp_path, results, "default", {"seed": [0, 1, 2]}).read_text()
+    assert "| FedAvg | 20.0 | 31.0 |" in table.split("## Cost")[1]  # the mean over seeds: 10, 20, 30 min
     assert "Seeds: 0, 1, 2." in table and "95 % Student-t confidence interval" in table
     papers, ours = table.split("## Our metrics")
     assert f"| FedAvg | 2.00 ± 0.00 | — | 0.50 ± {half:.2f} |" in papers  # no √MSE in these (older) results

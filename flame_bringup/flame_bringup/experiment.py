@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -25,7 +26,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from flame_bringup.paper import TASK_ORDER, method_name, paper_cell, paper_figures  # noqa: E402
 from flame_bringup.presets import PRESETS, axis_knobs, default_settings, knob_overrides  # noqa: E402
-from flame_bringup.report import METRIC_DEFINITIONS, byzantine_record, fmt_pair, run_code, test_cells  # noqa: E402
+from flame_bringup.report import METRIC_DEFINITIONS, byzantine_record, cost_cells, fmt_pair, run_code, test_cells  # noqa: E402, E501
 from flame_client.attacks import NO_ATTACK, SCALED_ATTACKS  # noqa: E402
 from flame_server.run_records import FinalEvaluation  # noqa: E402
 from flame_sim.tasks import TASKS  # noqa: E402
@@ -38,6 +39,7 @@ SEED_AXIS = "seed"
 T_975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
          15: 2.131, 20: 2.086, 30: 2.042}
 SEEDED_FIGURES = ("rmse", "mse_raw", "rmse_raw", "success", "success_episodes")
+COST_FIGURES = ("wall_s", "mb_per_round")  # report.cost_cells; over seeds, their mean
 # Knobs that leave a cell the paper's experiment (which labels train it, which seed): its bar gets the paper's tick.
 BESIDE_THE_PAPER = {"labels", "seed"}
 # Knobs whose values span decades: their curves read on a log axis.
@@ -111,7 +113,7 @@ def run_experiment(args) -> int:
                 return 1
         results.append({"task": task, "strategy": strategy, "knobs": knobs, "run": name,
                         "clients": preset.fleet.clients, "byzantine": byzantine_record(preset),
-                        "code": run_code(out / name), **test_cells(evaluation)})
+                        "code": run_code(out / name), **test_cells(evaluation), **cost_cells(out / name)})
         # Written after every cell, so an experiment cut short still has the table of what it ran.
         every_cell = _merged(earlier, results)
         (out / "results.json").write_text(json.dumps(every_cell, indent=1) + "\n")
@@ -188,7 +190,9 @@ def over_seeds(results: list[dict]) -> list[dict]:
         merged.append({**cells[0], "task": task, "strategy": strategy, "knobs": dict(rest), "seeds": len(cells),
                        "run": ", ".join(c["run"] for c in cells),
                        **{key: t_interval([c[key][0] for c in cells]) for key in SEEDED_FIGURES
-                          if all(c.get(key) is not None for c in cells)}})  # older runs lack newer figures
+                          if all(c.get(key) is not None for c in cells)},  # older runs lack newer figures
+                       **{key: statistics.mean(c[key] for c in cells) if all(c.get(key) is not None for c in cells)
+                          else None for key in COST_FIGURES}})
     return merged
 
 
@@ -226,10 +230,34 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
         if len(values) > 1:
             plot = plot_attacks(out, results) if axis == ATTACK_AXIS else plot_ablation(out, results, axis)
             lines += ["", f"![{axis}]({plot.name})"]
+    lines += ["", "## Cost", "",
+              "Wall time of a run's rounds and evaluations (recording apart: the cells share their bags), and "
+              "megabytes a round moved (the model out, every reply in; median over the rounds), each the mean over "
+              "seeds; — where the run is older than the figure.", ""]
+    lines += _cost_table(results, tasks, axes)
     lines += ["", "## Code", "", *_code_lines(runs)]
     path = out / "table.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _cost_table(results: list[dict], tasks: list[str], axes: dict) -> list[str]:
+    axis_columns = [c for axis in axes for c in (("attack", "attackers") if axis == ATTACK_AXIS else (axis,))]
+    header = ["method", *axis_columns] + [f"{label} {t}" for label in ("minutes", "MB / round") for t in tasks]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for strategy in dict.fromkeys(r["strategy"] for r in results):
+        for knobs in [dict(k) for k in dict.fromkeys(tuple(r["knobs"].items()) for r in results)]:
+            cells = {r["task"]: r for r in results if r["strategy"] == strategy and r["knobs"] == knobs}
+            if cells:
+                row = ([method_name(strategy), *_knob_cells(knobs, next(iter(cells.values())))]
+                       + [_figure(cells.get(t, {}).get("wall_s"), 60, ".1f") for t in tasks]
+                       + [_figure(cells.get(t, {}).get("mb_per_round"), 1, ".1f") for t in tasks])
+                lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
+def _figure(value: float | None, unit: float, spec: str) -> str:
+    return "—" if value is None else format(value / unit, spec)
 
 
 def _table(results: list[dict], tasks: list[str], axes: dict, offline: list[tuple[str, str]], online: tuple[str, str],

@@ -101,6 +101,20 @@ def test_cells(evaluation: FinalEvaluation) -> dict:
     return {**split_cells(evaluation.test), "best_round": evaluation.best_round}
 
 
+def cost_cells(run_dir: Path) -> dict:
+    """What a run cost: `wall_s`, its rounds and evaluations (recording apart: an experiment's cells share their
+    bags), and `mb_per_round`, what a round moved (the model out, every reply in), median over the rounds after
+    the initial model's; None for runs from before replies' bytes were kept."""
+    rounds = load_rounds(run_dir)
+    evaluation = FinalEvaluation.load(run_dir)
+    wall = sum(r.wall_s + r.evaluate_s for r in rounds) + (evaluation.test_rollout_s if evaluation else 0.0)
+    trained = [r for r in rounds if r.round > 0]
+    measured = trained and all(any(x.bytes_received is not None for x in r.replies) for r in trained)
+    moved = [sum(p.bytes_published for p in r.pushes) + sum(x.bytes_received or 0 for x in r.replies)
+             for r in trained] if measured else []
+    return {"wall_s": wall, "mb_per_round": float(np.median(moved)) / 1e6 if moved else None}
+
+
 def split_cells(test) -> dict:
     """A split's figures (evaluation.SplitResult), metrics x1e-2."""
     outcomes = [float(ok) for s in test.success.values() for ok in s]

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from flwr.app import Error, Message, RecordDict
 from flwr.serverapp import Grid
 from rclpy.node import Node
+from rclpy.serialization import serialize_message
 from unique_identifier_msgs.msg import UUID
 
 from flame_msgs.action import Instruction
@@ -367,6 +368,7 @@ class RosGrid(Grid):
         t0 = time.perf_counter()
         header = result.reply.header
         try:
+            pending.record.bytes_received = len(serialize_message(result.reply))  # + the updates it names, on decode
             if response.status != GOAL_SUCCEEDED:
                 raise PayloadError(PayloadError.MALFORMED,
                                    f"instruction ended with action status {response.status}")
@@ -413,6 +415,7 @@ class RosGrid(Grid):
             self._refuse_reply(pending, err, spent_s + time.perf_counter() - t0)
             return
         pending.record.server_decode_s = spent_s + time.perf_counter() - t0
+        pending.record.bytes_received += sum(update.nbytes for update in updates.values())
         pending.record.accepted = not reply.has_error()
         if reply.has_error():
             pending.record.reason = short(reply.error.reason)

@@ -101,6 +101,7 @@ class ReplyRecord:
     server_decode_s: float = 0.0
     timeouts_in_a_row: int = 0     # rounds this robot let run out, this one included
     by_reference: bool = False     # its arrays came on its host's update topic, not in the reply
+    bytes_received: int | None = None  # the reply serialized, and the arrays of the updates it names
 
     @property
     def is_train(self) -> bool:
