@@ -169,6 +169,13 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     again = flame(tmp, "experiment", "--preset", "smoke", "--tasks", "close_box", "--strategies", "fedavg",
                   "fedavgm", "--rounds", "1", "2", "--out", str(tmp / "grid"), "--bags", str(tmp / "bags"))
     assert again.returncode == 0 and again.stdout.count(", reused ===") == 4, again.stdout[-3000:]
+    # --table-only runs nothing: the finished cells are tabulated, the one not run is named.
+    (tmp / "grid" / "table.md").unlink()
+    tabulated = flame(tmp, "experiment", "--preset", "smoke", "--tasks", "close_box", "--strategies", "fedavg",
+                      "fedavgm", "--rounds", "1", "2", "3", "--out", str(tmp / "grid"), "--table-only")
+    assert tabulated.returncode == 0, tabulated.stdout[-3000:] + tabulated.stderr[-3000:]
+    assert "not run yet (--table-only): close_box-fedavg-rounds3, close_box-fedavgm-rounds3" in tabulated.stdout
+    assert not (tmp / "grid" / "close_box-fedavg-rounds3").exists() and (tmp / "grid" / "table.md").is_file()
 
 
 @pytest.mark.slow
@@ -292,6 +299,8 @@ def test_a_run_seed_draws_other_rollouts_of_the_same_environments():
     (["demo", "--preset", "smoke", "--image-pool", "max"],
      "bad value for image_pool (one of flatten, spatial_softmax)"),
     (["experiment", "--tasks", "fly_to_moon"], "unknown task(s) fly_to_moon"),
+    (["experiment", "--tasks", "close_box", "--table-only", "--out", "/nonexistent/grid"],
+     "--table-only: no experiment folder /nonexistent/grid"),
     (["demo", "--preset", "smoke", "--state-dropout", "1"], "bad value for state_dropout (at least 0, below 1)"),
     (["demo", "--preset", "smoke", "--learning-rate", "nan"], "bad value for learning_rate (a finite number above 0)"),
     (["experiment", "--preset", "smoke", "--tasks", "close_box", "--learning-rate", "1e-4", "0"],

@@ -214,6 +214,8 @@ def _add_experiment(sub) -> None:
                             help="""JSON object: strategy name -> its arguments, """
                                  """e.g. '{"fedavgm": {"server_momentum": 0.9}}'""")
     experiment.add_argument("--out", type=Path, default=None, help="experiment folder (default runs/experiment-<ts>)")
+    experiment.add_argument("--table-only", action="store_true",
+                            help="run nothing: tabulate the grid's cells finished in --out, name the others")
     experiment.add_argument("--attacks", nargs="+", default=None,
                             help=f"an axis of attacks, e.g. none sign_flip noise: {ATTACK_HELP}")
     experiment.add_argument("--seeds", nargs="+", type=int, default=None,

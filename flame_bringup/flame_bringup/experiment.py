@@ -91,6 +91,8 @@ def run_experiment(args) -> int:
             raise SystemExit(f"flame experiment: {_cell_name(task, strategy, knobs)}: {err}") from None
         cells.append((task, strategy, knobs, preset))
     out = Path(args.out or f"runs/experiment-{time.strftime('%Y%m%d-%H%M%S')}").resolve()
+    if args.table_only and not out.is_dir():
+        raise SystemExit(f"flame experiment --table-only: no experiment folder {out}")
     out.mkdir(parents=True, exist_ok=True)
     print(f"FLAME experiment ({args.preset} preset): {len(grid)} run(s) -> {out}")
     names = {_cell_name(task, strategy, knobs) for task, strategy, knobs, _preset in cells}
@@ -98,12 +100,15 @@ def run_experiment(args) -> int:
     others = [r["run"] for r in _same_axes(earlier, axes) if r["run"] not in names]
     if others:
         print(f"the table also covers {len(others)} cell(s) run in {out} before: {', '.join(others)}")
-    results = []
+    results, not_run = [], []
     for i, (task, strategy, knobs, preset) in enumerate(cells, 1):
         name = _cell_name(task, strategy, knobs)
         evaluation = _finished_run(out / name, preset)
         if evaluation is not None:
             print(f"\n=== run {i}/{len(grid)}: {name}: finished before in {out / name}, reused ===", flush=True)
+        elif args.table_only:
+            not_run.append(name)
+            continue
         else:
             print(f"\n=== run {i}/{len(grid)}: {name} ===", flush=True)
             try:
@@ -118,6 +123,10 @@ def run_experiment(args) -> int:
         every_cell = _merged(earlier, results)
         (out / "results.json").write_text(json.dumps(every_cell, indent=1) + "\n")
         table = write_table(out, _same_axes(every_cell, axes), args.preset, axes)
+    if not_run:
+        print(f"\nnot run yet (--table-only): {', '.join(not_run)}")
+    if not results:
+        raise SystemExit(f"flame experiment --table-only: none of the grid's {len(grid)} cells has finished in {out}")
     print(f"\ntable: {table}")
     print(table.read_text())
     return 0
