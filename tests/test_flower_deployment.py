@@ -10,6 +10,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from fleet import Fleet
 
 from flame_bringup.flower_deployment import FlowerDeployment
 
@@ -55,3 +56,21 @@ def test_the_transport_benchmark_runs_flowers_engine_beside_robots_in_fleet_host
     assert ratio, done.stdout[-3000:]
     assert float(ratio.group(1)) > 0 and float(ratio.group(2)) > 0
     assert "6/6 updates aggregated" in done.stdout
+
+
+@pytest.mark.slow
+def test_the_transport_benchmark_refuses_robots_it_did_not_start(tmp_path):
+    """A robot of another fleet on the benchmark's domain, joining whenever it is up, would take part in the
+    rounds and skew them: the benchmark stops, naming the domain, instead of measuring it."""
+    root = Path(__file__).resolve().parents[1]
+    fleet = Fleet(tmp_path / "logs")
+    try:
+        fleet.client("stranger")
+        done = subprocess.run([str(root / "flame"), "bench", "transport", "--clients", "2", "--repeats", "1",
+                               "--flower-clients"], cwd=root, env=dict(fleet.env), capture_output=True, text=True,
+                              timeout=600)
+    finally:
+        fleet.close()
+    assert done.returncode != 0
+    assert re.search(r"robots joined where it started \d: another fleet is on ROS domain "
+                     + fleet.env["ROS_DOMAIN_ID"], done.stderr), done.stdout[-2000:] + done.stderr[-2000:]

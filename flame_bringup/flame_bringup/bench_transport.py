@@ -148,15 +148,24 @@ class BenchAggregator:
         self._spinner.start()
         set_task_identity(self.node.run_id, SUPERLINK_NODE_ID)
         self.grid = self.node.make_grid()
+        self.started = 0  # robots the benchmark started and waited for
 
     def wait_for_clients(self, count: int, timeout: float = 300.0) -> None:
+        """Until the `count` robots the benchmark started have joined; from then on no others may (see
+        `refuse_strangers`)."""
         deadline = time.monotonic() + timeout
         while len(list(self.grid.get_node_ids())) < count:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"only {len(list(self.grid.get_node_ids()))} of {count} clients joined")
             time.sleep(0.2)
-        if (joined := len(list(self.grid.get_node_ids()))) > count:
-            raise SystemExit(f"flame bench transport: {joined} robots joined where it started {count}: another "
+        self.started = count
+        self.refuse_strangers()
+
+    def refuse_strangers(self) -> None:
+        """An open fleet admits any robot on the domain, and another fleet's robot would take part in the rounds
+        measured: the benchmark stops rather than report them (checked before and after every round)."""
+        if (joined := len(list(self.grid.get_node_ids()))) > self.started:
+            raise SystemExit(f"flame bench: {joined} robots joined where it started {self.started}: another "
                              f"fleet is on ROS domain {os.environ.get('ROS_DOMAIN_ID', '0')}; stop it, or give the "
                              "benchmark a domain of its own (ROS_DOMAIN_ID=N)")
 
@@ -229,9 +238,11 @@ def bench_round_trip(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, pa
     for i in range(repeats + 1):  # the first is a warm-up
         message = Message(RecordDict({"arrays": _new_model(arrays), "config": ConfigRecord({"server-round": 1})}),
                           node_id, "train")
+        agg.refuse_strangers()
         t0 = time.perf_counter()
         replies = list(agg.grid.send_and_receive([message], timeout=120))
         elapsed = time.perf_counter() - t0
+        agg.refuse_strangers()
         assert replies and not replies[0].has_error(), replies[0].error if replies else "no reply"
         (reply,), (push,) = agg.grid.ledger.drain()
         tcp_s = tcp.round_trip(payload)
@@ -262,9 +273,11 @@ def bench_round(agg: BenchAggregator, tcp: TcpEcho, arrays: ArrayRecord, payload
     agg.grid.ledger.drain()
     arrays = _new_model(arrays)
     before = ProcessUsage.of([os.getpid()]), ProcessUsage.of(robot_pids)
+    agg.refuse_strangers()
     t0 = time.perf_counter()
     strategy.start(grid=agg.grid, initial_arrays=arrays, num_rounds=1, timeout=300)
     wall = time.perf_counter() - t0
+    agg.refuse_strangers()
     server_usage, robot_usage = ProcessUsage.of([os.getpid()]) - before[0], ProcessUsage.of(robot_pids) - before[1]
     replies, pushes = agg.grid.ledger.drain()
     accepted = sum(r.accepted for r in replies if r.message_type.startswith("train"))
