@@ -251,18 +251,31 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
 
 
 def _cost_table(results: list[dict], tasks: list[str], axes: dict) -> list[str]:
-    axis_columns = [c for axis in axes for c in (("attack", "attackers") if axis == ATTACK_AXIS else (axis,))]
-    header = ["method", *axis_columns] + [f"{label} {t}" for label in ("minutes", "MB / round") for t in tasks]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for strategy in dict.fromkeys(r["strategy"] for r in results):
-        for knobs in [dict(k) for k in dict.fromkeys(tuple(r["knobs"].items()) for r in results)]:
-            cells = {r["task"]: r for r in results if r["strategy"] == strategy and r["knobs"] == knobs}
-            if cells:
-                row = ([method_name(strategy), *_knob_cells(knobs, next(iter(cells.values())))]
-                       + [_figure(cells.get(t, {}).get("wall_s"), 60, ".1f") for t in tasks]
-                       + [_figure(cells.get(t, {}).get("mb_per_round"), 1, ".1f") for t in tasks])
-                lines.append("| " + " | ".join(row) + " |")
+    lines = _header(axes, [f"{label} {t}" for label in ("minutes", "MB / round") for t in tasks])
+    for strategy, knobs, cells in _rows(results):
+        row = ([method_name(strategy), *_knob_cells(knobs, next(iter(cells.values())))]
+               + [_figure(cells.get(t, {}).get("wall_s"), 60, ".1f") for t in tasks]
+               + [_figure(cells.get(t, {}).get("mb_per_round"), 1, ".1f") for t in tasks])
+        lines.append("| " + " | ".join(row) + " |")
     return lines
+
+
+def _axis_columns(axes: dict) -> list[str]:
+    return [c for axis in axes for c in (("attack", "attackers") if axis == ATTACK_AXIS else (axis,))]
+
+
+def _header(axes: dict, figures: list[str]) -> list[str]:
+    header = ["method", *_axis_columns(axes), *figures]
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+
+
+def _rows(results: list[dict], strategy: str | None = None):
+    """(strategy, knobs, {task: cell}) for each method (or the one given) and knob setting the results hold."""
+    for method in [strategy] if strategy else dict.fromkeys(r["strategy"] for r in results):
+        for knobs in [dict(k) for k in dict.fromkeys(tuple(r["knobs"].items()) for r in results)]:
+            cells = {r["task"]: r for r in results if r["strategy"] == method and r["knobs"] == knobs}
+            if cells:
+                yield method, knobs, cells
 
 
 def _figure(value: float | None, unit: float, spec: str) -> str:
@@ -274,15 +287,10 @@ def _table(results: list[dict], tasks: list[str], axes: dict, offline: list[tupl
     """Methods (and knob settings) × tasks, the offline figures and one online figure per task; under each
     method the paper's row where it has one (its one offline figure under each reading)."""
     attacked = ATTACK_AXIS in axes and not with_paper
-    axis_columns = [c for axis in axes for c in (("attack", "attackers") if axis == ATTACK_AXIS else (axis,))]
-    header = (["method", *axis_columns] + [f"{label} {t}" for label, _key in offline for t in tasks]
-              + [f"{online[0]} {t}" for t in tasks] + ([f"RMSE vs clean {t}" for t in tasks] if attacked else []))
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines = _header(axes, [f"{label} {t}" for label, _key in offline for t in tasks]
+                    + [f"{online[0]} {t}" for t in tasks] + ([f"RMSE vs clean {t}" for t in tasks] if attacked else []))
     for strategy in dict.fromkeys(r["strategy"] for r in results):
-        for knobs in [dict(k) for k in dict.fromkeys(tuple(r["knobs"].items()) for r in results)]:
-            cells = {r["task"]: r for r in results if r["strategy"] == strategy and r["knobs"] == knobs}
-            if not cells:
-                continue
+        for _strategy, knobs, cells in _rows(results, strategy):
             row = ([method_name(strategy), *_knob_cells(knobs, next(iter(cells.values())))]
                    + [_seeded_pair(cells[t].get(key)) if t in cells else "—" for _label, key in offline for t in tasks]
                    + [_seeded_pair(cells[t].get(online[1])) if t in cells else "—" for t in tasks])
@@ -291,7 +299,7 @@ def _table(results: list[dict], tasks: list[str], axes: dict, offline: list[tupl
             lines.append("| " + " | ".join(row) + " |")
         paper = [paper_cell(strategy, t) for t in tasks]
         if with_paper and any(p[0] != "—" for p in paper):
-            lines.append("| " + " | ".join([f"*paper {method_name(strategy)}*", *([""] * len(axis_columns))]
+            lines.append("| " + " | ".join([f"*paper {method_name(strategy)}*", *([""] * len(_axis_columns(axes)))]
                                            + [p[0] for _reading in offline for p in paper] + [p[1] for p in paper])
                          + " |")
     return lines

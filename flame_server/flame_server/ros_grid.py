@@ -368,11 +368,12 @@ class RosGrid(Grid):
         t0 = time.perf_counter()
         header = result.reply.header
         try:
-            pending.record.bytes_received = len(serialize_message(result.reply))  # + the updates it names, on decode
             if response.status != GOAL_SUCCEEDED:
                 raise PayloadError(PayloadError.MALFORMED,
                                    f"instruction ended with action status {response.status}")
             check_sizes(pending.expectation, result.reply, self._limits)
+            # Once its sizes passed: a liar's oversized reply costs nothing beyond its arrival.
+            pending.record.bytes_received = len(serialize_message(result.reply))  # + the updates it names, on decode
             check_routing(pending.expectation, sender=header.sender, reply_to=header.reply_to,
                           server_round=header.round,
                           registered=self._registry.get(header.sender) is not None)
