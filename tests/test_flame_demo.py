@@ -274,6 +274,34 @@ def test_over_a_seed_axis_a_task_run_with_one_seed_gives_its_figure_alone(tmp_pa
     assert "A cell run with one seed gives its figure alone" in table
 
 
+def test_a_private_grid_states_each_cells_guarantee_and_a_plain_one_has_no_privacy_section(tmp_path):
+    from flame_bringup.experiment import write_table
+    from flame_bringup.presets import PRESETS
+    from flame_bringup.report import privacy_cells
+    from flame_server.privacy import epsilon
+
+    def cell(noise, secure="off", **privacy):
+        preset = PRESETS["default"].with_overrides(dp_noise=noise, secure_aggregation=secure, **privacy)
+        return {"task": "close_box", "strategy": "fedavg", "knobs": {"dp_noise": noise, "secure_aggregation": secure},
+                "run": f"n{noise}-{secure}",
+                "rmse": (5.0, 0.5), "success": (0.4, 0.3), "best_round": 1, "episodes": 50, "envs": 10,
+                **privacy_cells(preset)}
+
+    assert privacy_cells(PRESETS["default"]) == {}
+    results = [cell(0.0, dp_clip=1.0), cell(1.0, dp_clip=1.0), cell(0.0, secure="on")]
+    rounds = PRESETS["default"].fleet.rounds
+    assert results[1]["privacy"]["epsilon"] == pytest.approx(epsilon(1.0, rounds))
+    axes = {"dp_noise": [0.0, 1.0], "secure_aggregation": ["off", "on"]}
+    section = write_table(tmp_path, results, "default", axes).read_text().split("## Privacy")[1]
+    rows = [line for line in section.split("## Code")[0].splitlines() if line.startswith("| FedAvg |")]
+    assert rows == [f"| FedAvg | 0.0 | off | close_box | 1 | 0 | {rounds} | ∞ | 1e-05 | off |",
+                    f"| FedAvg | 1.0 | off | close_box | 1 | 1 | {rounds} | {epsilon(1.0, rounds):.3g} | 1e-05 | off |",
+                    "| FedAvg | 0.0 | on | close_box | — | — | — | — | — | on |"], rows
+    plain = {k: v for k, v in results[0].items() if k != "privacy"}
+    plain = write_table(tmp_path, [plain], "default", axes).read_text()
+    assert "## Privacy" not in plain
+
+
 def test_a_run_seed_draws_other_rollouts_of_the_same_environments():
     from flame_learning.evaluation import CentralEvaluator, EvaluationConfig
 

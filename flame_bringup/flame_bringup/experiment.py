@@ -26,7 +26,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from flame_bringup.paper import TASK_ORDER, method_name, paper_cell, paper_figures  # noqa: E402
 from flame_bringup.presets import PRESETS, axis_knobs, default_settings, knob_overrides  # noqa: E402
-from flame_bringup.report import METRIC_DEFINITIONS, byzantine_record, cost_cells, fmt_pair, run_code, test_cells  # noqa: E402, E501
+from flame_bringup.report import (METRIC_DEFINITIONS, byzantine_record, cost_cells, fmt_pair,  # noqa: E402
+                                  privacy_cells, run_code, test_cells)
 from flame_client.attacks import NO_ATTACK, SCALED_ATTACKS  # noqa: E402
 from flame_server.run_records import FinalEvaluation  # noqa: E402
 from flame_sim.tasks import TASKS  # noqa: E402
@@ -118,7 +119,8 @@ def run_experiment(args) -> int:
                 return 1
         results.append({"task": task, "strategy": strategy, "knobs": knobs, "run": name,
                         "clients": preset.fleet.clients, "byzantine": byzantine_record(preset),
-                        "code": run_code(out / name), **test_cells(evaluation), **cost_cells(out / name)})
+                        "code": run_code(out / name), **test_cells(evaluation), **cost_cells(out / name),
+                        **privacy_cells(preset)})
         # Written after every cell, so an experiment cut short still has the table of what it ran.
         every_cell = _merged(earlier, results)
         (out / "results.json").write_text(json.dumps(every_cell, indent=1) + "\n")
@@ -244,6 +246,13 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
               "megabytes a round moved (the model out, every reply in; median over the rounds), each the mean over "
               "seeds; — where the run is older than the figure.", ""]
     lines += _cost_table(results, tasks, axes)
+    if any("privacy" in r for r in results):
+        lines += ["", "## Privacy", "",
+                  "What each cell guarantees (flame_server.privacy): every update clipped to the L2 norm C on its "
+                  "robot and Gaussian noise of σ·C added to their sum each round give client-level (ε, δ)-DP over "
+                  "the run's rounds (Rényi accounting, no amplification by sampling counted: an upper bound); ∞ "
+                  "where there is no noise. Secure aggregation: the aggregator saw only each round's sum.", ""]
+        lines += _privacy_table(results, axes)
     lines += ["", "## Code", "", *_code_lines(runs)]
     path = out / "table.md"
     path.write_text("\n".join(lines) + "\n")
@@ -257,6 +266,20 @@ def _cost_table(results: list[dict], tasks: list[str], axes: dict) -> list[str]:
                + [_figure(cells.get(t, {}).get("wall_s"), 60, ".1f") for t in tasks]
                + [_figure(cells.get(t, {}).get("mb_per_round"), 1, ".1f") for t in tasks])
         lines.append("| " + " | ".join(row) + " |")
+    return lines
+
+
+def _privacy_table(results: list[dict], axes: dict) -> list[str]:
+    lines = _header(axes, ["task", "clip C", "noise σ", "rounds", "ε", "δ", "secure aggregation"])
+    for strategy, knobs, cells in _rows(results):
+        for task, cell in cells.items():
+            dp = cell.get("privacy") or {"dp_clip": 0.0, "secure_aggregation": "off"}
+            clipped = bool(dp["dp_clip"])
+            guarantee = ([f"{dp['dp_clip']:g}", f"{dp['dp_noise']:g}", str(dp["rounds"]),
+                          "∞" if dp["epsilon"] is None else f"{dp['epsilon']:.3g}", f"{dp['delta']:g}"]
+                         if clipped else ["—"] * 5)
+            lines.append("| " + " | ".join([method_name(strategy), *_knob_cells(knobs, cell), task, *guarantee,
+                                            dp["secure_aggregation"]]) + " |")
     return lines
 
 

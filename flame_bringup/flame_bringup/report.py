@@ -65,6 +65,20 @@ def privacy_line(preset) -> str:
             f"{privacy.DEFAULT_DELTA:g}) client-level after {preset.fleet.rounds} rounds (flame_server.privacy).")
 
 
+def privacy_cells(preset) -> dict:
+    """What a run guarantees, for the experiment's Privacy section: `privacy` with the clipping norm, the noise
+    multiplier, ε at δ (None: clipping without noise, no guarantee) and secure aggregation; {} for a run with
+    neither."""
+    dp = preset.privacy
+    if not dp.dp_clip and dp.secure_aggregation != "on":
+        return {}
+    epsilon = privacy.epsilon(dp.dp_noise, preset.fleet.rounds) if dp.dp_clip else None
+    return {"privacy": {"dp_clip": dp.dp_clip, "dp_noise": dp.dp_noise, "rounds": preset.fleet.rounds,
+                        "epsilon": epsilon if epsilon is not None and epsilon != float("inf") else None,
+                        "delta": privacy.DEFAULT_DELTA if dp.dp_clip else None,
+                        "secure_aggregation": dp.secure_aggregation}}
+
+
 ROUND_COLUMNS = ("round", "updates", "train loss", "clients' val RMSE", "val RMSE", "test RMSE", "test MSE (ELSA)",
                  "val success", "wall s")
 
