@@ -26,8 +26,15 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from flame_bringup.paper import TASK_ORDER, method_name, paper_cell, paper_figures  # noqa: E402
 from flame_bringup.presets import PRESETS, axis_knobs, default_settings, knob_overrides  # noqa: E402
-from flame_bringup.report import (METRIC_DEFINITIONS, byzantine_record, cost_cells, fmt_pair,  # noqa: E402
-                                  privacy_cells, run_code, test_cells)
+from flame_bringup.report import (  # noqa: E402
+    METRIC_DEFINITIONS,
+    byzantine_record,
+    cost_cells,
+    fmt_pair,
+    privacy_cells,
+    run_code,
+    test_cells,
+)
 from flame_client.attacks import NO_ATTACK, SCALED_ATTACKS  # noqa: E402
 from flame_server.run_records import FinalEvaluation  # noqa: E402
 from flame_sim.tasks import TASKS  # noqa: E402
