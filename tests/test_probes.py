@@ -41,7 +41,7 @@ def table_rows(text: str) -> list[list[str]]:
 
 LEAST_ARGUMENTS = {"grasp": ["x.pt"], "image-reliance": ["run", "bags"], "local-round": ["run", "bags"],
                    "solo": ["run", "bags"], "localisation": ["run"], "localisation-plot": ["folder"],
-                   "actuation": ["run"], "objects": []}
+                   "actuation": ["run"], "objects": [], "floor": ["run"]}
 
 
 def test_the_command_line_has_a_subcommand_per_probe():
@@ -175,6 +175,28 @@ def _finished_run(folder, labels: str):
     RunIdentity("flame_server.apps.flame:app", {"evaluation": evaluation}).save(folder)
     (folder / "evaluation.json").write_text('{"best_round": 1}')
     return folder
+
+
+def test_the_floor_probe_rolls_out_the_initial_model_and_distinct_constant_actions(tmp_path, capsys):
+    from flwr.app import ArrayRecord
+
+    from flame_bringup.probes.floor import constant_actions
+    from flame_learning.checkpoints import model_spec
+    from flame_server.run_records import save_model
+
+    run = _finished_run(tmp_path / "run", "elsa")
+    args = {"image_size": SIZE, "labels": "elsa"}
+    save_model(run, 0, ArrayRecord(make_policy(**args).state_dict()), model_spec("flame_learning.policy:make_policy",
+                                                                                 args))
+    assert probes.main(["floor", str(run), "--episodes", "1", "--constants", "3"]) == 0
+    rows = table_rows(capsys.readouterr().out)
+    assert [row[0] for row in rows] == ["initial model (round 0)", "constant 1", "constant 2", "constant 3"]
+    assert all(row[2].endswith("/2") for row in rows)  # two test environments × one episode
+    drawn = constant_actions(128, seed=0)
+    assert len({tuple(v) for v in drawn}) == 128 and all(set(abs(v)) == {1.0} for v in drawn)
+    assert [list(v) for v in constant_actions(3, 1)] == [list(v) for v in constant_actions(3, 1)]
+    with pytest.raises(SystemExit, match="--constants 129: want 1 to 128"):
+        probes.main(["floor", str(run), "--constants", "129"])
 
 
 def test_elsas_actuation_clamps_velocities_and_opens_the_gripper_above_zero():

@@ -20,6 +20,7 @@ PROBES = {
     "objects": ("objects", "how well the image encoder finds the objects relative to the gripper in unseen envs"),
     "localisation-plot": ("localisation_plot", "draws the localisation probe's tables as error against scenes"),
     "actuation": ("actuation", "a run's best round on test with ELSA's velocity clamp and gripper threshold or not"),
+    "floor": ("floor", "what success a policy that knows nothing gets on a run's test episodes: untrained, constant"),
 }
 
 
