@@ -197,6 +197,8 @@ def test_the_floor_probe_rolls_out_the_initial_model_and_distinct_constant_actio
     assert [list(v) for v in constant_actions(3, 1)] == [list(v) for v in constant_actions(3, 1)]
     with pytest.raises(SystemExit, match="--constants 129: want 1 to 128"):
         probes.main(["floor", str(run), "--constants", "129"])
+    with pytest.raises(SystemExit, match=r"run.json not found \(a finished run"):
+        probes.main(["floor", str(tmp_path)])
 
 
 def test_elsas_actuation_clamps_velocities_and_opens_the_gripper_above_zero():

@@ -13,22 +13,18 @@ predicted right on that threshold. Our experts move some joints faster than 1 ra
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from flame_learning.checkpoints import EVALUATION_FILE, CheckpointError, load_policy, model_path
+from flame_learning.checkpoints import CheckpointError, load_policy, model_path
 from flame_learning.controller import PolicyController
-from flame_learning.evaluation import EvaluationConfig
 from flame_learning.normalization import ELSA_VELOCITY_CLAMP
-from flame_learning.rollout import SimRobot, run_episode
-from flame_server.run_records import RunIdentity
-from flame_sim.envs import make_env, rollout_seed
+from flame_learning.rollout import SimRobot
 
-from .common import table_head, table_row
+from .common import finished_run, successes_on_test, table_head, table_row
 
 VARIANTS = ("elsa", "no-clamp", "midpoint", "no-clamp+midpoint")
 
@@ -52,11 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)  # one episode at a time: more threads only spin
-    path = args.run_dir / EVALUATION_FILE
-    if not path.is_file():
-        raise SystemExit(f"flame probe actuation: {path} not found (a finished run with an evaluation)")
-    evaluation = json.loads(path.read_text())
-    config = EvaluationConfig.from_json(RunIdentity.load(args.run_dir).config["evaluation"])
+    evaluation, config = finished_run(args.run_dir, "actuation")
     best, task, envs = evaluation["best_round"], config.task, config.test_envs
     try:
         model = load_policy(model_path(args.run_dir, best))
@@ -69,12 +61,8 @@ def run(args: argparse.Namespace) -> int:
     print(table_head("actuation", "velocity clamp", "gripper opens where", "successes", "wall"))
     robot = SimRobot(task, config.index_seed, config.camera_size or model.config.image_size, views=model.config.views)
     for variant in args.variants:
-        controller, started, wins = PolicyController(model, actuation(variant)), time.perf_counter(), 0
-        for env_id in envs:
-            seed = make_env(task, env_id, config.index_seed).seed
-            for episode in range(args.episodes):  # the run's own test episodes, first to last
-                wins += run_episode(robot, controller, env_id, rollout_seed(seed, episode, config.run_seed),
-                                    config.max_steps)[0]
+        started = time.perf_counter()
+        wins = successes_on_test(robot, PolicyController(model, actuation(variant)), config, args.episodes)
         clamp = "none" if "no-clamp" in variant else f"±{ELSA_VELOCITY_CLAMP:g} rad/s"
         print(table_row(variant, clamp, "p > 0.5" if "midpoint" in variant else "p > 0 (ELSA)",
                         f"{wins}/{len(envs) * args.episodes}", f"{time.perf_counter() - started:.0f} s"), flush=True)

@@ -1,16 +1,21 @@
 """What several probes share: the scoop grasp episode driver, image reliance, id ranges, the training
-knobs' flags and the settings of the runs they probe."""
+knobs' flags, the settings of the runs they probe and a finished run's test episodes."""
 
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from flame_learning.checkpoints import EVALUATION_FILE
 from flame_learning.controller import PolicyController
-from flame_learning.evaluation import VALIDATION_START
+from flame_learning.evaluation import VALIDATION_START, EvaluationConfig
 from flame_learning.policy import SpatialSoftmax
+from flame_learning.rollout import run_episode
+from flame_server.run_records import RunIdentity
 from flame_sim.envs import make_env, rollout_seed
 from flame_sim.expert import WaypointExpert
 from flame_sim.sim import FlameSim
@@ -24,6 +29,28 @@ SCOOP = "scoop_with_spatula"
 # (ten), kept so the probes measure what those runs saw.
 VALIDATION_ENVS = tuple(range(VALIDATION_START, VALIDATION_START + 5))
 GRASP_COLUMNS = ("success", "steps", "first close", "attached at", "nearest to handle (cm)", "cube height (cm)")
+
+
+def finished_run(run_dir: Path, probe: str) -> tuple[dict, EvaluationConfig]:
+    """A finished run's evaluation.json and its evaluation protocol, or SystemExit naming what is missing."""
+    path = run_dir / EVALUATION_FILE
+    identity = RunIdentity.load(run_dir)
+    if not path.is_file() or identity is None:
+        raise SystemExit(f"flame probe {probe}: {path if identity else run_dir / RunIdentity.FILE} not found "
+                         "(a finished run with an evaluation)")
+    return json.loads(path.read_text()), EvaluationConfig.from_json(identity.config["evaluation"])
+
+
+def successes_on_test(robot, controller, config: EvaluationConfig, episodes: int) -> int:
+    """How many of a run's own test episodes (the first `episodes` of each test environment) `controller`
+    succeeds in."""
+    wins = 0
+    for env_id in config.test_envs:
+        seed = make_env(config.task, env_id, config.index_seed).seed
+        for episode in range(episodes):
+            wins += run_episode(robot, controller, env_id, rollout_seed(seed, episode, config.run_seed),
+                                config.max_steps)[0]
+    return wins
 
 
 def id_range(text: str) -> list[int]:

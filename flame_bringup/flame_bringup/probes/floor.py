@@ -9,22 +9,18 @@ the arm closes an open box now and then, and a figure near it is not learning.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from flame_learning.checkpoints import EVALUATION_FILE, CheckpointError, load_policy, model_path
+from flame_learning.checkpoints import CheckpointError, load_policy, model_path
 from flame_learning.controller import PolicyController
-from flame_learning.evaluation import EvaluationConfig
 from flame_learning.normalization import ELSA_VELOCITY_CLAMP
-from flame_learning.rollout import SimRobot, run_episode
-from flame_server.run_records import RunIdentity
-from flame_sim.envs import make_env, rollout_seed
+from flame_learning.rollout import SimRobot
 
-from .common import table_head, table_row
+from .common import finished_run, successes_on_test, table_head, table_row
 
 ARM_JOINTS = 7
 GRIPPER_OPEN = 1.0
@@ -63,16 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)  # one episode at a time: more threads only spin
-    path = args.run_dir / EVALUATION_FILE
-    if not path.is_file():
-        raise SystemExit(f"flame probe floor: {path} not found (a finished run with an evaluation)")
+    evaluation, config = finished_run(args.run_dir, "floor")
     try:
         constants = constant_actions(args.constants, args.seed)
         initial = load_policy(model_path(args.run_dir, 0))
     except (ValueError, CheckpointError) as err:
         raise SystemExit(f"flame probe floor: {err}") from None
-    config = EvaluationConfig.from_json(RunIdentity.load(args.run_dir).config["evaluation"])
-    evaluation = json.loads(path.read_text())
     task, envs = config.task, config.test_envs
     print(f"{args.run_dir}: {task}, {len(envs)} test environments × {args.episodes} episode(s), at most "
           f"{config.max_steps} steps; the run's best round was {evaluation.get('best_round')}\n")
@@ -83,12 +75,8 @@ def run(args: argparse.Namespace) -> int:
     controllers += [(f"constant {k}", " ".join(f"{v:+g}" for v in velocities), ConstantAction(velocities))
                     for k, velocities in enumerate(constants, 1)]
     for name, velocities, controller in controllers:
-        started, wins = time.perf_counter(), 0
-        for env_id in envs:
-            seed = make_env(task, env_id, config.index_seed).seed
-            for episode in range(args.episodes):  # the run's own test episodes, first to last
-                wins += run_episode(robot, controller, env_id, rollout_seed(seed, episode, config.run_seed),
-                                    config.max_steps)[0]
+        started = time.perf_counter()
+        wins = successes_on_test(robot, controller, config, args.episodes)
         print(table_row(name, velocities, f"{wins}/{len(envs) * args.episodes}",
                         f"{time.perf_counter() - started:.0f} s"), flush=True)
     robot.close()
