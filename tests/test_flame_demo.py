@@ -401,11 +401,16 @@ def test_a_stop_between_two_process_starts_leaves_none_behind(tmp_path, monkeypa
     assert not _domain_processes(env["ROS_DOMAIN_ID"]), "processes left running"
 
 
-def test_robots_that_exit_stop_the_demo_with_their_error(tmp_path, monkeypatch):
+def test_robots_that_exit_stop_the_demo_with_their_error(tmp_path, monkeypatch, demo_bags):
     """The aggregator waits for its robots for ever; the demo must not: a robot that exits is reported
     with the last line of its log, and once too few are left for a round the demo stops and says why."""
     from flame_bringup import benchmark
     from flame_bringup.presets import PRESETS
+    from flame_learning.evaluation import TEST_START, VALIDATION_START
+
+    # The aggregator's held-out demonstrations, so that it waits as it should rather than stopping on their
+    # absence when it gets to evaluate the initial model before the robots' exits are seen (a loaded machine).
+    bag_root = demo_bags.root_with("close_box", [VALIDATION_START, TEST_START], demos=1)
 
     real_rows = benchmark._robot_rows
 
@@ -421,7 +426,7 @@ def test_robots_that_exit_stop_the_demo_with_their_error(tmp_path, monkeypatch):
     started = time.monotonic()
     with pytest.raises(RuntimeError, match=r"only [01] robot\(s\) left running, fewer than the 2 a round needs; "
                                            r"robot_\d+ exited first: .*invalid format.*robot_\d+\.log"):
-        benchmark.federate(PRESETS["smoke"], tmp_path / "bags", run, run / "logs", env)
+        benchmark.federate(PRESETS["smoke"], bag_root, run, run / "logs", env)
     assert time.monotonic() - started < 120
     assert not _domain_processes(env["ROS_DOMAIN_ID"]), "processes left running"
 
