@@ -31,8 +31,17 @@ def flame(tmp_path, *args, timeout=600) -> subprocess.CompletedProcess:
     return subprocess.CompletedProcess(process.args, process.returncode, stdout, stderr)
 
 
-def _domain_processes(domain: str) -> list[str]:
-    """The live processes that carry ROS_DOMAIN_ID=`domain` (a fleet's private domain)."""
+def _domain_processes(domain: str, grace_s: float = 5.0) -> list[str]:
+    """The live processes that carry ROS_DOMAIN_ID=`domain` (a fleet's private domain) once `grace_s` has let
+    those already killed go: the last of a stopped fleet's process groups is sent SIGKILL and gone a moment
+    later, not at once."""
+    deadline = time.monotonic() + grace_s
+    while (found := _carrying_domain(domain)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return found
+
+
+def _carrying_domain(domain: str) -> list[str]:
     found = []
     for pid in Path("/proc").glob("[0-9]*"):
         try:
