@@ -4,6 +4,7 @@ the per-round RMSE and success plots, from what the aggregator wrote."""
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -72,9 +73,9 @@ def privacy_cells(preset) -> dict:
     dp = preset.privacy
     if not dp.dp_clip and dp.secure_aggregation != "on":
         return {}
-    epsilon = privacy.epsilon(dp.dp_noise, preset.fleet.rounds) if dp.dp_clip else None
+    epsilon = privacy.epsilon(dp.dp_noise, preset.fleet.rounds) if dp.dp_clip else math.inf
     return {"privacy": {"dp_clip": dp.dp_clip, "dp_noise": dp.dp_noise, "rounds": preset.fleet.rounds,
-                        "epsilon": epsilon if epsilon is not None and epsilon != float("inf") else None,
+                        "epsilon": epsilon if math.isfinite(epsilon) else None,  # JSON has no infinity
                         "delta": privacy.DEFAULT_DELTA if dp.dp_clip else None,
                         "secure_aggregation": dp.secure_aggregation}}
 
