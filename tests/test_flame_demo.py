@@ -235,6 +235,7 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
     results = [{"task": "close_box", "strategy": "fedavg", "knobs": {"clients": c, "rounds": r}, "run": f"c{c}-r{r}",
                 "rmse": (5.0 + c, 0.5), "success": (0.1 * r, 0.3), "best_round": r, "episodes": 2, "envs": 1}
                for c in (2, 4) for r in (1, 2)]
+    results[0]["wall_s"] = 600.0  # a run whose cost was kept: it has a point against minutes
     table = write_table(tmp_path, results, "smoke", {"clients": [2, 4], "rounds": [1, 2]}).read_text()
     papers, ours = table.split("## Our metrics")
     ours, cost = ours.split("## Cost")
@@ -244,6 +245,8 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
     assert "| FedAvg | 4 | 2 | — | — |" in papers  # results of runs before ELSA's metric: dashes, not zeros
     for axis in ("clients", "rounds"):
         assert Image.open(tmp_path / f"ablation_{axis}.png").format == "PNG" and f"(ablation_{axis}.png)" in table
+    assert "(success_against_minutes.png)" in cost
+    assert Image.open(tmp_path / "success_against_minutes.png").format == "PNG"
 
 
 def test_over_a_seed_axis_the_table_gives_the_mean_and_its_95_percent_interval(tmp_path):

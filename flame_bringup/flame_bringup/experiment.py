@@ -253,6 +253,9 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
               "megabytes a round moved (the model out, every reply in; median over the rounds), each the mean over "
               "seeds; — where the run is older than the figure.", ""]
     lines += _cost_table(results, tasks, axes)
+    if (not attacked and any(len(values) > 1 for values in axes.values())
+            and any(r.get("wall_s") is not None for r in results)):
+        lines += ["", f"![success against minutes]({plot_success_against_minutes(out, results, axes).name})"]
     if any("privacy" in r for r in results):
         lines += ["", "## Privacy", "",
                   "What each cell guarantees (flame_server.privacy): every update clipped to the L2 norm C on its "
@@ -460,6 +463,7 @@ def plot_ablation(out: Path, results: list[dict], axis: str) -> Path:
                       marker="o", capsize=3, label=label)
         right.errorbar(xs, [r["rmse"][0] for _, r in points], yerr=[r["rmse"][1] for _, r in points],
                        marker="o", capsize=3, label=label)
+    _paper_success_lines(left, results)
     left.set_ylabel("test success")
     right.set_ylabel("test RMSE ×1e−2")
     for ax in (left, right):
@@ -471,6 +475,38 @@ def plot_ablation(out: Path, results: list[dict], axis: str) -> Path:
     fig.suptitle(f"Ablation: {axis}")
     fig.tight_layout()
     path = out / f"ablation_{axis}.png"
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _paper_success_lines(ax, results: list[dict]) -> None:
+    """The paper's test success of each method and task the results hold, as a dashed line to read
+    our points against (its scale: 400 robots × 100 demonstrations, 30 rounds × 50 epochs)."""
+    for i, (task, strategy) in enumerate(dict.fromkeys((r["task"], r["strategy"]) for r in results)):
+        paper = paper_figures(strategy, task)
+        if paper is not None:
+            ax.axhline(paper[2], linestyle="--", linewidth=1, color=f"C{(i + 5) % 10}",
+                       label=f"paper: {task}, {method_name(strategy)} {paper[2]:.2f}")
+
+
+def plot_success_against_minutes(out: Path, results: list[dict], axes: dict) -> Path:
+    """What each point of an ablation grid costs: test success (± its interval over seeds) against the
+    minutes of its rounds and evaluation on this machine, each point named by the knobs the grid varies."""
+    varied = [axis for axis, values in axes.items() if len(values) > 1]
+    fig, ax = plt.subplots(figsize=(9, 4.2), dpi=110)
+    costed = [r for r in results if r.get("wall_s") is not None]
+    for i, r in enumerate(costed):  # a legend entry each: near points' labels would overlap on the plot
+        ax.errorbar(r["wall_s"] / 60, r["success"][0], yerr=r["success"][1], marker="os^Dv<>p"[i % 8], capsize=3,
+                    linestyle="none", color=f"C{i % 10}", label=", ".join(f"{a} {r['knobs'][a]}" for a in varied))
+    _paper_success_lines(ax, results)
+    ax.set_xlabel("minutes (rounds and evaluation, this machine)")
+    ax.set_ylabel("test success")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    fig.suptitle("Test success against what it cost")
+    fig.tight_layout()
+    path = out / "success_against_minutes.png"
     fig.savefig(path)
     plt.close(fig)
     return path
