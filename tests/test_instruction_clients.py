@@ -60,7 +60,8 @@ def two_servers_and_the_clients(domain_id: int) -> int:
     executor = SingleThreadedExecutor()
     for node in servers:
         executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
+    serving = threading.Thread(target=executor.spin, daemon=True)
+    serving.start()
 
     owner = rclpy.create_node("aggregator")
     clients = InstructionClients(owner, judge_goal=lambda _response: "", judge_result=lambda _goal, _response: "")
@@ -82,6 +83,13 @@ def two_servers_and_the_clients(domain_id: int) -> int:
         results += sum(answered.acquire(timeout=20) for _ in range(BURST))
     print(f"{GOALS} goals, {results} results", flush=True)
     clients.close()
+    # Stopped and joined before the nodes go: nodes destroyed under a waiting executor abort the
+    # process at exit ("terminate called without an active exception"), failing a run that passed.
+    executor.shutdown()
+    serving.join(timeout=10)
+    for node in (*servers, owner):
+        node.destroy_node()
+    rclpy.shutdown()
     return 0
 
 
