@@ -362,7 +362,9 @@ def test_what_killed_nodes_leave_in_shared_memory_is_cleaned_and_a_live_nodes_is
     just_after = (dds_shared_memory.SHM / newest).stat().st_ctime + dds_shared_memory.MIN_AGE_S / 2
     assert newest not in {p.name for p in dds_shared_memory.stale_files(now=just_after)}, "younger than MIN_AGE_S: kept"
     done = dds_shared_memory.remove_stale_files(now=later)
-    assert done.removed >= len(stale) and done.freed_bytes > 100e6
+    # Not a count of `stale`: it also holds other dead processes' files, which a FLAME process starting elsewhere on
+    # the machine may clean first (seen beside a running grid: 14 of 20 removed here, the rest already gone).
+    assert done.removed >= 1 and done.freed_bytes > 100e6
     assert not any((dds_shared_memory.SHM / name).exists() for name in stale)
     assert all((dds_shared_memory.SHM / name).exists() for name in kept) and survivor.popen.poll() is None
 
