@@ -375,12 +375,7 @@ def plot_table(out: Path, results: list[dict], tasks: list[str]) -> Path:
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=8)
             break
-    fig.suptitle("Table II: ours (bars) and the paper's (black)")
-    fig.tight_layout()
-    path = out / "table_ii.png"
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _saved(fig, "Table II: ours (bars) and the paper's (black)", out / "table_ii.png")
 
 
 def _knob_cells(knobs: dict, result: dict) -> list[str]:
@@ -436,12 +431,8 @@ def plot_attacks(out: Path, results: list[dict]) -> Path:
         ax.grid(alpha=0.3, axis="y")
     right.legend(fontsize=7, title="attack", title_fontsize=7)
     attackers = max(r["byzantine"]["attackers"] for r in results)
-    fig.suptitle(f"Byzantine robots: {attackers} of {results[0].get('clients', '?')} attacking")
-    fig.tight_layout()
-    path = out / "attacks.png"
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    title = f"Byzantine robots: {attackers} of {results[0].get('clients', '?')} attacking"
+    return _saved(fig, title, out / "attacks.png")
 
 
 def _curve_key(result: dict, axis: str) -> tuple:
@@ -472,9 +463,13 @@ def plot_ablation(out: Path, results: list[dict], axis: str) -> Path:
         if axis in LOG_AXES and all(r["knobs"][axis] > 0 for r in results):
             ax.set_xscale("log")
     left.legend(fontsize=7)
-    fig.suptitle(f"Ablation: {axis}")
+    return _saved(fig, f"Ablation: {axis}", out / f"ablation_{axis}.png")
+
+
+def _saved(fig, title: str, path: Path) -> Path:
+    """A figure titled, laid out, written to `path` and closed."""
+    fig.suptitle(title)
     fig.tight_layout()
-    path = out / f"ablation_{axis}.png"
     fig.savefig(path)
     plt.close(fig)
     return path
@@ -504,9 +499,4 @@ def plot_success_against_minutes(out: Path, results: list[dict], axes: dict) -> 
     ax.set_ylabel("test success")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
-    fig.suptitle("Test success against what it cost")
-    fig.tight_layout()
-    path = out / "success_against_minutes.png"
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _saved(fig, "Test success against what it cost", out / "success_against_minutes.png")
