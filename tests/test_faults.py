@@ -369,6 +369,52 @@ def test_what_killed_nodes_leave_in_shared_memory_is_cleaned_and_a_live_nodes_is
     assert all((dds_shared_memory.SHM / name).exists() for name in kept) and survivor.popen.poll() is None
 
 
+_WRITER_AND_LISTENER = """
+import fcntl, mmap, os, sys, time
+maps = []
+for name in sys.argv[2:]:
+    with open(name, "r+b") as f:
+        maps.append(mmap.mmap(f.fileno(), 0))  # a writer maps the ports it pushes into
+listener_lock = os.open(sys.argv[1], os.O_RDONLY)
+fcntl.flock(listener_lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a live listener holds its port's lock
+print("ready", flush=True)
+time.sleep(60)
+"""
+
+
+def test_a_starting_node_keeps_off_the_ports_whose_listener_died_while_a_live_writer_still_maps_them(tmp_path):
+    """Fast DDS would take such a port over as a zombie and replace its segment under the writer, which goes on
+    pushing into the old one: the restarted fleet host of the storm test below then never heard the aggregator."""
+    import fcntl
+
+    orphaned, live, unmapped = (tmp_path / f"fastrtps_port{n}" for n in (7001, 7002, 7003))
+    for segment in (orphaned, live, unmapped):
+        segment.write_bytes(bytes(4096))
+        Path(f"{segment}_el").touch()
+    peer = subprocess.Popen([sys.executable, "-c", _WRITER_AND_LISTENER, f"{live}_el", str(orphaned), str(live)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        assert peer.stdout.readline().strip() == "ready"
+        created = Path(f"{orphaned}_el").stat().st_ctime
+        moment_after = created + dds_shared_memory.LOCK_MIN_AGE_S / 2
+        too_young = dds_shared_memory.keep_off_orphaned_ports(tmp_path, now=moment_after)
+        assert too_young == [], "a lock file a moment old may be one Fast DDS is about to lock"
+        later = created + dds_shared_memory.LOCK_MIN_AGE_S + 1
+        assert dds_shared_memory.keep_off_orphaned_ports(tmp_path, now=later) == [orphaned.name]
+        # Fast DDS's zombie test and its reader's lock both flock the file: while we hold it, theirs fails.
+        theirs = os.open(f"{orphaned}_el", os.O_RDONLY)
+        with pytest.raises(BlockingIOError):
+            fcntl.flock(theirs, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        os.close(theirs)
+        assert dds_shared_memory.keep_off_orphaned_ports(tmp_path, now=later) == [], "held once, not twice"
+        # The unmapped port is merely stale (the cleaner removes it); the held one is in use, so it stays.
+        stale = {path.name for path in dds_shared_memory.stale_files(tmp_path, now=later + dds_shared_memory.MIN_AGE_S)}
+        assert stale == {unmapped.name, f"{unmapped.name}_el"}
+    finally:
+        peer.kill()
+        peer.wait()
+
+
 def _own_segment_bytes(process) -> int:
     """The size of the segment a process writes its messages into (with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST,
     as in these fleets, it also holds a 0.5 MB one of Fast DDS's defaults)."""
@@ -427,6 +473,12 @@ def test_segment_sizes_grow_with_what_is_in_flight_within_bounds():
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
+def _replaced_ports_mapped_by(pid: int) -> list[str]:
+    """Port segments a process still maps although their name now stands for another: it writes into orphans."""
+    return sorted({line.split("/dev/shm/", 1)[1].strip() for line in open(f"/proc/{pid}/maps")
+                   if "/dev/shm/fastrtps_port" in line and line.rstrip().endswith("(deleted)")})
+
+
 def test_a_fleet_host_killed_and_restarted_again_and_again_registers_every_time_and_leaves_no_memory(fleet, tmp_path):
     """Issue: a fleet host restarted every ~8 s stopped registering for good. Every robot here trains
     toward the same target, so whichever robots a round hears, the global model's path is fixed."""
@@ -444,7 +496,9 @@ def test_a_fleet_host_killed_and_restarted_again_and_again_registers_every_time_
         while "'hosted_29' registered with" not in host.log:  # every restart is heard, each time
             if aggregator.popen.poll() is not None:
                 break
-            assert time.monotonic() < deadline, f"host_{k} never registered all its robots:\n{host.log[-3000:]}"
+            assert time.monotonic() < deadline, (
+                f"host_{k} never registered all its robots; the aggregator maps these replaced port segments: "
+                f"{_replaced_ports_mapped_by(aggregator.popen.pid)}\n{host.log[-3000:]}")
             time.sleep(0.1)
         if k == kills or aggregator.popen.poll() is not None:
             break

@@ -11,6 +11,15 @@ process starting beside us may have created its file a moment before mapping it)
 goes with its port. Only this user's files are considered, and only the processes this user may
 inspect are looked at (a process it may not read is another user's, or not a ROS node).
 
+A port is different while a live process still maps it: its listener died, but a writer elsewhere (the
+aggregator, answering a killed fleet host) still pushes into it. A process started now would get the dead one's
+participant id, hence its port number; Fast DDS 2.14 finds the port's lock file unheld, calls the port a zombie
+and replaces the segment under the same name without marking the old one broken (eProsima/Fast-DDS #4728), so a
+writer whose watchdog had not flagged the dead listener (it only checks listeners that were waiting) keeps
+pushing into the orphaned segment and the new process never hears it. So a starting node takes those ports'
+lock files itself and holds them while it lives (`keep_off_orphaned_ports`): Fast DDS then finds them locked and
+moves this node's participant to a free port, and the writer, meeting a new locator, opens a fresh segment.
+
 `python -m flame_transport.dds_shared_memory [--dry-run]` cleans by hand; every FLAME node cleans
 before it starts (flame_transport.node_runner).
 
@@ -23,6 +32,7 @@ message and how many of them may be in flight at once) starts on a copy of that 
 from __future__ import annotations
 
 import argparse
+import fcntl
 import math
 import os
 import re
@@ -38,6 +48,10 @@ SHM = Path("/dev/shm")
 MIN_AGE_S = float(os.environ.get("FLAME_DDS_STALE_AGE_S", "5"))
 _SEGMENT = re.compile(r"^fastrtps_(?:port\d+|[0-9a-f]+)(?:_el)?$")
 _PORT_MUTEX = re.compile(r"^sem\.(fastrtps_port\d+)_mutex$")
+_PORT_LOCK = re.compile(r"^(fastrtps_port\d+)_el$")
+# Fast DDS creates a port's lock file and locks it in two calls a few microseconds apart: a second is a wide margin.
+LOCK_MIN_AGE_S = 1.0
+_held_port_locks: dict[str, int] = {}  # lock file path -> our descriptor; the kernel lets go when we end
 
 PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 SEGMENT_ENV = "FLAME_DDS_SEGMENT_MB"
@@ -109,6 +123,48 @@ def remove_stale_files(shm: Path = SHM, now: float | None = None) -> Cleanup:
             continue
         removed, freed = removed + 1, freed + size
     return Cleanup(removed, freed)
+
+
+def _take_lock(path: Path) -> int | None:
+    """A descriptor holding `path`'s exclusive flock, or None where a live process holds it (or it is gone)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        if os.fstat(fd).st_ino == path.stat().st_ino:  # not removed and made again while we locked it
+            return fd
+    except OSError:
+        pass
+    os.close(fd)
+    return None
+
+
+def keep_off_orphaned_ports(shm: Path = SHM, now: float | None = None) -> list[str]:
+    """Hold, for this process's life, the lock of every port whose listener died while a live process still maps
+    it, so that our participant does not take that port (see the module's doc). Returns the ports newly held."""
+    if not shm.is_dir():
+        return []
+    used = _files_in_use(shm)
+    me = os.getuid()
+    now = time.time() if now is None else now
+    held = []
+    for path in sorted(shm.iterdir()):
+        port = _PORT_LOCK.match(path.name)
+        if not port or port.group(1) not in used or str(path) in _held_port_locks:
+            continue
+        try:
+            info = path.stat()
+        except FileNotFoundError:
+            continue
+        if info.st_uid != me or now - info.st_ctime < LOCK_MIN_AGE_S:
+            continue
+        fd = _take_lock(path)
+        if fd is not None:
+            _held_port_locks[str(path)] = fd
+            held.append(port.group(1))
+    return held
 
 
 def segment_mb(largest_message_bytes: int, in_flight: int) -> int:

@@ -1,7 +1,8 @@
 """How FLAME's nodes start, serve and stop: one place for `main()`'s plumbing.
 
 - Fast DDS shared-memory files left in /dev/shm by dead processes are removed before the node's
-  participant starts, and its own segment is the size FLAME_DDS_SEGMENT_MB asks for where set
+  participant starts, the ports of dead ones that live writers still push into are kept from it,
+  and its own segment is the size FLAME_DDS_SEGMENT_MB asks for where set
   (flame_transport.dds_shared_memory).
 - `-h`/`--help` (outside `--ros-args`) prints the node's parameters, from the same declarations the
   node makes, and exits 0 before anything of ROS starts (flame_transport.node_help).
@@ -38,7 +39,13 @@ from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedEx
 from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 
-from .dds_shared_memory import SEGMENT_ENV, SegmentSizeError, apply_segment_size, remove_stale_files
+from .dds_shared_memory import (
+    SEGMENT_ENV,
+    SegmentSizeError,
+    apply_segment_size,
+    keep_off_orphaned_ports,
+    remove_stale_files,
+)
 from .memory import keep_large_buffers
 from .node_help import help_text, wants_help
 
@@ -174,6 +181,7 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: where is every thread?
     keep_large_buffers()  # before rclpy's and the executor's threads: models are tens of MB a message
     cleaned = remove_stale_files()  # what killed nodes left in /dev/shm, before our participant starts
+    avoided = keep_off_orphaned_ports()  # and the ports of dead ones that live writers still push into
     try:
         sized = apply_segment_size()
     except SegmentSizeError as err:
@@ -191,6 +199,9 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     if cleaned.removed:
         rclpy.logging.get_logger(name).info(f"removed {cleaned.removed} Fast DDS shared-memory file(s) of dead "
                                             f"processes ({cleaned.freed_bytes / 1e6:.0f} MB)")
+    if avoided:
+        rclpy.logging.get_logger(name).info(f"keeping off {len(avoided)} Fast DDS port(s) of dead processes that "
+                                            f"live peers still write to: {', '.join(avoided)}")
     if sized is None and os.environ.get(SEGMENT_ENV, "").strip():
         own = os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"]
         rclpy.logging.get_logger(name).warning(f"{SEGMENT_ENV} not applied: FASTRTPS_DEFAULT_PROFILES_FILE is "
