@@ -471,14 +471,14 @@ def test_segment_sizes_grow_with_what_is_in_flight_within_bounds():
         dds_shared_memory.segment_mb(mib, 0)
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(900)
 def _replaced_ports_mapped_by(pid: int) -> list[str]:
     """Port segments a process still maps although their name now stands for another: it writes into orphans."""
     return sorted({line.split("/dev/shm/", 1)[1].strip() for line in open(f"/proc/{pid}/maps")
                    if "/dev/shm/fastrtps_port" in line and line.rstrip().endswith("(deleted)")})
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(900)
 def test_a_fleet_host_killed_and_restarted_again_and_again_registers_every_time_and_leaves_no_memory(fleet, tmp_path):
     """Issue: a fleet host restarted every ~8 s stopped registering for good. Every robot here trains
     toward the same target, so whichever robots a round hears, the global model's path is fixed."""
