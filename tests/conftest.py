@@ -1,6 +1,12 @@
+import signal
+
 import pytest
 from demo_bags import DemoBags
 from fleet import Fleet
+
+# A suite started in the background (`nohup ./flame test --all &`) inherits an ignored SIGINT, and so would every
+# process it starts: the tests that stop a command as Ctrl-C does would then wait on one that never hears it.
+signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
