@@ -340,6 +340,13 @@ def _owned_dds_files(robot, timeout: float = 60.0) -> set[str]:
     return _dds_files_of(robot.popen.pid)[1]
 
 
+def _inode(path: Path) -> int | None:
+    try:
+        return path.stat().st_ino
+    except FileNotFoundError:
+        return None
+
+
 def test_what_killed_nodes_leave_in_shared_memory_is_cleaned_and_a_live_nodes_is_kept(fleet):
     """A node killed with no live peer to notice leaves its 281 MB Fast DDS segment in /dev/shm (RAM)."""
     robots = [fleet.client(f"robot_{i}", partition=i) for i in range(2)]
@@ -357,6 +364,7 @@ def test_what_killed_nodes_leave_in_shared_memory_is_cleaned_and_a_live_nodes_is
 
     later = time.time() + dds_shared_memory.MIN_AGE_S + 1
     stale = {path.name for path in dds_shared_memory.stale_files(now=later)}
+    inodes = {name: _inode(dds_shared_memory.SHM / name) for name in stale}
     assert {name for name in left if "port" not in name} <= stale and not stale & kept
     newest = max(left, key=lambda name: (dds_shared_memory.SHM / name).stat().st_ctime)
     just_after = (dds_shared_memory.SHM / newest).stat().st_ctime + dds_shared_memory.MIN_AGE_S / 2
@@ -365,7 +373,8 @@ def test_what_killed_nodes_leave_in_shared_memory_is_cleaned_and_a_live_nodes_is
     # Not a count of `stale`: it also holds other dead processes' files, which a FLAME process starting elsewhere on
     # the machine may clean first (seen beside a running grid: 14 of 20 removed here, the rest already gone).
     assert done.removed >= 1 and done.freed_bytes > 100e6
-    assert not any((dds_shared_memory.SHM / name).exists() for name in stale)
+    # Gone, or made again under its name by a process starting meanwhile (a port number is reused; seen beside a grid).
+    assert not [name for name in stale if _inode(dds_shared_memory.SHM / name) == inodes[name] is not None]
     assert all((dds_shared_memory.SHM / name).exists() for name in kept) and survivor.popen.poll() is None
 
 
