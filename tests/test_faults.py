@@ -419,10 +419,6 @@ def test_a_starting_node_keeps_off_the_ports_whose_listener_died_while_a_live_wr
         # The unmapped port is merely stale (the cleaner removes it); the held one is in use, so it stays.
         stale = {path.name for path in dds_shared_memory.stale_files(tmp_path, now=later + dds_shared_memory.MIN_AGE_S)}
         assert stale == {unmapped.name, f"{unmapped.name}_el"}
-        # Once our participant has its ports, the next starter may judge the port again.
-        dds_shared_memory.let_go_of_orphaned_ports()
-        assert dds_shared_memory.keep_off_orphaned_ports(tmp_path, now=later) == [orphaned.name]
-        dds_shared_memory.let_go_of_orphaned_ports()
     finally:
         peer.kill()
         peer.wait()

@@ -17,10 +17,8 @@ participant id, hence its port number; Fast DDS 2.14 finds the port's lock file 
 and replaces the segment under the same name without marking the old one broken (eProsima/Fast-DDS #4728), so a
 writer whose watchdog had not flagged the dead listener (it only checks listeners that were waiting) keeps
 pushing into the orphaned segment and the new process never hears it. So a starting node takes those ports'
-lock files itself and holds them until its participant has its ports (`keep_off_orphaned_ports`, then
-`let_go_of_orphaned_ports`): Fast DDS finds them locked and moves the participant to free ones, and the writer,
-meeting new locators, opens fresh segments. Held any longer, a port its writer has since let go of (and whose
-segment went with it) would make every later participant trying it log "Failed init_port".
+lock files itself and holds them while it lives (`keep_off_orphaned_ports`): Fast DDS then finds them locked and
+moves this node's participant to a free port, and the writer, meeting a new locator, opens a fresh segment.
 
 `python -m flame_transport.dds_shared_memory [--dry-run]` cleans by hand; every FLAME node cleans
 before it starts (flame_transport.node_runner).
@@ -53,7 +51,7 @@ _PORT_MUTEX = re.compile(r"^sem\.(fastrtps_port\d+)_mutex$")
 _PORT_LOCK = re.compile(r"^(fastrtps_port\d+)_el$")
 # Fast DDS creates a port's lock file and locks it in two calls a few microseconds apart: a second is a wide margin.
 LOCK_MIN_AGE_S = 1.0
-_held_port_locks: dict[str, int] = {}  # lock file path -> our descriptor
+_held_port_locks: dict[str, int] = {}  # lock file path -> our descriptor; the kernel lets go when we end
 
 PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 SEGMENT_ENV = "FLAME_DDS_SEGMENT_MB"
@@ -144,8 +142,8 @@ def _take_lock(path: Path) -> int | None:
 
 
 def keep_off_orphaned_ports(shm: Path = SHM, now: float | None = None) -> list[str]:
-    """Hold the lock of every port whose listener died while a live process still maps it, so that the participant
-    this process makes next does not take that port (see the module's doc). Returns the ports newly held."""
+    """Hold, for this process's life, the lock of every port whose listener died while a live process still maps
+    it, so that our participant does not take that port (see the module's doc). Returns the ports newly held."""
     if not shm.is_dir():
         return []
     used = _files_in_use(shm)
@@ -167,12 +165,6 @@ def keep_off_orphaned_ports(shm: Path = SHM, now: float | None = None) -> list[s
             _held_port_locks[str(path)] = fd
             held.append(port.group(1))
     return held
-
-
-def let_go_of_orphaned_ports() -> None:
-    """Release what `keep_off_orphaned_ports` holds: once our participant has its ports, later starters judge anew."""
-    while _held_port_locks:
-        os.close(_held_port_locks.popitem()[1])  # closing the last descriptor releases the flock
 
 
 def segment_mb(largest_message_bytes: int, in_flight: int) -> int:

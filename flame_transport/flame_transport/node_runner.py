@@ -44,7 +44,6 @@ from .dds_shared_memory import (
     SegmentSizeError,
     apply_segment_size,
     keep_off_orphaned_ports,
-    let_go_of_orphaned_ports,
     remove_stale_files,
 )
 from .memory import keep_large_buffers
@@ -182,7 +181,7 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: where is every thread?
     keep_large_buffers()  # before rclpy's and the executor's threads: models are tens of MB a message
     cleaned = remove_stale_files()  # what killed nodes left in /dev/shm, before our participant starts
-    avoided = keep_off_orphaned_ports()  # and, until its participant has ports, those live writers still push into
+    avoided = keep_off_orphaned_ports()  # and the ports of dead ones that live writers still push into
     try:
         sized = apply_segment_size()
     except SegmentSizeError as err:
@@ -219,8 +218,6 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     except _Stopped:
         rclpy.try_shutdown()
         return 0
-    finally:
-        let_go_of_orphaned_ports()  # our participant (made with the first node) has its ports now
     if callable(threads):
         threads = threads(node)
     # rclpy's Python executors rebuild the wait set of every entity of the node (its parameter services
