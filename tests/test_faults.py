@@ -2,6 +2,7 @@
 
 Each test names the fault; docs/ARCHITECTURE.md ("Faults") says what happens for each."""
 
+import fcntl
 import os
 import signal
 import subprocess
@@ -394,8 +395,6 @@ time.sleep(60)
 def test_a_starting_node_keeps_off_the_ports_whose_listener_died_while_a_live_writer_still_maps_them(tmp_path):
     """Fast DDS would take such a port over as a zombie and replace its segment under the writer, which goes on
     pushing into the old one: the restarted fleet host of the storm test below then never heard the aggregator."""
-    import fcntl
-
     orphaned, live, unmapped = (tmp_path / f"fastrtps_port{n}" for n in (7001, 7002, 7003))
     for segment in (orphaned, live, unmapped):
         segment.write_bytes(bytes(4096))

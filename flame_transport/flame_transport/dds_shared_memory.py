@@ -89,11 +89,11 @@ def _files_in_use(shm: Path) -> set[str]:
     return used
 
 
-def stale_files(shm: Path = SHM, now: float | None = None) -> list[Path]:
+def stale_files(shm: Path = SHM, now: float | None = None, used: set[str] | None = None) -> list[Path]:
     """The Fast DDS files under `shm` that no live process uses, oldest first."""
     if not shm.is_dir():
         return []
-    used = _files_in_use(shm)
+    used = _files_in_use(shm) if used is None else used
     me = os.getuid()
     now = time.time() if now is None else now
     stale: list[tuple[float, Path]] = []
@@ -113,9 +113,9 @@ def stale_files(shm: Path = SHM, now: float | None = None) -> list[Path]:
     return [path for _, path in sorted(stale)]
 
 
-def remove_stale_files(shm: Path = SHM, now: float | None = None) -> Cleanup:
+def remove_stale_files(shm: Path = SHM, now: float | None = None, used: set[str] | None = None) -> Cleanup:
     removed = freed = 0
-    for path in stale_files(shm, now):
+    for path in stale_files(shm, now, used):
         try:
             size = path.stat().st_blocks * 512  # what it held of RAM (segments are sparse)
             path.unlink()
@@ -141,12 +141,12 @@ def _take_lock(path: Path) -> int | None:
     return None
 
 
-def keep_off_orphaned_ports(shm: Path = SHM, now: float | None = None) -> list[str]:
+def keep_off_orphaned_ports(shm: Path = SHM, now: float | None = None, used: set[str] | None = None) -> list[str]:
     """Hold, for this process's life, the lock of every port whose listener died while a live process still maps
     it, so that our participant does not take that port (see the module's doc). Returns the ports newly held."""
     if not shm.is_dir():
         return []
-    used = _files_in_use(shm)
+    used = _files_in_use(shm) if used is None else used
     me = os.getuid()
     now = time.time() if now is None else now
     held = []
@@ -165,6 +165,15 @@ def keep_off_orphaned_ports(shm: Path = SHM, now: float | None = None) -> list[s
             _held_port_locks[str(path)] = fd
             held.append(port.group(1))
     return held
+
+
+def clean_before_start(shm: Path = SHM) -> tuple[Cleanup, list[str]]:
+    """What a node does before its participant starts: remove the stale files and keep off the orphaned ports,
+    judged on one look at which files live processes use (removing unused files leaves that look true)."""
+    if not shm.is_dir():
+        return Cleanup(0, 0), []
+    used = _files_in_use(shm)
+    return remove_stale_files(shm, used=used), keep_off_orphaned_ports(shm, used=used)
 
 
 def segment_mb(largest_message_bytes: int, in_flight: int) -> int:

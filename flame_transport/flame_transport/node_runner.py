@@ -43,8 +43,7 @@ from .dds_shared_memory import (
     SEGMENT_ENV,
     SegmentSizeError,
     apply_segment_size,
-    keep_off_orphaned_ports,
-    remove_stale_files,
+    clean_before_start,
 )
 from .memory import keep_large_buffers
 from .node_help import help_text, wants_help
@@ -180,8 +179,8 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         return 0
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # `kill -USR1 <pid>`: where is every thread?
     keep_large_buffers()  # before rclpy's and the executor's threads: models are tens of MB a message
-    cleaned = remove_stale_files()  # what killed nodes left in /dev/shm, before our participant starts
-    avoided = keep_off_orphaned_ports()  # and the ports of dead ones that live writers still push into
+    # What killed nodes left in /dev/shm, and the ports of theirs that live writers still push into.
+    cleaned, avoided = clean_before_start()
     try:
         sized = apply_segment_size()
     except SegmentSizeError as err:
