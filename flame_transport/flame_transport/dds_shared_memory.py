@@ -89,12 +89,20 @@ def _files_in_use(shm: Path) -> set[str]:
     return used
 
 
+def _ctime_if_ours(path: Path) -> float | None:
+    """When `path` was made, where it is this user's (only this user's files are ours to clean); None if gone."""
+    try:
+        info = path.stat()
+    except FileNotFoundError:
+        return None
+    return info.st_ctime if info.st_uid == os.getuid() else None
+
+
 def stale_files(shm: Path = SHM, now: float | None = None, used: set[str] | None = None) -> list[Path]:
     """The Fast DDS files under `shm` that no live process uses, oldest first."""
     if not shm.is_dir():
         return []
     used = _files_in_use(shm) if used is None else used
-    me = os.getuid()
     now = time.time() if now is None else now
     stale: list[tuple[float, Path]] = []
     for path in shm.iterdir():
@@ -104,12 +112,9 @@ def stale_files(shm: Path = SHM, now: float | None = None, used: set[str] | None
         base = mutex.group(1) if mutex else path.name.removesuffix("_el")
         if path.name in used or base in used or f"{base}_el" in used:
             continue
-        try:
-            info = path.stat()
-        except FileNotFoundError:
-            continue
-        if info.st_uid == me and now - info.st_ctime >= MIN_AGE_S:
-            stale.append((info.st_ctime, path))
+        created = _ctime_if_ours(path)
+        if created is not None and now - created >= MIN_AGE_S:
+            stale.append((created, path))
     return [path for _, path in sorted(stale)]
 
 
@@ -147,18 +152,14 @@ def keep_off_orphaned_ports(shm: Path = SHM, now: float | None = None, used: set
     if not shm.is_dir():
         return []
     used = _files_in_use(shm) if used is None else used
-    me = os.getuid()
     now = time.time() if now is None else now
     held = []
     for path in sorted(shm.iterdir()):
         port = _PORT_LOCK.match(path.name)
         if not port or port.group(1) not in used or str(path) in _held_port_locks:
             continue
-        try:
-            info = path.stat()
-        except FileNotFoundError:
-            continue
-        if info.st_uid != me or now - info.st_ctime < LOCK_MIN_AGE_S:
+        created = _ctime_if_ours(path)
+        if created is None or now - created < LOCK_MIN_AGE_S:
             continue
         fd = _take_lock(path)
         if fd is not None:
