@@ -21,6 +21,29 @@ TOY_MODEL = "flame_client.apps.toy:make_model"
 _domains = itertools.count(random.Random(os.getpid()).randrange(1, 90))
 
 
+def _domains_in_use() -> set[str]:
+    """The ROS domains of the live processes we may read: a fleet left by a killed test session (its processes run
+    in their own sessions, so they outlive it) or a suite beside this one would hear ours, and we theirs."""
+    domains = set()
+    for environ in Path("/proc").glob("[0-9]*/environ"):
+        try:
+            for entry in environ.read_bytes().split(b"\0"):
+                if entry.startswith(b"ROS_DOMAIN_ID="):
+                    domains.add(entry.split(b"=", 1)[1].decode(errors="replace"))
+        except OSError:  # ended while we looked, or not ours to read
+            continue
+    return domains
+
+
+def _free_domain() -> str:
+    in_use = _domains_in_use()
+    for _ in range(100):
+        domain = str(next(_domains) % 100 + 1)
+        if domain not in in_use:
+            return domain
+    raise RuntimeError(f"every test domain 1-100 is in use by a live process ({len(in_use)} domains seen)")
+
+
 class Process:
     def __init__(self, name: str, argv: list[str], env: dict, log_dir: Path):
         self.name = name
@@ -88,7 +111,7 @@ class Fleet:
         self.env = dict(os.environ)
         # FLAME_TEST_DOMAIN puts every fleet of this session on that one domain, e.g. one above 100, away
         # from a whole suite running beside it on this machine (a session's fleets run one at a time).
-        domain = os.environ.get("FLAME_TEST_DOMAIN") or str(next(_domains) % 100 + 1)
+        domain = os.environ.get("FLAME_TEST_DOMAIN") or _free_domain()
         self.env.update(ROS_DOMAIN_ID=domain, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                         PYTHONPATH=os.pathsep.join([str(TESTS_DIR), self.env.get("PYTHONPATH", "")]),
                         PYTHONUNBUFFERED="1")

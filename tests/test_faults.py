@@ -485,6 +485,70 @@ def _replaced_ports_mapped_by(pid: int) -> list[str]:
                    if "/dev/shm/fastrtps_port" in line and line.rstrip().endswith("(deleted)")})
 
 
+_LISTENER_THAT_RECORDS = """
+import fcntl, os, sys, time
+from pathlib import Path
+from flame_transport import dds_shared_memory
+shm = Path(sys.argv[1])
+locks = []
+for port in sys.argv[2:]:  # what Fast DDS does for each port our participant listens on
+    locks.append(os.open(shm / f"{port}_el", os.O_RDONLY | os.O_CREAT))
+    fcntl.flock(locks[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)
+print(" ".join(dds_shared_memory.record_own_ports(shm)), flush=True)
+time.sleep(60)
+"""
+
+
+def _flock_fails(path: Path) -> bool:
+    theirs = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(theirs, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return False
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(theirs)
+
+
+def test_a_starting_node_keeps_off_the_ports_of_a_node_killed_less_than_a_quarantine_ago(tmp_path):
+    """Peers push into a dead participant's ports until its lease runs out, and Fast DDS makes and unmakes their
+    segments (and mutexes) as they do: a node taking such a port meanwhile was left on an unlinked segment."""
+    ports = ["fastrtps_port7005", "fastrtps_port10917"]
+    robot = subprocess.Popen([sys.executable, "-c", _LISTENER_THAT_RECORDS, str(tmp_path), *ports],
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert robot.stdout.readline().split() == sorted(ports), "it records the ports it listens on"
+        assert dds_shared_memory.keep_off_quarantined_ports(tmp_path) == [], "alive: its own locks keep others off"
+    finally:
+        robot.kill()
+        robot.wait()
+    # Fast DDS removes lock files by name (a writer's zombie test does): the one we hold is made again.
+    Path(tmp_path / f"{ports[0]}_el").unlink()
+    taken = os.open(tmp_path / f"{ports[1]}_el", os.O_RDONLY)  # a live process has taken this one since
+    fcntl.flock(taken, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:
+        assert dds_shared_memory.keep_off_quarantined_ports(tmp_path) == [ports[0]]
+    finally:
+        os.close(taken)
+    assert _flock_fails(tmp_path / f"{ports[0]}_el"), "Fast DDS's own lock on a port we keep off fails"
+    assert dds_shared_memory.keep_off_quarantined_ports(tmp_path) == [ports[1]], "freed again: now ours"
+    (record,) = tmp_path.glob("flame_ports_*.dead")  # the death is dated by the first node that saw it
+    later = record.stat().st_ctime + dds_shared_memory.QUARANTINE_S
+    assert dds_shared_memory.keep_off_quarantined_ports(tmp_path, now=later) == [] and not record.exists()
+
+
+def test_a_node_that_ends_normally_leaves_no_ports_to_keep_off(tmp_path):
+    lock = os.open(tmp_path / "fastrtps_port7006_el", os.O_RDONLY | os.O_CREAT)
+    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:
+        assert dds_shared_memory.record_own_ports(tmp_path) == ["fastrtps_port7006"]
+        assert len(list(tmp_path.glob("flame_ports_*"))) == 1
+        dds_shared_memory.forget_own_ports(tmp_path)
+        assert not list(tmp_path.glob("flame_ports_*"))
+    finally:
+        os.close(lock)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_a_fleet_host_killed_and_restarted_again_and_again_registers_every_time_and_leaves_no_memory(fleet, tmp_path):
@@ -505,8 +569,9 @@ def test_a_fleet_host_killed_and_restarted_again_and_again_registers_every_time_
             if aggregator.popen.poll() is not None:
                 break
             assert time.monotonic() < deadline, (
-                f"host_{k} never registered all its robots; the aggregator maps these replaced port segments: "
-                f"{_replaced_ports_mapped_by(aggregator.popen.pid)}\n{host.log[-3000:]}")
+                f"host_{k} never registered all its robots; replaced port segments still mapped by the aggregator: "
+                f"{_replaced_ports_mapped_by(aggregator.popen.pid)}, by the host (if it listens on one, nobody writes "
+                f"there) {_replaced_ports_mapped_by(host.popen.pid)}\n{host.log[-3000:]}")
             time.sleep(0.1)
         if k == kills or aggregator.popen.poll() is not None:
             break

@@ -20,6 +20,18 @@ pushing into the orphaned segment and the new process never hears it. So a start
 lock files itself and holds them while it lives (`keep_off_orphaned_ports`): Fast DDS then finds them locked and
 moves this node's participant to a free port, and the writer, meeting a new locator, opens a fresh segment.
 
+That is not enough on its own. Until a dead participant's lease runs out (20 s), every peer keeps sending to its
+ports, and Fast DDS makes and unmakes their segments at each send: a writer that finds no listener creates the
+segment, drops it at its next send, and its last reference removes the segment *and the port's named mutex*.
+Another process inside the port's critical section at that moment (a new participant taking the port) then
+shares it with the next writer, which does not find the half-made port's node, removes the segment and makes its
+own: the new listener is left on an unlinked segment, healthy as far as it knows, and hears nothing again
+(caught in the act: Fast DDS's warnings "Couldn't find port_node" from the aggregator and the restarted host in
+the same millisecond). The lock files say nothing reliable meanwhile (Fast DDS removes them by name), so every
+FLAME node writes down the ports it listens on (`record_own_ports`, in `flame_ports_<pid>_<start>`), and a
+starting node keeps off the ports of every FLAME process that died less than `QUARANTINE_S` ago
+(`keep_off_quarantined_ports`; the death is dated when a starting node first finds it).
+
 `python -m flame_transport.dds_shared_memory [--dry-run]` cleans by hand; every FLAME node cleans
 before it starts (flame_transport.node_runner).
 
@@ -52,6 +64,9 @@ _PORT_LOCK = re.compile(r"^(fastrtps_port\d+)_el$")
 # Fast DDS creates a port's lock file and locks it in two calls a few microseconds apart: a second is a wide margin.
 LOCK_MIN_AGE_S = 1.0
 _held_port_locks: dict[str, int] = {}  # lock file path -> our descriptor; the kernel lets go when we end
+# Peers forget a dead participant when its lease (Fast DDS: 20 s) runs out; a wide margin over it.
+QUARANTINE_S = float(os.environ.get("FLAME_DDS_PORT_QUARANTINE_S", "60"))
+_PORT_RECORD = re.compile(r"^flame_ports_(\d+)_(\d+)(\.dead)?$")  # the process's pid and start time
 
 PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 SEGMENT_ENV = "FLAME_DDS_SEGMENT_MB"
@@ -130,10 +145,10 @@ def remove_stale_files(shm: Path = SHM, now: float | None = None, used: set[str]
     return Cleanup(removed, freed)
 
 
-def _take_lock(path: Path) -> int | None:
+def _take_lock(path: Path, create: bool = False) -> int | None:
     """A descriptor holding `path`'s exclusive flock, or None where a live process holds it (or it is gone)."""
     try:
-        fd = os.open(path, os.O_RDONLY)
+        fd = os.open(path, os.O_RDONLY | (os.O_CREAT if create else 0), 0o666)
     except OSError:
         return None
     try:
@@ -168,13 +183,98 @@ def keep_off_orphaned_ports(shm: Path = SHM, now: float | None = None, used: set
     return held
 
 
+def _start_time(pid: int) -> int | None:
+    """When process `pid` started (clock ticks since boot), or None where there is none: a pid may be reused."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    return int(stat.rsplit(")", 1)[1].split()[19])  # field 22; the name before ")" may hold spaces
+
+
+def _record_path(shm: Path, pid: int) -> Path:
+    return shm / f"flame_ports_{pid}_{_start_time(pid)}"
+
+
+def record_own_ports(shm: Path = SHM) -> list[str]:
+    """Write down the ports this process's participant listens on (the lock files Fast DDS holds for us, not
+    those we hold to keep off), for `keep_off_quarantined_ports` after our death. Call once the node exists."""
+    ports = set()
+    for fd in Path("/proc/self/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:  # closed while we looked
+            continue
+        port = _PORT_LOCK.match(Path(target).name)
+        if port and Path(target).parent == shm and target not in _held_port_locks:
+            ports.add(port.group(1))
+    if ports and shm.is_dir():
+        record = _record_path(shm, os.getpid())
+        partial = record.with_name(f".{record.name}.partial")
+        partial.write_text(" ".join(sorted(ports)) + "\n")
+        partial.replace(record)  # whole or not at all: a reader never sees half a list
+    return sorted(ports)
+
+
+def forget_own_ports(shm: Path = SHM) -> None:
+    """A process that ends normally says goodbye to its peers, so its ports need no quarantine."""
+    _record_path(shm, os.getpid()).unlink(missing_ok=True)
+
+
+def _quarantined_ports(shm: Path, now: float) -> set[str]:
+    """The ports of the FLAME processes that died less than QUARANTINE_S ago; older records are removed."""
+    ports: set[str] = set()
+    for path in shm.iterdir():
+        record = _PORT_RECORD.match(path.name)
+        if not record:
+            continue
+        if not record.group(3):
+            if _start_time(int(record.group(1))) == int(record.group(2)):
+                continue  # alive: its ports are locked by its own participant
+            dead = path.with_name(path.name + ".dead")
+            try:
+                path.rename(dead)  # dates the death: a rename sets the file's ctime
+            except FileNotFoundError:  # another starting node renamed it first
+                pass
+            path = dead
+        try:
+            if now - path.stat().st_ctime >= QUARANTINE_S:
+                path.unlink()
+                continue
+            ports.update(path.read_text().split())
+        except FileNotFoundError:
+            continue
+    return ports
+
+
+def keep_off_quarantined_ports(shm: Path = SHM, now: float | None = None) -> list[str]:
+    """Hold, for this process's life, the lock of every port of a recently dead FLAME process (see the module's
+    doc), making its lock file where Fast DDS has removed it. Returns the ports newly held."""
+    if not shm.is_dir():
+        return []
+    now = time.time() if now is None else now
+    held = []
+    for port in sorted(_quarantined_ports(shm, now)):
+        path = shm / f"{port}_el"
+        if str(path) in _held_port_locks:
+            continue
+        fd = _take_lock(path, create=True)
+        if fd is not None:
+            _held_port_locks[str(path)] = fd
+            held.append(port)
+    return held
+
+
 def clean_before_start(shm: Path = SHM) -> tuple[Cleanup, list[str]]:
-    """What a node does before its participant starts: remove the stale files and keep off the orphaned ports,
-    judged on one look at which files live processes use (removing unused files leaves that look true)."""
+    """What a node does before its participant starts: remove the stale files and keep off the orphaned and the
+    quarantined ports, judged on one look at which files live processes use (removing unused files leaves that
+    look true)."""
     if not shm.is_dir():
         return Cleanup(0, 0), []
     used = _files_in_use(shm)
-    return remove_stale_files(shm, used=used), keep_off_orphaned_ports(shm, used=used)
+    cleaned = remove_stale_files(shm, used=used)
+    avoided = keep_off_orphaned_ports(shm, used=used) + keep_off_quarantined_ports(shm)
+    return cleaned, sorted(set(avoided))
 
 
 def segment_mb(largest_message_bytes: int, in_flight: int) -> int:

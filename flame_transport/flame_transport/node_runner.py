@@ -44,6 +44,8 @@ from .dds_shared_memory import (
     SegmentSizeError,
     apply_segment_size,
     clean_before_start,
+    forget_own_ports,
+    record_own_ports,
 )
 from .memory import keep_large_buffers
 from .node_help import help_text, wants_help
@@ -199,8 +201,11 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         rclpy.logging.get_logger(name).info(f"removed {cleaned.removed} Fast DDS shared-memory file(s) of dead "
                                             f"processes ({cleaned.freed_bytes / 1e6:.0f} MB)")
     if avoided:
+        # Fast DDS tries them in turn and logs an error for each it cannot lock: say here that this is meant.
         rclpy.logging.get_logger(name).info(f"keeping off {len(avoided)} Fast DDS port(s) of dead processes that "
-                                            f"live peers still write to: {', '.join(avoided)}")
+                                            f"live peers may still write to: {', '.join(avoided)} (Fast DDS "
+                                            "reports 'Failed init_port … open_and_lock_file failed' for those it "
+                                            "tries; it takes the next free one)")
     if sized is None and os.environ.get(SEGMENT_ENV, "").strip():
         own = os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"]
         rclpy.logging.get_logger(name).warning(f"{SEGMENT_ENV} not applied: FASTRTPS_DEFAULT_PROFILES_FILE is "
@@ -217,6 +222,7 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     except _Stopped:
         rclpy.try_shutdown()
         return 0
+    record_own_ports()  # should we be killed, the next nodes to start keep off these ports a while
     if callable(threads):
         threads = threads(node)
     # rclpy's Python executors rebuild the wait set of every entity of the node (its parameter services
@@ -273,6 +279,7 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
+        forget_own_ports()  # our participant said goodbye: peers send no more to our ports
         # Not cancelled: the interpreter's exit joins rclpy's executor threads (concurrent.futures), and
         # a callback still stuck in one would hold the process for ever.
     return 0
