@@ -537,6 +537,14 @@ def test_a_starting_node_keeps_off_the_ports_of_a_node_killed_less_than_a_quaran
     assert dds_shared_memory.keep_off_quarantined_ports(tmp_path, now=later) == [] and not record.exists()
 
 
+def test_a_port_record_naming_anything_but_ports_keeps_off_only_its_ports(tmp_path):
+    """Any process of ours may write one: a name outside /dev/shm's port files is never opened, let alone made."""
+    (tmp_path / "flame_ports_999999999_1").write_text("../../escaped fastrtps_port7010 fastrtps_port7010_el\n")
+    assert dds_shared_memory.keep_off_quarantined_ports(tmp_path) == ["fastrtps_port7010"]
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["fastrtps_port7010_el",
+                                                                 "flame_ports_999999999_1.dead"]
+
+
 def test_a_node_that_ends_normally_leaves_no_ports_to_keep_off(tmp_path):
     lock = os.open(tmp_path / "fastrtps_port7006_el", os.O_RDONLY | os.O_CREAT)
     fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)

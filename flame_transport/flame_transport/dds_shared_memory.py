@@ -66,6 +66,7 @@ LOCK_MIN_AGE_S = 1.0
 _held_port_locks: dict[str, int] = {}  # lock file path -> our descriptor; the kernel lets go when we end
 # Peers forget a dead participant when its lease (Fast DDS: 20 s) runs out; a wide margin over it.
 QUARANTINE_S = float(os.environ.get("FLAME_DDS_PORT_QUARANTINE_S", "60"))
+_PORT_NAME = re.compile(r"^fastrtps_port\d+$")
 _PORT_RECORD = re.compile(r"^flame_ports_(\d+)_(\d+)(\.dead)?$")  # the process's pid and start time
 
 PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
@@ -208,17 +209,30 @@ def record_own_ports(shm: Path = SHM) -> list[str]:
         port = _PORT_LOCK.match(Path(target).name)
         if port and Path(target).parent == shm and target not in _held_port_locks:
             ports.add(port.group(1))
-    if ports and shm.is_dir():
-        record = _record_path(shm, os.getpid())
-        partial = record.with_name(f".{record.name}.partial")
+    if not ports or not shm.is_dir():
+        return []
+    record = _record_path(shm, os.getpid())
+    partial = record.with_name(f".{record.name}.partial")
+    try:
         partial.write_text(" ".join(sorted(ports)) + "\n")
         partial.replace(record)  # whole or not at all: a reader never sees half a list
+    except OSError as err:  # /dev/shm full: the node runs on, only less guarded
+        partial.unlink(missing_ok=True)
+        raise PortRecordError(f"could not write down this node's Fast DDS ports in {record}: {err.strerror}; "
+                              "a node started after its death may take them while peers still write there") from None
     return sorted(ports)
+
+
+class PortRecordError(OSError):
+    pass
 
 
 def forget_own_ports(shm: Path = SHM) -> None:
     """A process that ends normally says goodbye to its peers, so its ports need no quarantine."""
-    _record_path(shm, os.getpid()).unlink(missing_ok=True)
+    try:
+        _record_path(shm, os.getpid()).unlink(missing_ok=True)
+    except OSError:  # not ours to remove (a changed /dev/shm): it expires with the quarantine
+        pass
 
 
 def _quarantined_ports(shm: Path, now: float) -> set[str]:
@@ -236,13 +250,15 @@ def _quarantined_ports(shm: Path, now: float) -> set[str]:
                 path.rename(dead)  # dates the death: a rename sets the file's ctime
             except FileNotFoundError:  # another starting node renamed it first
                 pass
+            except OSError:  # another user's record: its ports still count, dated by its start
+                dead = path
             path = dead
         try:
             if now - path.stat().st_ctime >= QUARANTINE_S:
                 path.unlink()
                 continue
-            ports.update(path.read_text().split())
-        except FileNotFoundError:
+            ports.update(port for port in path.read_text().split() if _PORT_NAME.match(port))
+        except OSError:  # gone meanwhile, or not ours to read or remove
             continue
     return ports
 

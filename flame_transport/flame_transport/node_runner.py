@@ -41,6 +41,7 @@ from rclpy.node import Node
 
 from .dds_shared_memory import (
     SEGMENT_ENV,
+    PortRecordError,
     SegmentSizeError,
     apply_segment_size,
     clean_before_start,
@@ -222,7 +223,10 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     except _Stopped:
         rclpy.try_shutdown()
         return 0
-    record_own_ports()  # should we be killed, the next nodes to start keep off these ports a while
+    try:
+        record_own_ports()  # should we be killed, the next nodes to start keep off these ports a while
+    except PortRecordError as err:
+        node.get_logger().warning(str(err))
     if callable(threads):
         threads = threads(node)
     # rclpy's Python executors rebuild the wait set of every entity of the node (its parameter services
