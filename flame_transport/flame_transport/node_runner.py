@@ -223,6 +223,13 @@ def run_node(name: str, factory: Callable[[], Node], main_thread: Callable[[Node
     except _Stopped:
         rclpy.try_shutdown()
         return 0
+    except Exception:
+        if not _signalled:
+            raise
+        # The stop's exception, disguised: raised inside a ctypes call (the sim node's EGL set-up), it comes out
+        # as ctypes.ArgumentError.
+        rclpy.try_shutdown()
+        return 0
     try:
         record_own_ports()  # should we be killed, the next nodes to start keep off these ports a while
     except PortRecordError as err:
