@@ -545,6 +545,15 @@ def test_a_port_record_naming_anything_but_ports_keeps_off_only_its_ports(tmp_pa
                                                                  "flame_ports_999999999_1.dead"]
 
 
+def test_after_a_mass_kill_a_starting_node_keeps_off_no_more_ports_than_fast_dds_can_step_over(tmp_path):
+    """Fast DDS tries 100 ports before it gives up starting a participant: keeping off more would stop the node."""
+    for k in range(40):  # 40 dead robots of two ports each
+        (tmp_path / f"flame_ports_{999999000 + k}_1").write_text(f"fastrtps_port{20000 + k} fastrtps_port{7100 + k}\n")
+    held = dds_shared_memory.keep_off_quarantined_ports(tmp_path)
+    assert len(held) == dds_shared_memory.MAX_QUARANTINED_PORTS < 100
+    assert len(list(tmp_path.glob("flame_ports_*.dead"))) == 40, "every death is dated, held or not"
+
+
 def test_a_node_that_ends_normally_leaves_no_ports_to_keep_off(tmp_path):
     lock = os.open(tmp_path / "fastrtps_port7006_el", os.O_RDONLY | os.O_CREAT)
     fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -66,6 +66,8 @@ LOCK_MIN_AGE_S = 1.0
 _held_port_locks: dict[str, int] = {}  # lock file path -> our descriptor; the kernel lets go when we end
 # Peers forget a dead participant when its lease (Fast DDS: 20 s) runs out; a wide margin over it.
 QUARANTINE_S = float(os.environ.get("FLAME_DDS_PORT_QUARANTINE_S", "60"))
+# Fast DDS tries 100 ports from a participant's own before it gives up starting it: keep off fewer than that.
+MAX_QUARANTINED_PORTS = 64
 _PORT_NAME = re.compile(r"^fastrtps_port\d+$")
 _PORT_RECORD = re.compile(r"^flame_ports_(\d+)_(\d+)(\.dead)?$")  # the process's pid and start time
 
@@ -236,8 +238,9 @@ def forget_own_ports(shm: Path = SHM) -> None:
 
 
 def _quarantined_ports(shm: Path, now: float) -> set[str]:
-    """The ports of the FLAME processes that died less than QUARANTINE_S ago; older records are removed."""
-    ports: set[str] = set()
+    """The ports of the FLAME processes that died less than QUARANTINE_S ago, the latest deaths' first and at
+    most MAX_QUARANTINED_PORTS of them; older records are removed."""
+    deaths: list[tuple[float, list[str]]] = []
     for path in shm.iterdir():
         record = _PORT_RECORD.match(path.name)
         if not record:
@@ -254,12 +257,18 @@ def _quarantined_ports(shm: Path, now: float) -> set[str]:
                 dead = path
             path = dead
         try:
-            if now - path.stat().st_ctime >= QUARANTINE_S:
+            died = path.stat().st_ctime
+            if now - died >= QUARANTINE_S:
                 path.unlink()
                 continue
-            ports.update(port for port in path.read_text().split() if _PORT_NAME.match(port))
+            deaths.append((died, [port for port in path.read_text().split() if _PORT_NAME.match(port)]))
         except OSError:  # gone meanwhile, or not ours to read or remove
             continue
+    ports: set[str] = set()
+    for _, theirs in sorted(deaths, reverse=True):
+        if len(ports) + len(theirs) > MAX_QUARANTINED_PORTS:
+            break
+        ports.update(theirs)
     return ports
 
 
