@@ -560,7 +560,7 @@ def test_a_node_that_ends_normally_leaves_no_ports_to_keep_off(tmp_path):
     try:
         assert dds_shared_memory.record_own_ports(tmp_path) == ["fastrtps_port7006"]
         assert len(list(tmp_path.glob("flame_ports_*"))) == 1
-        dds_shared_memory.forget_own_ports(tmp_path)
+        dds_shared_memory.forget_own_ports()
         assert not list(tmp_path.glob("flame_ports_*"))
     finally:
         os.close(lock)

@@ -195,8 +195,11 @@ def _start_time(pid: int) -> int | None:
     return int(stat.rsplit(")", 1)[1].split()[19])  # field 22; the name before ")" may hold spaces
 
 
-def _record_path(shm: Path, pid: int) -> Path:
-    return shm / f"flame_ports_{pid}_{_start_time(pid)}"
+class PortRecordError(OSError):
+    pass
+
+
+_own_record: Path | None = None  # what record_own_ports wrote, for forget_own_ports to remove
 
 
 def record_own_ports(shm: Path = SHM) -> list[str]:
@@ -213,7 +216,8 @@ def record_own_ports(shm: Path = SHM) -> list[str]:
             ports.add(port.group(1))
     if not ports or not shm.is_dir():
         return []
-    record = _record_path(shm, os.getpid())
+    global _own_record
+    record = shm / f"flame_ports_{os.getpid()}_{_start_time(os.getpid())}"
     partial = record.with_name(f".{record.name}.partial")
     try:
         partial.write_text(" ".join(sorted(ports)) + "\n")
@@ -222,19 +226,20 @@ def record_own_ports(shm: Path = SHM) -> list[str]:
         partial.unlink(missing_ok=True)
         raise PortRecordError(f"could not write down this node's Fast DDS ports in {record}: {err.strerror}; "
                               "a node started after its death may take them while peers still write there") from None
+    _own_record = record
     return sorted(ports)
 
 
-class PortRecordError(OSError):
-    pass
-
-
-def forget_own_ports(shm: Path = SHM) -> None:
+def forget_own_ports() -> None:
     """A process that ends normally says goodbye to its peers, so its ports need no quarantine."""
+    global _own_record
+    if _own_record is None:
+        return
     try:
-        _record_path(shm, os.getpid()).unlink(missing_ok=True)
+        _own_record.unlink(missing_ok=True)
     except OSError:  # not ours to remove (a changed /dev/shm): it expires with the quarantine
         pass
+    _own_record = None
 
 
 def _quarantined_ports(shm: Path, now: float) -> set[str]:
