@@ -364,6 +364,17 @@ def test_every_bench_train_table_holds_the_variants_its_rows_are_compared_with()
         assert {variant.reference for variant in table} <= names
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("fleet_host", [False, True], ids=["processes", "fleet_host"])
+def test_bench_schedule_lets_no_more_robots_train_at_once_than_its_schedule_says(fleet_host):
+    """Else its rows would compare the same schedule under different names."""
+    from flame_learning.bench_schedule import Schedule, training_spans
+
+    spans = sorted(training_spans(3, Schedule("one at a time", 1, fleet_host=fleet_host)))
+    assert len(spans) == 3
+    assert all(end <= next_start for (_, end), (next_start, _) in zip(spans, spans[1:])), spans
+
+
 def test_make_policy_takes_every_field_of_the_policy_config():
     """The aggregator builds the global model as make_policy(**model_args), model_args being a PolicyConfig."""
     from flame_learning.policy import PolicyConfig, make_policy

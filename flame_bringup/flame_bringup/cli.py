@@ -12,6 +12,8 @@ from pathlib import Path
 from flame_bringup.probes import add_probe_parser
 
 REPO_ROOT = Path(os.environ.get("FLAME_ROOT", Path.cwd()))
+DEFAULT_REPEATS = 5
+SCHEDULE_REPEATS = 2  # a repeat of `bench schedule` takes minutes
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -76,6 +78,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.suite == "schedule":
+        from flame_learning.bench_schedule import run_schedule_benchmark
+
+        return run_schedule_benchmark(tuple(args.at_once_fleets), args.repeats or SCHEDULE_REPEATS)
+    args.repeats = args.repeats or DEFAULT_REPEATS
     if args.suite == "transport":
         from flame_bringup.bench_transport import run_transport_benchmark
 
@@ -277,9 +284,10 @@ def _add_scene_tools(sub) -> None:
 
 def _add_bench(sub) -> None:
     bench = sub.add_parser("bench", help="speed benchmarks")
-    bench.add_argument("suite", choices=["transport", "fleet", "sim", "train", "rollout", "record"])
+    bench.add_argument("suite", choices=["transport", "fleet", "sim", "train", "rollout", "record", "schedule"])
     bench.add_argument("--clients", type=int, default=20, help="clients in the FedAvg round benchmark")
-    bench.add_argument("--repeats", type=int, default=5)
+    bench.add_argument("--repeats", type=int, default=None,
+                       help=f"default {DEFAULT_REPEATS} ({SCHEDULE_REPEATS} for schedule: a repeat takes minutes)")
     bench.add_argument("--flower-clients", type=int, nargs="*", default=[2, 10],
                        help="client counts to run under Flower's deployment engine beside FLAME-ROS (transport; "
                             "none: skip it)")
@@ -290,6 +298,8 @@ def _add_bench(sub) -> None:
     bench.add_argument("--rounds", type=int, default=2, help="rounds per fleet size (fleet)")
     bench.add_argument("--image-size", type=int, default=64, help="the policy whose weights travel (fleet)")
     bench.add_argument("--task", default="close_box", help="the FLAME task rolled out (rollout)")
+    bench.add_argument("--at-once-fleets", type=int, nargs="+", default=[8, 20],
+                       help="robots training on this machine together (schedule)")
     bench.add_argument("--train-envs", type=int, default=4, help="training environments to record (record)")
     bench.add_argument("--demos", type=int, default=4, help="demonstrations per training environment (record)")
     bench.add_argument("--held-out-envs", type=int, default=6, help="held-out environments to record (record)")
