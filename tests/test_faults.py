@@ -566,6 +566,17 @@ def test_a_node_that_ends_normally_leaves_no_ports_to_keep_off(tmp_path):
         os.close(lock)
 
 
+def test_a_port_record_left_half_written_by_a_killed_node_is_removed_and_one_being_written_is_not(tmp_path):
+    own_start = dds_shared_memory._start_time(os.getpid())
+    leftover = tmp_path / f".flame_ports_{os.getpid()}_{own_start + 1}.partial"  # a dead process of our pid
+    being_written = tmp_path / f".flame_ports_{os.getpid()}_{own_start}.partial"
+    for partial in (leftover, being_written):
+        partial.write_text("fastrtps_port7010 fastrtps_port70")
+    assert dds_shared_memory.keep_off_quarantined_ports(tmp_path) == []
+    assert not leftover.exists()
+    assert being_written.exists()
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_a_fleet_host_killed_and_restarted_again_and_again_registers_every_time_and_leaves_no_memory(fleet, tmp_path):

@@ -30,7 +30,8 @@ own: the new listener is left on an unlinked segment, healthy as far as it knows
 the same millisecond). The lock files say nothing reliable meanwhile (Fast DDS removes them by name), so every
 FLAME node writes down the ports it listens on (`record_own_ports`, in `flame_ports_<pid>_<start>`), and a
 starting node keeps off the ports of every FLAME process that died less than `QUARANTINE_S` ago
-(`keep_off_quarantined_ports`; the death is dated when a starting node first finds it).
+(`keep_off_quarantined_ports`; the death is dated when a starting node first finds it). A record is written
+whole by rename; the half-written one of a node killed before the rename is removed then too.
 
 `python -m flame_transport.dds_shared_memory [--dry-run]` cleans by hand; every FLAME node cleans
 before it starts (flame_transport.node_runner).
@@ -70,6 +71,7 @@ QUARANTINE_S = float(os.environ.get("FLAME_DDS_PORT_QUARANTINE_S", "60"))
 MAX_QUARANTINED_PORTS = 64
 _PORT_NAME = re.compile(r"^fastrtps_port\d+$")
 _PORT_RECORD = re.compile(r"^flame_ports_(\d+)_(\d+)(\.dead)?$")  # the process's pid and start time
+_PARTIAL_RECORD = re.compile(r"^\.flame_ports_(\d+)_(\d+)\.partial$")  # one being written, or a writer's leftover
 
 PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 SEGMENT_ENV = "FLAME_DDS_SEGMENT_MB"
@@ -247,6 +249,10 @@ def _quarantined_ports(shm: Path, now: float) -> set[str]:
     most MAX_QUARANTINED_PORTS of them; older records are removed."""
     deaths: list[tuple[float, list[str]]] = []
     for path in shm.iterdir():
+        partial = _PARTIAL_RECORD.match(path.name)
+        if partial and _start_time(int(partial.group(1))) != int(partial.group(2)):
+            path.unlink(missing_ok=True)  # its writer died between writing and renaming: a few bytes, no ports
+            continue
         record = _PORT_RECORD.match(path.name)
         if not record:
             continue
