@@ -249,6 +249,35 @@ def test_an_experiment_with_two_ablation_axes_writes_its_table_and_a_curve_per_a
     assert Image.open(tmp_path / "success_against_minutes.png").format == "PNG"
 
 
+def test_an_ablation_over_seeds_plots_each_points_validation_success_per_round_from_its_cells_rounds(tmp_path):
+    from flame_bringup.experiment import _validation_success, write_table
+    from flame_learning.evaluation import EvaluationReport, SplitResult
+    from flame_server.run_records import RoundRecord
+
+    results = []
+    for demos in (10, 30):
+        for seed in (0, 1):
+            run = f"d{demos}-s{seed}"
+            (tmp_path / run).mkdir()
+            for server_round in (0, 1, 2):
+                successes = {400: [True] * (server_round + seed) + [False] * (4 - server_round - seed)}
+                RoundRecord(round=server_round, run_id=1, strategy="fedavg", wall_s=1.0, central=EvaluationReport(
+                    SplitResult(rmse={400: 0.1}, success=successes), SplitResult(rmse={410: 0.1}))).save(tmp_path / run)
+            results.append({"task": "close_box", "strategy": "fedavg", "knobs": {"demos": demos, "seed": seed},
+                            "run": run, "rmse": (5.0, 0.5), "success": (0.5, 0.3), "best_round": 2, "episodes": 50,
+                            "envs": 10})
+    assert _validation_success(tmp_path / "d10-s1") == {1: 0.5, 2: 0.75}  # round 0, the initial model, left out
+    assert _validation_success(tmp_path / "no-such-cell") == {}
+    table = write_table(tmp_path, results, "default", {"demos": [10, 30], "seed": [0, 1]}).read_text()
+    assert "(validation_per_round.png)" in table
+    assert Image.open(tmp_path / "validation_per_round.png").format == "PNG"
+    # Cells whose rounds were not kept: the table stands without the plot.
+    (tmp_path / "validation_per_round.png").unlink()
+    bare = [{**r, "run": f"gone-{r['run']}"} for r in results]
+    assert "validation_per_round" not in write_table(tmp_path, bare, "default", {"demos": [10, 30], "seed": [0, 1]}
+                                                     ).read_text()
+
+
 def test_over_a_seed_axis_the_table_gives_the_mean_and_its_95_percent_interval(tmp_path):
     from flame_bringup.experiment import t_interval, write_table
 

@@ -23,6 +23,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from flame_bringup.paper import TASK_ORDER, method_name, paper_cell, paper_figures  # noqa: E402
 from flame_bringup.presets import PRESETS, axis_knobs, default_settings, knob_overrides  # noqa: E402
@@ -36,7 +37,7 @@ from flame_bringup.report import (  # noqa: E402
     test_cells,
 )
 from flame_client.attacks import NO_ATTACK, SCALED_ATTACKS  # noqa: E402
-from flame_server.run_records import FinalEvaluation  # noqa: E402
+from flame_server.run_records import FinalEvaluation, load_rounds  # noqa: E402
 from flame_sim.tasks import TASKS  # noqa: E402
 from flame_transport.provenance import describe_code  # noqa: E402
 
@@ -248,6 +249,11 @@ def write_table(out: Path, results: list[dict], preset: str, axes: dict) -> Path
         if len(values) > 1:
             plot = plot_attacks(out, results) if axis == ATTACK_AXIS else plot_ablation(out, results, axis)
             lines += ["", f"![{axis}]({plot.name})"]
+    if not attacked and any(len(values) > 1 for values in axes.values()):
+        plot = plot_validation_per_round(out, runs, axes)
+        if plot is not None:
+            lines += ["", "Validation success round by round, which the best round is chosen on (each point the mean "
+                      "over its seeds, each seed a thin line):", "", f"![validation per round]({plot.name})"]
     lines += ["", "## Cost", "",
               "Wall time of a run's rounds and evaluations (recording apart: the cells share their bags), and "
               "megabytes a round moved (the model out, every reply in; median over the rounds), each the mean over "
@@ -483,6 +489,46 @@ def _paper_success_lines(ax, results: list[dict]) -> None:
         if paper is not None:
             ax.axhline(paper[2], linestyle="--", linewidth=1, color=f"C{(i + 5) % 10}",
                        label=f"paper: {task}, {method_name(strategy)} {paper[2]:.2f}")
+
+
+def _validation_success(run_dir: Path) -> dict[int, float]:
+    """Each evaluated round's validation success in the cell's round records (none where they are not kept)."""
+    try:
+        rounds = load_rounds(run_dir)
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    return {r.round: summary["val_success"] for r in rounds
+            if r.round > 0 and r.central is not None and (summary := r.central.summary()).get("val_success") is not None}
+
+
+def plot_validation_per_round(out: Path, runs: list[dict], axes: dict) -> Path | None:
+    """Each point of an ablation grid's validation success per round: the mean over its seeds (over the rounds
+    every seed has), each seed a thin line of the same colour; None where no cell kept its rounds."""
+    varied = [axis for axis, values in axes.items() if len(values) > 1]
+    points: dict[tuple, list[dict[int, float]]] = {}
+    for r in runs:
+        curve = _validation_success(out / r["run"])
+        if curve:
+            point = (r["task"], r["strategy"], *(r["knobs"].get(a) for a in varied))
+            points.setdefault(point, []).append(curve)
+    if not points:
+        return None
+    fig, ax = plt.subplots(figsize=(9, 4.2), dpi=110)
+    for i, ((task, strategy, *values), curves) in enumerate(points.items()):
+        colour = f"C{i % 10}"
+        for curve in curves:
+            ax.plot(list(curve), list(curve.values()), color=colour, alpha=0.25, linewidth=1)
+        shared = sorted(set.intersection(*(set(c) for c in curves)))
+        label = ", ".join([task, method_name(strategy)] + [f"{a} {v}" for a, v in zip(varied, values)])
+        ax.plot(shared, [statistics.mean(c[k] for c in curves) for k in shared], color=colour, marker="o",
+                label=f"{label} ({len(curves)} seed{'s' if len(curves) > 1 else ''})")
+    _paper_success_lines(ax, runs)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("round")
+    ax.set_ylabel("validation success")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    return _saved(fig, "Validation success per round", out / "validation_per_round.png")
 
 
 def plot_success_against_minutes(out: Path, results: list[dict], axes: dict) -> Path:
