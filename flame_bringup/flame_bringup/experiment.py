@@ -497,8 +497,8 @@ def _validation_success(run_dir: Path) -> dict[int, float]:
         rounds = load_rounds(run_dir)
     except (OSError, ValueError, KeyError, TypeError):
         return {}
-    return {r.round: summary["val_success"] for r in rounds
-            if r.round > 0 and r.central is not None and (summary := r.central.summary()).get("val_success") is not None}
+    summaries = {r.round: r.central.summary() for r in rounds if r.round > 0 and r.central is not None}
+    return {server_round: s["val_success"] for server_round, s in summaries.items() if "val_success" in s}
 
 
 def plot_validation_per_round(out: Path, runs: list[dict], axes: dict) -> Path | None:
