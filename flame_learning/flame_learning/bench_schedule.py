@@ -115,9 +115,10 @@ def run_schedule_benchmark(fleets: tuple[int, ...] = (8, 20), repeats: int = 2) 
     for repeat in range(repeats):
         for robots in fleets:
             for schedule in rows:
-                best[schedule.name, robots] = max(best[schedule.name, robots], _rate(robots, schedule))
-                print(f"  repeat {repeat + 1}/{repeats}: {robots} robots, {schedule.name}: "
-                      f"{best[schedule.name, robots]:,.0f} samples/s", flush=True)
+                rate = _rate(robots, schedule)
+                best[schedule.name, robots] = max(best[schedule.name, robots], rate)
+                print(f"  repeat {repeat + 1}/{repeats}: {robots} robots, {schedule.name}: {rate:,.0f} samples/s",
+                      flush=True)
     print("\n| schedule | " + " | ".join(f"{k} robots: samples/s | × baseline" for k in fleets) + " |")
     print("|---|" + "---:|---:|" * len(fleets))
     for schedule in rows:
