@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -30,9 +31,13 @@ def _trained_robot(ready, gate, spans) -> None:
     from .policy import make_policy
     from .training import TrainConfig, train
 
-    torch.set_num_threads(1)
-    data, model = synthetic_samples(IMAGE_SIZE, SAMPLES_PER_ROBOT), make_policy(IMAGE_SIZE)
-    train(make_policy(IMAGE_SIZE), synthetic_samples(IMAGE_SIZE, 32), TrainConfig(local_epochs=1))
+    try:
+        torch.set_num_threads(1)
+        data, model = synthetic_samples(IMAGE_SIZE, SAMPLES_PER_ROBOT), make_policy(IMAGE_SIZE)
+        train(make_policy(IMAGE_SIZE), synthetic_samples(IMAGE_SIZE, 32), TrainConfig(local_epochs=1))
+    except BaseException:
+        ready.abort()  # the other robots stop waiting for this one (and end) rather than hang
+        raise
     ready.wait()
     with gate:
         started = time.time()
@@ -80,8 +85,16 @@ def training_spans(robots: int, schedule: Schedule) -> list[tuple[float, float]]
         processes = [ctx.Process(target=_trained_robot, args=(ready, gate, spans)) for _ in range(robots)]
     for process in processes:
         process.start()
+    measured = []
     try:
-        measured = [spans.get(timeout=600) for _ in range(robots)]
+        while len(measured) < robots:
+            try:
+                measured.append(spans.get(timeout=1.0))
+            except queue.Empty:
+                if not any(process.is_alive() for process in processes):
+                    codes = sorted({process.exitcode for process in processes})
+                    raise RuntimeError(f"{schedule.name}: {robots - len(measured)} of {robots} robots never trained "
+                                       f"(exit codes {codes}; their errors are above)") from None
     finally:
         for process in processes:
             process.join(timeout=30)
