@@ -166,6 +166,8 @@ def test_the_experiment_grid_writes_the_table_and_ablation_curve(smoke_run):
     assert len(costs) == 4 and all(float(minutes) > 0 and float(mb) > 0 for minutes, mb in costs), cost
     assert Image.open(tmp / "grid" / "table_ii.png").format == "PNG" and "(table_ii.png)" in table
     assert Image.open(tmp / "grid" / "ablation_rounds.png").format == "PNG"
+    assert Image.open(tmp / "grid" / "validation_per_round.png").format == "PNG"
+    assert "(validation_per_round.png)" in table
     assert len(json.loads((tmp / "grid" / "results.json").read_text())) == 4
     preset = json.loads((tmp / "grid" / "close_box-fedavgm-rounds2" / "preset.json").read_text())
     assert json.loads(preset["strategy_args"]) == {"server_momentum": 0.9}  # the paper's FedAvgM, by default
