@@ -244,21 +244,29 @@ def forget_own_ports() -> None:
     _own_record = None
 
 
+def _alive(record_name: re.Match) -> bool:
+    """Whether the process a record's name gives (its pid, then its start time) still runs."""
+    return _start_time(int(record_name.group(1))) == int(record_name.group(2))
+
+
 def _quarantined_ports(shm: Path, now: float) -> set[str]:
     """The ports of the FLAME processes that died less than QUARANTINE_S ago, the latest deaths' first and at
     most MAX_QUARANTINED_PORTS of them; older records are removed."""
     deaths: list[tuple[float, list[str]]] = []
     for path in shm.iterdir():
         partial = _PARTIAL_RECORD.match(path.name)
-        if partial and _start_time(int(partial.group(1))) != int(partial.group(2)):
-            path.unlink(missing_ok=True)  # its writer died between writing and renaming: a few bytes, no ports
+        if partial and not _alive(partial):
+            try:
+                path.unlink(missing_ok=True)  # its writer died between writing and renaming: a few bytes, no ports
+            except OSError:  # another user's: not ours to remove
+                pass
             continue
         record = _PORT_RECORD.match(path.name)
         if not record:
             continue
         if not record.group(3):
-            if _start_time(int(record.group(1))) == int(record.group(2)):
-                continue  # alive: its ports are locked by its own participant
+            if _alive(record):
+                continue  # its ports are locked by its own participant
             dead = path.with_name(path.name + ".dead")
             try:
                 path.rename(dead)  # dates the death: a rename sets the file's ctime
