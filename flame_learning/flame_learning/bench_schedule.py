@@ -46,24 +46,14 @@ def _trained_robot(ready, gate, spans) -> None:
 
 
 def _fleet_host(robots: int, at_once: int, spans) -> None:
-    """`robots` robots as threads of this one process, `at_once` training at a time."""
-    ready, gate, own_spans = threading.Barrier(robots), threading.Semaphore(at_once), _ListQueue()
-    workers = [threading.Thread(target=_trained_robot, args=(ready, gate, own_spans)) for _ in range(robots)]
+    """`robots` robots as threads of this one process, `at_once` training at a time (`spans`, a process queue,
+    takes its threads' puts as well)."""
+    ready, gate = threading.Barrier(robots), threading.Semaphore(at_once)
+    workers = [threading.Thread(target=_trained_robot, args=(ready, gate, spans)) for _ in range(robots)]
     for worker in workers:
         worker.start()
     for worker in workers:
         worker.join()
-    for span in own_spans.items:
-        spans.put(span)
-
-
-class _ListQueue:
-    def __init__(self):
-        self.items, self._lock = [], threading.Lock()
-
-    def put(self, item) -> None:
-        with self._lock:
-            self.items.append(item)
 
 
 @dataclass(frozen=True)
