@@ -54,13 +54,16 @@ def _carrying_domain(domain: str) -> list[str]:
 
 
 @pytest.mark.slow
-def test_sigterm_stops_the_whole_fleet(tmp_path):
+def test_sigterm_stops_the_whole_fleet_and_the_same_command_resumes_the_run(tmp_path):
+    from flame_bringup.report import cost_cells
+
     env = Fleet(tmp_path / "fleet").env
-    process = subprocess.Popen([str(ROOT / "flame"), "demo", "--preset", "smoke", "--rounds", "5", "--out",
-                                str(tmp_path / "run"), "--bags", str(tmp_path / "bags")], env=env,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    deadline = time.monotonic() + 240
-    while not RoundRecord.path(tmp_path / "run", 0).exists():
+    args = ["demo", "--preset", "smoke", "--rounds", "2", "--out", str(tmp_path / "run"),
+            "--bags", str(tmp_path / "bags")]
+    process = subprocess.Popen([str(ROOT / "flame"), *args], env=env, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    deadline = time.monotonic() + 300
+    while not RoundRecord.path(tmp_path / "run", 1).exists():
         assert time.monotonic() < deadline and process.poll() is None, process.communicate()
         time.sleep(0.2)
     process.terminate()
@@ -68,6 +71,22 @@ def test_sigterm_stops_the_whole_fleet(tmp_path):
     assert process.returncode == 130 and "the fleet's processes were stopped" in err
     survivors = _domain_processes(env["ROS_DOMAIN_ID"])
     assert not survivors, f"processes left running after SIGTERM: {survivors}"
+    # The report of the resumed run says so, and what every run of the folder cost, not only the last one.
+    done = flame(tmp_path, *args)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    report = (tmp_path / "run" / "report.md").read_text()
+    every_run_min = cost_cells(tmp_path / "run")["wall_s"] / 60
+    assert (f"(resumed after round 1; the rounds and evaluation of every run of this folder: {every_run_min:.1f} "
+            "min)") in report, report[:600]
+
+
+def test_a_resumed_runs_report_names_the_round_it_resumed_after():
+    from flame_bringup.report import _resumed_words
+
+    assert _resumed_words({"rounds_before": 0}, 360.0) == "" == _resumed_words({}, 360.0)
+    assert _resumed_words({"rounds_before": 1}, 360.0) == (
+        " (resumed after the initial model; the rounds and evaluation of every run of this folder: 6.0 min)")
+    assert _resumed_words({"rounds_before": 3}, 360.0).startswith(" (resumed after round 2;")
 
 
 @pytest.fixture(scope="module")
@@ -493,3 +512,4 @@ def test_secure_aggregation_gives_fedavgs_model_to_within_secagg_quantisation(sm
         assert plain[name].dtype == secure[name].dtype, name
         assert torch.allclose(plain[name].float(), secure[name].float(), atol=1e-4, rtol=0), name
     assert "Privacy: secure aggregation (SecAgg+" in (tmp / "secure" / "report.md").read_text()
+

@@ -203,6 +203,17 @@ def run_code(run_dir: Path) -> dict:
     return identity.code if identity is not None else {}
 
 
+def _resumed_words(timings: dict, every_run_s: float) -> str:
+    """For a run that resumed its folder, what all its runs cost (`every_run_s`, cost_cells' wall_s): this run's
+    timings count only its own part."""
+    before = timings.get("rounds_before", 0)
+    if not before:
+        return ""
+    last = before - 1
+    return (f" (resumed after {'the initial model' if last == 0 else f'round {last}'}; the rounds and evaluation of "
+            f"every run of this folder: {every_run_s / 60:.1f} min)")
+
+
 def write_report(run_dir: Path, preset, timings: dict) -> Path:
     rounds = load_rounds(run_dir)
     evaluation = FinalEvaluation.load(run_dir)
@@ -221,7 +232,9 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
     lines = [
         f"# FLAME on ROS 2 — {title} ({preset.name} preset)", "",
         f"{time.strftime('%Y-%m-%d %H:%M')}; record {timings['record_s']:.0f} s, federation and evaluation "
-        f"{timings['federate_s']:.0f} s, total **{timings['total_s'] / 60:.1f} min**.", "",
+        f"{timings['federate_s']:.0f} s, total **{timings['total_s'] / 60:.1f} min**"
+        f"{_resumed_words(timings, cost_cells(run_dir)['wall_s'])}.",
+        "",
         f"{fleet.clients} robots ({fleet.clients_per_round} per round) × {fleet.demos_per_client} demonstrations, "
         f"{fleet.rounds} rounds × {train.local_epochs} local epochs, {size}×{size} images, "
         f"lr {train.learning_rate:g}, weight decay {train.weight_decay:g}, augmentation {train.augment}, "
