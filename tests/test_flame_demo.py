@@ -512,4 +512,3 @@ def test_secure_aggregation_gives_fedavgs_model_to_within_secagg_quantisation(sm
         assert plain[name].dtype == secure[name].dtype, name
         assert torch.allclose(plain[name].float(), secure[name].float(), atol=1e-4, rtol=0), name
     assert "Privacy: secure aggregation (SecAgg+" in (tmp / "secure" / "report.md").read_text()
-
