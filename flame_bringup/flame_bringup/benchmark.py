@@ -42,7 +42,7 @@ from flame_learning.bags import (
 from flame_learning.devices import usable_cores
 from flame_learning.policy import policy_from, weight_bytes
 from flame_server import privacy, secure_aggregation
-from flame_server.run_records import FinalEvaluation, Progress, RoundRecord, RunSummary, load_rounds
+from flame_server.run_records import FinalEvaluation, Progress, RoundRecord, RunSummary, recorded_rounds
 from flame_sim.envs import make_env
 from flame_sim.scene import scene_digest
 from flame_sim.sim import WRIST
@@ -338,7 +338,7 @@ def run_flame(preset: Preset, out: Path, bag_root: Path, seed: int = 0) -> Final
     started = time.monotonic()
     bag_root = camera_root(bag_root, preset.policy.views).resolve()
     record_s = record_demos(preset, bag_root, logs, env)
-    rounds_before = len(load_rounds(out))  # a folder that holds rounds already is resumed, not started anew
+    rounds_before = len(recorded_rounds(out))  # a folder that holds rounds already is resumed, not started anew
     federate_s = federate(preset, bag_root, out, logs, env, seed)
     timings = {"record_s": record_s, "federate_s": federate_s, "total_s": time.monotonic() - started,
                "rounds_before": rounds_before}

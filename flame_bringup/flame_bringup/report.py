@@ -121,13 +121,17 @@ def cost_cells(run_dir: Path) -> dict:
     bags), and `mb_per_round`, what a round moved (the model out, every reply in), median over the rounds after
     the initial model's; None for runs from before replies' bytes were kept."""
     rounds = load_rounds(run_dir)
-    evaluation = FinalEvaluation.load(run_dir)
-    wall = sum(r.wall_s + r.evaluate_s for r in rounds) + (evaluation.test_rollout_s if evaluation else 0.0)
+    wall = rounds_and_evaluation_s(rounds, FinalEvaluation.load(run_dir))
     trained = [r for r in rounds if r.round > 0]
     measured = trained and all(any(x.bytes_received is not None for x in r.replies) for r in trained)
     moved = [sum(p.bytes_published for p in r.pushes) + sum(x.bytes_received or 0 for x in r.replies)
              for r in trained] if measured else []
     return {"wall_s": wall, "mb_per_round": float(np.median(moved)) / 1e6 if moved else None}
+
+
+def rounds_and_evaluation_s(rounds: list[RoundRecord], evaluation: FinalEvaluation | None) -> float:
+    """Seconds a run folder's rounds and evaluations took, over every run of it (recording apart)."""
+    return sum(r.wall_s + r.evaluate_s for r in rounds) + (evaluation.test_rollout_s if evaluation else 0.0)
 
 
 def split_cells(test) -> dict:
@@ -204,8 +208,8 @@ def run_code(run_dir: Path) -> dict:
 
 
 def _resumed_words(timings: dict, every_run_s: float) -> str:
-    """For a run that resumed its folder, what all its runs cost (`every_run_s`, cost_cells' wall_s): this run's
-    timings count only its own part."""
+    """For a run that resumed its folder, what all its runs cost (`every_run_s`, rounds_and_evaluation_s): this
+    run's timings count only its own part."""
     before = timings.get("rounds_before", 0)
     if not before:
         return ""
@@ -233,7 +237,7 @@ def write_report(run_dir: Path, preset, timings: dict) -> Path:
         f"# FLAME on ROS 2 — {title} ({preset.name} preset)", "",
         f"{time.strftime('%Y-%m-%d %H:%M')}; record {timings['record_s']:.0f} s, federation and evaluation "
         f"{timings['federate_s']:.0f} s, total **{timings['total_s'] / 60:.1f} min**"
-        f"{_resumed_words(timings, cost_cells(run_dir)['wall_s'])}.",
+        f"{_resumed_words(timings, rounds_and_evaluation_s(rounds, evaluation))}.",
         "",
         f"{fleet.clients} robots ({fleet.clients_per_round} per round) × {fleet.demos_per_client} demonstrations, "
         f"{fleet.rounds} rounds × {train.local_epochs} local epochs, {size}×{size} images, "

@@ -162,8 +162,13 @@ class RoundRecord:
         return record
 
 
+def recorded_rounds(run_dir: Path) -> list[int]:
+    """The rounds a run folder holds records of, in order (read from their names: nothing parsed)."""
+    return sorted(int(p.name[6:9]) for p in Path(run_dir).glob("round_[0-9][0-9][0-9].json"))
+
+
 def load_rounds(run_dir: Path) -> list[RoundRecord]:
-    return [RoundRecord.load(p) for p in sorted(Path(run_dir).glob("round_[0-9][0-9][0-9].json"))]
+    return [RoundRecord.load(RoundRecord.path(run_dir, r)) for r in recorded_rounds(run_dir)]
 
 
 def save_model(run_dir: Path, server_round: int, arrays: ArrayRecord, spec: dict | None = None) -> Path:

@@ -39,6 +39,7 @@ from flame_server.run_records import (
     RunIdentity,
     RunSummary,
     load_model,
+    recorded_rounds,
     remove_orphaned_temporaries,
 )
 from flame_server.run_writer import RunWriter
@@ -89,7 +90,7 @@ def _run_to_resume(config: FlameConfig, run_id: int) -> tuple[ResumeState | None
         logger.warning(f"overwrite: removed the run in {run_dir} ({removed} file(s)); starting over")
         found = None
     if found is None:
-        rounds = _recorded_rounds(run_dir)
+        rounds = recorded_rounds(run_dir)
         if rounds:
             raise StartupError(f"run_dir {run_dir} holds round records ({_span(rounds)}) but no {RunIdentity.FILE}; "
                                f"{START_OVER}")
@@ -107,7 +108,7 @@ def _run_to_resume(config: FlameConfig, run_id: int) -> tuple[ResumeState | None
         resume = ResumeState.load(run_dir)
     except ValueError as err:
         raise StartupError(f"{err}; {START_OVER}") from None
-    rounds = [r for r in _recorded_rounds(run_dir) if r > 0]
+    rounds = [r for r in recorded_rounds(run_dir) if r > 0]
     if resume is None and rounds:
         raise StartupError(f"run_dir {run_dir} holds rounds {_span(rounds)} but no {ResumeState.FILE} to go on "
                            f"from; {START_OVER}")
@@ -135,10 +136,6 @@ def _with_knob_defaults(settings: dict) -> dict:
     if isinstance(settings.get("train_config"), dict):
         settings["train_config"] = {**TrainConfig().to_flower(), **settings["train_config"]}
     return settings
-
-
-def _recorded_rounds(run_dir: Path) -> list[int]:
-    return sorted(int(p.name[6:9]) for p in run_dir.glob("round_[0-9][0-9][0-9].json"))
 
 
 def _span(rounds: list[int]) -> str:
